@@ -1,0 +1,124 @@
+"""The problem interface: dynamics, costs and domain, written once for every backend."""
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from typing import Any, Sequence
+
+import numpy as np
+
+from .ops import Ops, ops_for
+
+
+class Problem(ABC):
+    """A fixed-horizon optimal control problem
+
+        minimise  J = M(x(T)) + int_{t0}^{T} L(x, u) dt   s.t.  x' = f(x, u),  x(t0) = x0.
+
+    Subclasses set the class attributes and implement :meth:`_f`, :meth:`_L` and :meth:`_M` on
+    lists of components with the operations of :class:`~factory.problems.ops.Ops` only, so that
+    the same code runs on CasADi symbols (the solver), numpy arrays (verification) and batched
+    torch tensors (the learner).
+
+    Attributes (all arrays float64):
+        name: registry name, e.g. ``"quadrotor"``.
+        n, m: state and control dimensions.
+        T: final time [s].
+        x0_lb, x0_ub: (n,) box of initial states of interest (the training/evaluation domain).
+        u_d: (m,) nominal control (the policy network outputs ``u - u_d``).
+        u_lb, u_ub: (m,) optional control bounds (``None``: unbounded, as in the paper).
+        state_names, control_names, state_units, control_units: labels for plots and files.
+    """
+
+    name: str = "problem"
+    n: int
+    m: int
+    T: float
+    x0_lb: np.ndarray
+    x0_ub: np.ndarray
+    u_d: np.ndarray
+    u_lb: np.ndarray | None = None
+    u_ub: np.ndarray | None = None
+    state_names: Sequence[str] = ()
+    control_names: Sequence[str] = ()
+    state_units: Sequence[str] = ()
+    control_units: Sequence[str] = ()
+
+    # ---- to implement -------------------------------------------------------------------
+    @abstractmethod
+    def _f(self, x: list, u: list, ops: Ops) -> list:
+        """Right-hand side as a list of n components."""
+
+    @abstractmethod
+    def _L(self, x: list, u: list, ops: Ops) -> Any:
+        """Running cost (one component)."""
+
+    @abstractmethod
+    def _M(self, x: list, ops: Ops) -> Any:
+        """Terminal cost (one component)."""
+
+    def params(self) -> dict:
+        """JSON-serialisable constructor keyword arguments that rebuild this instance
+        (``type(self)(**self.params())``): domain, T, weights..."""
+        return {"T": float(self.T)}
+
+    # ---- public, backend-dispatched -----------------------------------------------------
+    def f(self, x, u):
+        """Dynamics. x: (batch, n) or casadi (n, 1); u: (batch, m) or (m, 1) -> like x."""
+        ops = ops_for(x)
+        return ops.pack(self._f(ops.unpack(x), ops.unpack(u), ops))
+
+    def L(self, x, u):
+        """Running cost. x: (batch, n), u: (batch, m) -> (batch,); casadi -> scalar."""
+        ops = ops_for(x)
+        return self._L(ops.unpack(x), ops.unpack(u), ops)
+
+    def M(self, x):
+        """Terminal cost. x: (batch, n) -> (batch,); casadi -> scalar."""
+        ops = ops_for(x)
+        return self._M(ops.unpack(x), ops)
+
+    # ---- helpers ------------------------------------------------------------------------
+    def sample_x0(self, count: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """Uniform initial states from the domain box, shape (count, n)."""
+        rng = np.random.default_rng(rng)
+        return rng.uniform(self.x0_lb, self.x0_ub, size=(count, self.n))
+
+    def check_x0(self, x0) -> np.ndarray:
+        """Validate an initial state; return it as a float64 (n,) array or raise ValueError."""
+        try:
+            arr = np.asarray(x0, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"x0 must be {self.n} numbers for problem {self.name}") from None
+        if arr.shape != (self.n,):
+            raise ValueError(f"x0 has {arr.size} components but problem {self.name} has n={self.n}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("x0 contains NaN or inf")
+        return arr
+
+    @property
+    def x_target(self) -> np.ndarray:
+        """An equilibrium (x, u_d) with zero cost, the easy end of space-marching (n,)."""
+        return np.zeros(self.n)
+
+    def describe(self) -> dict:
+        """Everything needed to rebuild this instance: ``{"problem": ..., "params": ...}``."""
+        cls = type(self)
+        builtin = cls.__module__.startswith("factory.problems.")
+        ref = self.name if builtin else f"{cls.__module__}:{cls.__qualname__}"
+        return {"problem": ref, "params": self.params()}
+
+    def params_json(self) -> str:
+        return json.dumps(self.params(), sort_keys=True)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.params().items())})"
+
+
+def quadratic(ops: Ops, v: list, w) -> Any:
+    """sum_i w_i v_i**2 for a list of components (w a scalar or a list)."""
+    ws = w if isinstance(w, (list, tuple)) else [w] * len(v)
+    total = 0.0
+    for wi, vi in zip(ws, v):
+        total = total + wi * vi * vi
+    return total
