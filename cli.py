@@ -18,6 +18,16 @@ learn_app = typer.Typer(add_completion=False, no_args_is_help=True,
                         help="oclearn: train, fine-tune and evaluate neural feedback controllers.")
 
 
+@factory_app.callback()
+def _factory_main():
+    """ocfactory: solve open-loop optimal control problems and build HDF5 datasets."""
+
+
+@learn_app.callback()
+def _learn_main():
+    """oclearn: train, fine-tune and evaluate neural feedback controllers."""
+
+
 def fail(msg: str, code: int = 2):
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(code)
