@@ -62,6 +62,18 @@ def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
     return get_problem(problem, domain=domain, T=T)
 
 
+# --------------------------------------------------------------------------- ocfactory demo
+@factory_app.command()
+@cli_errors
+def demo(count: int = typer.Option(3, help="states per setting"), seed: int = typer.Option(0)):
+    """The main job on a small embedded default (see README)."""
+    from factory.demo import run_demo
+
+    if count <= 0:
+        raise ValueError(f"count must be > 0, got {count}")
+    run_demo(count, seed, echo=typer.echo)
+
+
 # --------------------------------------------------------------------------- ocfactory solve
 @factory_app.command()
 @cli_errors

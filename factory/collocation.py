@@ -50,6 +50,7 @@ class SolverOptions:
     verify_method: "cvodes" (compiled SUNDIALS, default) or "scipy" (solve_ivp DOP853).
     defect_tol: largest accepted verification defect (relative cost / scaled state error).
     seed: seed of the restart perturbations.
+    ipopt: extra IPOPT options (override the defaults below, e.g. {"mumps_pivot_order": 7}).
     """
 
     N: int | None = None
@@ -65,6 +66,7 @@ class SolverOptions:
     verify_method: str = "cvodes"
     defect_tol: float = 1e-5
     seed: int = 0
+    ipopt: dict = field(default_factory=dict)
 
     def validate(self) -> "SolverOptions":
         if self.N is not None and self.N < 1:
@@ -150,7 +152,8 @@ class Solution:
 class Transcription:
     """The collocation NLP of one (problem, N, d, scheme), built once, solvable many times."""
 
-    def __init__(self, problem: Problem, N: int, degree: int, scheme: str, tol: float, max_iter: int):
+    def __init__(self, problem: Problem, N: int, degree: int, scheme: str, tol: float, max_iter: int,
+                 ipopt: dict | None = None):
         self.problem, self.N, self.d, self.scheme = problem, N, degree, scheme
         n, m, d = problem.n, problem.m, degree
         tau = np.array([0.0] + list(ca.collocation_points(d, scheme)))
@@ -223,7 +226,7 @@ class Transcription:
                 for j in range(1, d + 1):
                     s = k * stride + n + (j - 1) * (n + m) + n
                     self.lbx[s: s + m], self.ubx[s: s + m] = ulb, uub
-        self._opts = {"tol": tol, "max_iter": max_iter}
+        self._opts = {"tol": tol, "max_iter": max_iter, **(ipopt or {})}
         self._solvers: dict[bool, Any] = {}
         self._index()
 
@@ -242,8 +245,10 @@ class Transcription:
 
     def solver(self, warm: bool):
         if warm not in self._solvers:
-            ipopt = {"print_level": 0, "sb": "yes", "tol": self._opts["tol"], "max_iter": self._opts["max_iter"],
-                     "linear_solver": "mumps", "hessian_approximation": "exact", "mu_strategy": "adaptive"}
+            # exact Hessian; MUMPS with the QAMD ordering (measured ~25% faster per iteration than
+            # IPOPT's automatic choice on the quadrotor NLP); output silenced
+            ipopt = {"print_level": 0, "sb": "yes", "linear_solver": "mumps", "hessian_approximation": "exact",
+                     "mu_strategy": "adaptive", "mumps_pivot_order": 6, **self._opts}
             if warm:
                 ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
                               "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
@@ -311,10 +316,15 @@ class Transcription:
         return k, s - k
 
     def control_at(self, w, t0, t):
+        """Control polynomials at times t (K,) -> (K, m), clipped to the control bounds (bounds
+        hold exactly at the collocation points; between them the polynomial may overshoot)."""
         k, tau = self._locate(t0, t)
         U = w[self.ix_u[k]]  # (K, d, m)
         basis = np.stack([b(tau) for b in self._cbasis], axis=1)  # (K, d)
-        return np.einsum("kd,kdm->km", basis, U)
+        u = np.einsum("kd,kdm->km", basis, U)
+        if self.problem.u_lb is not None or self.problem.u_ub is not None:
+            u = np.clip(u, self.problem.u_lb, self.problem.u_ub)
+        return u
 
     def state_at(self, w, t0, t):
         k, tau = self._locate(t0, t)
@@ -366,14 +376,14 @@ _CACHE: dict[tuple, Transcription] = {}
 
 def _key(problem: Problem, opts: SolverOptions) -> tuple:
     return (json.dumps(problem.describe(), sort_keys=True), opts.intervals(problem), opts.degree, opts.scheme,
-            opts.tol, opts.max_iter)
+            opts.tol, opts.max_iter, json.dumps(opts.ipopt, sort_keys=True))
 
 
 def get_transcription(problem: Problem, key: tuple) -> Transcription:
     """The cached transcription for ``key`` (built on first use in this process)."""
     if key not in _CACHE:
-        _, N, d, scheme, tol, max_iter = key
-        _CACHE[key] = Transcription(problem, N, d, scheme, tol, max_iter)
+        _, N, d, scheme, tol, max_iter, ipopt = key
+        _CACHE[key] = Transcription(problem, N, d, scheme, tol, max_iter, json.loads(ipopt))
     return _CACHE[key]
 
 

@@ -1,0 +1,148 @@
+"""Every hyper-parameter in one dataclass per configuration, with the paper's defaults.
+
+Paper appendix C, table "Experimental Settings": 3 x 64 tanh network; Adam; SL learning rate
+0.01 (satellite, uniform large quadrotor), 0.001 (small quadrotor), 0.005 (adaptive large),
+decayed x0.5 every 500 epochs; SL batch 1024 (satellite) / 4096 (quadrotor); SL epochs 100
+(satellite) / 1000 (small quadrotor) / 2000 (large quadrotor); DO learning rate 0.01, batch
+1024 (satellite) / 2048 (quadrotor), 2000 (satellite) / 3000 (quadrotor) iterations; fine-tuning
+100 iterations, lr 1e-4, batch 2048; Dopri5 (satellite) / RK23 (quadrotor), rtol = atol = 1e-5.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass
+class NetConfig:
+    """Network: ``depth`` hidden layers of ``width`` units with ``activation``."""
+
+    width: int = 64
+    depth: int = 3
+    activation: str = "tanh"
+
+
+@dataclass
+class SLConfig:
+    """Supervised pre-training (MSE on scaled u over all (t, x, u) samples of ok trajectories).
+
+    epochs: passes over the samples.  lr: Adam learning rate.  batch: samples per step.
+    lr_step, lr_gamma: StepLR (lr x gamma every lr_step epochs).  val_every: epochs between
+    validation losses.  weight_decay: Adam's L2 term.  seed: initialisation and shuffling.
+    device / dtype: "cpu" / "cuda", "float32" / "float64".
+    """
+
+    epochs: int = 100
+    lr: float = 1e-2
+    batch: int = 1024
+    lr_step: int = 500
+    lr_gamma: float = 0.5
+    val_every: int = 5
+    weight_decay: float = 0.0
+    seed: int = 0
+    net: NetConfig = field(default_factory=NetConfig)
+    device: str = "cpu"
+    dtype: str = "float32"
+
+    @classmethod
+    def for_problem(cls, name: str, domain: str | None = None, sampling: str = "uniform", **over) -> "SLConfig":
+        """The paper's settings for ``satellite`` or ``quadrotor`` (domain ``small``/``large``)."""
+        name = {"sat": "satellite", "quad": "quadrotor"}.get(name, name)
+        if name == "satellite":
+            cfg = cls(epochs=100, lr=1e-2, batch=1024)
+        elif name == "quadrotor" and (domain or "large") == "small":
+            cfg = cls(epochs=1000, lr=1e-3, batch=4096)
+        elif name == "quadrotor":
+            cfg = cls(epochs=2000, lr=5e-3 if sampling == "adaptive" else 1e-2, batch=4096)
+        else:
+            cfg = cls()
+        return _override(cfg, over)
+
+
+@dataclass
+class DOConfig:
+    """Direct policy optimisation: loss = mean closed-loop J over a fresh uniform batch of x0.
+
+    iters: optimiser steps.  batch: x0 per step.  lr: Adam learning rate.
+    method, rtol, atol, norm: the rollout integrator (see :func:`learner.rollout.rollout`);
+    step_size: fixed-step mode if set.  val_every / n_val: validation mean cost on a fixed set
+    of n_val x0 every val_every iterations (the best policy by it is kept).  val_rtol: the
+    validation integrator's tolerance.  clip_grad: max gradient norm (None: no clipping).
+    noise: measurement noise sigma for robustness training.  explode_factor: a loss above
+    explode_factor x the median of the recent accepted losses (or a NaN loss / gradient) is a
+    divergence: the step is rejected, the last good state restored and lr x lr_backoff.
+    max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
+    """
+
+    iters: int = 3000
+    batch: int = 2048
+    lr: float = 1e-2
+    method: str = "rk23"
+    rtol: float = 1e-5
+    atol: float = 1e-5
+    norm: str = "rms"
+    step_size: float | None = None
+    val_every: int = 50
+    n_val: int = 100
+    val_rtol: float = 1e-5
+    clip_grad: float | None = None
+    noise: float = 0.0
+    explode_factor: float = 10.0
+    lr_backoff: float = 0.5
+    max_rejects: int = 20
+    max_steps: int = 20_000
+    seed: int = 0
+    net: NetConfig = field(default_factory=NetConfig)
+    device: str = "cpu"
+    dtype: str = "float32"
+
+    @classmethod
+    def for_problem(cls, name: str, domain: str | None = None, **over) -> "DOConfig":
+        name = {"sat": "satellite", "quad": "quadrotor"}.get(name, name)
+        if name == "satellite":
+            cfg = cls(iters=2000, batch=1024, lr=1e-2, method="rk45")
+        elif name == "quadrotor":
+            cfg = cls(iters=3000, batch=2048, lr=1e-2, method="rk23")
+        else:
+            cfg = cls(iters=500, batch=256, lr=1e-2, method="rk45")
+        return _override(cfg, over)
+
+
+@dataclass
+class FinetuneConfig(DOConfig):
+    """Fine-tuning: the DO objective from a pre-trained policy, 100 iterations at lr 1e-4."""
+
+    iters: int = 100
+    lr: float = 1e-4
+    batch: int = 2048
+    val_every: int = 10
+
+    @classmethod
+    def for_problem(cls, name: str, domain: str | None = None, **over) -> "FinetuneConfig":
+        name = {"sat": "satellite", "quad": "quadrotor"}.get(name, name)
+        cfg = cls(method="rk45" if name == "satellite" else "rk23")
+        return _override(cfg, over)
+
+
+def _override(cfg, over: dict[str, Any]):
+    over = {k: v for k, v in over.items() if v is not None}
+    net_keys = {f.name for f in fields(NetConfig)}
+    net_over = {k: over.pop(k) for k in list(over) if k in net_keys}
+    known = {f.name for f in fields(cfg)}
+    unknown = set(over) - known
+    if unknown:
+        raise ValueError(f"unknown {type(cfg).__name__} fields: {', '.join(sorted(unknown))}")
+    cfg = replace(cfg, **over)
+    if net_over:
+        cfg.net = replace(cfg.net, **net_over)
+    return cfg
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    return asdict(cfg)
+
+
+def from_dict(cls, d: dict[str, Any]):
+    d = dict(d)
+    net = NetConfig(**d.pop("net", {}))
+    return cls(net=net, **{k: v for k, v in d.items() if k in {f.name for f in fields(cls)}})

@@ -1,0 +1,65 @@
+"""Export a policy for a real-time loop without this package: ONNX or TorchScript.
+
+The exported model takes ``t`` (B,) [s] and ``x`` (B, n) (float32) and returns ``u`` (B, m);
+the input scaling, u_d and the output bounds are baked in.  Metadata (problem, n, m, T) is
+stored in the ONNX model's metadata_props / the TorchScript file's extra files.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import torch
+from torch import nn
+
+from .policy import Policy
+
+
+class ExportWrapper(nn.Module):
+    """u = pi(t, x) with plain tensor ops: t (B,), x (B, n) -> u (B, m)."""
+
+    def __init__(self, policy: Policy):
+        super().__init__()
+        self.policy = policy.float().eval()
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        p = self.policy
+        return p.output(p.net(p.scale_inputs(t, x)))
+
+
+def metadata(policy: Policy) -> dict[str, str]:
+    return {"problem": json.dumps(policy.problem_desc), "n": str(policy.n), "m": str(policy.m),
+            "T": repr(policy.T), "inputs": "t (B,) float32 [s], x (B, n) float32",
+            "outputs": "u (B, m) float32"}
+
+
+def export_policy(policy: "Policy | str", out: str, fmt: str = "onnx", opset: int | None = None) -> str:
+    """Write ``policy`` (a Policy or checkpoint path) to ``out`` as ``onnx`` or ``torchscript``."""
+    if not isinstance(policy, Policy):
+        policy = Policy.load(policy)
+    fmt = fmt.lower()
+    wrap = ExportWrapper(policy)
+    B = 3
+    t = torch.linspace(0.0, policy.T, B)
+    x = 0.5 * (policy.x_lb + policy.x_ub).expand(B, policy.n).clone()
+    out = os.fspath(out)
+    if fmt in ("torchscript", "ts", "jit"):
+        with torch.no_grad():
+            traced = torch.jit.trace(wrap, (t, x))
+        torch.jit.save(traced, out, _extra_files={"oclearn.json": json.dumps(metadata(policy))})
+        return out
+    if fmt != "onnx":
+        raise ValueError(f"unknown export format {fmt!r} (onnx or torchscript)")
+    import onnx
+
+    kw = {} if opset is None else {"opset_version": opset}
+    batch = torch.export.Dim("batch", min=1)
+    with torch.no_grad():
+        prog = torch.onnx.export(wrap, (t, x), dynamo=True, input_names=["t", "x"], output_names=["u"],
+                                 dynamic_shapes={"t": {0: batch}, "x": {0: batch}}, verbose=False, **kw)
+    model = prog.model_proto
+    for k, v in metadata(policy).items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.save(model, out)
+    return out

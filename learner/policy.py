@@ -1,0 +1,322 @@
+"""Neural feedback policy u(t, x) = u_d + s_u * net(scaled t, scaled x).
+
+Conventions (shared/SPEC.md): the network maps the scaled input (t, x) through ``depth``
+hidden layers of ``width`` units (default 3 x 64, tanh) to a linear output ``o`` of size m;
+the control is ``u = u_d + s_u * o`` so that a zero output is the nominal control (hover for
+the quadrotor).  Inputs are scaled to [-1, 1] with t -> 2 t / T - 1 and
+x -> 2 (x - x_lb) / (x_ub - x_lb) - 1, where (x_lb, x_ub) is the training data's range
+(zero-width ranges are widened to 1 so that the scaling never divides by zero).  ``s_u`` is
+half the data's range of u, so the supervised loss ``mean(((u_pred - u) / s_u) ** 2)`` is the
+MSE on u scaled to [-1, 1].  If the problem declares control bounds, ``u`` is squashed into
+them with a tanh.
+
+Everything needed to rebuild the policy (sizes, scalings, the problem's description, the
+training history, versions) is stored in the checkpoint; :meth:`Policy.load` refuses a
+checkpoint made for another problem.
+"""
+from __future__ import annotations
+
+import math
+import platform
+import sys
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+CHECKPOINT_FORMAT = "oclearn-policy"
+CHECKPOINT_VERSION = 1
+
+ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
+    "tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "gelu": nn.GELU,
+    "softplus": nn.Softplus,
+}
+
+
+def _vec(v, size: int, name: str) -> torch.Tensor:
+    arr = np.asarray(v, dtype=np.float64).reshape(-1)
+    if arr.size == 1 and size > 1:
+        arr = np.full(size, float(arr[0]))
+    if arr.shape != (size,):
+        raise ValueError(f"{name} must have {size} entries, got {arr.size}")
+    return torch.as_tensor(arr, dtype=torch.float64)
+
+
+def safe_range(lb, ub, min_width: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+    """(lb, ub) with every zero-width (or inverted / non-finite) component widened to lb +- 0.5."""
+    lb = np.asarray(lb, dtype=np.float64).copy()
+    ub = np.asarray(ub, dtype=np.float64).copy()
+    bad = ~np.isfinite(lb) | ~np.isfinite(ub) | (ub - lb < min_width * np.maximum(1.0, np.abs(lb) + np.abs(ub)))
+    mid = np.where(np.isfinite(lb + ub), 0.5 * (lb + ub), 0.0)
+    lb[bad], ub[bad] = mid[bad] - 0.5, mid[bad] + 0.5
+    return lb, ub
+
+
+def versions() -> dict[str, str]:
+    """Versions recorded in every checkpoint."""
+    try:
+        from importlib.metadata import version
+
+        own = version("ocfactory")
+    except Exception:  # pragma: no cover - not installed
+        own = "unknown"
+    return {"oclearn": own, "torch": str(torch.__version__), "numpy": str(np.__version__),
+            "python": platform.python_version()}
+
+
+class Policy(nn.Module):
+    """Feedback controller ``u = pi(t, x)``.
+
+    Args:
+        n, m: state and control dimensions.
+        T: final time [s] of the problem (time scaling t -> 2 t / T - 1).
+        x_lb, x_ub: (n,) range of the training states (input scaling).
+        u_d: (m,) nominal control, the output for a zero network output.
+        u_scale: (m,) half-range of the data's u (output scaling), default 1.
+        width, depth, activation: hidden layers.
+        u_lb, u_ub: optional (m,) control bounds: the output is tanh-squashed into them.
+        problem: the problem's description ``{"problem": name, "params": {...}}``.
+
+    Call with numpy or torch: ``t`` (B,) or a scalar, ``x`` (B, n) -> ``u`` (B, m); an
+    unbatched ``x`` (n,) gives ``u`` (m,).  numpy in -> numpy out (no gradient).
+    """
+
+    def __init__(self, n: int, m: int, T: float, x_lb: Sequence[float], x_ub: Sequence[float],
+                 u_d: Sequence[float] | None = None, u_scale: Sequence[float] | float = 1.0,
+                 width: int = 64, depth: int = 3, activation: str = "tanh",
+                 u_lb: Sequence[float] | None = None, u_ub: Sequence[float] | None = None,
+                 problem: dict | None = None):
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r} (choose {', '.join(ACTIVATIONS)})")
+        if not (int(width) >= 1 and int(depth) >= 1):
+            raise ValueError("width and depth must be >= 1")
+        if not T > 0:
+            raise ValueError(f"T must be > 0, got {T}")
+        self.n, self.m, self.T = int(n), int(m), float(T)
+        self.width, self.depth, self.activation = int(width), int(depth), activation
+        self.problem_desc = problem
+        lb, ub = safe_range(_vec(x_lb, n, "x_lb").numpy(), _vec(x_ub, n, "x_ub").numpy())
+        u_scale = np.asarray(_vec(u_scale, m, "u_scale"))
+        u_scale = np.where(np.isfinite(u_scale) & (u_scale > 1e-12), u_scale, 1.0)
+        self.register_buffer("x_lb", torch.as_tensor(lb, dtype=torch.float32))
+        self.register_buffer("x_ub", torch.as_tensor(ub, dtype=torch.float32))
+        self.register_buffer("u_d", _vec(np.zeros(m) if u_d is None else u_d, m, "u_d").float())
+        self.register_buffer("u_scale", torch.as_tensor(u_scale, dtype=torch.float32))
+        self.bounded = u_lb is not None and u_ub is not None
+        if self.bounded:
+            ulb, uub = _vec(u_lb, m, "u_lb"), _vec(u_ub, m, "u_ub")
+            if not bool(torch.all(uub > ulb)):
+                raise ValueError("control bounds need u_ub > u_lb")
+            self.register_buffer("u_lb", ulb.float())
+            self.register_buffer("u_ub", uub.float())
+        else:
+            self.u_lb = self.u_ub = None
+        layers: list[nn.Module] = []
+        d_in = n + 1
+        for _ in range(self.depth):
+            layers += [nn.Linear(d_in, self.width), ACTIVATIONS[activation]()]
+            d_in = self.width
+        layers.append(nn.Linear(d_in, m))
+        self.net = nn.Sequential(*layers)
+        self.history: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def for_problem(cls, problem, x_lb=None, x_ub=None, u_scale=1.0, width: int = 64, depth: int = 3,
+                    activation: str = "tanh", seed: int | None = None) -> "Policy":
+        """A fresh policy for a :class:`factory.problems.Problem` (scaling from its x0 box unless
+        given; control bounds from the problem)."""
+        if seed is not None:
+            torch.manual_seed(seed)
+        return cls(problem.n, problem.m, problem.T,
+                   problem.x0_lb if x_lb is None else x_lb, problem.x0_ub if x_ub is None else x_ub,
+                   u_d=problem.u_d, u_scale=u_scale, width=width, depth=depth, activation=activation,
+                   u_lb=getattr(problem, "u_lb", None), u_ub=getattr(problem, "u_ub", None),
+                   problem=problem.describe())
+
+    # ------------------------------------------------------------------ evaluation
+    def scale_inputs(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(B,), (B, n) -> (B, n + 1) network input in [-1, 1]."""
+        ts = (2.0 / self.T) * t.unsqueeze(-1) - 1.0
+        xs = 2.0 * (x - self.x_lb) / (self.x_ub - self.x_lb) - 1.0
+        return torch.cat([ts, xs], dim=-1)
+
+    def output(self, o: torch.Tensor) -> torch.Tensor:
+        """Network output o (B, m) -> control u (B, m)."""
+        u = self.u_d + self.u_scale * o
+        if self.bounded:
+            mid, half = 0.5 * (self.u_ub + self.u_lb), 0.5 * (self.u_ub - self.u_lb)
+            u = mid + half * torch.tanh((u - mid) / half)
+        return u
+
+    def forward(self, t, x):
+        """u = pi(t, x).  t: (B,) or scalar [s]; x: (B, n) or (n,) -> u: (B, m) or (m,)."""
+        if isinstance(x, torch.Tensor):
+            return self._forward_torch(t, x)
+        p = next(self.parameters())
+        with torch.no_grad():
+            xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=p.dtype, device=p.device)
+            tt = torch.as_tensor(np.asarray(t, dtype=np.float64), dtype=p.dtype, device=p.device)
+            return self._forward_torch(tt, xt).cpu().numpy()
+
+    def _forward_torch(self, t, x: torch.Tensor) -> torch.Tensor:
+        single = x.dim() == 1
+        if single:
+            x = x.unsqueeze(0)
+        if x.shape[-1] != self.n:
+            raise ValueError(f"x has {x.shape[-1]} components but the policy expects n={self.n}")
+        if not isinstance(t, torch.Tensor):
+            t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
+        t = t.to(dtype=x.dtype).reshape(-1)
+        if t.numel() == 1:
+            t = t.expand(x.shape[0])
+        elif t.shape[0] != x.shape[0]:
+            raise ValueError(f"t has {t.shape[0]} entries but x has {x.shape[0]} rows")
+        u = self.output(self.net(self.scale_inputs(t, x)))
+        return u[0] if single else u
+
+    def fused(self) -> Callable[[float, torch.Tensor], torch.Tensor]:
+        """A fast closure ``u(t: float, x (B, n))`` for rollouts with one time for the batch.
+
+        The input scaling, the time input and the output scaling are folded into the first and
+        last layers once (differentiably, so gradients reach the parameters); each call is then
+        ``depth + 1`` matrix products and ``depth`` activations."""
+        lin = [mod for mod in self.net if isinstance(mod, nn.Linear)]
+        acts = [mod for mod in self.net if not isinstance(mod, nn.Linear)]
+        a = 2.0 / (self.x_ub - self.x_lb)  # x_scaled = a * x + c
+        c = -2.0 * self.x_lb / (self.x_ub - self.x_lb) - 1.0
+        W1, b1 = lin[0].weight, lin[0].bias
+        dtype = W1.dtype
+        wt = W1[:, 0] * (2.0 / self.T)
+        Wx = (W1[:, 1:] * a.to(dtype)).t()  # (n, width)
+        b1x = b1 + W1[:, 1:] @ c.to(dtype) - W1[:, 0]
+        WL, bL = lin[-1].weight, lin[-1].bias
+        WLs = (WL * self.u_scale.to(dtype).unsqueeze(1)).t()  # (width, m)
+        bLs = bL * self.u_scale.to(dtype) + self.u_d.to(dtype)
+        hidden = [(mod.weight.t(), mod.bias) for mod in lin[1:-1]]
+        tanh = self.activation == "tanh"
+        bounded = self.bounded
+        if bounded:
+            mid, half = 0.5 * (self.u_ub + self.u_lb), 0.5 * (self.u_ub - self.u_lb)
+
+        def u_of(t: float, x: torch.Tensor) -> torch.Tensor:
+            h = torch.addmm(torch.add(b1x, wt, alpha=float(t)), x, Wx)
+            h = torch.tanh(h) if tanh else acts[0](h)
+            for i, (W, b) in enumerate(hidden):
+                h = torch.addmm(b, h, W)
+                h = torch.tanh(h) if tanh else acts[i + 1](h)
+            u = torch.addmm(bLs, h, WLs)
+            if bounded:
+                u = mid + half * torch.tanh((u - mid) / half)
+            return u
+
+        return u_of
+
+    # ------------------------------------------------------------------ persistence
+    def config(self) -> dict[str, Any]:
+        """Constructor arguments (JSON-serialisable)."""
+        return {"n": self.n, "m": self.m, "T": self.T, "x_lb": self.x_lb.tolist(), "x_ub": self.x_ub.tolist(),
+                "u_d": self.u_d.tolist(), "u_scale": self.u_scale.tolist(), "width": self.width,
+                "depth": self.depth, "activation": self.activation,
+                "u_lb": self.u_lb.tolist() if self.bounded else None,
+                "u_ub": self.u_ub.tolist() if self.bounded else None, "problem": self.problem_desc}
+
+    def checkpoint(self, extra: dict | None = None) -> dict[str, Any]:
+        state = {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
+                 for k, v in self.state_dict().items()}
+        ck = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config(),
+              "state_dict": state, "problem": self.problem_desc, "history": self.history,
+              "versions": versions()}
+        if extra:
+            ck.update(extra)
+        return ck
+
+    def save(self, path, extra: dict | None = None) -> None:
+        """Write a checkpoint (atomically: a crash never leaves a half-written policy)."""
+        import os
+
+        path = os.fspath(path)
+        tmp = f"{path}.tmp{os.getpid()}"
+        torch.save(self.checkpoint(extra), tmp)
+        os.replace(tmp, path)
+
+    @staticmethod
+    def read_checkpoint(path) -> dict[str, Any]:
+        """The raw checkpoint dict (raises ValueError if it is not an oclearn policy)."""
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise
+        except Exception as e:
+            raise ValueError(f"{path}: not a readable policy checkpoint ({type(e).__name__}: {e})") from None
+        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path}: not an oclearn policy checkpoint")
+        if int(ck.get("version", 0)) > CHECKPOINT_VERSION:
+            raise ValueError(f"{path}: checkpoint version {ck['version']} is newer than this oclearn "
+                             f"({CHECKPOINT_VERSION})")
+        return ck
+
+    @classmethod
+    def from_checkpoint(cls, ck: dict, problem=None) -> "Policy":
+        cfg = dict(ck["config"])
+        if problem is not None:
+            check_problem(cfg.get("problem"), problem)
+        pi = cls(**cfg)
+        pi.load_state_dict(ck["state_dict"])
+        pi.history = ck.get("history") or {}
+        pi.versions = ck.get("versions") or {}
+        return pi
+
+    @classmethod
+    def load(cls, path, problem=None, device: str | torch.device = "cpu",
+             dtype: torch.dtype = torch.float32) -> "Policy":
+        """Load a checkpoint.  ``problem`` (a Problem or a description dict), if given, must be the
+        one the policy was trained for, else ValueError.  Returns the policy in eval mode."""
+        pi = cls.from_checkpoint(cls.read_checkpoint(path), problem=problem)
+        return pi.to(device=device, dtype=dtype).eval()
+
+    def make_problem(self):
+        """Rebuild the problem this policy was trained for (imports the factory)."""
+        if not self.problem_desc:
+            raise ValueError("this policy records no problem")
+        from factory.problems import from_description
+
+        return from_description(self.problem_desc)
+
+    def extra_repr(self) -> str:
+        name = (self.problem_desc or {}).get("problem", "?")
+        return f"problem={name}, n={self.n}, m={self.m}, T={self.T}, bounded={self.bounded}"
+
+
+def _canon(desc: dict | None) -> tuple:
+    import json
+
+    if not desc:
+        return ("?", "{}")
+    name = str(desc.get("problem"))
+    aliases = {"sat": "satellite", "quad": "quadrotor"}
+    name = aliases.get(name, name)
+    params = json.loads(json.dumps(desc.get("params", {}), sort_keys=True))
+
+    def norm(v):
+        if isinstance(v, float):
+            return round(v, 12)
+        if isinstance(v, list):
+            return [norm(i) for i in v]
+        if isinstance(v, dict):
+            return {k: norm(i) for k, i in sorted(v.items())}
+        return v
+
+    return name, json.dumps(norm(params), sort_keys=True)
+
+
+def check_problem(recorded: dict | None, problem) -> None:
+    """Raise ValueError unless ``problem`` (Problem or description) matches ``recorded``."""
+    want = problem.describe() if hasattr(problem, "describe") else problem
+    if recorded is None:
+        return
+    a, b = _canon(recorded), _canon(want)
+    if a != b:
+        raise ValueError(f"policy was trained for problem {a[0]} {a[1]}, not {b[0]} {b[1]}")

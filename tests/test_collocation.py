@@ -1,0 +1,164 @@
+"""The collocation solver against exact LQ solutions, PMP optimality and re-simulation."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from factory import SolverOptions, get_problem, solve
+from factory.collocation import get_transcription, verify
+from factory.problems import LinearQuadratic
+
+SAT = get_problem("sat")
+QUAD_S = get_problem("quad", domain="small")
+QUAD_L = get_problem("quad", domain="large")
+
+
+@pytest.mark.parametrize("scheme", ["legendre", "radau"])
+def test_lq_matches_riccati(scheme):
+    p = LinearQuadratic()
+    for x0 in ([0.7, -0.4], [-1.0, 0.9]):
+        sol = solve(p, x0, scheme=scheme)
+        assert sol.success
+        assert sol.J == pytest.approx(p.optimal_cost(x0), rel=1e-6)
+        # costate = gradient of the Riccati value function, V = x^T P x
+        lam = np.array([2 * p.riccati(t) @ x for t, x in zip(sol.t, sol.x)])
+        np.testing.assert_allclose(sol.lam, lam, atol=1e-6 * np.abs(lam).max())
+        V = np.array([x @ p.riccati(t) @ x for t, x in zip(sol.t, sol.x)])
+        np.testing.assert_allclose(sol.V, V, rtol=1e-5, atol=1e-8)
+        assert sol.V[0] == pytest.approx(sol.J, rel=1e-12)
+        # the optimal control is the Riccati feedback
+        u = np.array([-p.gain(t) @ x for t, x in zip(sol.t, sol.x)])
+        np.testing.assert_allclose(sol.u, u, atol=1e-5)
+
+
+def test_lq_start_time():
+    p = LinearQuadratic()
+    sol = solve(p, [0.3, 0.2], t0=1.0)
+    assert sol.t[0] == 1.0 and sol.t[-1] == p.T
+    assert sol.J == pytest.approx(p.optimal_cost([0.3, 0.2], t0=1.0), rel=1e-6)
+
+
+def _dH_du(p, sol):
+    xs, us, ls = ca.SX.sym("x", p.n), ca.SX.sym("u", p.m), ca.SX.sym("l", p.n)
+    H = p.L(xs, us) + ca.dot(ls, p.f(xs, us))
+    g = ca.Function("g", [xs, us, ls], [ca.gradient(H, us)])
+    return np.array(g.map(len(sol.t))(sol.x.T, sol.u.T, sol.lam.T)).T  # (K, m)
+
+
+@pytest.mark.parametrize("p", [SAT, QUAD_S, QUAD_L], ids=["sat", "quad-small", "quad-large"])
+def test_random_states_converge_and_satisfy_pmp(p):
+    rng = np.random.default_rng(3)
+    for x0 in p.sample_x0(2, rng):
+        sol = solve(p, x0)
+        assert sol.success, sol.status
+        assert sol.defect < 1e-5
+        assert sol.x.shape == (len(sol.t), p.n) and sol.u.shape == (len(sol.t), p.m)
+        np.testing.assert_allclose(sol.x[0], x0, atol=1e-8)
+        # PMP: dH/du = L_u + lambda^T f_u = 0, to round-off at the collocation points and to
+        # discretisation accuracy at the interval boundaries (extrapolated u, continuity costate)
+        r = np.abs(_dH_du(p, sol))
+        N = get_transcription(p, sol._key).N
+        boundary = np.isclose(sol.t[:, None], np.linspace(0, p.T, N + 1)[None]).any(axis=1)
+        scale = max(np.abs(sol.u - p.u_d).max(), 1e-3)
+        assert r[~boundary].max() < 1e-9 * max(scale, 1.0)
+        assert r[boundary].max() < 1e-2 * scale
+        # terminal costate = dM/dx
+        assert np.all(np.isfinite(sol.lam)) and np.all(np.diff(sol.t) > 0)
+        # V decreases (L >= 0) and ends at M(x(T))
+        assert np.all(np.diff(sol.V) <= 1e-9)
+        assert sol.V[-1] == pytest.approx(float(p.M(sol.x[-1][None])[0]), rel=1e-9)
+
+
+def test_J_converged_in_N():
+    x0 = SAT.sample_x0(1, 7)[0]
+    a, b = solve(SAT, x0), solve(SAT, x0, N=80)
+    assert abs(a.J - b.J) / b.J < 1e-6
+
+
+def test_corrupted_solution_is_caught():
+    x0 = SAT.sample_x0(1, 4)[0]
+    sol = solve(SAT, x0)
+    assert verify(SAT, sol) < 1e-5 and verify(SAT, sol, method="scipy") < 1e-5
+    tr = get_transcription(SAT, sol._key)
+    bad = sol._w.copy()
+    bad[tr.ix_u[5]] += 0.05  # a small control error on one interval
+    sol._w = bad
+    assert verify(SAT, sol) > 1e-4
+    assert verify(SAT, sol, method="scipy") > 1e-4
+
+
+def test_failed_verification_is_reported_not_good(monkeypatch):
+    import factory.collocation as C
+
+    monkeypatch.setattr(C, "verify", lambda *a, **k: 1.0)
+    sol = solve(SAT, SAT.sample_x0(1, 5)[0])
+    assert not sol.success and sol.status == "failed:verification"
+
+
+def test_warm_start_is_faster():
+    x0 = QUAD_L.sample_x0(1, 8)[0]
+    cold = solve(QUAD_L, x0)
+    near = x0 + 0.02 * (QUAD_L.x0_ub - QUAD_L.x0_lb)
+    warm = solve(QUAD_L, near, warm_start=cold)
+    cold2 = solve(QUAD_L, near)
+    assert warm.success and warm.method == "warm"
+    assert warm.J == pytest.approx(cold2.J, rel=1e-7)
+    assert warm.iterations < cold2.iterations
+
+
+@pytest.mark.parametrize("marching", ["space", "time"])
+def test_explicit_marching_agrees(marching):
+    x0 = QUAD_S.sample_x0(1, 9)[0]
+    direct = solve(QUAD_S, x0, marching="none")
+    marched = solve(QUAD_S, x0, marching=marching)
+    assert marched.success and marched.method == f"{marching}-march"
+    assert marched.J == pytest.approx(direct.J, rel=1e-7)
+
+
+def test_restarts_keep_the_best():
+    x0 = QUAD_S.sample_x0(1, 10)[0]
+    base = solve(QUAD_S, x0)
+    best = solve(QUAD_S, x0, restarts=2)
+    assert best.success and best.J <= base.J * (1 + 1e-9)
+
+
+def test_control_bounds_are_respected():
+    p = get_problem("sat", u_max=0.2)
+    x0 = np.array([0.9, -0.8, 0.7, 0.6, -0.6, 0.5])
+    sol = solve(p, x0, N=80)  # the saturated control has kinks: finer intervals
+    free = solve(SAT, x0)
+    assert sol.success, (sol.status, sol.defect)
+    tr = get_transcription(p, sol._key)
+    assert np.abs(sol._w[tr.ix_u]).max() <= 0.2 + 1e-6  # at the collocation points
+    assert np.abs(sol.u).max() <= 0.2 + 1e-12  # reported values are clipped
+    assert np.abs(sol._w[tr.ix_u]).max() >= 0.2 - 1e-6  # the bound is active
+    assert sol.J > free.J
+
+
+def test_resample_grid():
+    sol = solve(SAT, SAT.sample_x0(1, 11)[0])
+    r = sol.resample(21)
+    assert r["t"][0] == 0 and r["t"][-1] == SAT.T and r["x"].shape == (21, 6) and r["u"].shape == (21, 3)
+    np.testing.assert_allclose(r["x"][0], sol.x0)
+    np.testing.assert_allclose(sol.control(sol.t[1:-1]), sol.u[1:-1], atol=1e-9)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(x0=[1, 2]), "components"),
+    (dict(x0=[np.nan] * 6), "NaN"),
+    (dict(x0=[0] * 6, T=-1.0), "T must be > 0"),
+    (dict(x0=[0] * 6, t0=30.0), "start time"),
+    (dict(x0=[0] * 6, N=0), "N must be"),
+    (dict(x0=[0] * 6, scheme="gauss"), "scheme"),
+])
+def test_bad_input(bad, match):
+    with pytest.raises(ValueError, match=match):
+        solve("sat", **bad)
+    with pytest.raises(ValueError, match="unknown problem"):
+        solve("nope", [0.0])
+
+
+def test_options_json_round_trip():
+    import json
+
+    o = SolverOptions(N=12, degree=3)
+    assert SolverOptions(**json.loads(o.to_json())) == o
