@@ -1,0 +1,79 @@
+"""Baseline controllers: zero control (u = u_d) and finite-horizon LQR.
+
+The LQR is designed on the linearisation at the target (x = x_target, u = u_d) with the
+problem's own weights (the second-order expansion of L and M there):
+
+    A = f_x, B = f_u;  Q = L_xx / 2, R = L_uu / 2, S = L_xu / 2, Qf = M_xx / 2;
+    -P' = A^T P + P A - (P B + S) R^-1 (B^T P + S^T) + Q,  P(T) = Qf,
+    u = u_d - K(t) (x - x_target),  K = R^-1 (B^T P + S^T).
+
+The Riccati ODE is integrated backward with scipy's DOP853 (rtol 1e-10) and K(t) is read off
+its dense output.  Note u_d: the paper writes u = -K(t) x, i.e. without the hover thrust, which
+explains its poor quadrotor LQR numbers (SPEC.md).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from scipy.integrate import solve_ivp
+
+
+class ZeroController:
+    """u(t, x) = u_d (no feedback). Batched: t float, x (B, n) -> (B, m)."""
+
+    name = "zero"
+
+    def __init__(self, problem):
+        self.u_d = np.asarray(problem.u_d, float)
+
+    def __call__(self, t, x):
+        return np.broadcast_to(self.u_d, (np.shape(x)[0], self.u_d.size)).copy()
+
+
+def linearise(problem):
+    """(A, B, Q, R, S, Qf) of the problem at (x_target, u_d); the cost is x'Qx + u'Ru + 2x'Su."""
+    n, m = problem.n, problem.m
+    x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
+    f, L, M = problem.f(x, u), problem.L(x, u), problem.M(x)
+    fun = ca.Function("lin", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u), ca.hessian(L, x)[0],
+                                      ca.hessian(L, u)[0], ca.jacobian(ca.gradient(L, x), u), ca.hessian(M, x)[0]])
+    A, B, Lxx, Luu, Lxu, Mxx = (np.array(v) for v in fun(problem.x_target, problem.u_d))
+    return A, B, Lxx / 2, Luu / 2, Lxu / 2, Mxx / 2
+
+
+class LQRController:
+    """Finite-horizon LQR u = u_d - K(t)(x - x_target) on [t0, T]. Batched like ZeroController."""
+
+    name = "lqr"
+
+    def __init__(self, problem, t0: float = 0.0, rtol: float = 1e-10):
+        self.problem = problem
+        A, B, Q, R, S, Qf = linearise(problem)
+        n = problem.n
+        Rinv = np.linalg.inv(R)
+
+        def riccati(t, p):
+            P = p.reshape(n, n)
+            G = P @ B + S
+            dP = -(A.T @ P + P @ A - G @ Rinv @ G.T + Q)
+            return dP.ravel()
+
+        sol = solve_ivp(riccati, (problem.T, t0), Qf.ravel(), method="DOP853", rtol=rtol, atol=rtol,
+                        dense_output=True)
+        if not sol.success:
+            raise ValueError(f"Riccati integration failed: {sol.message}")
+        self._P, self._B, self._S, self._Rinv, self._n = sol.sol, B, S, Rinv, n
+        self.u_d = np.asarray(problem.u_d, float)
+        self.x_target = np.asarray(problem.x_target, float)
+
+    def P(self, t: float) -> np.ndarray:
+        """(n, n) Riccati matrix: the LQ cost-to-go is dx' P(t) dx."""
+        P = self._P(min(max(t, self._P.t_min), self._P.t_max)).reshape(self._n, self._n)
+        return 0.5 * (P + P.T)
+
+    def K(self, t: float) -> np.ndarray:
+        """(m, n) feedback gain."""
+        return self._Rinv @ (self._B.T @ self.P(t) + self._S.T)
+
+    def __call__(self, t, x):
+        return self.u_d - (np.asarray(x, float) - self.x_target) @ self.K(float(t)).T
