@@ -17,7 +17,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: setup
-	$(BIN)/ocfactory demo
+	$(BIN)/oclearn demo
 
 test: setup
 	$(BIN)/pytest -q

@@ -146,8 +146,8 @@ def ratio_stats(ratios: np.ndarray) -> dict:
     if fin.size == 0:
         return {**out, **{k: math.inf for k in ("mean", "std", "max", "min", "median", "p90")}}
     rs = np.where(np.isfinite(r), r, np.inf)  # blown-up states count as the worst
-    with np.errstate(invalid="ignore"):
-        median, p90 = (float(np.nan_to_num(np.percentile(rs, q, method="higher"), nan=math.inf)) for q in (50, 90))
+    method = "linear" if out["n_inf"] == 0 else "higher"  # no interpolation towards inf
+    median, p90 = (float(np.percentile(rs, q, method=method)) for q in (50, 90))
     out.update(mean=float(fin.mean()) if out["n_inf"] == 0 else math.inf, std=float(fin.std()),
                max=float(rs.max()), min=float(fin.min()), median=median, p90=p90)
     return out

@@ -1,0 +1,187 @@
+"""IVP-enhanced adaptive sampling: the loop between the factory and the learner.
+
+Round 0 solves the open-loop problems from n initial states on [0, T] and trains a policy.
+Round k (grid 0 = t_0 < t_1 < ... < t_K = T) simulates the current policy's closed loop from the
+same n initial states up to t_k, solves new open-loop problems from the states reached on
+[t_k, T] (the factory's start-time option), adds them to the data and retrains, warm-started
+from the previous policy.  The number of initial states is n, as for a uniform dataset.
+
+Everything lives in one directory::
+
+    DIR/adaptive.json        the settings (a rerun with other settings is refused)
+    DIR/data_round{k}.h5     the trajectories solved in round k (round = k, origin = index of
+                             the initial state they continue)
+    DIR/train_round{k}.h5    rounds 0..k merged: the training set of round k
+    DIR/policy_round{k}.pt   the policy trained on it (+ .last.pt, .csv)
+    DIR/final.pt             the last round's policy (or its fine-tuned version)
+
+A run killed at any point resumes: generation resumes inside each data file, training from
+its last checkpoint, and finished stages are skipped.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .config import FinetuneConfig, SLConfig, to_dict
+
+
+@dataclass
+class AdaptiveConfig:
+    """Settings of the adaptive loop.
+
+    n: initial states (sampled uniformly from the problem's domain with ``seed``).
+    grid: time grid t_0 = 0 < ... < t_K = T (the paper's quadrotor grid: 0, 10, 14, 16).
+    jobs: factory worker processes.  points: samples per trajectory in the data files.
+    sl: supervised training of every round (round k > 0 starts from round k-1's policy).
+    later_epochs: epochs of rounds k > 0 (None: sl.epochs).
+    finetune: fine-tuning of the final policy (None: no fine-tuning).
+    """
+
+    n: int = 1000
+    grid: tuple = (0.0, 10.0, 14.0, 16.0)
+    jobs: int = 2
+    seed: int = 0
+    points: int = 81
+    sl: SLConfig = field(default_factory=SLConfig)
+    later_epochs: int | None = None
+    finetune: FinetuneConfig | None = None
+
+    def validate(self, T: float) -> "AdaptiveConfig":
+        g = [float(v) for v in self.grid]
+        if len(g) < 2 or g[0] != 0.0 or abs(g[-1] - T) > 1e-9 or any(b <= a for a, b in zip(g, g[1:])):
+            raise ValueError(f"grid must increase from 0 to T={T:g}, got {self.grid}")
+        if self.n <= 0 or self.jobs <= 0 or self.points < 2:
+            raise ValueError("n and jobs must be >= 1 and points >= 2")
+        self.grid = tuple(g)
+        return self
+
+
+def _settings(problem, cfg: AdaptiveConfig) -> dict:
+    return {"problem": problem.describe(), "n": cfg.n, "grid": list(cfg.grid), "seed": cfg.seed,
+            "points": cfg.points, "sl": to_dict(cfg.sl), "later_epochs": cfg.later_epochs,
+            "finetune": to_dict(cfg.finetune) if cfg.finetune else None}
+
+
+def reached_states(problem, policy, x0: np.ndarray, t_end: float) -> np.ndarray:
+    """States (B, n) at t_end of the policy's closed loops from x0 at t = 0 (NaN if blown up)."""
+    from .evaluation import EvalConfig, policy_controller, simulate
+
+    sim = problem if t_end >= problem.T else _horizon(problem, t_end)
+    _, X = simulate(sim, policy_controller(policy), x0, 0.0, 0.0, EvalConfig(rtol=1e-8, atol=1e-8),
+                    t_eval=np.array([t_end]))
+    return X[:, -1, :]
+
+
+def _horizon(problem, t_end: float):
+    """The same problem on [0, t_end] (only its dynamics are used for the simulation)."""
+    from factory.problems import get_problem
+
+    return get_problem(problem, T=t_end)
+
+
+def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, options=None, quiet: bool = False,
+             log=print) -> dict:
+    """Run (or resume) the adaptive loop into ``out_dir``. Returns a summary with timings."""
+    from factory.dataset import merge, read_dataset
+    from factory.generate import generate
+    from factory.problems import get_problem
+
+    from .policy import Policy
+    from .train import finetune, pretrain
+
+    prob = get_problem(problem)
+    cfg = (config or AdaptiveConfig()).validate(prob.T)
+    log = log or (lambda s: None)
+    os.makedirs(out_dir, exist_ok=True)
+    meta_path = os.path.join(out_dir, "adaptive.json")
+    settings = _settings(prob, cfg)
+    if os.path.exists(meta_path):
+        with open(meta_path) as f:
+            old = json.load(f)
+        if old.get("settings") != json.loads(json.dumps(settings)):
+            raise ValueError(f"{out_dir} holds an adaptive run with other settings; use another --out")
+        meta = old
+    else:
+        meta = {"settings": settings, "timings": {}}
+    meta["settings"] = settings
+
+    def save_meta():
+        tmp = meta_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(meta, f, indent=2)
+        os.replace(tmp, meta_path)
+
+    save_meta()
+    x0 = prob.sample_x0(cfg.n, cfg.seed)  # (n, n_x)
+    policy = None
+    for k, tk in enumerate(cfg.grid[:-1]):
+        data_k = os.path.join(out_dir, f"data_round{k}.h5")
+        train_k = os.path.join(out_dir, f"train_round{k}.h5")
+        pol_k = os.path.join(out_dir, f"policy_round{k}.pt")
+        done_k = meta["timings"].get(f"round{k}", {})
+        if done_k.get("trained"):
+            policy = Policy.load(pol_k, problem=prob)
+            log(f"round {k}: done (kept {pol_k})")
+            continue
+        # -- data of round k
+        tic = time.perf_counter()
+        if k == 0:
+            states, origin = x0, np.arange(cfg.n)
+        else:
+            reached = reached_states(prob, policy, x0, tk)
+            keep = np.all(np.isfinite(reached), axis=1)
+            states, origin = reached[keep], np.arange(cfg.n)[keep]
+            if (~keep).any():
+                log(f"round {k}: {(~keep).sum()} closed loops blew up before t={tk:g}; not continued")
+        sim_time = time.perf_counter() - tic
+        tic = time.perf_counter()
+        generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options, seed=cfg.seed,
+                 quiet=quiet, round=k, origin=origin)
+        gen_time = time.perf_counter() - tic
+        parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)]
+        if k == 0:
+            shutil.copyfile(data_k, train_k + ".tmp")
+            os.replace(train_k + ".tmp", train_k)
+        else:
+            merge(parts, train_k, overwrite=True)
+        # -- training of round k (warm start from round k-1)
+        tic = time.perf_counter()
+        sl = cfg.sl
+        if k > 0 and cfg.later_epochs is not None:
+            from dataclasses import replace
+
+            sl = replace(sl, epochs=cfg.later_epochs)
+        last = pol_k[:-3] + ".last.pt"
+        policy = pretrain(train_k, pol_k, sl, resume=os.path.exists(last), init=policy if k > 0 else None,
+                          log=None if quiet else log)
+        train_time = time.perf_counter() - tic
+        ok = read_dataset(data_k, fields=["status"])["status"]
+        meta["timings"][f"round{k}"] = {"t_k": tk, "states": int(len(states)), "ok": int((ok == 0).sum()),
+                                        "simulate_s": sim_time, "generate_s": gen_time, "train_s": train_time,
+                                        "trained": True}
+        save_meta()
+        log(f"round {k}: t_k={tk:g}, {len(states)} states solved ({int((ok == 0).sum())} ok) in {gen_time:.1f} s, "
+            f"trained in {train_time:.1f} s -> {pol_k}")
+    final = os.path.join(out_dir, "final.pt")
+    last_round = os.path.join(out_dir, f"policy_round{len(cfg.grid) - 2}.pt")
+    if cfg.finetune is not None:
+        if not meta["timings"].get("finetune", {}).get("done"):
+            tic = time.perf_counter()
+            ft_out = os.path.join(out_dir, "finetuned.pt")
+            finetune(last_round, ft_out, cfg.finetune, problem=prob,
+                     resume=os.path.exists(ft_out[:-3] + ".last.pt"), log=None if quiet else log)
+            meta["timings"]["finetune"] = {"seconds": time.perf_counter() - tic, "done": True}
+            save_meta()
+        shutil.copyfile(os.path.join(out_dir, "finetuned.pt"), final + ".tmp")
+    else:
+        shutil.copyfile(last_round, final + ".tmp")
+    os.replace(final + ".tmp", final)
+    meta["final"] = final
+    save_meta()
+    return meta
