@@ -108,6 +108,97 @@ def solve(
         raise typer.Exit(1)
 
 
+# --------------------------------------------------------------------------- ocfactory generate/info/merge
+@factory_app.command()
+@cli_errors
+def generate(
+    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
+    out: str = typer.Option(..., "--out", "-o", help="HDF5 file to write (resumed if it exists)"),
+    n: Optional[int] = typer.Option(None, "--n", help="trajectories (sampled uniformly from the domain; "
+                                                     "with --initial-states: use the first n)"),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="worker processes (loky) or parallel tasks (dask)"),
+    seed: int = typer.Option(0, help="seed of the sampled initial states"),
+    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
+    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
+    initial_states: Optional[str] = typer.Option(None, "--initial-states",
+                                                 help="solve these states: .npy, .csv or an HDF5 file's x0"),
+    start_time: float = typer.Option(0.0, "--start-time", help="start time t0: solve on [t0, T]"),
+    points: int = typer.Option(101, "--points", help="samples per trajectory (K equally spaced times t0..T)"),
+    backend: str = typer.Option("loky", help="loky (local processes) | dask (a dask.distributed cluster)"),
+    scheduler: Optional[str] = typer.Option(None, help="dask scheduler address, e.g. tcp://HOST:8786"),
+    N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
+    degree: Optional[int] = typer.Option(None, help="collocation degree [4]"),
+    scheme: Optional[str] = typer.Option(None, help="legendre|radau [legendre]"),
+    tol: Optional[float] = typer.Option(None, help="IPOPT tolerance [1e-9]"),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="IPOPT iterations per NLP [500]"),
+    marching: Optional[str] = typer.Option(None, help="auto|none|space|time [auto]"),
+    restarts: Optional[int] = typer.Option(None, help="extra solves from perturbed guesses, best kept [0]"),
+    defect_tol: Optional[float] = typer.Option(None, "--defect-tol", help="largest accepted verification defect"),
+    warm: str = typer.Option("fallback", "--warm", help="warm start from the nearest solved neighbour: "
+                                                          "fallback (after a failed cold solve) | first | best | off"),
+    refine: Optional[int] = typer.Option(None, help="re-solves with doubled N after a failed verification [1]"),
+    chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help="states per worker task"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing file made otherwise"),
+    append: bool = typer.Option(False, "--append", help="add other initial states to an existing file"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or summary"),
+):
+    """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
+    from factory.collocation import SolverOptions
+    from factory.generate import generate as _generate, load_initial_states
+
+    if n is not None and n <= 0:
+        raise ValueError(f"--n must be >= 1, got {n}")
+    if jobs <= 0:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    if initial_states is None and n is None:
+        raise ValueError("give --n (sampled states) or --initial-states FILE")
+    prob = make_problem(problem, domain, T)
+    x0s = load_initial_states(initial_states, prob.n) if initial_states else None
+    from factory.generate import SOLVER_REFINES
+
+    given = {"N": N, "degree": degree, "scheme": scheme, "tol": tol, "max_iter": max_iter, "marching": marching,
+             "restarts": restarts, "defect_tol": defect_tol}
+    if SOLVER_REFINES:
+        given["refine"] = refine
+    # unset options keep SolverOptions' defaults, so the CLI and the Python API make the same files
+    opts = SolverOptions(**{k: v for k, v in given.items() if v is not None}).validate()
+    res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
+                    points=points, jobs=jobs, options=opts, backend=backend, scheduler=scheduler, quiet=quiet,
+                    overwrite=overwrite, append=append, warm=warm, refine=None if SOLVER_REFINES else refine,
+                    chunk_size=chunk_size)
+    if res["file_rows"] and res["file_ok"] == 0:
+        raise typer.Exit(1)
+
+
+@factory_app.command()
+@cli_errors
+def info(
+    file: str = typer.Argument(..., help="an ocfactory HDF5 trajectory file"),
+    as_json: bool = typer.Option(False, "--json", help="machine-readable summary"),
+):
+    """Summary of a dataset file: problem, counts ok/failed, cost statistics, solve times."""
+    import json as _json
+
+    from factory.dataset import format_summary, summarize
+
+    s = summarize(file)
+    typer.echo(_json.dumps(s, indent=2, sort_keys=True) if as_json else format_summary(s))
+
+
+@factory_app.command()
+@cli_errors
+def merge(
+    files: list[str] = typer.Argument(..., help="input files (same problem and settings)"),
+    out: str = typer.Option(..., "--out", "-o", help="merged file"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT if it exists"),
+):
+    """Concatenate dataset files of the same problem and settings (refuses others)."""
+    from factory.dataset import merge as _merge
+
+    s = _merge(files, out, overwrite=overwrite)
+    typer.echo(f"{out}: {s['rows']} rows (ok {s['ok']}, failed {s['failed']}) from {len(files)} files")
+
+
 # --------------------------------------------------------------------------- oclearn (learner)
 def _progress_default() -> bool:
     return sys.stderr.isatty()
@@ -152,10 +243,6 @@ def pretrain(
               progress=_progress_default() if progress is None else progress, log=typer.echo)
 
 
-def _do_config(cls, name, domain, **kw):
-    return cls.for_problem(name, domain, **kw)
-
-
 _DO_OPTS = dict(
     iters=typer.Option(None, help="iterations"),
     batch=typer.Option(None, help="initial states per iteration"),
@@ -171,6 +258,7 @@ _DO_OPTS = dict(
     seed=typer.Option(None, help="random seed"),
     dtype=typer.Option(None, help="float32|float64"),
     device=typer.Option(None, help="cpu|cuda"),
+    compile=typer.Option(None, "--compile/--no-compile", help="torch.compile the rollout steps (~1 min once, then faster)"),
 )
 
 
@@ -188,6 +276,7 @@ def direct(
     n_val: Optional[int] = _DO_OPTS["n_val"], clip_grad: Optional[float] = _DO_OPTS["clip_grad"],
     noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
+    compile: Optional[bool] = _DO_OPTS["compile"],
     width: Optional[int] = typer.Option(None, help="hidden units per layer (64)"),
     depth: Optional[int] = typer.Option(None, help="hidden layers (3)"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
@@ -202,7 +291,7 @@ def direct(
     cfg = DOConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=iters, batch=batch, lr=lr,
                                method=method, rtol=rtol, atol=atol, step_size=step_size, val_every=val_every,
                                n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed, dtype=dtype,
-                               device=device, **_net_over(width, depth, activation))
+                               device=device, compile=compile, **_net_over(width, depth, activation))
     _direct(prob, out, cfg, resume=resume, progress=_progress_default() if progress is None else progress,
             log=typer.echo)
 
@@ -219,6 +308,7 @@ def finetune(
     n_val: Optional[int] = _DO_OPTS["n_val"], clip_grad: Optional[float] = _DO_OPTS["clip_grad"],
     noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
+    compile: Optional[bool] = _DO_OPTS["compile"],
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="progress bar"),
 ):
@@ -232,7 +322,7 @@ def finetune(
     cfg = FinetuneConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=iters, batch=batch, lr=lr,
                                      method=method, rtol=rtol, atol=atol, step_size=step_size,
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
-                                     dtype=dtype, device=device)
+                                     dtype=dtype, device=device, compile=compile)
     _finetune(pi, out, cfg, problem=prob, resume=resume,
               progress=_progress_default() if progress is None else progress, log=typer.echo)
 
@@ -289,6 +379,70 @@ def evaluate(
 
     typer.echo(markdown_table(ev["results"]))
     typer.echo(f"report written to {out}/")
+
+
+# --------------------------------------------------------------------------- oclearn adaptive
+@learn_app.command()
+@cli_errors
+def adaptive(
+    problem: str = typer.Option("quad", "--problem", "-p", help="problem name or module:Class"),
+    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
+    T: Optional[float] = typer.Option(None, "--T", help="final time [s]"),
+    n: int = typer.Option(1000, "--n", help="initial states (as many as a uniform dataset's)"),
+    grid: str = typer.Option("0,10,14,16", "--grid", help="time grid 0 < t_1 < ... < T"),
+    jobs: int = typer.Option(2, "--jobs", help="factory worker processes"),
+    out: str = typer.Option(..., "--out", help="directory of the run (resumable)"),
+    seed: int = typer.Option(0, "--seed"),
+    points: int = typer.Option(81, "--points", help="samples per trajectory"),
+    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 (default: the paper's)"),
+    later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
+    lr: Optional[float] = typer.Option(None, help="SL learning rate"),
+    batch: Optional[int] = typer.Option(None, help="SL batch"),
+    finetune_iters: int = typer.Option(0, "--finetune-iters", help="fine-tune the final policy (0: no)"),
+    finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
+    N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
+    quiet: bool = typer.Option(False, "--quiet"),
+):
+    """IVP-enhanced adaptive sampling: solve, train, simulate to t_k, solve from there, retrain."""
+    from factory.collocation import SolverOptions
+    from learner.adaptive import AdaptiveConfig, adaptive as _adaptive
+    from learner.config import FinetuneConfig, SLConfig
+
+    prob = make_problem(problem, domain, T)
+    g = parse_floats(grid, "--grid")
+    sl = SLConfig.for_problem(prob.name, getattr(prob, "domain", None), sampling="adaptive", epochs=epochs, lr=lr,
+                              batch=batch, seed=seed)
+    ft = None
+    if finetune_iters < 0:
+        raise ValueError("--finetune-iters must be >= 0")
+    if finetune_iters:
+        ft = FinetuneConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=finetune_iters,
+                                        batch=finetune_batch, seed=seed)
+    cfg = AdaptiveConfig(n=n, grid=tuple(g), jobs=jobs, seed=seed, points=points, sl=sl, later_epochs=later_epochs,
+                         finetune=ft)
+    meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
+    typer.echo(f"final policy: {meta['final']}")
+
+
+# --------------------------------------------------------------------------- oclearn demo
+@learn_app.command("demo")
+@cli_errors
+def learn_demo(
+    out: str = typer.Option("demo", "--out", help="directory for data, policies and the report"),
+    n_train: int = typer.Option(100, "--n-train"),
+    n_val: int = typer.Option(100, "--n-val"),
+    jobs: int = typer.Option(2, "--jobs"),
+    epochs: int = typer.Option(100, "--epochs"),
+    finetune_iters: int = typer.Option(20, "--finetune-iters"),
+    finetune_batch: int = typer.Option(256, "--finetune-batch"),
+    seed: int = typer.Option(0, "--seed"),
+):
+    """The main job: satellite data -> pretrain -> fine-tune -> evaluate (a few minutes)."""
+    from learner.pipeline import DemoConfig, run_demo
+
+    if min(n_train, n_val, jobs, epochs, finetune_batch) <= 0 or finetune_iters < 0:
+        raise ValueError("sizes must be positive")
+    run_demo(DemoConfig(out, n_train, n_val, jobs, epochs, finetune_iters, finetune_batch, seed), echo=typer.echo)
 
 
 def main_factory():  # pragma: no cover

@@ -50,6 +50,8 @@ class SolverOptions:
     verify_method: "cvodes" (compiled SUNDIALS, default) or "scipy" (solve_ivp DOP853).
     defect_tol: largest accepted verification defect (relative cost / scaled state error).
     seed: seed of the restart perturbations.
+    refine: on a failed verification, re-solve up to this many times with 2x the intervals,
+        starting from the coarse solution's polynomials (the result keeps the finer grid).
     ipopt: extra IPOPT options (override the defaults below, e.g. {"mumps_pivot_order": 7}).
     """
 
@@ -66,6 +68,7 @@ class SolverOptions:
     verify_method: str = "cvodes"
     defect_tol: float = 1e-5
     seed: int = 0
+    refine: int = 1
     ipopt: dict = field(default_factory=dict)
 
     def validate(self) -> "SolverOptions":
@@ -79,8 +82,8 @@ class SolverOptions:
             raise ValueError(f"marching must be auto, none, space or time, got {self.marching!r}")
         if self.verify_method not in ("cvodes", "scipy"):
             raise ValueError(f"verify_method must be cvodes or scipy, got {self.verify_method!r}")
-        if self.restarts < 0 or self.march_steps < 1:
-            raise ValueError("restarts must be >= 0 and march_steps >= 1")
+        if self.restarts < 0 or self.march_steps < 1 or self.refine < 0:
+            raise ValueError("restarts and refine must be >= 0 and march_steps >= 1")
         return self
 
     def intervals(self, problem: Problem) -> int:
@@ -308,6 +311,19 @@ class Transcription:
         w[self.ix_u] = ud
         return w
 
+    def guess_from(self, other: "Transcription", w_other: np.ndarray, t0: float) -> np.ndarray:
+        """An initial guess on this grid from another transcription's solution polynomials."""
+        n, m, N, d = self.problem.n, self.problem.m, self.N, self.d
+        h = (self.problem.T - t0) / N
+        tb = t0 + np.arange(N + 1) * h
+        tc = (t0 + (np.arange(N)[:, None] + self.tau[None, 1:]) * h).ravel()
+        w = np.zeros(self.nw)
+        w[self.ix_bound] = other.state_at(w_other, t0, tb)
+        w[self.ix_bound[N]] = w_other[other.ix_bound[other.N]]
+        w[self.ix_x] = other.state_at(w_other, t0, tc).reshape(N, d, n)
+        w[self.ix_u] = other.control_at(w_other, t0, tc).reshape(N, d, m)
+        return w
+
     # -- evaluation of the polynomials --------------------------------------------------------
     def _locate(self, t0, t):
         h = (self.problem.T - t0) / self.N
@@ -358,11 +374,14 @@ class Transcription:
         lam.append(np.asarray(self.Mx_fun(w[self.ix_bound[N]])).ravel())
         lam = np.array(lam)
         # cost-to-go: V(t_k) from the quadrature; inside intervals the integral of L's interpolant
-        Lc = np.array(self.L_fun.map(N * d)(w[self.ix_x].reshape(-1, p.n).T, w[self.ix_u].reshape(-1, p.m).T)).reshape(N, d)
+        if not hasattr(self, "_Lmap"):
+            self._Lmap = self.L_fun.map(N * d)
+            self._Aint = np.array([[np.polyint(b)(self.tau[j + 1]) for b in self._cbasis] for j in interior])
+        Lc = np.array(self._Lmap(w[self.ix_x].reshape(-1, p.n).T, w[self.ix_u].reshape(-1, p.m).T)).reshape(N, d)
         Mval = float(self.M_fun(w[self.ix_bound[N]]))
         int_k = h * Lc @ self.w  # (N,)
         Vb = Mval + np.concatenate([np.cumsum(int_k[::-1])[::-1], [0.0]])  # (N+1,)
-        Aint = np.array([[np.polyint(b)(self.tau[j + 1]) for b in self._cbasis] for j in interior])  # (I, d)
+        Aint = self._Aint  # (I, d): integrals of the control basis up to the interior nodes
         V = []
         for k in range(N):
             V.append(Vb[k])
@@ -375,8 +394,9 @@ _CACHE: dict[tuple, Transcription] = {}
 
 
 def _key(problem: Problem, opts: SolverOptions) -> tuple:
-    return (json.dumps(problem.describe(), sort_keys=True), opts.intervals(problem), opts.degree, opts.scheme,
-            opts.tol, opts.max_iter, json.dumps(opts.ipopt, sort_keys=True))
+    bounds = [None if b is None else np.asarray(b, float).tolist() for b in (problem.u_lb, problem.u_ub)]
+    return (json.dumps([problem.describe(), bounds], sort_keys=True), opts.intervals(problem), opts.degree,
+            opts.scheme, opts.tol, opts.max_iter, json.dumps(opts.ipopt, sort_keys=True))
 
 
 def get_transcription(problem: Problem, key: tuple) -> Transcription:
@@ -554,13 +574,30 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
         return Solution(prob, x0, t0, t, np.full((len(t), prob.n), np.nan), np.full((len(t), prob.m), np.nan),
                         np.full((len(t), prob.n), np.nan), nanK, float("nan"), "failed:not_converged",
                         "failed", iters, time.perf_counter() - tstart, method=method, _key=key)
-    w, lam_x, lam_g, J = best[:4]
+    sol = _make_solution(prob, tr, key, best, x0, t0, iters, method, opts)
+    for _ in range(opts.refine if opts.verify else 0):
+        if sol.status != "failed:verification":
+            break
+        fine = replace(opts, N=2 * tr.N)
+        key2 = _key(prob, fine)
+        tr2 = get_transcription(prob, key2)
+        r = _nlp_solve(tr2, x0, t0, tr2.guess_from(tr, sol._w, t0))
+        iters += r[6]
+        if not r[4]:
+            break
+        tr, key = tr2, key2
+        sol = _make_solution(prob, tr, key, r, x0, t0, iters, method + "+refined", opts)
+    sol.solve_time = time.perf_counter() - tstart
+    return sol
+
+
+def _make_solution(prob, tr, key, res, x0, t0, iters, method, opts) -> Solution:
+    w, lam_x, lam_g, J = res[:4]
     t, x, u, lam, V = tr.unpack(w, lam_g, x0, t0)
-    sol = Solution(prob, x0, t0, t, x, u, lam, V, J, STATUS_OK, best[5], iters, 0.0, method=method,
+    sol = Solution(prob, x0, t0, t, x, u, lam, V, J, STATUS_OK, res[5], iters, 0.0, method=method,
                    _w=w, _lam_x=lam_x, _lam_g=lam_g, _key=key)
     if opts.verify:
         sol.defect = verify(prob, sol, opts.verify_rtol, opts.verify_method)
         if not sol.defect <= opts.defect_tol:
             sol.status = "failed:verification"
-    sol.solve_time = time.perf_counter() - tstart
     return sol

@@ -18,11 +18,14 @@ solve_bvp needs a good initial guess, so the solution is found by space-marching
 trivial solution at the target (x = x_target, lam = 0, u = u_d, optimal from x_target) and march
 x0_s = x_target + s (x0 - x_target) along s in (0, 1], each step initialised with a secant
 prediction from the two previous solutions on the previous mesh; the step grows by 1.5 after a
-success and is halved after a failure.
+success and is halved after a failure.  The march runs at a loose tolerance on small meshes (a
+bad step then fails fast instead of refining the mesh around a non-converged iterate) and the
+final solution is polished at ``tol`` from the converged one.
 """
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -47,7 +50,8 @@ class IndirectSolution:
     t: (K,) mesh times [s] from t0 to T.  x: (K, n) states.  u: (K, m) controls u*(x, lam).
     lam: (K, n) costate dV/dx.  J: cost M(x(T)) + int L dt [problem units] by 5-point Gauss
     quadrature on every mesh interval of solve_bvp's C1 cubic spline.
-    status: "ok" or "failed:<reason>" (max_nodes, singular, bc_tol, not_converged, timeout).
+    status: "ok" or "failed:<reason>" (max_nodes, singular, bc_tol, not_converged, max_bvp_calls,
+    timeout).
     steps: successful marching steps.  bvp_calls: solve_bvp calls (failed ones included).
     iterations: solve_bvp mesh-refinement iterations summed over the calls.
     solve_time: wall time [s] (CasADi function building excluded after the first call).
@@ -76,7 +80,7 @@ class IndirectSolution:
         """States, costates and controls at times t (k,) from the dense solution: dict of (k, .)."""
         y = self.sol(np.atleast_1d(np.asarray(t, float)))
         n = self.problem.n
-        return {"x": y[:n].T, "lam": y[n:].T, "u": _functions(self.problem)["u"](y).T}
+        return {"x": y[:n].T, "lam": y[n:].T, "u": np.asarray(_functions(self.problem)["u"](y)).T}
 
 
 # ------------------------------------------------------------------------------------------
@@ -86,7 +90,8 @@ _CACHE: dict[str, dict] = {}
 def _functions(problem: Problem, newton_steps: int = 5) -> dict:
     """CasADi Functions of one problem, built once per process and cached:
     u(y) (m,), rhs(y) (2n,), jac(y) (2n, 2n), L(y), M(x), Mx(x) (n,), Mxx(x) (n, n), y = (x, lam)."""
-    key = problem.params_json() + problem.describe()["problem"]
+    bounds = [None if b is None else list(b) for b in (problem.u_lb, problem.u_ub)]
+    key = repr((problem.describe()["problem"], problem.params_json(), newton_steps, bounds))
     if key in _CACHE:
         return _CACHE[key]
     n, m = problem.n, problem.m
@@ -129,8 +134,9 @@ def _cost(fns: dict, sol, mesh: np.ndarray, n: int) -> float:
 
 
 def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0, tol: float = 1e-6,
-                   max_nodes: int = 20000, steps: int = 4, nodes: int = 41, max_bvp_calls: int = 200,
-                   time_limit: float | None = None, march_tol: float | None = None) -> IndirectSolution:
+                   max_nodes: int = 10000, steps: int = 4, nodes: int = 41, max_bvp_calls: int = 200,
+                   time_limit: float | None = None, march_tol: float = 1e-3,
+                   march_nodes: int = 500) -> IndirectSolution:
     """Solve the PMP boundary value problem from x0 at t0 on [t0, T] by space-marching.
 
     problem: a name (see :func:`factory.problems.get_problem`) or a Problem.
@@ -139,6 +145,8 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
     max_nodes: solve_bvp's mesh limit per call.  steps: initial number of marching steps
     (the step length 1/steps then adapts; the march fails below 1/(64 steps)).
     nodes: initial uniform mesh size.  max_bvp_calls: limit on solve_bvp calls.
+    march_tol, march_nodes: tolerance and mesh limit (at least 3x the current mesh) of the
+    marching steps; a final solve at ``tol`` (up to ``max_nodes``) follows if march_tol > tol.
     time_limit: wall-clock cap [s], checked on every right-hand-side evaluation ("failed:timeout").
     Returns an IndirectSolution (``success == False`` with a reason on failure).
     Raises ValueError on bad input.
@@ -149,8 +157,8 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
     t0 = float(t0)
     if not np.isfinite(t0) or t0 >= prob.T:
         raise ValueError(f"start time t0={t0} must be finite and < T={prob.T}")
-    if not (tol > 0 and steps >= 1 and nodes >= 2 and max_nodes >= nodes):
-        raise ValueError("need tol > 0, steps >= 1 and 2 <= nodes <= max_nodes")
+    if not (tol > 0 and march_tol > 0 and steps >= 1 and 2 <= nodes <= max_nodes):
+        raise ValueError("need tol, march_tol > 0, steps >= 1 and 2 <= nodes <= max_nodes")
     fns = _functions(prob)
     n = prob.n
     deadline = None if time_limit is None else tstart + float(time_limit)
@@ -181,6 +189,17 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
     y_t = np.concatenate([xt, np.asarray(fns["Mx"](xt)).ravel()])
     prev = [(0.0, lambda tt: np.repeat(y_t[:, None], np.size(tt), axis=1))]
     s, ds, calls, iters, nsteps, status, last = 0.0, 1.0 / steps, 0, 0, 0, "failed:not_converged", None
+    codes = {1: "failed:max_nodes", 2: "failed:singular", 3: "failed:bc_tol"}
+    polish = march_tol > tol
+
+    def bvp(xs, mesh, guess, tol_, max_nodes_):
+        with np.errstate(all="ignore"), warnings.catch_warnings():  # diverging Newton steps overflow
+            warnings.simplefilter("ignore", RuntimeWarning)
+            bc, bc_jac = make_bc(xs)
+            r = solve_bvp(fun, bc, mesh, guess, fun_jac=fun_jac, bc_jac=bc_jac, tol=tol_, max_nodes=max_nodes_)
+        ok = r.status == 0 and bool(np.all(np.isfinite(r.y)))
+        return r, ok, STATUS_OK if ok else codes.get(r.status, "failed:not_converged")
+
     try:
         while s < 1.0 - 1e-12:
             if ds < 1.0 / (64 * steps) or calls >= max_bvp_calls:
@@ -193,21 +212,25 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
             else:  # first step: linear state profile from x0_s to the target, lam = lam_target
                 guess = prev[-1][1](mesh)
                 guess[:n] += np.outer(x0 - xt, s_new * (prob.T - mesh) / (prob.T - t0))
-            bc, bc_jac = make_bc(xt + s_new * (x0 - xt))
-            tol_s = tol if (march_tol is None or s_new >= 1.0) else max(tol, march_tol)
-            r = solve_bvp(fun, bc, mesh, guess, fun_jac=fun_jac, bc_jac=bc_jac, tol=tol_s, max_nodes=max_nodes)
+            r, ok, status = bvp(xt + s_new * (x0 - xt), mesh, guess, march_tol if polish else tol,
+                                min(max_nodes, max(march_nodes, 3 * len(mesh))))
             calls += 1
             iters += int(r.niter)
-            if r.status == 0 and np.all(np.isfinite(r.y)):
+            if ok:
                 s, mesh, last = s_new, r.x, r
                 prev = [prev[-1], (s_new, r.sol)]
                 nsteps += 1
                 ds *= 1.5
             else:
-                status = {1: "failed:max_nodes", 2: "failed:singular", 3: "failed:bc_tol"}.get(r.status,
-                                                                                              "failed:not_converged")
                 ds *= 0.5
-        if s >= 1.0 - 1e-12:
+        if s < 1.0 - 1e-12:  # march stopped: step too small (last failure's reason) or call limit
+            status = "failed:max_bvp_calls" if status == STATUS_OK else status
+        elif polish:  # converged at march_tol: refine the mesh to tol
+            r, ok, status = bvp(x0, last.x, last.y, tol, max_nodes)
+            calls += 1
+            iters += int(r.niter)
+            last = r
+        else:
             status = STATUS_OK
     except _Timeout:
         status = "failed:timeout"

@@ -72,6 +72,8 @@ class DOConfig:
     explode_factor x the median of the recent accepted losses (or a NaN loss / gradient) is a
     divergence: the step is rejected, the last good state restored and lr x lr_backoff.
     max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
+    compile: torch.compile the RK trial of the training rollouts (about 1.5x faster per
+    iteration on CPU after a one-off compilation of about a minute; worth it for long runs).
     """
 
     iters: int = 3000
@@ -92,6 +94,7 @@ class DOConfig:
     max_rejects: int = 20
     max_steps: int = 20_000
     seed: int = 0
+    compile: bool = False
     net: NetConfig = field(default_factory=NetConfig)
     device: str = "cpu"
     dtype: str = "float32"

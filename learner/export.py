@@ -35,6 +35,20 @@ def metadata(policy: Policy) -> dict[str, str]:
 
 def export_policy(policy: "Policy | str", out: str, fmt: str = "onnx", opset: int | None = None) -> str:
     """Write ``policy`` (a Policy or checkpoint path) to ``out`` as ``onnx`` or ``torchscript``."""
+    import logging
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        level = logging.getLogger("torch.onnx").level
+        logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+        try:
+            return _export(policy, out, fmt, opset)
+        finally:
+            logging.getLogger("torch.onnx").setLevel(level)
+
+
+def _export(policy, out, fmt, opset):
     if not isinstance(policy, Policy):
         policy = Policy.load(policy)
     fmt = fmt.lower()

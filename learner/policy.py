@@ -16,9 +16,7 @@ checkpoint made for another problem.
 """
 from __future__ import annotations
 
-import math
 import platform
-import sys
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -177,42 +175,31 @@ class Policy(nn.Module):
         u = self.output(self.net(self.scale_inputs(t, x)))
         return u[0] if single else u
 
-    def fused(self) -> Callable[[float, torch.Tensor], torch.Tensor]:
-        """A fast closure ``u(t: float, x (B, n))`` for rollouts with one time for the batch.
-
-        The input scaling, the time input and the output scaling are folded into the first and
-        last layers once (differentiably, so gradients reach the parameters); each call is then
-        ``depth + 1`` matrix products and ``depth`` activations."""
+    def fused_params(self) -> list[torch.Tensor]:
+        """The folded parameters [Wx (n, w), wt (w,), b1 (w,), W2^T, b2, ..., WL^T (w, m), bL (m,)]
+        (+ [mid, half] of the bounds): the input scaling, the time input and the output scaling
+        folded into the first and last layers, differentiably (gradients reach the parameters)."""
         lin = [mod for mod in self.net if isinstance(mod, nn.Linear)]
-        acts = [mod for mod in self.net if not isinstance(mod, nn.Linear)]
-        a = 2.0 / (self.x_ub - self.x_lb)  # x_scaled = a * x + c
-        c = -2.0 * self.x_lb / (self.x_ub - self.x_lb) - 1.0
         W1, b1 = lin[0].weight, lin[0].bias
         dtype = W1.dtype
-        wt = W1[:, 0] * (2.0 / self.T)
-        Wx = (W1[:, 1:] * a.to(dtype)).t()  # (n, width)
-        b1x = b1 + W1[:, 1:] @ c.to(dtype) - W1[:, 0]
-        WL, bL = lin[-1].weight, lin[-1].bias
-        WLs = (WL * self.u_scale.to(dtype).unsqueeze(1)).t()  # (width, m)
-        bLs = bL * self.u_scale.to(dtype) + self.u_d.to(dtype)
-        hidden = [(mod.weight.t(), mod.bias) for mod in lin[1:-1]]
-        tanh = self.activation == "tanh"
-        bounded = self.bounded
-        if bounded:
-            mid, half = 0.5 * (self.u_ub + self.u_lb), 0.5 * (self.u_ub - self.u_lb)
+        a = (2.0 / (self.x_ub - self.x_lb)).to(dtype)  # x_scaled = a * x + c
+        c = (-2.0 * self.x_lb / (self.x_ub - self.x_lb) - 1.0).to(dtype)
+        out = [(W1[:, 1:] * a).t(), W1[:, 0] * (2.0 / self.T), b1 + W1[:, 1:] @ c - W1[:, 0]]
+        for mod in lin[1:-1]:
+            out += [mod.weight.t(), mod.bias]
+        su = self.u_scale.to(dtype)
+        out += [(lin[-1].weight * su.unsqueeze(1)).t(), lin[-1].bias * su + self.u_d.to(dtype)]
+        if self.bounded:
+            out += [(0.5 * (self.u_ub + self.u_lb)).to(dtype), (0.5 * (self.u_ub - self.u_lb)).to(dtype)]
+        return out
 
-        def u_of(t: float, x: torch.Tensor) -> torch.Tensor:
-            h = torch.addmm(torch.add(b1x, wt, alpha=float(t)), x, Wx)
-            h = torch.tanh(h) if tanh else acts[0](h)
-            for i, (W, b) in enumerate(hidden):
-                h = torch.addmm(b, h, W)
-                h = torch.tanh(h) if tanh else acts[i + 1](h)
-            u = torch.addmm(bLs, h, WLs)
-            if bounded:
-                u = mid + half * torch.tanh((u - mid) / half)
-            return u
-
-        return u_of
+    def fused(self) -> Callable[[float, torch.Tensor], torch.Tensor]:
+        """A fast closure ``u(t: float, x (B, n))`` for rollouts with one time for the batch:
+        ``depth + 1`` matrix products and ``depth`` activations per call (see fused_params)."""
+        P = self.fused_params()
+        act = self.activation
+        depth, bounded = self.depth, self.bounded
+        return lambda t, x: fused_apply(P, t, x, act, depth, bounded)
 
     # ------------------------------------------------------------------ persistence
     def config(self) -> dict[str, Any]:
@@ -288,6 +275,49 @@ class Policy(nn.Module):
     def extra_repr(self) -> str:
         name = (self.problem_desc or {}).get("problem", "?")
         return f"problem={name}, n={self.n}, m={self.m}, T={self.T}, bounded={self.bounded}"
+
+
+_TANH_A = (4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
+           -8.60467152213735e-11, 2.00018790482477e-13, -2.76076847742355e-16)
+_TANH_B = (4.89352518554385e-03, 2.26843463243900e-03, 1.18534705686654e-04, 1.19825839466702e-06)
+
+
+def rational_tanh(x: torch.Tensor) -> torch.Tensor:
+    """float32-accurate tanh (Eigen's 13/6 rational approximation, a few ulp in float32).
+
+    Only element-wise + and *, so inside a torch.compile-d graph it fuses with its neighbours
+    into one vectorised loop (the library tanh is the most expensive op of a rollout on CPU).
+    Not accurate enough for float64 computations."""
+    x = x.clamp(-7.90531110763549805, 7.90531110763549805)
+    x2 = x * x
+    p = x2 * _TANH_A[6] + _TANH_A[5]
+    for a in _TANH_A[4::-1]:
+        p = p * x2 + a
+    q = x2 * _TANH_B[3] + _TANH_B[2]
+    for b in _TANH_B[1::-1]:
+        q = q * x2 + b
+    return x * p / q
+
+
+def fused_apply(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, depth: int,
+                bounded: bool, fast_tanh: bool = False) -> torch.Tensor:
+    """u (B, m) from the folded parameters P of :meth:`Policy.fused_params`; t a float or a 0-d
+    tensor shared by the batch, x (B, n).  Pure (no module state), so torch.compile can trace it.
+    fast_tanh: use :func:`rational_tanh` (float32 compiled rollouts)."""
+    if activation == "tanh":
+        act = rational_tanh if fast_tanh else torch.tanh
+    else:
+        act = ACTIVATIONS[activation]()
+    b1 = torch.add(P[2], P[1], alpha=t) if isinstance(t, (int, float)) else P[2] + t * P[1]
+    h = act(torch.addmm(b1, x, P[0]))
+    for i in range(depth - 1):
+        h = act(torch.addmm(P[4 + 2 * i], h, P[3 + 2 * i]))
+    k = 3 + 2 * (depth - 1)
+    u = torch.addmm(P[k + 1], h, P[k])
+    if bounded:
+        mid, half = P[k + 2], P[k + 3]
+        u = mid + half * torch.tanh((u - mid) / half)
+    return u
 
 
 def _canon(desc: dict | None) -> tuple:

@@ -11,6 +11,7 @@ once.  Works in float32 or float64, on CPU or CUDA (whatever ``x0`` lives on).
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -77,8 +78,7 @@ class RolloutResult:
     x: torch.Tensor | None = None
 
 
-def closed_loop_rhs(problem, policy, noise: float | torch.Tensor = 0.0,
-                    generator: torch.Generator | None = None) -> Callable:
+def closed_loop_rhs(problem, policy) -> Callable:
     """rhs(t: float, y (B, n+1), nz (B, n) or None) -> y' (B, n+1) = (f(x, u), L(x, u)),
     u = pi(t, x + nz).  Uses the policy's fused closure when it has one and the problem's
     component functions (one stack for f and L together) when available."""
@@ -96,10 +96,58 @@ def closed_loop_rhs(problem, policy, noise: float | torch.Tensor = 0.0,
         if comp:
             xs, us = list(x.unbind(-1)), list(u.unbind(-1))
             parts = problem._f(xs, us, ops) + [problem._L(xs, us, ops)]
-            return ops.pack(parts)
+            try:  # the common case: every component a (B,) tensor (skips the shim's broadcasting)
+                return torch.stack(parts, dim=-1)
+            except (TypeError, RuntimeError):
+                return ops.pack(parts)
         return torch.cat([problem.f(x, u), problem.L(x, u).unsqueeze(-1)], dim=-1)
 
     return rhs
+
+
+_COMPILED: dict = {}
+
+
+def _compiled_trial(problem, meth: str, policy):
+    """torch.compile-d RK trial ``(t, h, y, k1, nz, P) -> (y_new, [k1, ..., k_s])`` with t, h
+    0-d tensors and P the policy's folded parameters (cached per problem and network shape)."""
+    from factory.problems.ops import get_ops
+
+    from .policy import fused_apply
+
+    fast = next(policy.parameters()).dtype == torch.float32
+    key = (type(problem).__qualname__, problem.params_json(), meth, policy.activation, policy.depth, policy.bounded,
+           fast)
+    fn = _COMPILED.get(key)
+    if fn is not None:
+        return fn
+    tab, n, ops = TABLEAUS[meth], problem.n, get_ops("torch")
+    act, depth, bounded = policy.activation, policy.depth, policy.bounded
+
+    def rhs(t, y, nz, P):
+        x = y[:, :n]
+        u = fused_apply(P, t, x if nz is None else x + nz, act, depth, bounded, fast_tanh=fast)
+        xs, us = list(x.unbind(-1)), list(u.unbind(-1))
+        return ops.pack(problem._f(xs, us, ops) + [problem._L(xs, us, ops)])
+
+    def trial(t, h, y, k1, nz, P):
+        ks = [k1]
+        for i in range(1, len(tab.c)):
+            yi = y
+            for aij, kj in zip(tab.a[i], ks):
+                if aij != 0.0:
+                    yi = yi + (h * aij) * kj
+            ks.append(rhs(t + tab.c[i] * h, yi, nz, P))
+        if tab.fsal:
+            return yi, ks
+        y_new = y
+        for bj, kj in zip(tab.b, ks):
+            if bj != 0.0:
+                y_new = y_new + (h * bj) * kj
+        return y_new, ks
+
+    fn = _COMPILED[key] = torch.compile(trial, dynamic=False)
+    return fn
 
 
 def _error_norm(err: torch.Tensor, scale: torch.Tensor, norm: str) -> float:
@@ -116,7 +164,7 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
             n_steps: int | None = None, h0: float | None = None, noise: float | Sequence[float] = 0.0,
             generator: torch.Generator | None = None, norm: str = "rms", max_steps: int = 100_000,
             safety: float = 0.9, ifactor: float = 10.0, dfactor: float = 0.2,
-            return_traj: bool = False) -> RolloutResult:
+            return_traj: bool = False, compile: bool = False) -> RolloutResult:
     """Integrate the closed loop of ``policy`` on ``problem`` from ``x0`` over [t0, T].
 
     Args:
@@ -134,6 +182,10 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
             drawn once per step (held over its stages) from ``generator``.
         max_steps: accepted + rejected step limit (RolloutError beyond).
         return_traj: keep the accepted times and states.
+        compile: run each RK trial (all stages: policy, dynamics, running cost) as one
+            ``torch.compile``-d graph (needs a Policy; compiles once per problem / method /
+            network shape / batch size, ~1 min on a laptop CPU; see
+            benchmarks/results/rollout_speed.md).
 
     Returns:
         :class:`RolloutResult` with J = running + M(x(T)) differentiable w.r.t. the policy's
@@ -192,6 +244,15 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
                 y_new = torch.add(y_new, kj, alpha=h * bj)
         return y_new, ks
 
+    if compile:
+        if not hasattr(policy, "fused_params"):
+            raise ValueError("compile=True needs a learner.Policy")
+        P = tuple(policy.fused_params())
+        ctrial = _compiled_trial(problem, meth, policy)
+
+        def trial(t, y, k1, h, nz):  # noqa: F811 - the compiled variant
+            return ctrial(x0.new_tensor(t), x0.new_tensor(h), y, k1, nz, P)
+
     if fixed:
         if n_steps is None:
             n_steps = max(1, math.ceil((T - t0) / float(step_size) - 1e-9))
@@ -229,6 +290,8 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
                 h = min(100 * hh, h1, T - t0)
             else:
                 h = float(h0)
+        if not (math.isfinite(h) and h > 0):
+            raise RolloutError("non-finite initial step (the closed-loop right-hand side is not finite)")
         span = T - t0
         while t < T - 1e-12 * span:
             if steps + rejected >= max_steps:
@@ -265,7 +328,7 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
                 fac = dfactor if not math.isfinite(ratio) else min(1.0, max(dfactor, safety * ratio ** (-1.0 / tab.order)))
             del ks, y_new
             h = h * fac
-            if h < 1e-12 * span:
+            if not h >= 1e-12 * span:
                 raise RolloutError(f"step size underflow at t = {t:.6g} (state not finite or too stiff)")
     xT = y[:, :n]
     running = y[:, n]
@@ -288,9 +351,7 @@ def evaluate_cost(policy, problem, x0, method: str | None = None, rtol: float = 
     method = method or ("rk45" if getattr(problem, "name", "") == "satellite" else "rk23")
     x0 = torch.as_tensor(np.asarray(x0, dtype=np.float64) if not isinstance(x0, torch.Tensor) else x0)
     x0 = x0.to(dtype)
-    pol = policy
-    if hasattr(policy, "to"):
-        pol = policy.to(dtype)
+    pol = copy.deepcopy(policy).to(dtype) if hasattr(policy, "to") else policy
     gen = torch.Generator().manual_seed(seed) if seed is not None else None
     out = []
     with torch.no_grad():

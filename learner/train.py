@@ -83,13 +83,14 @@ class _Bar:
 
 # =========================================================================== supervised
 def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: bool = False,
-             progress: bool = False, log: Log | None = print) -> Policy:
+             progress: bool = False, log: Log | None = print, init: "Policy | str | None" = None) -> Policy:
     """Supervised pre-training on the (t, x, u) samples of ``data`` (an HDF5 path).
 
     Loss: MSE on u scaled by the data's range.  Adam with StepLR(lr_step, lr_gamma); the
     validation loss on ``val_data`` (another HDF5 file; default: the training loss) every
     ``val_every`` epochs picks the best checkpoint.  ``resume``: continue from ``out.last.pt``.
-    Returns the best policy.
+    ``init``: warm start from this policy (its weights and input/output scaling; same problem),
+    e.g. the previous round of adaptive sampling.  Returns the best policy.
     """
     from factory.problems import from_description
 
@@ -112,6 +113,10 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
         if not state or state.get("kind") != "pretrain":
             raise ValueError(f"{last_path} holds no pre-training state to resume")
         policy = Policy.from_checkpoint(ck, problem=problem)
+    elif init is not None:
+        policy = Policy.load(init) if not isinstance(init, Policy) else copy.deepcopy(init)
+        check_problem(policy.problem_desc, problem)
+        torch.manual_seed(cfg.seed)
     else:
         torch.manual_seed(cfg.seed)
         u_lo, u_hi = tr.u.min(0), tr.u.max(0)
@@ -176,7 +181,7 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                tot += float(loss) * len(idx)
+                tot += float(loss.detach()) * len(idx)
             train_loss = tot / S
             lr_now = opt.param_groups[0]["lr"]
             sched.step()
@@ -307,9 +312,9 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
             x0 = (lb + (ub - lb) * torch.rand(cfg.batch, problem.n, generator=gen, dtype=dtype)).to(device)
             event, gn, loss_v, res = "", None, math.nan, None
             try:
-                res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, **ro)
+                res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.compile, **ro)
                 loss = res.J.mean()
-                loss_v = float(loss)
+                loss_v = float(loss.detach())
                 med = statistics.median(recent) if len(recent) >= 3 else math.inf
                 if not math.isfinite(loss_v):
                     event = "nan-loss"

@@ -162,3 +162,22 @@ def test_options_json_round_trip():
 
     o = SolverOptions(N=12, degree=3)
     assert SolverOptions(**json.loads(o.to_json())) == o
+
+
+def test_failed_verification_is_refined():
+    x0 = SAT.sample_x0(1, 12)[0]
+    coarse = solve(SAT, x0, N=10, refine=0, defect_tol=1e-6)
+    assert coarse.status == "failed:verification"
+    fine = solve(SAT, x0, N=10, refine=2, defect_tol=1e-6)
+    assert fine.success and fine.method.endswith("+refined")
+    assert get_transcription(SAT, fine._key).N in (20, 40)
+    assert fine.J == pytest.approx(solve(SAT, x0).J, rel=1e-6)
+
+
+def test_bounds_set_after_construction_are_not_ignored():
+    p = get_problem("sat")
+    x0 = np.array([0.9, -0.8, 0.7, 0.6, -0.6, 0.5])
+    free = solve(p, x0)
+    p.u_lb, p.u_ub = -0.3 * np.ones(3), 0.3 * np.ones(3)
+    bounded = solve(p, x0, N=80)
+    assert np.abs(bounded.u).max() <= 0.3 + 1e-12 < np.abs(free.u).max()

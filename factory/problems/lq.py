@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
 
 from .base import Problem
 
@@ -42,12 +41,14 @@ class LinearQuadratic(Problem):
                 "R": self.R.tolist(), "Qf": self.Qf.tolist()}
 
     def _f(self, x, u, ops):
-        return [sum(self.A[i, j] * x[j] for j in range(self.n)) + sum(self.B[i, k] * u[k] for k in range(self.m))
+        A, B = self.A.tolist(), self.B.tolist()
+        return [sum(A[i][j] * x[j] for j in range(self.n)) + sum(B[i][k] * u[k] for k in range(self.m))
                 for i in range(self.n)]
 
     @staticmethod
     def _form(v, W):
-        return sum(W[i, j] * v[i] * v[j] for i in range(len(v)) for j in range(len(v)) if W[i, j] != 0)
+        W = W.tolist()
+        return sum(W[i][j] * v[i] * v[j] for i in range(len(v)) for j in range(len(v)) if W[i][j] != 0)
 
     def _L(self, x, u, ops):
         return self._form(x, self.Q) + self._form(u, self.R)
@@ -58,6 +59,8 @@ class LinearQuadratic(Problem):
     # ---- exact solution -----------------------------------------------------------------
     def riccati(self, t: float) -> np.ndarray:
         """P(t), (n, n): V(t, x) = x^T P(t) x."""
+        from scipy.linalg import expm  # lazy: keeps worker start-up light
+
         n = self.n
         Rinv = np.linalg.inv(self.R)
         Ham = np.block([[self.A, -self.B @ Rinv @ self.B.T], [-self.Q, -self.A.T]])

@@ -77,7 +77,7 @@ class Quadrotor(Problem):
         return dp + dv + deta + dw
 
     def _L(self, x, u, ops):
-        du = [u[i] - self.u_d[i] for i in range(4)]
+        du = [u[i] - float(self.u_d[i]) for i in range(4)]
         return quadratic(ops, du, 1.0)
 
     def _M(self, x, ops):

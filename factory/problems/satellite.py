@@ -11,6 +11,9 @@ from .base import Problem, quadratic
 B = np.array([[1.0, 1 / 20, 1 / 10], [1 / 15, 1.0, 1 / 10], [1 / 10, 1 / 15, 1.0]])
 J = np.array([2.0, 3.0, 4.0])
 H = np.array([1.0, 1.0, 1.0])
+# plain Python floats in the expressions: numpy scalars would force dtype casts on torch tensors
+_B = B.tolist()
+_J = J.tolist()
 
 
 class Satellite(Problem):
@@ -60,8 +63,8 @@ class Satellite(Problem):
         s1 = w3 * r2 - w2 * r3
         s2 = -w3 * r1 + w1 * r3
         s3 = w2 * r1 - w1 * r2
-        tq = [sum(B[i, j] * u[j] for j in range(3)) for i in range(3)]
-        return [dphi, dth, dpsi, (s1 + tq[0]) / J[0], (s2 + tq[1]) / J[1], (s3 + tq[2]) / J[2]]
+        tq = [_B[i][0] * u[0] + _B[i][1] * u[1] + _B[i][2] * u[2] for i in range(3)]
+        return [dphi, dth, dpsi, (s1 + tq[0]) / _J[0], (s2 + tq[1]) / _J[1], (s3 + tq[2]) / _J[2]]
 
     def _L(self, x, u, ops):
         W1, W2, W3, _, _ = self.weights

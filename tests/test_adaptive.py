@@ -1,0 +1,54 @@
+"""IVP-enhanced adaptive sampling: a tiny real run, its data, and resume."""
+import json
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import learn_app
+from factory.problems import get_problem
+from learner import Policy
+from learner.adaptive import AdaptiveConfig, reached_states
+
+ARGS = ["adaptive", "--problem", "quad", "--domain", "small", "--T", "4", "--n", "5", "--grid", "0,2,3,4",
+        "--jobs", "1", "--epochs", "15", "--later-epochs", "5", "--N", "10", "--points", "11", "--quiet"]
+
+
+def test_tiny_adaptive_run(tmp_path):
+    out = tmp_path / "run"
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
+    assert r.exit_code == 0, r.output
+    p = get_problem("quad", domain="small", T=4.0)
+    x0 = p.sample_x0(5, 0)
+    for k, tk in enumerate([0.0, 2.0, 3.0]):
+        with h5py.File(out / f"data_round{k}.h5", "r") as f:
+            assert np.all(f["t0"][:] == tk)
+            assert np.all(f["round"][:] == k)
+            assert sorted(f["origin"][:]) == list(range(5))  # each continues one initial state
+            assert np.allclose(f["t"][:, 0], tk) and np.allclose(f["t"][:, -1], 4.0)
+            if k == 0:
+                np.testing.assert_allclose(f["x0"][:], x0[f["origin"][:]])
+            else:  # the states reached by round k-1's policy at t_k
+                pol = Policy.load(out / f"policy_round{k - 1}.pt")
+                reached = reached_states(p, pol, x0, tk)
+                np.testing.assert_allclose(f["x0"][:], reached[f["origin"][:]], rtol=1e-6, atol=1e-8)
+    with h5py.File(out / "train_round2.h5", "r") as f:
+        assert len(f["x0"]) == 15 and sorted(set(f["round"][:])) == [0, 1, 2]
+    meta = json.loads((out / "adaptive.json").read_text())
+    assert all(meta["timings"][f"round{k}"]["trained"] for k in range(3))
+    assert (out / "final.pt").exists()
+    # a rerun resumes: nothing left to do, same final policy
+    before = (out / "final.pt").read_bytes()
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
+    assert r.exit_code == 0 and r.output.count("done (kept") == 3
+    # other settings are refused
+    r = CliRunner().invoke(learn_app, ARGS[:-1] + ["--seed", "3", "--out", str(out)])
+    assert r.exit_code == 2 and "other settings" in r.output
+
+
+def test_bad_grid():
+    with pytest.raises(ValueError, match="grid"):
+        AdaptiveConfig(grid=(0, 5, 3, 16)).validate(16.0)
+    with pytest.raises(ValueError, match="grid"):
+        AdaptiveConfig(grid=(0, 10)).validate(16.0)

@@ -1,0 +1,146 @@
+"""Closed-loop rollouts: accuracy against scipy, gradients against finite differences."""
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from factory.problems import get_problem
+from learner import Policy
+from learner.rollout import RolloutError, rollout
+
+torch.set_num_threads(1)
+
+
+def _scipy_cost(problem, pi, x0, T, rtol=1e-10):
+    """Reference closed loop with scipy's DOP853 (numpy dynamics, policy in float64)."""
+    n = problem.n
+
+    def fun(t, z):
+        x = z[None, :n]
+        u = pi(np.array([t]), x)
+        return np.concatenate([problem.f(x, u)[0], np.atleast_1d(problem.L(x, u))])
+
+    out = []
+    for x in x0:
+        s = solve_ivp(fun, (0.0, T), np.concatenate([x, [0.0]]), method="DOP853", rtol=rtol, atol=rtol)
+        assert s.success
+        xT = s.y[:n, -1]
+        out.append((s.y[n, -1] + float(problem.M(xT[None])[0]), xT))
+    return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+
+
+@pytest.mark.parametrize("method", ["rk23", "rk45"])
+def test_matches_solve_ivp(method):
+    p = get_problem("sat", T=2.0)
+    pi = Policy.for_problem(p, seed=0).double()
+    x0 = p.sample_x0(3, 1)
+    J_ref, xT_ref = _scipy_cost(p, pi, x0, 2.0)
+    tol = 1e-8 if method == "rk45" else 1e-7
+    r = rollout(pi, p, torch.as_tensor(x0), method=method, rtol=tol, atol=tol, norm="max")
+    assert r.steps > 5 and r.nfe > r.steps
+    np.testing.assert_allclose(r.J.detach().numpy(), J_ref, rtol=2e-6)
+    np.testing.assert_allclose(r.xT.detach().numpy(), xT_ref, rtol=1e-5, atol=1e-6)
+    # looser tolerance: fewer steps, still close
+    r5 = rollout(pi, p, torch.as_tensor(x0), method=method, rtol=1e-5, atol=1e-5)
+    assert r5.steps < r.steps
+    np.testing.assert_allclose(r5.J.detach().numpy(), J_ref, rtol=1e-3)
+
+
+def test_fixed_step_modes_converge():
+    p = get_problem("lq", T=2.0)
+    pi = Policy.for_problem(p, seed=0).double()
+    x0 = torch.as_tensor(p.sample_x0(4, 0))
+    J_ref, _ = _scipy_cost(p, pi, x0.numpy(), 2.0)
+    err = {}
+    for meth, order in [("euler", 1), ("midpoint", 2), ("rk23", 3), ("rk4", 4)]:
+        e1 = np.abs(rollout(pi, p, x0, method=meth, n_steps=20).J.detach().numpy() - J_ref).max()
+        e2 = np.abs(rollout(pi, p, x0, method=meth, step_size=0.05).J.detach().numpy() - J_ref).max()
+        err[meth] = (e1, e2)
+        assert e2 < e1 * 2.0 ** (-order + 0.6), (meth, e1, e2)
+    with pytest.raises(ValueError, match="no error estimate"):
+        rollout(pi, p, x0, method="rk4")
+
+
+def test_float32_and_trajectory():
+    p = get_problem("sat", T=1.0)
+    pi = Policy.for_problem(p, seed=0)
+    r = rollout(pi, p, torch.as_tensor(p.sample_x0(5, 0), dtype=torch.float32), method="rk45", return_traj=True)
+    assert r.J.dtype == torch.float32 and r.J.shape == (5,)
+    assert r.x.shape == (r.steps + 1, 5, 6) and r.t[0] == 0.0 and r.t[-1] == pytest.approx(1.0)
+    assert torch.allclose(r.J, r.running + r.terminal)
+
+
+def _param_fd(pi, p, x0, kw, idx, eps=1e-6):
+    w = pi.net[0].weight
+    g = []
+    for (i, j) in idx:
+        with torch.no_grad():
+            w[i, j] += eps
+        jp = float(rollout(pi, p, x0, **kw).J.mean())
+        with torch.no_grad():
+            w[i, j] -= 2 * eps
+        jm = float(rollout(pi, p, x0, **kw).J.mean())
+        with torch.no_grad():
+            w[i, j] += eps
+        g.append((jp - jm) / (2 * eps))
+    return np.array(g)
+
+
+@pytest.mark.parametrize("kw,rtol", [(dict(method="rk4", n_steps=40), 1e-6),
+                                     (dict(method="rk45", rtol=1e-9, atol=1e-9), 1e-4)])
+def test_gradient_matches_finite_differences(kw, rtol):
+    p = get_problem("sat", T=1.0)
+    pi = Policy.for_problem(p, seed=3).double()
+    x0 = torch.as_tensor(p.sample_x0(4, 2))
+    idx = [(0, 0), (3, 2), (10, 5), (20, 6)]
+    pi.zero_grad()
+    rollout(pi, p, x0, **kw).J.mean().backward()
+    g = np.array([float(pi.net[0].weight.grad[i, j]) for i, j in idx])
+    fd = _param_fd(pi, p, x0, kw, idx)
+    np.testing.assert_allclose(g, fd, rtol=rtol, atol=rtol * np.abs(fd).max())
+    # gradient with respect to the initial state too
+    x0r = x0.clone().requires_grad_(True)
+    rollout(pi, p, x0r, **kw).J.sum().backward()
+    e = torch.zeros_like(x0)
+    e[1, 3] = 1e-6
+    d = (rollout(pi, p, x0 + e, **kw).J.sum() - rollout(pi, p, x0 - e, **kw).J.sum()) / 2e-6
+    assert float(x0r.grad[1, 3]) == pytest.approx(float(d), rel=10 * rtol, abs=1e-8)
+
+
+def test_measurement_noise():
+    p = get_problem("sat", T=1.0)
+    pi = Policy.for_problem(p, seed=0).double()
+    x0 = torch.as_tensor(p.sample_x0(6, 0))
+    J0 = rollout(pi, p, x0, method="rk23").J
+    g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    J1 = rollout(pi, p, x0, method="rk23", noise=0.05, generator=g()).J
+    J2 = rollout(pi, p, x0, method="rk23", noise=0.05, generator=g()).J
+    assert torch.equal(J1, J2) and not torch.allclose(J0, J1)
+    Jf = rollout(pi, p, x0, method="rk4", n_steps=20, noise=[0.05] * 6, generator=g()).J
+    assert torch.isfinite(Jf).all()
+    assert torch.allclose(rollout(pi, p, x0, method="rk23", noise=0.0).J, J0)
+
+
+def test_divergence_raises():
+    p = get_problem("lq", T=1.0)
+    x0 = torch.ones(2, 2, dtype=torch.float64)
+    with pytest.raises(RolloutError):
+        rollout(lambda t, x: x[:, :1] * float("nan"), p, x0, method="rk23")
+    with pytest.raises(RolloutError):
+        rollout(lambda t, x: x[:, :1] * 0.0, p, x0, method="rk45", rtol=1e-12, atol=1e-14, max_steps=5)
+    with pytest.raises(ValueError, match="unknown method"):
+        rollout(lambda t, x: x[:, :1], p, x0, method="rk99")
+
+
+def test_evaluate_cost_numpy_and_divergence():
+    from learner.rollout import evaluate_cost
+
+    p = get_problem("lq", T=1.0)
+    pi = Policy.for_problem(p, seed=0)
+    x0 = p.sample_x0(5, 0)
+    J = evaluate_cost(pi, p, x0, method="rk45", chunk=2)
+    assert J.shape == (5,) and np.all(np.isfinite(J)) and np.all(J > 0)
+    assert next(pi.parameters()).dtype == torch.float32  # the caller's policy is left alone
+    J_ref = rollout(pi.double(), p, torch.as_tensor(x0), method="rk45", rtol=1e-7, atol=1e-7).J.detach().numpy()
+    np.testing.assert_allclose(J, J_ref, rtol=1e-6)
+    assert np.all(np.isnan(evaluate_cost(lambda t, x: x[:, :1] * float("nan"), p, x0)))

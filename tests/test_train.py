@@ -1,0 +1,212 @@
+"""Supervised pre-training, direct optimisation and fine-tuning (API and tiny CLI runs)."""
+import csv
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import factory
+from cli import learn_app
+from factory.problems import get_problem
+from learner import Policy
+from learner.config import DOConfig, FinetuneConfig, SLConfig
+from learner.rollout import rollout
+from learner.train import direct, finetune, pretrain, side_paths
+
+torch.set_num_threads(1)
+runner = CliRunner()
+
+
+def write_dataset(path, problem, x0s, N=10, K=21, fail_rows=()):
+    """A trajectory file in the factory's HDF5 layout (failed rows NaN, status 1)."""
+    rows = []
+    for i, x0 in enumerate(x0s):
+        sol = factory.solve(problem, x0, N=N)
+        assert sol.success
+        r = sol.resample(K)
+        rows.append((x0, sol.J, r))
+    n, m, B = problem.n, problem.m, len(rows)
+    arr = {"x0": np.array([r[0] for r in rows]), "t0": np.zeros(B), "J": np.array([r[1] for r in rows]),
+           "status": np.zeros(B, np.int8)}
+    for k in ("t", "x", "u", "lam", "V"):
+        arr[k] = np.array([r[2][k] for r in rows])
+    for i in fail_rows:
+        arr["status"][i] = 3
+        for k in ("J", "t", "x", "u", "lam", "V"):
+            arr[k][i] = np.nan
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = "ocfactory-trajectories"
+        f.attrs["problem"] = problem.name
+        f.attrs["problem_params"] = json.dumps(problem.params())
+        f.attrs["n"], f.attrs["m"] = n, m
+        for k, v in arr.items():
+            f.create_dataset(k, data=v)
+    return path
+
+
+@pytest.fixture(scope="module")
+def lq_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lq")
+    p = get_problem("lq", T=2.0)
+    train = write_dataset(d / "train.h5", p, p.sample_x0(80, 0), N=16, K=21, fail_rows=(3,))
+    val = write_dataset(d / "val.h5", p, p.sample_x0(6, 1), N=16, K=21)
+    return p, train, val
+
+
+@pytest.fixture(scope="module")
+def sat_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sat")
+    p = get_problem("sat", T=2.0)
+    return p, write_dataset(d / "train.h5", p, p.sample_x0(6, 0), N=8, K=11)
+
+
+def test_configs_have_paper_defaults():
+    assert SLConfig.for_problem("sat").epochs == 100 and SLConfig.for_problem("sat").batch == 1024
+    q = SLConfig.for_problem("quadrotor", "large")
+    assert (q.epochs, q.lr, q.batch, q.lr_step, q.lr_gamma) == (2000, 1e-2, 4096, 500, 0.5)
+    assert SLConfig.for_problem("quad", "small").lr == 1e-3
+    assert SLConfig.for_problem("quad", "large", sampling="adaptive").lr == 5e-3
+    d = DOConfig.for_problem("quad")
+    assert (d.iters, d.batch, d.lr, d.method, d.rtol, d.atol) == (3000, 2048, 1e-2, "rk23", 1e-5, 1e-5)
+    s = DOConfig.for_problem("sat")
+    assert (s.iters, s.batch, s.method) == (2000, 1024, "rk45")
+    f = FinetuneConfig.for_problem("quad")
+    assert (f.iters, f.lr, f.batch, f.method) == (100, 1e-4, 2048, "rk23")
+    assert SLConfig.for_problem("sat", width=32).net.width == 32
+    with pytest.raises(ValueError, match="unknown"):
+        DOConfig.for_problem("sat", bogus=1)
+
+
+def test_sl_on_lq_recovers_riccati_gain(lq_data, tmp_path):
+    p, train, val = lq_data
+    cfg = SLConfig(epochs=200, lr=1e-2, batch=256, lr_step=60, lr_gamma=0.5, val_every=25, seed=0,
+                   dtype="float64")
+    pi = pretrain(train, tmp_path / "pre.pt", cfg, val_data=val, log=None)
+    # the network's feedback gain (least-squares fit of u = -K x over states near the origin)
+    # against the Riccati gain K(t), over the whole horizon
+    xs = np.random.default_rng(0).uniform(-0.3, 0.3, (200, 2))
+    for t in (0.0, 0.5, 1.0, 1.4, 1.7, 1.9):
+        u = pi(np.full(200, t), xs)
+        K_fit = -np.linalg.lstsq(xs, u, rcond=None)[0][:, 0]
+        K = p.gain(t)[0]
+        assert np.abs(K_fit - K).max() < 0.08 * np.abs(K).max(), (t, K_fit, K)
+    h = Policy.read_checkpoint(tmp_path / "pre.pt")["history"]["pretrain"]
+    assert h["trajectories"] == 79 and h["best_loss"] < 1e-4  # the failed row is skipped
+
+
+def test_cli_pretrain_resume_and_errors(sat_data, tmp_path):
+    p, train = sat_data
+    out = tmp_path / "pre.pt"
+    args = ["pretrain", "--data", str(train), "--out", str(out), "--batch", "32", "--lr", "0.01",
+            "--val-every", "1", "--no-progress", "--width", "16", "--depth", "2"]
+    r = runner.invoke(learn_app, args + ["--epochs", "2"])
+    assert r.exit_code == 0, r.output
+    best, last, csv_path = side_paths(out)
+    r = runner.invoke(learn_app, args + ["--epochs", "4", "--resume"])
+    assert r.exit_code == 0, r.output
+    assert "resuming pre-training at epoch 2" in r.output
+    rows = list(csv.DictReader(open(csv_path)))
+    assert [int(r_["epoch"]) for r_ in rows] == [1, 2, 3, 4]
+    pi = Policy.load(best, problem=p)
+    assert pi.width == 16 and pi.depth == 2
+    assert Policy.read_checkpoint(last)["train_state"]["epoch"] == 4
+    r = runner.invoke(learn_app, ["pretrain", "--data", str(tmp_path / "missing.h5"), "--out", str(out)])
+    assert r.exit_code == 2 and "error:" in r.output and "missing.h5" in r.output
+    bad = tmp_path / "bad.h5"
+    with h5py.File(bad, "w") as f:
+        f.attrs["format"] = "something-else"
+    r = runner.invoke(learn_app, ["pretrain", "--data", str(bad), "--out", str(out)])
+    assert r.exit_code == 2 and "not an ocfactory trajectory file" in r.output
+
+
+def test_cli_direct_and_finetune(sat_data, tmp_path):
+    p, train = sat_data
+    do = tmp_path / "do.pt"
+    r = runner.invoke(learn_app, ["direct", "--problem", "sat", "--T", "1.0", "--iters", "3", "--batch", "8",
+                                  "--n-val", "4", "--val-every", "2", "--method", "rk23", "--rtol", "1e-3",
+                                  "--atol", "1e-3", "--out", str(do), "--no-progress", "--width", "8"])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader(open(side_paths(do)[2])))
+    assert [r_["iter"] for r_ in rows] == ["0", "1", "2", "3"] and rows[0]["val_cost"] and rows[-1]["event"] == "final"
+    r = runner.invoke(learn_app, ["direct", "--problem", "sat", "--T", "1.0", "--iters", "5", "--batch", "8",
+                                  "--n-val", "4", "--val-every", "2", "--method", "rk23", "--rtol", "1e-3",
+                                  "--atol", "1e-3", "--out", str(do), "--no-progress", "--width", "8", "--resume"])
+    assert r.exit_code == 0 and "resuming direct at iteration 3" in r.output, r.output
+    assert Policy.read_checkpoint(side_paths(do)[1])["train_state"]["iter"] == 5
+    pre = tmp_path / "pre.pt"
+    r = runner.invoke(learn_app, ["pretrain", "--data", str(train), "--out", str(pre), "--epochs", "2",
+                                  "--batch", "32", "--no-progress", "--width", "8"])
+    assert r.exit_code == 0, r.output
+    ft = tmp_path / "ft.pt"
+    r = runner.invoke(learn_app, ["finetune", "--policy", str(pre), "--out", str(ft), "--iters", "2",
+                                  "--batch", "8", "--n-val", "4", "--val-every", "1", "--rtol", "1e-3",
+                                  "--atol", "1e-3", "--clip-grad", "1.0", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    h = Policy.load(ft, problem=p).history
+    assert "pretrain" in h and h["finetune"]["config"]["method"] == "rk45" and h["finetune"]["iters_done"] >= 0
+    r = runner.invoke(learn_app, ["direct", "--problem", "nosuch", "--out", str(do)])
+    assert r.exit_code == 2 and "unknown problem" in r.output
+
+
+def test_finetune_lowers_mean_cost_of_fixed_batch(lq_data, tmp_path):
+    p, train, _ = lq_data
+    cfg = SLConfig(epochs=1, lr=1e-3, batch=64, seed=1)
+    pre = pretrain(train, tmp_path / "pre.pt", cfg, log=None)  # a rough pre-trained policy
+    x0 = torch.as_tensor(p.sample_x0(64, 123), dtype=torch.float32)
+
+    def cost(pi):
+        with torch.no_grad():
+            return float(rollout(pi, p, x0, method="rk45", rtol=1e-6, atol=1e-6).J.mean())
+
+    ft_cfg = FinetuneConfig(iters=30, lr=1e-3, batch=128, method="rk45", val_every=5, n_val=32, seed=0)
+    ft = finetune(pre, tmp_path / "ft.pt", ft_cfg, problem=p, log=None)
+    before, after = cost(pre), cost(ft)
+    optimum = float(np.mean([p.optimal_cost(x) for x in x0.numpy()]))
+    assert after < before - 0.25 * (before - optimum), (before, after, optimum)
+    assert after >= optimum * (1 - 1e-3)
+
+
+def test_divergence_guard_rejects_nan_steps(lq_data, tmp_path, monkeypatch):
+    import learner.train as tr
+
+    p, _, _ = lq_data
+    calls = {"n": 0}
+    real = tr.rollout
+
+    def flaky(policy, problem, x0, **kw):
+        res = real(policy, problem, x0, **kw)
+        if x0.shape[0] == 16:  # training batches only
+            calls["n"] += 1
+            if calls["n"] in (3, 4):
+                res.J = res.J * float("nan")
+        return res
+
+    monkeypatch.setattr(tr, "rollout", flaky)
+    logs = []
+    cfg = DOConfig(iters=5, batch=16, lr=1e-2, method="rk45", val_every=2, n_val=8, seed=0)
+    pi = direct(p, tmp_path / "do.pt", cfg, log=logs.append)
+    assert sum("nan-loss" in s for s in logs) == 2
+    rows = list(csv.DictReader(open(side_paths(tmp_path / "do.pt")[2])))
+    events = [r["event"] for r in rows]
+    assert events.count("nan-loss") == 2
+    lrs = [float(r["lr"]) for r in rows]
+    assert lrs[-1] == pytest.approx(1e-2 / 4)
+    for path in side_paths(tmp_path / "do.pt")[:2]:
+        q = Policy.load(path)
+        assert all(torch.isfinite(v).all() for v in q.state_dict().values())
+    assert Policy.read_checkpoint(side_paths(tmp_path / "do.pt")[1])["history"]["direct"]["rejects"] == 2
+    assert np.isfinite(pi(0.0, np.ones((3, 2)))).all()
+
+
+def test_pretrain_warm_start_from_init(lq_data, tmp_path):
+    p, train, val = lq_data
+    first = pretrain(train, tmp_path / "a.pt", SLConfig(epochs=3, lr=1e-2, batch=128, seed=0), log=None)
+    h0 = Policy.read_checkpoint(tmp_path / "a.pt")["history"]["pretrain"]["best_loss"]
+    second = pretrain(train, tmp_path / "b.pt", SLConfig(epochs=1, lr=1e-3, batch=128, seed=0), init=first, log=None)
+    h1 = Policy.read_checkpoint(tmp_path / "b.pt")["history"]["pretrain"]["best_loss"]
+    assert h1 < 1.5 * h0 and torch.equal(second.x_lb, first.x_lb)
+    with pytest.raises(ValueError, match="trained for problem"):
+        pretrain(train, tmp_path / "c.pt", SLConfig(epochs=1), init=Policy.for_problem(get_problem("sat")), log=None)
