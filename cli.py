@@ -6,7 +6,6 @@ code 2, never a traceback.
 from __future__ import annotations
 
 import functools
-import os
 import sys
 from typing import Optional
 

@@ -28,7 +28,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import torch
 
 from factory.problems import get_problem

@@ -295,7 +295,7 @@ class Transcription:
 
     def initial_guess(self, x0: np.ndarray, t0: float, shape: str = "linear") -> np.ndarray:
         """Cold-start guess: states from x0 to the target (``linear`` or ``hold``), u = u_d."""
-        p, n, m = self.problem, self.problem.n, self.problem.m
+        p = self.problem
         w = np.zeros(self.nw)
         xt = p.x_target
         fr_b = np.linspace(0, 1, self.N + 1)
@@ -521,24 +521,23 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
     tr = get_transcription(prob, key)
     iters, result, method = 0, None, "direct"
 
-    def accept(r, how):
+    def accept(r):
         return r if r is not None and r[4] else None
 
     if warm_start is not None and warm_start._key == key and opts.marching != "space":
         r = _nlp_solve(tr, x0, t0, warm_start._w, warm_start._lam_x, warm_start._lam_g)
         iters += r[6]
-        result, method = accept(r, "warm"), "warm"
+        result, method = accept(r), "warm"
         if result is None and opts.marching == "auto":
             # march from the neighbour's initial state
             r2, it = _march(tr, x0, t0, (warm_start.x0, warm_start.t0, warm_start._w, warm_start._lam_x,
                                           warm_start._lam_g), "space", opts.march_steps, 20 * opts.max_iter)
             iters += it
-            result, method = accept(r2, "space-march"), "space-march"
+            result, method = accept(r2), "space-march"
     if result is None and opts.marching in ("auto", "none"):
         r = _nlp_solve(tr, x0, t0, tr.initial_guess(x0, t0))
         iters += r[6]
-        last = r
-        result, method = accept(r, "direct"), "direct"
+        result, method = accept(r), "direct"
     if result is None and opts.marching in ("auto", "space"):
         xt = prob.x_target
         w0 = tr.initial_guess(xt, t0)
@@ -547,7 +546,7 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
         if r0[4]:
             r, it = _march(tr, x0, t0, (xt, t0, *r0[:3]), "space", opts.march_steps, 20 * opts.max_iter)
             iters += it
-            result, method = accept(r, "space-march"), "space-march"
+            result, method = accept(r), "space-march"
     if result is None and opts.marching in ("auto", "time"):
         ts = prob.T - (prob.T - t0) / (4 * opts.march_steps)
         r0 = _nlp_solve(tr, x0, ts, tr.initial_guess(x0, ts))
@@ -555,7 +554,7 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
         if r0[4]:
             r, it = _march(tr, x0, t0, (x0, ts, *r0[:3]), "time", opts.march_steps, 20 * opts.max_iter)
             iters += it
-            result, method = accept(r, "time-march"), "time-march"
+            result, method = accept(r), "time-march"
     best = result
     if opts.restarts:
         rng = np.random.default_rng(opts.seed)
@@ -568,7 +567,6 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
             if r[4] and (best is None or r[3] < best[3] - 1e-9 * abs(best[3])):
                 best, method = r, f"restart{i + 1}"
     if best is None:
-        w = tr.initial_guess(x0, t0)
         t = tr.node_times(t0)
         nanK = np.full(len(t), np.nan)
         return Solution(prob, x0, t0, t, np.full((len(t), prob.n), np.nan), np.full((len(t), prob.m), np.nan),

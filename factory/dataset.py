@@ -554,7 +554,7 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
     states) that appear in several inputs are merged into one, so merging two partial runs of
     the same command keeps each index once; ``index`` and ``requests`` are renumbered.
     """
-    h5py = _h5()
+    _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
     out = os.fspath(out)
     if len(inputs) < 1:

@@ -42,6 +42,7 @@ def test_tiny_adaptive_run(tmp_path):
     before = (out / "final.pt").read_bytes()
     r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
     assert r.exit_code == 0 and r.output.count("done (kept") == 3
+    assert (out / "final.pt").read_bytes() == before
     # other settings are refused
     r = CliRunner().invoke(learn_app, ARGS[:-1] + ["--seed", "3", "--out", str(out)])
     assert r.exit_code == 2 and "other settings" in r.output

@@ -1,15 +1,13 @@
 """Closed-loop evaluation: exact LQR ratio 1, baselines, blow-ups, reports, CLI."""
 import json
-import os
 
 import h5py
 import numpy as np
-import pytest
 from typer.testing import CliRunner
 
 from factory import solve
 from factory.problems import LinearQuadratic, get_problem
-from learner.evaluation import EvalConfig, evaluate, evaluate_costs, ratio_stats, run_evaluation, simulate
+from learner.evaluation import EvalConfig, evaluate_costs, ratio_stats, run_evaluation, simulate
 from learner.lqr import LQRController, ZeroController, linearise
 
 
