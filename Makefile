@@ -20,7 +20,7 @@ demo: setup
 	$(BIN)/oclearn demo
 
 test: setup
-	$(BIN)/pytest -q
+	$(BIN)/pytest
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
