@@ -69,7 +69,12 @@ def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarr
 
 
 def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
-    """One CDF plot of the cost ratio per noise level (log x axis, as in the paper)."""
+    """One CDF plot of the cost ratio per noise level.
+
+    The x axis is the excess ratio J / J* - 1 on a log scale (the paper plots J / J* on a log
+    axis, which crowds near-optimal controllers at 1 once a baseline is 100x off); values
+    below 1e-6, including ratios below 1 (a reference that is not the global optimum), are
+    drawn at 1e-6."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -84,9 +89,10 @@ def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
             ratio = np.sort(np.asarray(r["ratio"], float))
             fin = ratio[np.isfinite(ratio)]
             if fin.size:
-                ax.step(fin, np.arange(1, fin.size + 1) / ratio.size, where="post", label=r["controller"])
+                ax.step(np.maximum(fin - 1.0, 1e-6), np.arange(1, fin.size + 1) / ratio.size, where="post",
+                        label=r["controller"])
         ax.set_xscale("log")
-        ax.set_xlabel("cost ratio J / J*")
+        ax.set_xlabel("excess cost ratio J / J* - 1")
         ax.set_ylabel("fraction of initial states")
         ax.set_title(f"CDF of the cost ratio, sigma = {s:g}")
         ax.grid(alpha=0.3, which="both")
