@@ -1,4 +1,4 @@
-"""Reading the factory's HDF5 trajectory files (plain h5py, layout in the issue / SPEC).
+"""Training samples from the factory's HDF5 trajectory files (read by ``factory.dataset``).
 
 Root attributes: ``format="ocfactory-trajectories"``, ``problem``, ``problem_params`` (JSON),
 ``n``, ``m``; datasets ``x0 (N, n)``, ``t0 (N,)``, ``J (N,)``, ``status (N,)`` (int8, 0 = ok),
@@ -6,14 +6,10 @@ Root attributes: ``format="ocfactory-trajectories"``, ``problem``, ``problem_par
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 
 import numpy as np
-
-FORMAT = "ocfactory-trajectories"
-
 
 @dataclass
 class Samples:
@@ -40,48 +36,30 @@ class Samples:
 
 
 def read_problem_description(path) -> dict:
-    import h5py
+    """The problem description ``{"problem": name, "params": {...}}`` a file was made for."""
+    from factory.dataset import open_dataset, read_attrs
 
-    with h5py.File(path, "r") as f:
-        return _desc(f, path)
-
-
-def _desc(f, path) -> dict:
-    fmt = f.attrs.get("format")
-    if isinstance(fmt, bytes):
-        fmt = fmt.decode()
-    if fmt != FORMAT:
-        raise ValueError(f"{path}: not an ocfactory trajectory file (format {fmt!r})")
-    name = f.attrs["problem"]
-    params = f.attrs.get("problem_params", "{}")
-    name = name.decode() if isinstance(name, bytes) else str(name)
-    params = params.decode() if isinstance(params, bytes) else str(params)
-    return {"problem": name, "params": json.loads(params)}
+    with open_dataset(path) as f:
+        a = read_attrs(f)
+    return {"problem": str(a["problem"]), "params": a.get("problem_params", {}) or {}}
 
 
 def load_samples(path) -> Samples:
     """Read the ok rows of a trajectory file and flatten them into samples (ValueError if none)."""
-    import h5py
+    from factory.dataset import read_dataset
 
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no such data file: {path}")
     try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read as HDF5 ({e})") from None
-    with f:
-        desc = _desc(f, path)
-        for key in ("t", "x", "u", "status"):
-            if key not in f:
-                raise ValueError(f"{path}: missing dataset {key!r}")
-        status = np.asarray(f["status"][()]).reshape(-1)
-        ok = status == 0
-        t = np.asarray(f["t"][()], dtype=np.float64)[ok]
-        x = np.asarray(f["x"][()], dtype=np.float64)[ok]
-        u = np.asarray(f["u"][()], dtype=np.float64)[ok]
-        x0 = np.asarray(f["x0"][()], dtype=np.float64)[ok] if "x0" in f else x[:, 0]
-        J = np.asarray(f["J"][()], dtype=np.float64)[ok] if "J" in f else np.full(len(x0), np.nan)
+        d = read_dataset(path, ok_only=True, fields=["t", "x", "u", "status"])
+    except KeyError as e:
+        raise ValueError(f"missing dataset: {e}") from None
+    extra = read_dataset(path, ok_only=True, fields=[k for k in ("x0", "J") if _has(path, k)])
+    t = np.asarray(d["t"], dtype=np.float64)
+    x = np.asarray(d["x"], dtype=np.float64)
+    u = np.asarray(d["u"], dtype=np.float64)
+    x0 = np.asarray(extra["x0"], dtype=np.float64) if "x0" in extra else x[:, 0]
+    J = np.asarray(extra["J"], dtype=np.float64) if "J" in extra else np.full(len(x0), np.nan)
+    desc = {"problem": str(d["problem"]["problem"]), "params": d["problem"]["params"] or {}}
     n, m = x.shape[-1], u.shape[-1]
     t, x, u = t.reshape(-1), x.reshape(-1, n), u.reshape(-1, m)
     fin = np.isfinite(t) & np.isfinite(x).all(1) & np.isfinite(u).all(1)
@@ -89,3 +67,10 @@ def load_samples(path) -> Samples:
     if t.size == 0:
         raise ValueError(f"{path}: no ok trajectories with finite samples")
     return Samples(t=t, x=x, u=u, x0=x0, J=J, problem=desc, path=path)
+
+
+def _has(path, key: str) -> bool:
+    from factory.dataset import open_dataset
+
+    with open_dataset(path) as f:
+        return key in f

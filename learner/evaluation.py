@@ -161,14 +161,11 @@ def load_reference(path: str, reference_costs: str | None = None):
     .npy/.csv file of costs (N,).  Returns (problem description or None, x0, t0, J, dropped).
     """
     if reference_costs is None:
-        import h5py
+        from factory.dataset import read_dataset
 
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("format") != "ocfactory-trajectories":
-                raise ValueError(f"{path} is not an ocfactory trajectory file")
-            desc = {"problem": str(f.attrs["problem"]), "params": json.loads(f.attrs["problem_params"])}
-            x0, J, status = f["x0"][:], f["J"][:], f["status"][:]
-            t0 = f["t0"][:] if "t0" in f else np.zeros(len(x0))
+        d = read_dataset(path, fields=["x0", "t0", "J", "status"])
+        desc = {"problem": str(d["problem"]["problem"]), "params": d["problem"]["params"] or {}}
+        x0, t0, J, status = d["x0"], d["t0"], d["J"], d["status"]
         ok = (status == 0) & np.isfinite(J)
         return desc, x0[ok], t0[ok], J[ok], int((~ok).sum())
     x0 = _read_array(path)
