@@ -29,7 +29,9 @@ class SLConfig:
     epochs: passes over the samples.  lr: Adam learning rate.  batch: samples per step.
     lr_step, lr_gamma: StepLR (lr x gamma every lr_step epochs).  val_every: epochs between
     validation losses.  weight_decay: Adam's L2 term.  seed: initialisation and shuffling.
-    device / dtype: "cpu" / "cuda", "float32" / "float64".
+    device / dtype: "cpu" / "cuda", "float32" / "float64".  threads: torch intra-op threads
+    (None: torch's default); 1 by default because on a small shared CPU two OpenMP threads made a
+    training step 3.5x slower (155 vs 43 ms, batch 4096, measured with another job running).
     """
 
     epochs: int = 100
@@ -43,6 +45,7 @@ class SLConfig:
     net: NetConfig = field(default_factory=NetConfig)
     device: str = "cpu"
     dtype: str = "float32"
+    threads: int | None = 1
 
     @classmethod
     def for_problem(cls, name: str, domain: str | None = None, sampling: str = "uniform", **over) -> "SLConfig":
@@ -74,6 +77,7 @@ class DOConfig:
     max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
     compile: torch.compile the RK trial of the training rollouts (about 1.5x faster per
     iteration on CPU after a one-off compilation of about a minute; worth it for long runs).
+    threads: torch intra-op threads (None: torch default; 1 by default, see SLConfig).
     """
 
     iters: int = 3000
@@ -98,6 +102,7 @@ class DOConfig:
     net: NetConfig = field(default_factory=NetConfig)
     device: str = "cpu"
     dtype: str = "float32"
+    threads: int | None = 1
 
     @classmethod
     def for_problem(cls, name: str, domain: str | None = None, **over) -> "DOConfig":

@@ -105,6 +105,8 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
     if va is not None:
         check_problem(tr.problem, va.problem)
     dtype, device = _dtype(cfg.dtype), torch.device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
 
     state = None
     if resume and os.path.exists(last_path):
@@ -235,6 +237,8 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     log = log or (lambda s: None)
     best_path, last_path, csv_path = side_paths(out)
     dtype, device = _dtype(cfg.dtype), torch.device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
 
     state = None
     if resume and os.path.exists(last_path):
