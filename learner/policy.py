@@ -237,7 +237,7 @@ class Policy(nn.Module):
         except FileNotFoundError:
             raise
         except Exception as e:
-            raise ValueError(f"{path}: not a readable policy checkpoint ({type(e).__name__}: {e})") from None
+            raise ValueError(f"{path}: not a readable policy checkpoint ({type(e).__name__})") from None
         if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{path}: not an oclearn policy checkpoint")
         if int(ck.get("version", 0)) > CHECKPOINT_VERSION:
