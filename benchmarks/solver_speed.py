@@ -50,7 +50,7 @@ def _build_time(prob) -> float:
     opts = col.SolverOptions()
     t = time.perf_counter()
     tr = col.get_transcription(prob, col._key(prob, opts))
-    tr.solver(False), tr.solver(True), tr.sim_chain(opts.verify_rtol)
+    tr.solver("cold"), tr.solver("warm"), tr.sim_chain(opts.verify_rtol)
     return time.perf_counter() - t
 
 

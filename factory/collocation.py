@@ -44,7 +44,8 @@ class SolverOptions:
     marching: "auto" (direct solve, then space- and time-marching as fallbacks), "none",
         "space" (always march from the target state), "time" (always grow the horizon).
     march_steps: initial number of marching steps (halved adaptively on failure).
-    restarts: extra solves from perturbed initial guesses; the best verified cost is kept.
+    restarts: extra solves (at most 100 IPOPT iterations each) from initial guesses bent by
+        random smooth detours; the best cost is kept.
     verify: re-simulate the control with a tight adaptive integrator, compare states and cost.
     verify_rtol: tolerance of that re-simulation.
     verify_method: "cvodes" (compiled SUNDIALS, default) or "scipy" (solve_ivp DOP853).
@@ -246,20 +247,24 @@ class Transcription:
         self.ig_coll = np.array([[[n + k * per + (j - 1) * n + i for i in range(n)] for j in range(1, d + 1)]
                                  for k in range(N)])  # (N, d, n)
 
-    def solver(self, warm: bool):
-        if warm not in self._solvers:
+    def solver(self, kind: str):
+        """The IPOPT solver of ``kind``: "cold", "warm" (primal-dual warm start) or "restart"
+        (cold, at most 100 iterations: a restart that does not converge fast is not worth it)."""
+        if kind not in self._solvers:
             # exact Hessian; MUMPS with the QAMD ordering (measured ~25% faster per iteration than
             # IPOPT's automatic choice on the quadrotor NLP); output silenced
             ipopt = {"print_level": 0, "sb": "yes", "linear_solver": "mumps", "hessian_approximation": "exact",
                      "mu_strategy": "adaptive", "mumps_pivot_order": 6, **self._opts}
-            if warm:
+            if kind == "restart":
+                ipopt["max_iter"] = min(int(ipopt["max_iter"]), 100)
+            if kind == "warm":
                 ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
                               "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
                               "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
                               "mu_init": 1e-6})
-            self._solvers[warm] = ca.nlpsol("colloc", "ipopt", self.nlp,
+            self._solvers[kind] = ca.nlpsol("colloc", "ipopt", self.nlp,
                                             {"ipopt": ipopt, "print_time": False, "expand": True})
-        return self._solvers[warm]
+        return self._solvers[kind]
 
     def sim_chain(self, rtol: float):
         """CasADi function (y0 (n+1), U (m*d, N), h) -> Y (n+1, N): CVODES integration of the
@@ -408,10 +413,10 @@ def get_transcription(problem: Problem, key: tuple) -> Transcription:
 
 
 # ------------------------------------------------------------------------------------------
-def _nlp_solve(tr: Transcription, x0, t0, w0, lam_x0=None, lam_g0=None):
+def _nlp_solve(tr: Transcription, x0, t0, w0, lam_x0=None, lam_g0=None, kind: str | None = None):
     """One IPOPT solve. Returns (w, lam_x, lam_g, J, ok, status, iters)."""
     warm = lam_g0 is not None
-    S = tr.solver(warm)
+    S = tr.solver(kind or ("warm" if warm else "cold"))
     args = dict(x0=w0, p=np.concatenate([x0, [t0]]), lbg=0.0, ubg=0.0, lbx=tr.lbx, ubx=tr.ubx)
     if warm:
         args.update(lam_x0=lam_x0, lam_g0=lam_g0)
@@ -559,10 +564,15 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
     if opts.restarts:
         rng = np.random.default_rng(opts.seed)
         scale = np.maximum(np.abs(prob.x0_ub - prob.x0_lb), 1e-3)
+        fc = (np.arange(tr.N)[:, None] + tr.tau[None, 1:]) / tr.N  # (N, d) normalised times
+        fb = np.linspace(0.0, 1.0, tr.N + 1)
         for i in range(opts.restarts):
+            # a smooth detour: the state guess bent by 4 s (1 - s) * 0.3 * width * z, z ~ N(0, I)
             w0 = tr.initial_guess(x0, t0, shape="hold" if i % 2 == 0 else "linear")
-            w0[tr.ix_x] += 0.1 * rng.standard_normal(w0[tr.ix_x].shape) * scale
-            r = _nlp_solve(tr, x0, t0, w0)
+            z = 0.3 * rng.standard_normal(prob.n) * scale
+            w0[tr.ix_x] += (4 * fc * (1 - fc))[:, :, None] * z
+            w0[tr.ix_bound] += (4 * fb * (1 - fb))[:, None] * z
+            r = _nlp_solve(tr, x0, t0, w0, kind="restart")
             iters += r[6]
             if r[4] and (best is None or r[3] < best[3] - 1e-9 * abs(best[3])):
                 best, method = r, f"restart{i + 1}"
