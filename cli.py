@@ -6,6 +6,7 @@ code 2, never a traceback.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from typing import Optional
 
@@ -112,7 +113,8 @@ def solve(
 @cli_errors
 def generate(
     problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
-    out: str = typer.Option(..., "--out", "-o", help="HDF5 file to write (resumed if it exists)"),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="HDF5 file to write (resumed if it exists); "
+                                      "default datasets/<problem>[_<domain>]_T<T>.h5"),
     n: Optional[int] = typer.Option(None, "--n", help="trajectories (sampled uniformly from the domain; "
                                                      "with --initial-states: use the first n)"),
     jobs: int = typer.Option(1, "--jobs", "-j", help="worker processes (loky) or parallel tasks (dask)"),
@@ -152,6 +154,10 @@ def generate(
     if initial_states is None and n is None:
         raise ValueError("give --n (sampled states) or --initial-states FILE")
     prob = make_problem(problem, domain, T)
+    if out is None:  # datasets live in datasets/ by default
+        dom = getattr(prob, "domain", None)
+        out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
+        os.makedirs("datasets", exist_ok=True)
     x0s = load_initial_states(initial_states, prob.n) if initial_states else None
     from factory.generate import SOLVER_REFINES
 
