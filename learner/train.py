@@ -42,6 +42,13 @@ def _dtype(name: str) -> torch.dtype:
         raise ValueError(f"dtype must be float32 or float64, got {name!r}") from None
 
 
+def _runtime(cfg) -> tuple[torch.dtype, torch.device]:
+    """dtype and device of a configuration; sets torch's intra-op threads (cfg.threads)."""
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    return _dtype(cfg.dtype), torch.device(cfg.device)
+
+
 class _CSV:
     def __init__(self, path: str, header: list[str], append: bool):
         exists = append and os.path.exists(path)
@@ -104,9 +111,7 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
     va = load_samples(val_data) if val_data is not None else None
     if va is not None:
         check_problem(tr.problem, va.problem)
-    dtype, device = _dtype(cfg.dtype), torch.device(cfg.device)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
+    dtype, device = _runtime(cfg)
 
     state = None
     if resume and os.path.exists(last_path):
@@ -236,9 +241,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     cfg = config or DOConfig()
     log = log or (lambda s: None)
     best_path, last_path, csv_path = side_paths(out)
-    dtype, device = _dtype(cfg.dtype), torch.device(cfg.device)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
+    dtype, device = _runtime(cfg)
 
     state = None
     if resume and os.path.exists(last_path):
