@@ -132,3 +132,12 @@ def test_reference_states_files(tmp_path):
                         reference_costs=str(tmp_path / "J.csv"), problem="sat", echo=None,
                         config=EvalConfig(rtol=1e-7, atol=1e-7))
     assert ev["results"][0]["stats"]["n"] == 2
+
+
+def test_batched_evaluation_matches_single_states():
+    p = get_problem("quad", domain="small")
+    c = LQRController(p)
+    x0 = p.sample_x0(6, 7)
+    Jb, _ = simulate(p, c, x0, config=EvalConfig(rtol=1e-10, atol=1e-10))
+    Js = [simulate(p, c, x[None], config=EvalConfig(rtol=1e-12, atol=1e-12))[0][0] for x in x0]
+    np.testing.assert_allclose(Jb, Js, rtol=1e-8)
