@@ -159,17 +159,13 @@ def generate(
         out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
         os.makedirs("datasets", exist_ok=True)
     x0s = load_initial_states(initial_states, prob.n) if initial_states else None
-    from factory.generate import SOLVER_REFINES
-
     given = {"N": N, "degree": degree, "scheme": scheme, "tol": tol, "max_iter": max_iter, "marching": marching,
-             "restarts": restarts, "defect_tol": defect_tol}
-    if SOLVER_REFINES:
-        given["refine"] = refine
+             "restarts": restarts, "defect_tol": defect_tol, "refine": refine}
     # unset options keep SolverOptions' defaults, so the CLI and the Python API make the same files
     opts = SolverOptions(**{k: v for k, v in given.items() if v is not None}).validate()
     res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
                     points=points, jobs=jobs, options=opts, backend=backend, scheduler=scheduler, quiet=quiet,
-                    overwrite=overwrite, append=append, warm=warm, refine=None if SOLVER_REFINES else refine,
+                    overwrite=overwrite, append=append, warm=warm,
                     chunk_size=chunk_size)
     if res["file_rows"] and res["file_ok"] == 0:
         raise typer.Exit(1)

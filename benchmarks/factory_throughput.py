@@ -95,7 +95,7 @@ def warm_study(name: str, n: int, seed: int, modes=("fallback", "first", "best")
 
     def spec(mode):
         return {"problem": json.dumps(prob.describe(), sort_keys=True), "options": asdict(SolverOptions()),
-                "points": 101, "warm": mode, "warm_radius": 1.0, "warm_max_iter": 60, "refine": 0}
+                "points": 101, "warm": mode, "warm_radius": 1.0, "warm_max_iter": 60}
 
     for mode in modes:  # build every NLP first
         solve_chunk(spec(mode), [(int(i), xs[i], 0.0) for i in order[:4]])

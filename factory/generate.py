@@ -16,9 +16,8 @@
   :func:`factory.solve`).  Mode "first" tries the neighbour before the cold solve (16-34 %
   less CPU, but other local minima for a few % of quad-large states), "best" both;
 * refinement: a solution that fails verification (discretisation error above
-  ``defect_tol``) is re-solved with twice the intervals from its own interpolant: by
-  :func:`factory.solve` itself (``SolverOptions.refine``, ``--refine``) and, where the solver
-  lacks that option, here (``refine`` further doublings);
+  ``defect_tol``) is re-solved by :func:`factory.solve` with twice the intervals from its own
+  interpolant (``SolverOptions.refine``, ``--refine``);
 * the main process is the only writer: rows are buffered and committed in atomic snapshots
   (see :mod:`factory.dataset`), so a run killed at any moment leaves a readable file and the
   same call resumes it, solving only the missing indices.
@@ -47,10 +46,6 @@ DEFAULT_POINTS = 101
 #: Default warm-start radius (Euclidean distance in the domain box scaled to [0, 1]^n).
 DEFAULT_WARM_RADIUS = 1.0
 DEFAULT_WARM_MAX_ITER = 60
-DEFAULT_REFINE = 2
-#: Whether factory.solve refines by itself (SolverOptions.refine); then generate adds no
-#: refinement of its own by default.
-SOLVER_REFINES = "refine" in getattr(SolverOptions, "__dataclass_fields__", {})
 #: Warm-start modes (the nearest solved neighbour of the chunk, its trajectory shifted):
 #: "fallback" (default) after a failed cold solve; "first" before the cold solve (16-34 % less
 #: CPU, but ~3-4 % of quad-large states then land in another local minimum, better or worse,
@@ -102,25 +97,6 @@ def _shifted_guess(sol, x0):
     w[tr.ix_bound] += (1.0 - fb)[:, None] * dx
     w[tr.ix_x] += (1.0 - fc)[:, :, None] * dx
     return dataclasses.replace(sol, x0=np.asarray(x0, float), _w=w, _lam_x=None, _lam_g=None)
-
-
-def _refined_guess(problem, sol, opts2: SolverOptions):
-    """The solution's collocation polynomials evaluated on the finer grid of ``opts2``."""
-    from .collocation import _key, get_transcription
-
-    tr = get_transcription(problem, sol._key)
-    key2 = _key(problem, opts2)
-    tr2 = get_transcription(problem, key2)
-    N2, d2, n = tr2.N, tr2.d, problem.n
-    h2 = (problem.T - sol.t0) / N2
-    tb = sol.t0 + np.arange(N2 + 1) * h2
-    tc = (sol.t0 + (np.arange(N2)[:, None] + tr2.tau[None, 1:]) * h2).ravel()
-    w = np.zeros(tr2.nw)
-    w[tr2.ix_bound] = tr.state_at(sol._w, sol.t0, tb)
-    w[tr2.ix_bound[0]] = sol.x0
-    w[tr2.ix_x] = tr.state_at(sol._w, sol.t0, tc).reshape(N2, d2, n)
-    w[tr2.ix_u] = tr.control_at(sol._w, sol.t0, tc).reshape(N2, d2, problem.m)
-    return dataclasses.replace(sol, _w=w, _lam_x=None, _lam_g=None, _key=key2)
 
 
 def _method_code(method: str) -> int:
@@ -195,19 +171,7 @@ def _solve_state(prob, x0, t0, opts: SolverOptions, spec: dict, neighbour):
                 sol, method = s, "warm-neighbour"
     if method == "warm-neighbour" and sol.method != "warm":
         method = sol.method  # the capped attempt fell back to its own direct solve
-    N = N_used = int(sol._key[1]) if sol._key else opts.intervals(prob)
-    r = 0
-    while sol.status == "failed:verification" and r < int(spec["refine"]) and sol._w is not None:
-        N *= 2
-        r += 1
-        o2 = replace(opts, N=N)
-        try:
-            s2 = solve(prob, x0, t0=t0, warm_start=_refined_guess(prob, sol, o2), options=o2)
-        except (RuntimeError, ValueError, AttributeError, KeyError, IndexError, TypeError):
-            s2 = solve(prob, x0, t0=t0, options=o2)
-        iters += s2.iterations
-        if s2._w is not None:
-            sol, method, N_used = s2, "refined", N
+    N_used = int(sol._key[1]) if sol._key else opts.intervals(prob)  # key[1]: intervals used
     return sol, method, N_used, iters
 
 
@@ -215,7 +179,7 @@ def solve_chunk(spec: dict, tasks: list) -> list[dict]:
     """Worker: solve ``tasks`` = [(index, x0, t0), ...] in order; return one row dict per task.
 
     ``spec`` holds only JSON-able settings (problem description, solver options, K, warm-start
-    and refinement settings).  Failed solves give rows with NaN trajectories and their status."""
+    settings).  Failed solves give rows with NaN trajectories and their status."""
     _limit_threads()
     prob = _problem_from(spec["problem"])
     opts = SolverOptions(**spec["options"])
@@ -349,12 +313,11 @@ def _check_states(prob: Problem, x0s) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def solver_settings(prob: Problem, opts: SolverOptions, warm: str, warm_radius: float, warm_max_iter: int,
-                    refine: int) -> dict:
+def solver_settings(prob: Problem, opts: SolverOptions, warm: str, warm_radius: float, warm_max_iter: int) -> dict:
     """Every setting that determines the solutions (the ``solver`` attribute)."""
     s = asdict(opts)
     s.update(intervals=opts.intervals(prob), warm_start=str(warm), warm_radius=float(warm_radius),
-             warm_max_iter=int(warm_max_iter), refine=int(refine))
+             warm_max_iter=int(warm_max_iter))
     return s
 
 
@@ -511,12 +474,14 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     warm = {True: "fallback", False: "off", None: "off"}.get(warm, warm) if not isinstance(warm, str) else warm
     if warm not in WARM_MODES:
         raise ValueError(f"warm must be one of {', '.join(WARM_MODES)}, got {warm!r}")
-    if refine is None:
-        refine = 0 if SOLVER_REFINES else DEFAULT_REFINE
+    if refine is not None:  # shorthand for options.refine
+        if int(refine) < 0:
+            raise ValueError(f"refine must be >= 0, got {refine}")
+        opts = replace(opts, refine=int(refine))
     if chunk_size is not None and int(chunk_size) < 1:
         raise ValueError(f"chunk size must be >= 1, got {chunk_size}")
-    if refine < 0 or warm_max_iter < 1 or not warm_radius >= 0:
-        raise ValueError("refine must be >= 0, warm_max_iter >= 1 and warm_radius >= 0")
+    if warm_max_iter < 1 or not warm_radius >= 0:
+        raise ValueError("warm_max_iter must be >= 1 and warm_radius >= 0")
     if x0s is None:
         if n is None or int(n) <= 0:
             raise ValueError(f"n must be >= 1, got {n}")
@@ -538,7 +503,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     origins = np.full(R, -1, dtype=np.int64) if origin is None else np.asarray(origin, dtype=np.int64).reshape(-1)
     if len(origins) != R:
         raise ValueError(f"origin must have {R} entries")
-    solver = solver_settings(prob, opts, warm, warm_radius, warm_max_iter, refine)
+    solver = solver_settings(prob, opts, warm, warm_radius, warm_max_iter)
     attrs = ds.make_attrs(prob, solver, int(points), seed)
 
     # ---- decide: new file, resume, extend or append (read-only checks; nothing written yet)
@@ -603,7 +568,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
             chunks = _chunks(order, jobs, chunk_size)
             spec = {"problem": ds.canonical_json(prob.describe()), "options": asdict(opts),
                     "points": int(points), "warm": warm, "warm_radius": float(warm_radius),
-                    "warm_max_iter": int(warm_max_iter), "refine": int(refine)}
+                    "warm_max_iter": int(warm_max_iter)}
             tasks = [[(int(start + i), x0s[i], float(t0s[i])) for i in ch] for ch in chunks]
             prog = _Progress(len(todo), done_before, quiet, f"{prob.name} -> {os.path.basename(out)}")
             t_solve = time.perf_counter()
