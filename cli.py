@@ -248,6 +248,7 @@ _DO_OPTS = dict(
     iters=typer.Option(None, help="iterations"),
     batch=typer.Option(None, help="initial states per iteration"),
     lr=typer.Option(None, help="Adam learning rate"),
+    lr_final=typer.Option(None, "--lr-final", help="cosine decay of lr down to this value"),
     method=typer.Option(None, help="rk23|rk45 (adaptive) or rk4|midpoint|euler with --step-size"),
     rtol=typer.Option(None, help="rollout rtol (1e-5)"),
     atol=typer.Option(None, help="rollout atol (1e-5)"),
@@ -260,6 +261,8 @@ _DO_OPTS = dict(
     dtype=typer.Option(None, help="float32|float64"),
     device=typer.Option(None, help="cpu|cuda"),
     compile=typer.Option(None, "--compile/--no-compile", help="torch.compile the rollout steps (~1 min once, then faster)"),
+    loss=typer.Option(None, "--loss", help="mean (batch mean of J) | log (batch mean of log J)"),
+    margin=typer.Option(None, "--margin", help="draw training x0 from the box widened by this fraction per side"),
 )
 
 
@@ -271,13 +274,15 @@ def direct(
     T: Optional[float] = typer.Option(None, "--T", help="final time (s)"),
     out: str = typer.Option("do.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
     iters: Optional[int] = _DO_OPTS["iters"], batch: Optional[int] = _DO_OPTS["batch"],
-    lr: Optional[float] = _DO_OPTS["lr"], method: Optional[str] = _DO_OPTS["method"],
+    lr: Optional[float] = _DO_OPTS["lr"], lr_final: Optional[float] = _DO_OPTS["lr_final"],
+    method: Optional[str] = _DO_OPTS["method"],
     rtol: Optional[float] = _DO_OPTS["rtol"], atol: Optional[float] = _DO_OPTS["atol"],
     step_size: Optional[float] = _DO_OPTS["step_size"], val_every: Optional[int] = _DO_OPTS["val_every"],
     n_val: Optional[int] = _DO_OPTS["n_val"], clip_grad: Optional[float] = _DO_OPTS["clip_grad"],
     noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
-    compile: Optional[bool] = _DO_OPTS["compile"],
+    compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
+    margin: Optional[float] = _DO_OPTS["margin"],
     width: Optional[int] = typer.Option(None, help="hidden units per layer (64)"),
     depth: Optional[int] = typer.Option(None, help="hidden layers (3)"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
@@ -290,9 +295,10 @@ def direct(
 
     prob = make_problem(problem, domain, T)
     cfg = DOConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=iters, batch=batch, lr=lr,
-                               method=method, rtol=rtol, atol=atol, step_size=step_size, val_every=val_every,
-                               n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed, dtype=dtype,
-                               device=device, compile=compile, **_net_over(width, depth, activation))
+                               lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
+                               val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
+                               dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
+                               **_net_over(width, depth, activation))
     _direct(prob, out, cfg, resume=resume, progress=_progress_default() if progress is None else progress,
             log=typer.echo)
 
@@ -303,13 +309,15 @@ def finetune(
     policy: str = typer.Option(..., "--policy", help="pre-trained policy checkpoint"),
     out: str = typer.Option("ft.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
     iters: Optional[int] = _DO_OPTS["iters"], batch: Optional[int] = _DO_OPTS["batch"],
-    lr: Optional[float] = _DO_OPTS["lr"], method: Optional[str] = _DO_OPTS["method"],
+    lr: Optional[float] = _DO_OPTS["lr"], lr_final: Optional[float] = _DO_OPTS["lr_final"],
+    method: Optional[str] = _DO_OPTS["method"],
     rtol: Optional[float] = _DO_OPTS["rtol"], atol: Optional[float] = _DO_OPTS["atol"],
     step_size: Optional[float] = _DO_OPTS["step_size"], val_every: Optional[int] = _DO_OPTS["val_every"],
     n_val: Optional[int] = _DO_OPTS["n_val"], clip_grad: Optional[float] = _DO_OPTS["clip_grad"],
     noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
-    compile: Optional[bool] = _DO_OPTS["compile"],
+    compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
+    margin: Optional[float] = _DO_OPTS["margin"],
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="progress bar"),
 ):
@@ -321,9 +329,9 @@ def finetune(
     pi = Policy.load(policy)
     prob = pi.make_problem()
     cfg = FinetuneConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=iters, batch=batch, lr=lr,
-                                     method=method, rtol=rtol, atol=atol, step_size=step_size,
+                                     lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
-                                     dtype=dtype, device=device, compile=compile)
+                                     dtype=dtype, device=device, compile=compile, loss=loss, margin=margin)
     _finetune(pi, out, cfg, problem=prob, resume=resume,
               progress=_progress_default() if progress is None else progress, log=typer.echo)
 
@@ -399,8 +407,15 @@ def adaptive(
     later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
     lr: Optional[float] = typer.Option(None, help="SL learning rate"),
     batch: Optional[int] = typer.Option(None, help="SL batch"),
+    polish_epochs: int = typer.Option(0, "--polish-epochs",
+                                      help="after the rounds, SL epochs on all the data at a decaying lr (0: none)"),
+    polish_lr: float = typer.Option(1e-3, "--polish-lr", help="first lr of the polish (halved 3 times)"),
     finetune_iters: int = typer.Option(0, "--finetune-iters", help="fine-tune the final policy (0: no)"),
     finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
+    finetune_lr: Optional[float] = typer.Option(None, "--finetune-lr"),
+    finetune_lr_final: Optional[float] = typer.Option(None, "--finetune-lr-final", help="cosine decay down to this"),
+    finetune_loss: Optional[str] = typer.Option(None, "--finetune-loss", help="mean | log"),
+    finetune_margin: Optional[float] = typer.Option(None, "--finetune-margin", help="widen the sampling box"),
     N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
@@ -413,14 +428,18 @@ def adaptive(
     g = parse_floats(grid, "--grid")
     sl = SLConfig.for_problem(prob.name, getattr(prob, "domain", None), sampling="adaptive", epochs=epochs, lr=lr,
                               batch=batch, seed=seed)
+    if polish_epochs < 0:
+        raise ValueError("--polish-epochs must be >= 0")
+    polish = sl.polish(polish_epochs, polish_lr) if polish_epochs else None
     ft = None
     if finetune_iters < 0:
         raise ValueError("--finetune-iters must be >= 0")
     if finetune_iters:
         ft = FinetuneConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=finetune_iters,
-                                        batch=finetune_batch, seed=seed)
+                                        batch=finetune_batch, lr=finetune_lr, lr_final=finetune_lr_final,
+                                        loss=finetune_loss, margin=finetune_margin, seed=seed)
     cfg = AdaptiveConfig(n=n, grid=tuple(g), jobs=jobs, seed=seed, points=points, sl=sl, later_epochs=later_epochs,
-                         finetune=ft)
+                         polish=polish, finetune=ft)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
     typer.echo(f"final policy: {meta['final']}")
 

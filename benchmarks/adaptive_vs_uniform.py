@@ -19,27 +19,45 @@ import sys
 import time
 from dataclasses import replace
 
+import numpy as np
+
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from factory.collocation import SolverOptions  # noqa: E402
+from factory.dataset import summarize  # noqa: E402
 from factory.generate import generate  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 from learner.adaptive import AdaptiveConfig, adaptive  # noqa: E402
 from learner.config import FinetuneConfig, SLConfig  # noqa: E402
-from learner.evaluation import run_evaluation  # noqa: E402
+from learner.evaluation import (  # noqa: E402
+    EvalConfig,
+    evaluate_costs,
+    policy_controller,
+    run_evaluation,
+)
+from learner.policy import Policy  # noqa: E402
 from learner.train import finetune, pretrain  # noqa: E402
 
 PAPER = {  # Table 3 (small, T=16) and Table 4 (large, T=16): mean / max of the cost ratio
     "small": {"uniform SL": "9.59 / 51.2", "uniform SL + FT": "2.31 / 6.93"},
-    "large": {"uniform SL": "6.45 / 94.96", "uniform SL + FT": "3.07 / 23.22 (100 it)",
-              "adaptive SL": "2.05 / 11.84", "adaptive SL + FT": "1.26 / 3.10 (100 it)"},
+    "large": {"uniform SL": "6.45 / 94.96", "uniform SL + FT": "3.07 / 23.22 (100 it); 1.55 / 6.89 (1000 it)",
+              "adaptive SL": "2.05 / 11.84", "adaptive SL + FT": "1.26 / 3.10 (100 it); 1.06 / 1.28 (1000 it)"},
 }
 
 
-def timed(times, key, fn, *a, **kw):
+def timed(times, key, fn, *a, fresh: bool = True, **kw):
+    """Run fn and record its time under key: a fresh stage replaces the recorded time, a resumed
+    one (its output existed) adds to it, so a rerun of a finished stage costs ~0 s more.  The
+    times are saved after every stage (``times["_path"]``), so a killed run keeps them."""
     tic = time.perf_counter()
     out = fn(*a, **kw)
-    times[key] = times.get(key, 0.0) + time.perf_counter() - tic
+    if not fresh and key not in times:  # made by an invocation that kept no times
+        times.setdefault("_untimed", []).append(key)
+    times[key] = (0.0 if fresh else times.get(key, 0.0)) + time.perf_counter() - tic
+    if fresh and key in times.get("_untimed", []):
+        times["_untimed"].remove(key)
+    with open(times["_path"], "w") as fh:
+        json.dump(times, fh, indent=1)
     return out
 
 
@@ -48,45 +66,93 @@ def run_setting(domain: str, args, log) -> dict:
     d = os.path.join(args.work, f"quad_{domain}_T16")
     os.makedirs(d, exist_ok=True)
     n = args.n or (500 if domain == "small" else 1000)
-    times: dict = {}
     path = lambda s: os.path.join(d, s)  # noqa: E731
+    times: dict = {}
+    if os.path.exists(path("times.json")):  # stage times of earlier (resumed) invocations
+        with open(path("times.json")) as fh:
+            times = {k: v for k, v in json.load(fh).items() if not k.startswith(("adaptive", "evaluation", "domain"))}
+    times["_path"] = path("times.json")
+    ex = lambda s: os.path.exists(path(s))  # noqa: E731
     sl_uni = SLConfig.for_problem("quadrotor", domain, sampling="uniform")
     sl_ada = SLConfig.for_problem("quadrotor", domain, sampling="adaptive")
     if args.epochs:
         sl_uni, sl_ada = replace(sl_uni, epochs=args.epochs), replace(sl_ada, epochs=args.epochs)
-    ft = FinetuneConfig.for_problem("quadrotor", domain, iters=args.finetune_iters, batch=args.finetune_batch)
+    ft = FinetuneConfig.for_problem("quadrotor", domain, iters=args.finetune_iters, batch=args.finetune_batch,
+                                    lr=args.finetune_lr, lr_final=args.finetune_lr_final,
+                                    loss=args.finetune_loss, margin=args.finetune_margin)
     log(f"== quadrotor {domain} T=16: n={n}, SL epochs {sl_uni.epochs}, fine-tune {ft.iters} x {ft.batch}")
     timed(times, "validation data", generate, p, out=path("val.h5"), n=args.n_val, seed=10_000 + args.seed,
-          jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True)
-    timed(times, "uniform data", generate, p, out=path("uniform.h5"), n=n, seed=args.seed, jobs=args.jobs, quiet=True)
-    if not os.path.exists(path("uniform_sl.pt")) or os.path.exists(path("uniform_sl.last.pt")):
-        timed(times, "uniform SL", pretrain, path("uniform.h5"), path("uniform_sl.pt"), sl_uni,
-              resume=os.path.exists(path("uniform_sl.last.pt")), log=None)
+          jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True, fresh=not ex("val.h5"))
+    if args.n_test:  # a second, larger held-out set (only x0 and J* are used)
+        timed(times, "test data", generate, p, out=path("test.h5"), n=args.n_test, seed=args.test_seed,
+              points=11, jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True,
+              fresh=not ex("test.h5"))
+    timed(times, "uniform data", generate, p, out=path("uniform.h5"), n=n, seed=args.seed, jobs=args.jobs, quiet=True,
+          fresh=not ex("uniform.h5"))
+    timed(times, "uniform SL", pretrain, path("uniform.h5"), path("uniform_sl.pt"), sl_uni,
+          resume=ex("uniform_sl.last.pt"), log=None, fresh=not ex("uniform_sl.last.pt"))
+    uni_sl = "uniform_sl.pt"
+    polish = sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs else None
+    if polish:  # the same last pass as the adaptive run's
+        uni_sl = "uniform_polished.pt"
+        timed(times, "uniform SL polish", pretrain, path("uniform.h5"), path(uni_sl),
+              sl_uni.polish(args.polish_epochs, args.polish_lr),
+              init=path("uniform_sl.pt"), resume=ex("uniform_polished.last.pt"), log=None,
+              fresh=not ex("uniform_polished.last.pt"))
     if args.finetune_iters:
-        timed(times, "uniform FT", finetune, path("uniform_sl.pt"), path("uniform_ft.pt"), ft, problem=p,
-              resume=os.path.exists(path("uniform_ft.last.pt")), log=None)
+        timed(times, "uniform FT", finetune, path(uni_sl), path("uniform_ft.pt"), ft, problem=p,
+              resume=ex("uniform_ft.last.pt"), log=None, fresh=not ex("uniform_ft.last.pt"))
     cfg = AdaptiveConfig(n=n, grid=(0.0, 10.0, 14.0, 16.0), jobs=args.jobs, seed=args.seed, points=101, sl=sl_ada,
-                         later_epochs=args.later_epochs, finetune=ft if args.finetune_iters else None)
-    meta = timed(times, "adaptive (data + SL + FT)", adaptive, p, path("adaptive"), cfg, quiet=True, log=None)
+                         later_epochs=args.later_epochs, polish=polish,
+                         finetune=ft if args.finetune_iters else None)
+    meta = adaptive(p, path("adaptive"), cfg, quiet=True, log=None)  # it keeps its own stage times
+    for k in ("adaptive data", "adaptive SL", "adaptive SL polish", "adaptive FT"):
+        times[k] = 0.0
     for k, v in meta["timings"].items():
         if k.startswith("round"):
-            times["adaptive data"] = times.get("adaptive data", 0.0) + v["generate_s"] + v["simulate_s"]
-            times["adaptive SL"] = times.get("adaptive SL", 0.0) + v["train_s"]
+            times["adaptive data"] += v["generate_s"] + v["simulate_s"]
+            times["adaptive SL"] += v["train_s"]
         elif k == "finetune":
             times["adaptive FT"] = v["seconds"]
-    policies = [path("uniform_sl.pt"), path("adaptive/policy_round2.pt")]
+        elif k == "polish":
+            times["adaptive SL polish"] = v["seconds"]
+    if not polish:
+        times.pop("adaptive SL polish")
+    uni = [path("uniform_sl.pt")] + ([path(uni_sl)] if polish else [])
+    ada = [path("adaptive/policy_round2.pt")] + ([path("adaptive/polished.pt")] if polish else [])
     if args.finetune_iters:
-        policies[1:1] = [path("uniform_ft.pt")]
-        policies.append(path("adaptive/finetuned.pt"))
-    ev = timed(times, "evaluation", run_evaluation, policies, path("val.h5"), path("report"),
-               baselines=("zero", "lqr"), echo=None, command="benchmarks/adaptive_vs_uniform.py")
-    names = {"uniform_sl": "uniform SL", "uniform_ft": "uniform SL + FT", "policy_round2": "adaptive SL",
+        uni.append(path("uniform_ft.pt"))
+        ada.append(path("adaptive/finetuned.pt"))
+    policies = uni + ada
+    before = " (before the polish)" if polish else ""
+    names = {"uniform_sl": "uniform SL" + before, "uniform_polished": "uniform SL", "uniform_ft": "uniform SL + FT",
+             "policy_round2": "adaptive SL" + before, "polished": "adaptive SL",
              "finetuned": "adaptive SL + FT", "zero": "zero control", "lqr": "LQR (u = u_d - K(t) x)"}
-    rows = [(names.get(r["controller"], r["controller"]), r["stats"]) for r in ev["results"]]
-    with open(path("report/report.json")) as fh:
-        dropped = json.load(fh)["meta"]["dropped"]
-    return {"domain": domain, "n": n, "rows": rows, "times": times, "dropped": dropped,
-            "n_val": len(ev["results"][0]["J"]), "epochs": sl_uni.epochs, "ft": (ft.iters, ft.batch)}
+    sets = [("val.h5", "report")] + ([("test.h5", "report_test")] if args.n_test else [])
+    tables = []
+    for data, rep in sets:
+        ev = timed(times, f"evaluation ({data})", run_evaluation, policies, path(data), path(rep),
+                   baselines=("zero", "lqr"), echo=None, command="benchmarks/adaptive_vs_uniform.py")
+        with open(path(f"{rep}/report.json")) as fh:
+            dropped = json.load(fh)["meta"]["dropped"]
+        tables.append({"data": data, "n_states": len(ev["results"][0]["J"]), "dropped": dropped,
+                       "rows": [(names.get(r["controller"], r["controller"]), r["stats"]) for r in ev["results"]]})
+    sweep = []
+    if args.n_sweep:  # the whole domain, no references: where does a policy diverge?
+        xs = p.sample_x0(args.n_sweep, args.test_seed + 1)
+        for pol_path in policies:
+            ctl = policy_controller(Policy.load(pol_path, problem=p))
+            J = timed(times, "domain sweep", evaluate_costs, p, ctl, xs, 0.0, 0.0, EvalConfig(rtol=1e-7, atol=1e-7),
+                      fresh=not sweep)  # blown-up closed loops: inf
+            med = float(np.nanmedian(J))
+            sweep.append((names.get(os.path.basename(pol_path)[:-3]), med, float(np.nanquantile(J, 0.99)),
+                          float(np.nanmax(J)), int(np.sum(~(J <= 10 * med)))))
+    solve_times = {k: summarize(path(f))["solve_time_total"]
+                   for k, f in [("validation data", "val.h5"), ("test data", "test.h5"), ("uniform data", "uniform.h5")]
+                   if ex(f)}
+    return {"domain": domain, "n": n, "tables": tables, "sweep": sweep, "solve_times": solve_times, "times": times, "epochs": sl_uni.epochs,
+            "later_epochs": args.later_epochs, "polish": (args.polish_epochs, args.polish_lr),
+            "ft": (ft.iters, ft.batch, ft.lr, ft.loss, ft.lr_final, ft.margin)}
 
 
 def write(results, args, path):
@@ -98,17 +164,38 @@ def write(results, args, path):
              f"{args.val_restarts} restarts; unconverged references dropped). Evaluation: scipy DOP853, "
              "rtol = atol = 1e-10.", ""]
     for r in results:
-        lines += [f"## {r['domain']} domain, n = {r['n']} initial states, {r['n_val']} validation states "
-                  f"({r['dropped']} dropped); SL {r['epochs']} epochs, fine-tuning {r['ft'][0]} iterations x "
-                  f"batch {r['ft'][1]}", "",
-                  "| method | mean | std | max | min | median | paper (mean / max) |", "|---|---|---|---|---|---|---|"]
-        for name, st in r["rows"]:
-            f = lambda v: "inf" if v == float("inf") else f"{v:.4g}"  # noqa: E731
-            lines.append(f"| {name} | {f(st['mean'])} | {f(st['std'])} | {f(st['max'])} | {f(st['min'])} | "
-                         f"{f(st['median'])} | {PAPER.get(r['domain'], {}).get(name, '')} |")
-        lines += ["", "Compute time of every stage [s] (2-core CPU):", "",
+        it, bs, lr, loss, lr_final, margin = r["ft"]
+        lines += [f"## {r['domain']} domain, n = {r['n']} initial states; SL {r['epochs']} epochs (later adaptive "
+                  f"rounds {r['later_epochs'] or r['epochs']})"
+                  + (f" + a polish of {r['polish'][0]} epochs from lr {r['polish'][1]:g} (halved every "
+                     f"{max(1, r['polish'][0] // 4)})" if r["polish"][0] else "")
+                  + f", fine-tuning {it} iterations x batch {bs}, lr {lr:g}"
+                  + (f" (cosine down to {lr_final:g})" if lr_final else "") + f", loss {loss}"
+                  + (f", x0 drawn from the box widened by {margin:g} of its width per side" if margin else ""), ""]
+        for tb in r["tables"]:
+            what = "validation" if tb["data"] == "val.h5" else "test (a second held-out set)"
+            lines += [f"{tb['n_states']} {what} states ({tb['dropped']} dropped):", "",
+                      "| method | mean | std | max | min | median | paper (mean / max) |",
+                      "|---|---|---|---|---|---|---|"]
+            for name, st in tb["rows"]:
+                f = lambda v: "inf" if v == float("inf") else f"{v:.4g}"  # noqa: E731
+                lines.append(f"| {name} | {f(st['mean'])} | {f(st['std'])} | {f(st['max'])} | {f(st['min'])} | "
+                             f"{f(st['median'])} | {PAPER.get(r['domain'], {}).get(name, '')} |")
+            lines.append("")
+        if r["sweep"]:
+            lines += [f"Closed-loop J from {args.n_sweep} fresh uniform initial states (no references; DOP853, "
+                      "rtol 1e-7; a blown-up closed loop counts as inf): a policy that diverges somewhere in the "
+                      "domain shows here first.", "",
+                      "| method | median J | 99% quantile | max J | states with J > 10 x median |",
+                      "|---|---|---|---|---|"]
+            lines += [f"| {nm} | {a:.4g} | {b:.4g} | {c:.4g} | {k} |" for nm, a, b, c, k in r["sweep"]]
+            lines.append("")
+        lines += ["Compute time of every stage [s] (2-core CPU; summed over resumed invocations):", "",
                   "| stage | seconds |", "|---|---|"]
-        lines += [f"| {k} | {v:.0f} |" for k, v in r["times"].items()]
+        untimed = r["times"].get("_untimed", [])
+        lines += [f"| {k} | {v:.0f}{' + an earlier untimed run' if k in untimed else ''} |"
+                  for k, v in r["times"].items() if not k.startswith("_")]
+        lines += [f"| {k}: summed solve times in the file | {v:.0f} |" for k, v in r["solve_times"].items()]
         lines.append("")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as fh:
@@ -126,6 +213,15 @@ def main():
     ap.add_argument("--later-epochs", type=int, default=None, help="SL epochs of adaptive rounds > 0")
     ap.add_argument("--finetune-iters", type=int, default=100)
     ap.add_argument("--finetune-batch", type=int, default=2048)
+    ap.add_argument("--finetune-lr", type=float, default=None, help="default: 1e-4 (the paper's)")
+    ap.add_argument("--finetune-lr-final", type=float, default=None, help="cosine decay down to this lr")
+    ap.add_argument("--finetune-margin", type=float, default=None, help="widen the FT sampling box (fraction)")
+    ap.add_argument("--finetune-loss", default=None, choices=["mean", "log"], help="default: FinetuneConfig's")
+    ap.add_argument("--polish-epochs", type=int, default=0, help="last SL pass at a decaying lr (0: none)")
+    ap.add_argument("--polish-lr", type=float, default=1e-3)
+    ap.add_argument("--n-test", type=int, default=0, help="size of a second held-out set (0: none)")
+    ap.add_argument("--test-seed", type=int, default=31337)
+    ap.add_argument("--n-sweep", type=int, default=4096, help="fresh states of the reference-free sweep (0: none)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="benchmarks/runs/adaptive_vs_uniform")

@@ -8,12 +8,17 @@ from the previous policy.  The number of initial states is n, as for a uniform d
 
 Everything lives in one directory::
 
-    DIR/adaptive.json        the settings (a rerun with other settings is refused)
+    DIR/adaptive.json        the settings (a rerun with other settings is refused, except
+                             other polish / fine-tuning settings: then the rounds are kept and
+                             only those stages are redone)
     DIR/data_round{k}.h5     the trajectories solved in round k (round = k, origin = index of
                              the initial state they continue)
     DIR/train_round{k}.h5    rounds 0..k merged: the training set of round k
     DIR/policy_round{k}.pt   the policy trained on it (+ .last.pt, .csv)
-    DIR/final.pt             the last round's policy (or its fine-tuned version)
+    DIR/polished.pt          optional: the last round's policy trained further on all the data
+                             with a small, decaying learning rate (+ .last.pt, .csv)
+    DIR/finetuned.pt         optional: the (polished) last round's policy fine-tuned
+    DIR/final.pt             the last policy of the above
 
 A run killed at any point resumes: generation resumes inside each data file, training from
 its last checkpoint, and finished stages are skipped.
@@ -40,6 +45,11 @@ class AdaptiveConfig:
     jobs: factory worker processes.  points: samples per trajectory in the data files.
     sl: supervised training of every round (round k > 0 starts from round k-1's policy).
     later_epochs: epochs of rounds k > 0 (None: sl.epochs).
+    polish: supervised training of the last round's policy on all the data after the rounds,
+        typically at a small, decaying learning rate (None: none).  The rounds keep their
+        learning rate high (each one starts from the previous policy on more data); this last
+        pass brings the fit error down (benchmarks/results/adaptive_vs_uniform_large.md
+        compares the policies before and after it).
     finetune: fine-tuning of the final policy (None: no fine-tuning).
     """
 
@@ -50,6 +60,7 @@ class AdaptiveConfig:
     points: int = 81
     sl: SLConfig = field(default_factory=SLConfig)
     later_epochs: int | None = None
+    polish: SLConfig | None = None
     finetune: FinetuneConfig | None = None
 
     def validate(self, T: float) -> "AdaptiveConfig":
@@ -65,7 +76,12 @@ class AdaptiveConfig:
 def _settings(problem, cfg: AdaptiveConfig) -> dict:
     return {"problem": problem.describe(), "n": cfg.n, "grid": list(cfg.grid), "seed": cfg.seed,
             "points": cfg.points, "sl": to_dict(cfg.sl), "later_epochs": cfg.later_epochs,
+            "polish": to_dict(cfg.polish) if cfg.polish else None,
             "finetune": to_dict(cfg.finetune) if cfg.finetune else None}
+
+
+_POST = ("polish", "finetune")  # stages after the rounds, in order; each works on the one before
+_STAGE_FILE = {"polish": "polished", "finetune": "finetuned"}
 
 
 def reached_states(problem, policy, x0: np.ndarray, t_end: float) -> np.ndarray:
@@ -104,9 +120,22 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
     if os.path.exists(meta_path):
         with open(meta_path) as f:
             old = json.load(f)
-        if old.get("settings") != json.loads(json.dumps(settings)):
+        new = json.loads(json.dumps(settings))
+        prev = old.get("settings") or {}
+        if {k: v for k, v in prev.items() if k not in _POST} != {k: v for k, v in new.items() if k not in _POST}:
             raise ValueError(f"{out_dir} holds an adaptive run with other settings; use another --out")
         meta = old
+        changed = [k for k in _POST if prev.get(k) != new.get(k)]
+        if changed:  # keep the rounds; redo the first changed stage and every stage after it
+            redo = _POST[_POST.index(changed[0]):]
+            log(f"{' / '.join(changed)} settings changed: the rounds are kept, {' and '.join(redo)} redone")
+            meta.pop("final", None)
+            for stage in redo:
+                meta["timings"].pop(stage, None)
+                for suffix in (".pt", ".last.pt", ".csv"):
+                    f = os.path.join(out_dir, _STAGE_FILE[stage] + suffix)
+                    if os.path.exists(f):
+                        os.remove(f)
     else:
         meta = {"settings": settings, "timings": {}}
     meta["settings"] = settings
@@ -169,18 +198,24 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
         log(f"round {k}: t_k={tk:g}, {len(states)} states solved ({int((ok == 0).sum())} ok) in {gen_time:.1f} s, "
             f"trained in {train_time:.1f} s -> {pol_k}")
     final = os.path.join(out_dir, "final.pt")
-    last_round = os.path.join(out_dir, f"policy_round{len(cfg.grid) - 2}.pt")
-    if cfg.finetune is not None:
-        if not meta["timings"].get("finetune", {}).get("done"):
+    current = os.path.join(out_dir, f"policy_round{len(cfg.grid) - 2}.pt")
+    for stage in _POST:
+        stage_cfg = getattr(cfg, stage)
+        if stage_cfg is None:
+            continue
+        out = os.path.join(out_dir, _STAGE_FILE[stage] + ".pt")
+        if not (meta["timings"].get(stage, {}).get("done") and os.path.exists(out)):
             tic = time.perf_counter()
-            ft_out = os.path.join(out_dir, "finetuned.pt")
-            finetune(last_round, ft_out, cfg.finetune, problem=prob,
-                     resume=os.path.exists(ft_out[:-3] + ".last.pt"), log=None if quiet else log)
-            meta["timings"]["finetune"] = {"seconds": time.perf_counter() - tic, "done": True}
+            resume = os.path.exists(out[:-3] + ".last.pt")
+            if stage == "polish":
+                merged = os.path.join(out_dir, f"train_round{len(cfg.grid) - 2}.h5")
+                pretrain(merged, out, stage_cfg, resume=resume, init=current, log=None if quiet else log)
+            else:
+                finetune(current, out, stage_cfg, problem=prob, resume=resume, log=None if quiet else log)
+            meta["timings"][stage] = {"seconds": time.perf_counter() - tic, "done": True}
             save_meta()
-        shutil.copyfile(os.path.join(out_dir, "finetuned.pt"), final + ".tmp")
-    else:
-        shutil.copyfile(last_round, final + ".tmp")
+        current = out
+    shutil.copyfile(current, final + ".tmp")
     os.replace(final + ".tmp", final)
     meta["final"] = final
     save_meta()

@@ -61,28 +61,45 @@ class SLConfig:
             cfg = cls()
         return _override(cfg, over)
 
+    def polish(self, epochs: int, lr: float = 1e-3) -> "SLConfig":
+        """This configuration for a last pass over the data: ``epochs`` epochs from ``lr``,
+        halved every epochs / 4 (so the last quarter runs at lr / 8)."""
+        if epochs <= 0 or not lr > 0:
+            raise ValueError(f"polish needs epochs >= 1 and lr > 0, got {epochs}, {lr}")
+        return replace(self, epochs=int(epochs), lr=float(lr), lr_step=max(1, int(epochs) // 4), lr_gamma=0.5)
+
 
 @dataclass
 class DOConfig:
     """Direct policy optimisation: loss = mean closed-loop J over a fresh uniform batch of x0.
 
-    iters: optimiser steps.  batch: x0 per step.  lr: Adam learning rate.
+    iters: optimiser steps.  batch: x0 per step.  lr: Adam learning rate.  lr_final: if set,
+    the learning rate follows a cosine from lr down to lr_final over the iterations.  margin:
+    training batches are drawn from the domain's box widened by this fraction of its width on
+    each side, so that its boundary is trained as interior (validation stays on the domain).
     method, rtol, atol, norm: the rollout integrator (see :func:`learner.rollout.rollout`);
     step_size: fixed-step mode if set.  val_every / n_val: validation mean cost on a fixed set
     of n_val x0 every val_every iterations (the best policy by it is kept).  val_rtol: the
     validation integrator's tolerance.  clip_grad: max gradient norm (None: no clipping).
-    noise: measurement noise sigma for robustness training.  explode_factor: a loss above
-    explode_factor x the median of the recent accepted losses (or a NaN loss / gradient) is a
-    divergence: the step is rejected, the last good state restored and lr x lr_backoff.
+    noise: measurement noise sigma for robustness training.  explode_factor: a batch cost (the
+    mean J, or exp of the mean log J) above explode_factor x the median of the recent accepted
+    ones (or a NaN loss / gradient) is a divergence: the step is rejected, the last good state
+    restored and lr x lr_backoff.
     max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
     compile: torch.compile the RK trial of the training rollouts (about 1.5x faster per
     iteration on CPU after a one-off compilation of about a minute; worth it for long runs).
     threads: torch intra-op threads (None: torch default; 1 by default, see SLConfig).
+    loss: "mean" (the paper: batch mean of J) or "log" (batch mean of log J).  Since
+    log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the
+    expected log cost ratio, the quantity controllers are judged by, and one diverging sample
+    (J 1e5 against a typical 5) no longer swamps a batch's gradient.  Validation uses the same form.
     """
 
     iters: int = 3000
     batch: int = 2048
     lr: float = 1e-2
+    lr_final: float | None = None
+    margin: float = 0.0
     method: str = "rk23"
     rtol: float = 1e-5
     atol: float = 1e-5
@@ -103,6 +120,7 @@ class DOConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int | None = 1
+    loss: str = "mean"
 
     @classmethod
     def for_problem(cls, name: str, domain: str | None = None, **over) -> "DOConfig":
@@ -118,12 +136,20 @@ class DOConfig:
 
 @dataclass
 class FinetuneConfig(DOConfig):
-    """Fine-tuning: the DO objective from a pre-trained policy, 100 iterations at lr 1e-4."""
+    """Fine-tuning: the DO objective from a pre-trained policy, 100 iterations at lr 1e-4, batch 2048.
+
+    One departure from the paper: loss "log" (mean log J) by default.  On the large quadrotor
+    domain a pre-trained policy diverges from about 0.2% of the initial states (J up to 1e5 against
+    a median 5); with the paper's mean-J loss those samples dominated every batch and fine-tuning
+    made no progress, with "log" it removed them (benchmarks/results/adaptive_vs_uniform_large.md).
+    ``loss="mean"`` reproduces the paper.
+    """
 
     iters: int = 100
     lr: float = 1e-4
     batch: int = 2048
     val_every: int = 10
+    loss: str = "log"
 
     @classmethod
     def for_problem(cls, name: str, domain: str | None = None, **over) -> "FinetuneConfig":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import math
 import os
 import statistics
@@ -120,6 +121,7 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
         if not state or state.get("kind") != "pretrain":
             raise ValueError(f"{last_path} holds no pre-training state to resume")
         policy = Policy.from_checkpoint(ck, problem=problem)
+        _check_resume(policy, "pretrain", cfg, last_path)
     elif init is not None:
         policy = Policy.load(init) if not isinstance(init, Policy) else copy.deepcopy(init)
         check_problem(policy.problem_desc, problem)
@@ -211,6 +213,22 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
     return Policy.load(best_path, device=device, dtype=dtype)
 
 
+# settings a resumed run may change: how long it runs and how fast, not what it optimises
+_RESUMABLE = {"epochs", "iters", "threads", "compile", "val_every"}
+
+
+def _check_resume(policy, kind: str, cfg, last_path: str) -> None:
+    """Refuse to resume a run recorded with other settings (it would mix two experiments)."""
+    old = ((policy.history or {}).get(kind) or {}).get("config")
+    if old is None:
+        return
+    new = json.loads(json.dumps(asdict(cfg)))
+    diff = sorted(k for k in old if k in new and k not in _RESUMABLE and old[k] != new[k])
+    if diff:
+        raise ValueError(f"{last_path} was trained with other settings ({', '.join(diff)}); "
+                         "use another output path or the same settings")
+
+
 # =========================================================================== direct / fine-tune
 def _snapshot(policy, opt):
     return copy.deepcopy(policy.state_dict()), copy.deepcopy(opt.state_dict())
@@ -226,6 +244,16 @@ def validation_x0(problem, n_val: int, seed: int) -> np.ndarray:
     return problem.sample_x0(n_val, np.random.default_rng([seed, 7919]))
 
 
+def _cosine(it: int, iters: int, ratio: float) -> float:
+    """Cosine decay of the learning rate from 1 to ``ratio`` over ``iters`` iterations."""
+    return 1.0 if ratio == 1.0 else ratio + (1.0 - ratio) * 0.5 * (1.0 + math.cos(math.pi * it / max(1, iters)))
+
+
+# batch loss of the costs J (B,), and the map from a loss value to a cost scale (for the guard)
+_LOSSES = {"mean": (lambda J: J.mean(), lambda v: v),
+           "log": (lambda J: torch.log(J.clamp_min(1e-30)).mean(), lambda v: math.exp(min(v, 700.0)))}
+
+
 def direct(problem, out, config: DOConfig | None = None, policy: Policy | None = None, resume: bool = False,
            progress: bool = False, log: Log | None = print, kind: str = "direct") -> Policy:
     """Direct policy optimisation: minimise the batch mean of the closed-loop cost J.
@@ -239,6 +267,13 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     ``lr_backoff``; the saved policy is never corrupted.  Returns the best policy.
     """
     cfg = config or DOConfig()
+    if cfg.loss not in _LOSSES:
+        raise ValueError(f"unknown loss {cfg.loss!r} (choose {', '.join(_LOSSES)})")
+    batch_loss, cost_scale = _LOSSES[cfg.loss]
+    if not 0 <= cfg.margin < 1:
+        raise ValueError(f"margin must be in [0, 1), got {cfg.margin:g}")
+    if cfg.lr_final is not None and not 0 < cfg.lr_final <= cfg.lr:
+        raise ValueError(f"lr_final must be in (0, lr={cfg.lr:g}], got {cfg.lr_final:g}")
     log = log or (lambda s: None)
     best_path, last_path, csv_path = side_paths(out)
     dtype, device = _runtime(cfg)
@@ -250,6 +285,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         if not state or state.get("kind") != kind:
             raise ValueError(f"{last_path} holds no {kind} state to resume")
         policy = Policy.from_checkpoint(ck, problem=problem)
+        _check_resume(policy, kind, cfg, last_path)
     elif policy is None:
         policy = Policy.for_problem(problem, width=cfg.net.width, depth=cfg.net.depth,
                                     activation=cfg.net.activation, seed=cfg.seed)
@@ -263,6 +299,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     noise_gen = torch.Generator().manual_seed(cfg.seed + 1)
     lb = torch.as_tensor(problem.x0_lb, dtype=dtype)
     ub = torch.as_tensor(problem.x0_ub, dtype=dtype)
+    lb, ub = lb - cfg.margin * (ub - lb), ub + cfg.margin * (ub - lb)  # training batches only
     xv = torch.as_tensor(validation_x0(problem, cfg.n_val, cfg.seed), dtype=dtype, device=device)
     it0, best, curve, recent, lr_now, n_rejects = 0, math.inf, [], deque(maxlen=20), cfg.lr, 0
     if state is not None:
@@ -292,13 +329,13 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
             try:
                 r = rollout(policy, problem, xv, method=cfg.method, rtol=cfg.val_rtol, atol=cfg.val_rtol,
                             norm=cfg.norm, step_size=cfg.step_size, max_steps=cfg.max_steps)
-                v = float(r.J.mean())
+                v = float(batch_loss(r.J))
             except RolloutError:
                 v = math.inf
         return v if math.isfinite(v) else math.inf
 
     log(f"{kind}: {problem.name} {problem.params_json()}; {cfg.iters} iterations, batch {cfg.batch}, "
-        f"lr {cfg.lr}, {cfg.method} rtol {cfg.rtol} atol {cfg.atol}")
+        f"lr {cfg.lr}, loss {cfg.loss}, {cfg.method} rtol {cfg.rtol} atol {cfg.atol}")
     csvw = _CSV(csv_path, ["iter", "loss", "val_cost", "lr", "grad_norm", "steps", "rejected_steps", "seconds",
                            "event"], append=state is not None)
     bar = _Bar(progress, cfg.iters, it0, kind)
@@ -316,17 +353,19 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
                     save(best_path, it)
                 elif state is None and it == it0:
                     save(best_path, it)  # a fresh run never leaves a stale best file behind
+            for g in opt.param_groups:  # lr_now (the guard's back-offs) x the cosine schedule
+                g["lr"] = lr_now * _cosine(it, cfg.iters, cfg.lr_final / cfg.lr if cfg.lr_final else 1.0)
             x0 = (lb + (ub - lb) * torch.rand(cfg.batch, problem.n, generator=gen, dtype=dtype)).to(device)
             event, gn, loss_v, res = "", None, math.nan, None
             try:
                 res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.compile, **ro)
-                loss = res.J.mean()
+                loss = batch_loss(res.J)
                 loss_v = float(loss.detach())
                 med = statistics.median(recent) if len(recent) >= 3 else math.inf
                 if not math.isfinite(loss_v):
                     event = "nan-loss"
-                elif loss_v > cfg.explode_factor * med:
-                    event = f"exploding-loss({loss_v:.3g}>{cfg.explode_factor:g}x{med:.3g})"
+                elif cost_scale(loss_v) > cfg.explode_factor * med:
+                    event = f"exploding-loss({cost_scale(loss_v):.3g}>{cfg.explode_factor:g}x{med:.3g})"
                 else:
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
@@ -353,9 +392,10 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
             consecutive = 0
             good = _snapshot(policy, opt)  # parameters that produced a sane loss
             opt.step()
-            recent.append(loss_v)
+            recent.append(cost_scale(loss_v))
             curve.append([it, loss_v, vc])
-            csvw.row([it, loss_v, vc, lr_now, gn, res.steps, res.rejected, time.perf_counter() - t_start, ""])
+            csvw.row([it, loss_v, vc, opt.param_groups[0]["lr"], gn, res.steps, res.rejected,
+                      time.perf_counter() - t_start, ""])
             it += 1
             if it % max(1, cfg.val_every) == 0 or it == cfg.iters:
                 save(last_path, it)

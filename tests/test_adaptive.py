@@ -43,6 +43,23 @@ def test_tiny_adaptive_run(tmp_path):
     r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
     assert r.exit_code == 0 and r.output.count("done (kept") == 3
     assert (out / "final.pt").read_bytes() == before
+    # fine-tuning added afterwards: the rounds are kept, only the fine-tuning runs; changing the
+    # fine-tuning settings redoes only the fine-tuning
+    ft = ["--finetune-iters", "2", "--finetune-batch", "8"]
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)] + ft)
+    assert r.exit_code == 0 and r.output.count("done (kept") == 3, r.output
+    assert Policy.read_checkpoint(out / "final.pt")["history"]["finetune"]["config"]["loss"] == "log"
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)] + ft + ["--finetune-loss", "mean"])
+    assert r.exit_code == 0 and r.output.count("done (kept") == 3, r.output
+    assert "the rounds are kept, finetune redone" in r.output
+    assert Policy.read_checkpoint(out / "final.pt")["history"]["finetune"]["config"]["loss"] == "mean"
+    # a polish stage added before the fine-tuning: both redone, on top of the kept rounds
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out), "--polish-epochs", "4"] + ft)
+    assert r.exit_code == 0 and "polish / finetune settings changed" in r.output, r.output
+    h = Policy.read_checkpoint(out / "final.pt")["history"]
+    assert h["pretrain"]["epochs_done"] == 4 and h["pretrain"]["config"]["lr_step"] == 1
+    assert h["pretrain"]["data"].endswith("train_round2.h5") and "finetune" in h
+    assert Policy.read_checkpoint(out / "polished.pt")["history"]["pretrain"]["config"]["lr"] == 1e-3
     # other settings are refused
     r = CliRunner().invoke(learn_app, ARGS[:-1] + ["--seed", "3", "--out", str(out)])
     assert r.exit_code == 2 and "other settings" in r.output

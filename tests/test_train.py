@@ -75,6 +75,9 @@ def test_configs_have_paper_defaults():
     assert (s.iters, s.batch, s.method) == (2000, 1024, "rk45")
     f = FinetuneConfig.for_problem("quad")
     assert (f.iters, f.lr, f.batch, f.method) == (100, 1e-4, 2048, "rk23")
+    assert (d.loss, f.loss, f.lr_final, f.margin) == ("mean", "log", None, 0.0)  # DO as the paper; FT: log J
+    pol = SLConfig.for_problem("quad", "large", sampling="adaptive").polish(400)
+    assert (pol.epochs, pol.lr, pol.lr_step, pol.lr_gamma, pol.batch) == (400, 1e-3, 100, 0.5, 4096)
     assert SLConfig.for_problem("sat", width=32).net.width == 32
     with pytest.raises(ValueError, match="unknown"):
         DOConfig.for_problem("sat", bogus=1)
@@ -136,6 +139,17 @@ def test_cli_direct_and_finetune(sat_data, tmp_path):
                                   "--atol", "1e-3", "--out", str(do), "--no-progress", "--width", "8", "--resume"])
     assert r.exit_code == 0 and "resuming direct at iteration 3" in r.output, r.output
     assert Policy.read_checkpoint(side_paths(do)[1])["train_state"]["iter"] == 5
+    # resuming with settings that change what is optimised is refused; the run is left intact
+    before = open(side_paths(do)[1], "rb").read()
+    r = runner.invoke(learn_app, ["direct", "--problem", "sat", "--T", "1.0", "--iters", "6", "--batch", "8",
+                                  "--n-val", "4", "--val-every", "2", "--method", "rk23", "--rtol", "1e-3",
+                                  "--atol", "1e-3", "--out", str(do), "--no-progress", "--width", "8", "--resume",
+                                  "--lr", "0.5", "--loss", "log"])
+    assert r.exit_code == 2 and "other settings (loss, lr)" in r.output, r.output
+    assert open(side_paths(do)[1], "rb").read() == before
+    r = runner.invoke(learn_app, ["direct", "--problem", "sat", "--iters", "1", "--loss", "median",
+                                  "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code == 2 and "unknown loss 'median'" in r.output, r.output
     pre = tmp_path / "pre.pt"
     r = runner.invoke(learn_app, ["pretrain", "--data", str(train), "--out", str(pre), "--epochs", "2",
                                   "--batch", "32", "--no-progress", "--width", "8"])
@@ -143,15 +157,22 @@ def test_cli_direct_and_finetune(sat_data, tmp_path):
     ft = tmp_path / "ft.pt"
     r = runner.invoke(learn_app, ["finetune", "--policy", str(pre), "--out", str(ft), "--iters", "2",
                                   "--batch", "8", "--n-val", "4", "--val-every", "1", "--rtol", "1e-3",
-                                  "--atol", "1e-3", "--clip-grad", "1.0", "--no-progress"])
+                                  "--atol", "1e-3", "--clip-grad", "1.0", "--no-progress", "--lr", "1e-3",
+                                  "--lr-final", "1e-4"])
     assert r.exit_code == 0, r.output
+    lrs = [float(r_["lr"]) for r_ in csv.DictReader(open(side_paths(ft)[2])) if not r_["event"]]
+    assert lrs == pytest.approx([1e-3, 5.5e-4])  # the cosine from lr to lr_final
+    r = runner.invoke(learn_app, ["finetune", "--policy", str(pre), "--out", str(tmp_path / "ft2.pt"),
+                                  "--lr", "1e-4", "--lr-final", "1e-3"])
+    assert r.exit_code == 2 and "lr_final must be in" in r.output
     h = Policy.load(ft, problem=p).history
     assert "pretrain" in h and h["finetune"]["config"]["method"] == "rk45" and h["finetune"]["iters_done"] >= 0
     r = runner.invoke(learn_app, ["direct", "--problem", "nosuch", "--out", str(do)])
     assert r.exit_code == 2 and "unknown problem" in r.output
 
 
-def test_finetune_lowers_mean_cost_of_fixed_batch(lq_data, tmp_path):
+@pytest.mark.parametrize("loss", ["mean", "log"])
+def test_finetune_lowers_mean_cost_of_fixed_batch(lq_data, tmp_path, loss):
     p, train, _ = lq_data
     cfg = SLConfig(epochs=1, lr=1e-3, batch=64, seed=1)
     pre = pretrain(train, tmp_path / "pre.pt", cfg, log=None)  # a rough pre-trained policy
@@ -161,7 +182,7 @@ def test_finetune_lowers_mean_cost_of_fixed_batch(lq_data, tmp_path):
         with torch.no_grad():
             return float(rollout(pi, p, x0, method="rk45", rtol=1e-6, atol=1e-6).J.mean())
 
-    ft_cfg = FinetuneConfig(iters=30, lr=1e-3, batch=128, method="rk45", val_every=5, n_val=32, seed=0)
+    ft_cfg = FinetuneConfig(iters=30, lr=1e-3, batch=128, method="rk45", val_every=5, n_val=32, seed=0, loss=loss)
     ft = finetune(pre, tmp_path / "ft.pt", ft_cfg, problem=p, log=None)
     before, after = cost(pre), cost(ft)
     optimum = float(np.mean([p.optimal_cost(x) for x in x0.numpy()]))
@@ -199,6 +220,28 @@ def test_divergence_guard_rejects_nan_steps(lq_data, tmp_path, monkeypatch):
         assert all(torch.isfinite(v).all() for v in q.state_dict().values())
     assert Policy.read_checkpoint(side_paths(tmp_path / "do.pt")[1])["history"]["direct"]["rejects"] == 2
     assert np.isfinite(pi(0.0, np.ones((3, 2)))).all()
+
+
+def test_training_batches_cover_the_widened_box(lq_data, tmp_path, monkeypatch):
+    import learner.train as tr
+
+    p, _, _ = lq_data
+    seen, real = [], tr.rollout
+
+    def spy(policy, problem, x0, **kw):
+        seen.append((x0.shape[0], x0.detach().clone()))
+        return real(policy, problem, x0, **kw)
+
+    monkeypatch.setattr(tr, "rollout", spy)
+    cfg = DOConfig(iters=3, batch=512, lr=1e-3, method="rk45", rtol=1e-3, atol=1e-3, val_every=10, n_val=8,
+                   margin=0.1)
+    direct(p, tmp_path / "do.pt", cfg, log=None)
+    train = torch.cat([x for b, x in seen if b == 512])
+    val = torch.cat([x for b, x in seen if b == 8])
+    lo, hi, w = torch.tensor(p.x0_lb), torch.tensor(p.x0_ub), torch.tensor(p.x0_ub - p.x0_lb)
+    assert (train.min(0).values < lo - 0.05 * w).all() and (train.max(0).values > hi + 0.05 * w).all()
+    assert (train >= lo - 0.1 * w - 1e-6).all() and (train <= hi + 0.1 * w + 1e-6).all()
+    assert (val >= lo).all() and (val <= hi).all()  # validation stays on the domain
 
 
 def test_pretrain_warm_start_from_init(lq_data, tmp_path):
