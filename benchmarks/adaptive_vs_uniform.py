@@ -3,9 +3,12 @@
 For each setting (quadrotor small / large domain, T=16): a validation set of held-out initial
 states solved with restarts (their J* are the reference optima; unconverged ones are dropped),
 a uniform dataset of n trajectories and an adaptive one grown from n initial states on the
-grid 0 < 10 < 14 < 16; each is pre-trained with the paper's supervised settings and then
-fine-tuned; all four policies, the zero control and the LQR are evaluated on the same states.
-Every stage resumes (rerun the same command after a kill).  Writes a Markdown table.
+grid 0 < 10 < 14 < 16; each is pre-trained with the paper's supervised settings, optionally
+polished (--polish-epochs: more epochs at a small, decaying lr) and then fine-tuned; all the
+policies, the zero control and the LQR are evaluated on the same states, and on a second,
+larger held-out set with --n-test; a reference-free sweep over fresh states (--n-sweep) counts
+where each policy diverges.  Every stage resumes (rerun the same command after a kill; other
+polish / fine-tuning settings redo only those stages).  Writes a Markdown table.
 
     python benchmarks/adaptive_vs_uniform.py --settings small large
 """
