@@ -64,6 +64,25 @@ def timed(times, key, fn, *a, fresh: bool = True, **kw):
     return out
 
 
+def stage(times, key, out: str, run, redo: bool = False) -> bool:
+    """A training stage into ``out``: ``run(resume)`` resumes it from ``out``'s .last.pt, unless
+    ``redo`` (its input was made afresh) or it was recorded with other settings; then its files
+    are removed and it starts afresh.  Returns whether it ran afresh."""
+    last = out[:-3] + ".last.pt"
+    if os.path.exists(last) and not redo:
+        try:
+            timed(times, key, run, True, fresh=False)
+            return False
+        except ValueError as e:
+            if "other settings" not in str(e):
+                raise
+    for f in (out, last, out[:-3] + ".csv"):
+        if os.path.exists(f):
+            os.remove(f)
+    timed(times, key, run, False)
+    return True
+
+
 def run_setting(domain: str, args, log) -> dict:
     p = get_problem("quad", domain=domain, T=16.0)
     d = os.path.join(args.work, f"quad_{domain}_T16")
@@ -92,19 +111,18 @@ def run_setting(domain: str, args, log) -> dict:
               fresh=not ex("test.h5"))
     timed(times, "uniform data", generate, p, out=path("uniform.h5"), n=n, seed=args.seed, jobs=args.jobs, quiet=True,
           fresh=not ex("uniform.h5"))
-    timed(times, "uniform SL", pretrain, path("uniform.h5"), path("uniform_sl.pt"), sl_uni,
-          resume=ex("uniform_sl.last.pt"), log=None, fresh=not ex("uniform_sl.last.pt"))
+    redo = stage(times, "uniform SL", path("uniform_sl.pt"), lambda r: pretrain(
+        path("uniform.h5"), path("uniform_sl.pt"), sl_uni, resume=r, log=None))
     uni_sl = "uniform_sl.pt"
     polish = sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs else None
     if polish:  # the same last pass as the adaptive run's
         uni_sl = "uniform_polished.pt"
-        timed(times, "uniform SL polish", pretrain, path("uniform.h5"), path(uni_sl),
-              sl_uni.polish(args.polish_epochs, args.polish_lr),
-              init=path("uniform_sl.pt"), resume=ex("uniform_polished.last.pt"), log=None,
-              fresh=not ex("uniform_polished.last.pt"))
+        redo = stage(times, "uniform SL polish", path(uni_sl), lambda r: pretrain(
+            path("uniform.h5"), path(uni_sl), sl_uni.polish(args.polish_epochs, args.polish_lr),
+            init=path("uniform_sl.pt"), resume=r, log=None), redo=redo)
     if args.finetune_iters:
-        timed(times, "uniform FT", finetune, path(uni_sl), path("uniform_ft.pt"), ft, problem=p,
-              resume=ex("uniform_ft.last.pt"), log=None, fresh=not ex("uniform_ft.last.pt"))
+        stage(times, "uniform FT", path("uniform_ft.pt"), lambda r: finetune(
+            path(uni_sl), path("uniform_ft.pt"), ft, problem=p, resume=r, log=None), redo=redo)
     cfg = AdaptiveConfig(n=n, grid=(0.0, 10.0, 14.0, 16.0), jobs=args.jobs, seed=args.seed, points=101, sl=sl_ada,
                          later_epochs=args.later_epochs, polish=polish,
                          finetune=ft if args.finetune_iters else None)
