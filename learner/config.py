@@ -86,8 +86,9 @@ class DOConfig:
     ones (or a NaN loss / gradient) is a divergence: the step is rejected, the last good state
     restored and lr x lr_backoff.
     max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
-    compile: torch.compile the RK trial of the training rollouts (about 1.5x faster per
-    iteration on CPU after a one-off compilation of about a minute; worth it for long runs).
+    compile: torch.compile the RK trial of the training rollouts (6% faster per iteration on
+    a 2-core CPU after a one-off compilation of about a minute; benchmarks/results/
+    rollout_speed.md).
     threads: torch intra-op threads (None: torch default; 1 by default, see SLConfig).
     loss: "mean" (the paper: batch mean of J) or "log" (batch mean of log J).  Since
     log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the
