@@ -93,7 +93,7 @@ class DOConfig:
     loss: "mean" (the paper: batch mean of J) or "log" (batch mean of log J).  Since
     log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the
     expected log cost ratio, the quantity controllers are judged by, and one diverging sample
-    (J 1e5 against a typical 5) no longer swamps a batch's gradient.  Validation uses the same form.
+    (J 1e6 against a typical 5) no longer swamps a batch's gradient.  Validation uses the same form.
     """
 
     iters: int = 3000
@@ -140,10 +140,10 @@ class FinetuneConfig(DOConfig):
     """Fine-tuning: the DO objective from a pre-trained policy, 100 iterations at lr 1e-4, batch 2048.
 
     One departure from the paper: loss "log" (mean log J) by default.  On the large quadrotor
-    domain a pre-trained policy diverges from about 0.2% of the initial states (J up to 1e5 against
-    a median 5); with the paper's mean-J loss those samples dominated every batch and fine-tuning
-    made no progress, with "log" it removed them (benchmarks/results/adaptive_vs_uniform_large.md).
-    ``loss="mean"`` reproduces the paper.
+    domain the adaptive pre-trained policy diverges from 25 of 4096 fresh initial states (J up to
+    1e6 against a median 5.5); with the paper's mean-J loss those samples dominated every batch
+    and fine-tuning made no progress (benchmarks/results/adaptive_vs_uniform_large_mean_loss.md),
+    with "log" it removed them (adaptive_vs_uniform_large.md).  ``loss="mean"``: the paper's.
     """
 
     iters: int = 100
