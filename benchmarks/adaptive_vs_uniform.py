@@ -39,7 +39,7 @@ from learner.evaluation import (  # noqa: E402
     run_evaluation,
 )
 from learner.policy import Policy  # noqa: E402
-from learner.train import finetune, pretrain  # noqa: E402
+from learner.train import SettingsMismatch, finetune, pretrain  # noqa: E402
 
 PAPER = {  # Table 3 (small, T=16) and Table 4 (large, T=16): mean / max of the cost ratio
     "small": {"uniform SL": "9.59 / 51.2", "uniform SL + FT": "2.31 / 6.93"},
@@ -73,9 +73,8 @@ def stage(times, key, out: str, run, redo: bool = False) -> bool:
         try:
             timed(times, key, run, True, fresh=False)
             return False
-        except ValueError as e:
-            if "other settings" not in str(e):
-                raise
+        except SettingsMismatch:
+            pass
     for f in (out, last, out[:-3] + ".csv"):
         if os.path.exists(f):
             os.remove(f)

@@ -51,8 +51,17 @@ def _runtime(cfg) -> tuple[torch.dtype, torch.device]:
 
 
 class _CSV:
-    def __init__(self, path: str, header: list[str], append: bool):
+    """A training curve; ``append`` continues it, dropping the rows of steps >= ``keep_before``
+    (written after the last checkpoint by a run that was killed, and about to be redone)."""
+
+    def __init__(self, path: str, header: list[str], append: bool, keep_before: float = math.inf):
         exists = append and os.path.exists(path)
+        if exists:
+            with open(path, newline="") as fh:
+                rows = list(csv.reader(fh))
+            with open(path + ".tmp", "w", newline="") as fh:
+                csv.writer(fh).writerows(rows[:1] + [r for r in rows[1:] if r and float(r[0]) < keep_before])
+            os.replace(path + ".tmp", path)
         self.fh = open(path, "a" if exists else "w", newline="")
         self.w = csv.writer(self.fh)
         if not exists:
@@ -168,7 +177,8 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
             "samples": S, "trajectories": tr.n_trajectories, "config": asdict(cfg)}
     log(f"pre-training on {tr.n_trajectories} trajectories ({S} samples) of {problem.name}; "
         f"{cfg.epochs} epochs, batch {cfg.batch}, lr {cfg.lr}")
-    csvw = _CSV(csv_path, ["epoch", "train_loss", "val_loss", "lr", "seconds"], append=state is not None)
+    csvw = _CSV(csv_path, ["epoch", "train_loss", "val_loss", "lr", "seconds"], append=state is not None,
+                keep_before=epoch0 + 1)
     bar = _Bar(progress, cfg.epochs, epoch0, "pretrain")
     t_start = time.perf_counter()
 
@@ -215,6 +225,12 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
 
 # settings a resumed run may change: how long it runs and how fast, not what it optimises
 _RESUMABLE = {"epochs", "iters", "threads", "compile", "val_every"}
+# what runs recorded before a setting existed did (their config lacks the key)
+_LEGACY = {"loss": "mean", "lr_final": None, "margin": 0.0}
+
+
+class SettingsMismatch(ValueError):
+    """A run would resume from a checkpoint trained with other settings."""
 
 
 def _check_resume(policy, kind: str, cfg, last_path: str) -> None:
@@ -223,10 +239,11 @@ def _check_resume(policy, kind: str, cfg, last_path: str) -> None:
     if old is None:
         return
     new = json.loads(json.dumps(asdict(cfg)))
+    old = {**{k: v for k, v in _LEGACY.items() if k in new}, **old}
     diff = sorted(k for k in old if k in new and k not in _RESUMABLE and old[k] != new[k])
     if diff:
-        raise ValueError(f"{last_path} was trained with other settings ({', '.join(diff)}); "
-                         "use another output path or the same settings")
+        raise SettingsMismatch(f"{last_path} was trained with other settings ({', '.join(diff)}); "
+                               "use another output path or the same settings")
 
 
 # =========================================================================== direct / fine-tune
@@ -309,8 +326,6 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         recent.extend(state["recent"])
         lr_now, n_rejects = float(state["lr"]), int(state["rejects"])
         log(f"resuming {kind} at iteration {it0} (best validation cost {best:.6g}, lr {lr_now:.3g})")
-    for g in opt.param_groups:
-        g["lr"] = lr_now
     ro = dict(method=cfg.method, rtol=cfg.rtol, atol=cfg.atol, norm=cfg.norm, step_size=cfg.step_size,
               max_steps=cfg.max_steps)
     hist = {"kind": kind, "problem": problem.describe(), "config": asdict(cfg)}
@@ -337,7 +352,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     log(f"{kind}: {problem.name} {problem.params_json()}; {cfg.iters} iterations, batch {cfg.batch}, "
         f"lr {cfg.lr}, loss {cfg.loss}, {cfg.method} rtol {cfg.rtol} atol {cfg.atol}")
     csvw = _CSV(csv_path, ["iter", "loss", "val_cost", "lr", "grad_norm", "steps", "rejected_steps", "seconds",
-                           "event"], append=state is not None)
+                           "event"], append=state is not None, keep_before=it0)
     bar = _Bar(progress, cfg.iters, it0, kind)
     t_start = time.perf_counter()
     good = _snapshot(policy, opt)
@@ -379,9 +394,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
                 n_rejects += 1
                 consecutive += 1
                 _restore(policy, opt, good)
-                lr_now *= cfg.lr_backoff
-                for g in opt.param_groups:
-                    g["lr"] = lr_now
+                lr_now *= cfg.lr_backoff  # applied at the top of the next iteration
                 log(f"iteration {it}: {event}; step rejected, parameters restored, lr -> {lr_now:.3g}")
                 csvw.row([it, loss_v, vc, lr_now, gn, res.steps if res else None, res.rejected if res else None,
                           time.perf_counter() - t_start, event.split("(")[0]])

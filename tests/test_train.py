@@ -108,6 +108,8 @@ def test_cli_pretrain_resume_and_errors(sat_data, tmp_path):
     r = runner.invoke(learn_app, args + ["--epochs", "2"])
     assert r.exit_code == 0, r.output
     best, last, csv_path = side_paths(out)
+    with open(csv_path, "a") as fh:  # a row written after the last checkpoint by a killed run
+        fh.write("3,0.5,,0.01,1.0\n")
     r = runner.invoke(learn_app, args + ["--epochs", "4", "--resume"])
     assert r.exit_code == 0, r.output
     assert "resuming pre-training at epoch 2" in r.output
@@ -253,3 +255,18 @@ def test_pretrain_warm_start_from_init(lq_data, tmp_path):
     assert h1 < 1.5 * h0 and torch.equal(second.x_lb, first.x_lb)
     with pytest.raises(ValueError, match="trained for problem"):
         pretrain(train, tmp_path / "c.pt", SLConfig(epochs=1), init=Policy.for_problem(get_problem("sat")), log=None)
+
+
+def test_resume_check_reads_old_checkpoints_as_they_ran(lq_data):
+    from dataclasses import asdict
+
+    from learner.train import SettingsMismatch, _check_resume
+
+    p, _, _ = lq_data
+    pi = Policy.for_problem(p, width=4, depth=1)
+    old = asdict(FinetuneConfig(iters=5))
+    del old["loss"], old["lr_final"], old["margin"]  # recorded before these settings existed
+    pi.history = {"finetune": {"config": old}}
+    _check_resume(pi, "finetune", FinetuneConfig(iters=50, loss="mean"), "x.last.pt")  # longer: fine
+    with pytest.raises(SettingsMismatch, match=r"other settings \(loss\)"):
+        _check_resume(pi, "finetune", FinetuneConfig(iters=5), "x.last.pt")  # today's default: log J
