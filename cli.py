@@ -407,6 +407,9 @@ def adaptive(
     later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
     lr: Optional[float] = typer.Option(None, help="SL learning rate"),
     batch: Optional[int] = typer.Option(None, help="SL batch"),
+    width: Optional[int] = typer.Option(None, help="hidden units per layer (64)"),
+    depth: Optional[int] = typer.Option(None, help="hidden layers (3)"),
+    activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
     polish_epochs: int = typer.Option(0, "--polish-epochs",
                                       help="after the rounds, SL epochs on all the data at a decaying lr (0: none)"),
     polish_lr: float = typer.Option(1e-3, "--polish-lr", help="first lr of the polish (halved 3 times)"),
@@ -427,7 +430,7 @@ def adaptive(
     prob = make_problem(problem, domain, T)
     g = parse_floats(grid, "--grid")
     sl = SLConfig.for_problem(prob.name, getattr(prob, "domain", None), sampling="adaptive", epochs=epochs, lr=lr,
-                              batch=batch, seed=seed)
+                              batch=batch, seed=seed, **_net_over(width, depth, activation))
     if polish_epochs < 0:
         raise ValueError("--polish-epochs must be >= 0")
     polish = sl.polish(polish_epochs, polish_lr) if polish_epochs else None

@@ -98,10 +98,20 @@ def run_setting(domain: str, args, log) -> dict:
     sl_ada = SLConfig.for_problem("quadrotor", domain, sampling="adaptive")
     if args.epochs:
         sl_uni, sl_ada = replace(sl_uni, epochs=args.epochs), replace(sl_ada, epochs=args.epochs)
+    net = replace(sl_uni.net, **{k: v for k, v in (("width", args.width), ("depth", args.depth)) if v})
+    sl_uni, sl_ada = replace(sl_uni, net=net), replace(sl_ada, net=net)
     ft = FinetuneConfig.for_problem("quadrotor", domain, iters=args.finetune_iters, batch=args.finetune_batch,
                                     lr=args.finetune_lr, lr_final=args.finetune_lr_final,
                                     loss=args.finetune_loss, margin=args.finetune_margin)
-    log(f"== quadrotor {domain} T=16: n={n}, SL epochs {sl_uni.epochs}, fine-tune {ft.iters} x {ft.batch}")
+    log(f"== quadrotor {domain} T=16: n={n}, network {net.depth} x {net.width}, SL epochs {sl_uni.epochs}, "
+        f"fine-tune {ft.iters} x {ft.batch}")
+    cfg = AdaptiveConfig(n=n, grid=(0.0, 10.0, 14.0, 16.0), jobs=args.jobs, seed=args.seed, points=101, sl=sl_ada,
+                         later_epochs=args.later_epochs,
+                         polish=sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs else None,
+                         finetune=ft if args.finetune_iters else None)
+    if args.only == "adaptive":  # its stage times live in its own adaptive.json
+        adaptive(p, path("adaptive"), cfg, quiet=True, log=None)
+        return None
     timed(times, "validation data", generate, p, out=path("val.h5"), n=args.n_val, seed=10_000 + args.seed,
           jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True, fresh=not ex("val.h5"))
     if args.n_test:  # a second, larger held-out set (only x0 and J* are used)
@@ -113,7 +123,7 @@ def run_setting(domain: str, args, log) -> dict:
     redo = stage(times, "uniform SL", path("uniform_sl.pt"), lambda r: pretrain(
         path("uniform.h5"), path("uniform_sl.pt"), sl_uni, resume=r, log=None))
     uni_sl = "uniform_sl.pt"
-    polish = sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs else None
+    polish = cfg.polish
     if polish:  # the same last pass as the adaptive run's
         uni_sl = "uniform_polished.pt"
         redo = stage(times, "uniform SL polish", path(uni_sl), lambda r: pretrain(
@@ -122,9 +132,8 @@ def run_setting(domain: str, args, log) -> dict:
     if args.finetune_iters:
         stage(times, "uniform FT", path("uniform_ft.pt"), lambda r: finetune(
             path(uni_sl), path("uniform_ft.pt"), ft, problem=p, resume=r, log=None), redo=redo)
-    cfg = AdaptiveConfig(n=n, grid=(0.0, 10.0, 14.0, 16.0), jobs=args.jobs, seed=args.seed, points=101, sl=sl_ada,
-                         later_epochs=args.later_epochs, polish=polish,
-                         finetune=ft if args.finetune_iters else None)
+    if args.only == "uniform":
+        return None
     meta = adaptive(p, path("adaptive"), cfg, quiet=True, log=None)  # it keeps its own stage times
     for k in ("adaptive data", "adaptive SL", "adaptive SL polish", "adaptive FT"):
         times[k] = 0.0
@@ -171,7 +180,7 @@ def run_setting(domain: str, args, log) -> dict:
                    for k, f in [("validation data", "val.h5"), ("test data", "test.h5"), ("uniform data", "uniform.h5")]
                    if ex(f)}
     return {"domain": domain, "n": n, "tables": tables, "sweep": sweep, "solve_times": solve_times, "times": times, "epochs": sl_uni.epochs,
-            "later_epochs": args.later_epochs, "polish": (args.polish_epochs, args.polish_lr),
+            "later_epochs": args.later_epochs, "net": (net.depth, net.width), "polish": (args.polish_epochs, args.polish_lr),
             "ft": (ft.iters, ft.batch, ft.lr, ft.loss, ft.lr_final, ft.margin)}
 
 
@@ -185,7 +194,8 @@ def write(results, args, path):
              "rtol = atol = 1e-10.", ""]
     for r in results:
         it, bs, lr, loss, lr_final, margin = r["ft"]
-        lines += [f"## {r['domain']} domain, n = {r['n']} initial states; SL {r['epochs']} epochs (later adaptive "
+        lines += [f"## {r['domain']} domain, n = {r['n']} initial states; network {r['net'][0]} x {r['net'][1]} tanh; "
+                  f"SL {r['epochs']} epochs (later adaptive "
                   f"rounds {r['later_epochs'] or r['epochs']})"
                   + (f" + a polish of {r['polish'][0]} epochs from lr {r['polish'][1]:g} (halved every "
                      f"{max(1, r['polish'][0] // 4)})" if r["polish"][0] else "")
@@ -242,6 +252,11 @@ def main():
     ap.add_argument("--n-test", type=int, default=0, help="size of a second held-out set (0: none)")
     ap.add_argument("--test-seed", type=int, default=31337)
     ap.add_argument("--n-sweep", type=int, default=4096, help="fresh states of the reference-free sweep (0: none)")
+    ap.add_argument("--width", type=int, default=None, help="hidden units per layer of every policy (64)")
+    ap.add_argument("--depth", type=int, default=None, help="hidden layers of every policy (3)")
+    ap.add_argument("--only", choices=["uniform", "adaptive"], default=None,
+                    help="run one pipeline's stages and stop (two such processes use two cores); "
+                         "a run without it reuses them and evaluates")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="benchmarks/runs/adaptive_vs_uniform")
@@ -249,8 +264,10 @@ def main():
     args = ap.parse_args()
     results = []
     for s in args.settings:
-        results.append(run_setting(s, args, lambda m: print(m, flush=True)))
-        write(results, args, args.out)
+        r = run_setting(s, args, lambda m: print(m, flush=True))
+        if r is not None:
+            results.append(r)
+            write(results, args, args.out)
 
 
 if __name__ == "__main__":

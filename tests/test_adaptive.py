@@ -12,7 +12,8 @@ from learner import Policy
 from learner.adaptive import AdaptiveConfig, reached_states
 
 ARGS = ["adaptive", "--problem", "quad", "--domain", "small", "--T", "4", "--n", "5", "--grid", "0,2,3,4",
-        "--jobs", "1", "--epochs", "15", "--later-epochs", "5", "--N", "10", "--points", "11", "--quiet"]
+        "--jobs", "1", "--epochs", "15", "--later-epochs", "5", "--N", "10", "--points", "11", "--width", "16",
+        "--depth", "2", "--quiet"]
 
 
 def test_tiny_adaptive_run(tmp_path):
@@ -38,6 +39,8 @@ def test_tiny_adaptive_run(tmp_path):
     meta = json.loads((out / "adaptive.json").read_text())
     assert all(meta["timings"][f"round{k}"]["trained"] for k in range(3))
     assert (out / "final.pt").exists()
+    final = Policy.load(out / "final.pt")
+    assert (final.width, final.depth) == (16, 2)
     # a rerun resumes: nothing left to do, same final policy
     before = (out / "final.pt").read_bytes()
     r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
@@ -63,6 +66,12 @@ def test_tiny_adaptive_run(tmp_path):
     # other settings are refused
     r = CliRunner().invoke(learn_app, ARGS[:-1] + ["--seed", "3", "--out", str(out)])
     assert r.exit_code == 2 and "other settings" in r.output
+
+
+def test_bad_network_is_refused_before_any_solve(tmp_path):
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(tmp_path / "run"), "--activation", "sigmoidal"])
+    assert r.exit_code == 2 and "activation" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "run" / "data_round0.h5").exists()
 
 
 def test_bad_grid():
