@@ -7,10 +7,16 @@ grid 0 < 10 < 14 < 16; each is pre-trained with the paper's supervised settings,
 polished (--polish-epochs: more epochs at a small, decaying lr) and then fine-tuned; all the
 policies, the zero control and the LQR are evaluated on the same states, and on a second,
 larger held-out set with --n-test; a reference-free sweep over fresh states (--n-sweep) counts
-where each policy diverges.  Every stage resumes (rerun the same command after a kill; other
-polish / fine-tuning settings redo only those stages).  Writes a Markdown table.
+where each policy diverges.  --finetune-more N continues each fine-tuned policy N more
+iterations at the constant --finetune-lr on fresh batches; --width / --depth change every
+policy's network.  Every stage resumes (rerun the same command after a kill; other polish /
+fine-tuning settings redo only those stages).  Writes a Markdown table.
 
     python benchmarks/adaptive_vs_uniform.py --settings small large
+
+On two cores, ``--only uniform`` and ``--only adaptive`` (same other arguments) run the two
+pipelines' training stages in two processes at once; the same command without ``--only`` then
+reuses them, evaluates and writes the table.
 """
 from __future__ import annotations
 
@@ -59,9 +65,50 @@ def timed(times, key, fn, *a, fresh: bool = True, **kw):
     times[key] = (0.0 if fresh else times.get(key, 0.0)) + time.perf_counter() - tic
     if fresh and key in times.get("_untimed", []):
         times["_untimed"].remove(key)
+    times.setdefault("_ran", []).append(key)  # what this invocation timed (see load_times)
     with open(times["_path"], "w") as fh:
         json.dump(times, fh, indent=1)
     return out
+
+
+ADAPTIVE_KEYS = ("adaptive data", "adaptive SL", "adaptive SL polish", "adaptive FT")  # from adaptive.json
+
+
+def load_times(d: str, only: str | None) -> dict:
+    """Stage times of earlier invocations in run directory ``d``: times.json, then what
+    ``--only`` processes timed (all of them for an evaluating run, which merges them into
+    times.json; its own for an ``--only`` one): they keep their times in times_<only>.json so
+    that two of them running at once never overwrite each other's."""
+    times: dict = {"_untimed": []}
+    extra = [f"times_{only}.json"] if only else [f"times_{o}.json" for o in ("uniform", "adaptive")]
+    for name in ["times.json"] + extra:
+        f = os.path.join(d, name)
+        if not os.path.exists(f):
+            continue
+        with open(f) as fh:
+            got = json.load(fh)
+        keep = got.get("_ran", []) if name != "times.json" else [k for k in got if not k.startswith("_")]
+        for k in keep:
+            if k in got and k not in ADAPTIVE_KEYS and not k.startswith(("evaluation", "domain")):
+                times[k] = got[k]
+                if k in times["_untimed"] and k not in got.get("_untimed", []):
+                    times["_untimed"].remove(k)
+        times["_untimed"] += [k for k in got.get("_untimed", []) if k in keep and k not in times["_untimed"]]
+        if only and name != "times.json":  # this process's own earlier invocations
+            times["_ran"] = list(keep)
+    times["_path"] = os.path.join(d, f"times_{only}.json" if only else "times.json")
+    if not only:  # merged: the per-process files are spent
+        with open(times["_path"], "w") as fh:
+            json.dump(times, fh, indent=1)
+        for name in extra:
+            if os.path.exists(os.path.join(d, name)):
+                os.remove(os.path.join(d, name))
+    return times
+
+
+def newer(a: str, b: str) -> bool:
+    """Whether file a was written after file b (or b is missing): b's stage must be redone."""
+    return not os.path.exists(b) or os.path.getmtime(a) > os.path.getmtime(b)
 
 
 def stage(times, key, out: str, run, redo: bool = False) -> bool:
@@ -88,11 +135,7 @@ def run_setting(domain: str, args, log) -> dict:
     os.makedirs(d, exist_ok=True)
     n = args.n or (500 if domain == "small" else 1000)
     path = lambda s: os.path.join(d, s)  # noqa: E731
-    times: dict = {}
-    if os.path.exists(path("times.json")):  # stage times of earlier (resumed) invocations
-        with open(path("times.json")) as fh:
-            times = {k: v for k, v in json.load(fh).items() if not k.startswith(("adaptive", "evaluation", "domain"))}
-    times["_path"] = path("times.json")
+    times = load_times(d, args.only)
     ex = lambda s: os.path.exists(path(s))  # noqa: E731
     sl_uni = SLConfig.for_problem("quadrotor", domain, sampling="uniform")
     sl_ada = SLConfig.for_problem("quadrotor", domain, sampling="adaptive")
@@ -109,8 +152,14 @@ def run_setting(domain: str, args, log) -> dict:
                          later_epochs=args.later_epochs,
                          polish=sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs else None,
                          finetune=ft if args.finetune_iters else None)
-    if args.only == "adaptive":  # its stage times live in its own adaptive.json
+    # a second fine-tuning phase (--finetune-more): fresh batches, constant lr, from the fine-tuned policy
+    ft2 = replace(ft, iters=args.finetune_more, lr_final=None, seed=ft.seed + 1)
+    more = lambda key, src, dst: args.finetune_more and stage(  # noqa: E731
+        times, key, path(dst), lambda r: finetune(path(src), path(dst), ft2, problem=p, resume=r, log=None),
+        redo=newer(path(src), path(dst[:-3] + ".last.pt")))
+    if args.only == "adaptive":  # the loop keeps its stage times in its own adaptive.json
         adaptive(p, path("adaptive"), cfg, quiet=True, log=None)
+        more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
         return None
     timed(times, "validation data", generate, p, out=path("val.h5"), n=args.n_val, seed=10_000 + args.seed,
           jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True, fresh=not ex("val.h5"))
@@ -132,10 +181,11 @@ def run_setting(domain: str, args, log) -> dict:
     if args.finetune_iters:
         stage(times, "uniform FT", path("uniform_ft.pt"), lambda r: finetune(
             path(uni_sl), path("uniform_ft.pt"), ft, problem=p, resume=r, log=None), redo=redo)
+        more("uniform FT, more", "uniform_ft.pt", "uniform_ft_more.pt")
     if args.only == "uniform":
         return None
     meta = adaptive(p, path("adaptive"), cfg, quiet=True, log=None)  # it keeps its own stage times
-    for k in ("adaptive data", "adaptive SL", "adaptive SL polish", "adaptive FT"):
+    for k in ADAPTIVE_KEYS:
         times[k] = 0.0
     for k, v in meta["timings"].items():
         if k.startswith("round"):
@@ -147,16 +197,22 @@ def run_setting(domain: str, args, log) -> dict:
             times["adaptive SL polish"] = v["seconds"]
     if not polish:
         times.pop("adaptive SL polish")
+    if args.finetune_iters:
+        more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
     uni = [path("uniform_sl.pt")] + ([path(uni_sl)] if polish else [])
     ada = [path("adaptive/policy_round2.pt")] + ([path("adaptive/polished.pt")] if polish else [])
     if args.finetune_iters:
         uni.append(path("uniform_ft.pt"))
         ada.append(path("adaptive/finetuned.pt"))
+        if args.finetune_more:
+            uni.append(path("uniform_ft_more.pt"))
+            ada.append(path("adaptive/finetuned_more.pt"))
     policies = uni + ada
     before = " (before the polish)" if polish else ""
     names = {"uniform_sl": "uniform SL" + before, "uniform_polished": "uniform SL", "uniform_ft": "uniform SL + FT",
              "policy_round2": "adaptive SL" + before, "polished": "adaptive SL",
-             "finetuned": "adaptive SL + FT", "zero": "zero control", "lqr": "LQR (u = u_d - K(t) x)"}
+             "finetuned": "adaptive SL + FT", "uniform_ft_more": f"uniform SL + FT + {args.finetune_more} it.",
+             "finetuned_more": f"adaptive SL + FT + {args.finetune_more} it.", "zero": "zero control", "lqr": "LQR (u = u_d - K(t) x)"}
     sets = [("val.h5", "report")] + ([("test.h5", "report_test")] if args.n_test else [])
     tables = []
     for data, rep in sets:
@@ -181,7 +237,7 @@ def run_setting(domain: str, args, log) -> dict:
                    if ex(f)}
     return {"domain": domain, "n": n, "tables": tables, "sweep": sweep, "solve_times": solve_times, "times": times, "epochs": sl_uni.epochs,
             "later_epochs": args.later_epochs, "net": (net.depth, net.width), "polish": (args.polish_epochs, args.polish_lr),
-            "ft": (ft.iters, ft.batch, ft.lr, ft.loss, ft.lr_final, ft.margin)}
+            "ft": (ft.iters, ft.batch, ft.lr, ft.loss, ft.lr_final, ft.margin), "more": args.finetune_more}
 
 
 def write(results, args, path):
@@ -201,7 +257,9 @@ def write(results, args, path):
                      f"{max(1, r['polish'][0] // 4)})" if r["polish"][0] else "")
                   + f", fine-tuning {it} iterations x batch {bs}, lr {lr:g}"
                   + (f" (cosine down to {lr_final:g})" if lr_final else "") + f", loss {loss}"
-                  + (f", x0 drawn from the box widened by {margin:g} of its width per side" if margin else ""), ""]
+                  + (f", x0 drawn from the box widened by {margin:g} of its width per side" if margin else "")
+                  + (f"; then {r['more']} more iterations at the constant lr {lr:g} on fresh batches"
+                     if r.get("more") else ""), ""]
         for tb in r["tables"]:
             what = "validation" if tb["data"] == "val.h5" else "test (a second held-out set)"
             lines += [f"{tb['n_states']} {what} states ({tb['dropped']} dropped):", "",
@@ -247,6 +305,9 @@ def main():
     ap.add_argument("--finetune-lr-final", type=float, default=None, help="cosine decay down to this lr")
     ap.add_argument("--finetune-margin", type=float, default=None, help="widen the FT sampling box (fraction)")
     ap.add_argument("--finetune-loss", default=None, choices=["mean", "log"], help="default: FinetuneConfig's")
+    ap.add_argument("--finetune-more", type=int, default=0,
+                    help="then fine-tune each fine-tuned policy this many more iterations at the constant "
+                         "--finetune-lr, on fresh batches (0: no)")
     ap.add_argument("--polish-epochs", type=int, default=0, help="last SL pass at a decaying lr (0: none)")
     ap.add_argument("--polish-lr", type=float, default=1e-3)
     ap.add_argument("--n-test", type=int, default=0, help="size of a second held-out set (0: none)")
