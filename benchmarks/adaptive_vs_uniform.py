@@ -159,7 +159,8 @@ def run_setting(domain: str, args, log) -> dict:
         redo=newer(path(src), path(dst[:-3] + ".last.pt")))
     if args.only == "adaptive":  # the loop keeps its stage times in its own adaptive.json
         adaptive(p, path("adaptive"), cfg, quiet=True, log=None)
-        more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
+        if args.finetune_iters:
+            more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
         return None
     timed(times, "validation data", generate, p, out=path("val.h5"), n=args.n_val, seed=10_000 + args.seed,
           jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True, fresh=not ex("val.h5"))
@@ -323,6 +324,8 @@ def main():
     ap.add_argument("--work", default="benchmarks/runs/adaptive_vs_uniform")
     ap.add_argument("--out", default="benchmarks/results/adaptive_vs_uniform.md")
     args = ap.parse_args()
+    if args.finetune_more < 0 or (args.finetune_more and not args.finetune_iters):
+        ap.error("--finetune-more needs --finetune-iters >= 1 and must be >= 0")
     results = []
     for s in args.settings:
         r = run_setting(s, args, lambda m: print(m, flush=True))
