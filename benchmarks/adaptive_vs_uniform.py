@@ -154,9 +154,10 @@ def run_setting(domain: str, args, log) -> dict:
                          finetune=ft if args.finetune_iters else None)
     # a second fine-tuning phase (--finetune-more): fresh batches, constant lr, from the fine-tuned policy
     ft2 = replace(ft, iters=args.finetune_more, lr_final=None, seed=ft.seed + 1)
-    more = lambda key, src, dst: args.finetune_more and stage(  # noqa: E731
-        times, key, path(dst), lambda r: finetune(path(src), path(dst), ft2, problem=p, resume=r, log=None),
-        redo=newer(path(src), path(dst[:-3] + ".last.pt")))
+    def more(key: str, src: str, dst: str) -> None:  # redone when its input is newer than its checkpoint
+        if args.finetune_more:
+            stage(times, key, path(dst), lambda r: finetune(path(src), path(dst), ft2, problem=p, resume=r, log=None),
+                  redo=newer(path(src), path(dst[:-3] + ".last.pt")))
     if args.only == "adaptive":  # the loop keeps its stage times in its own adaptive.json
         adaptive(p, path("adaptive"), cfg, quiet=True, log=None)
         if args.finetune_iters:
@@ -326,6 +327,8 @@ def main():
     args = ap.parse_args()
     if args.finetune_more < 0 or (args.finetune_more and not args.finetune_iters):
         ap.error("--finetune-more needs --finetune-iters >= 1 and must be >= 0")
+    if any(v is not None and v < 1 for v in (args.width, args.depth)):
+        ap.error("--width and --depth must be >= 1")
     results = []
     for s in args.settings:
         r = run_setting(s, args, lambda m: print(m, flush=True))

@@ -69,12 +69,9 @@ class AdaptiveConfig:
             raise ValueError(f"grid must increase from 0 to T={T:g}, got {self.grid}")
         if self.n <= 0 or self.jobs <= 0 or self.points < 2:
             raise ValueError("n and jobs must be >= 1 and points >= 2")
-        from .policy import ACTIVATIONS  # checked here, before round 0's solves, not after them
+        from .policy import check_net  # here, before round 0's solves, not after them
 
-        net = self.sl.net
-        if net.width < 1 or net.depth < 1 or net.activation not in ACTIVATIONS:
-            raise ValueError(f"network needs width, depth >= 1 and an activation of {', '.join(ACTIVATIONS)}; "
-                             f"got {net.width}, {net.depth}, {net.activation!r}")
+        check_net(self.sl.net.width, self.sl.net.depth, self.sl.net.activation)
         self.grid = tuple(g)
         return self
 

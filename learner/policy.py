@@ -63,6 +63,14 @@ def versions() -> dict[str, str]:
             "python": platform.python_version()}
 
 
+def check_net(width: int, depth: int, activation: str) -> None:
+    """ValueError unless ``depth`` hidden layers of ``width`` units of ``activation`` make a network."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r} (choose {', '.join(ACTIVATIONS)})")
+    if not (int(width) >= 1 and int(depth) >= 1):
+        raise ValueError("width and depth must be >= 1")
+
+
 class Policy(nn.Module):
     """Feedback controller ``u = pi(t, x)``.
 
@@ -86,10 +94,7 @@ class Policy(nn.Module):
                  u_lb: Sequence[float] | None = None, u_ub: Sequence[float] | None = None,
                  problem: dict | None = None):
         super().__init__()
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r} (choose {', '.join(ACTIVATIONS)})")
-        if not (int(width) >= 1 and int(depth) >= 1):
-            raise ValueError("width and depth must be >= 1")
+        check_net(width, depth, activation)
         if not T > 0:
             raise ValueError(f"T must be > 0, got {T}")
         self.n, self.m, self.T = int(n), int(m), float(T)
