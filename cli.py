@@ -235,9 +235,10 @@ def pretrain(
     from learner.data import read_problem_description
     from learner.train import pretrain as _pretrain
 
+    from factory.problems import from_description
+
     desc = read_problem_description(data)
-    domain = desc.get("params", {}).get("domain")
-    cfg = SLConfig.for_problem(desc["problem"], domain, epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
+    cfg = SLConfig.for_problem(from_description(desc), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
                                lr_gamma=lr_gamma, val_every=val_every, seed=seed, dtype=dtype, device=device,
                                **_net_over(width, depth, activation))
     _pretrain(data, out, cfg, val_data=val_data, resume=resume,
@@ -294,7 +295,7 @@ def direct(
     from learner.train import direct as _direct
 
     prob = make_problem(problem, domain, T)
-    cfg = DOConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=iters, batch=batch, lr=lr,
+    cfg = DOConfig.for_problem(prob, iters=iters, batch=batch, lr=lr,
                                lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
@@ -328,7 +329,7 @@ def finetune(
 
     pi = Policy.load(policy)
     prob = pi.make_problem()
-    cfg = FinetuneConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=iters, batch=batch, lr=lr,
+    cfg = FinetuneConfig.for_problem(prob, iters=iters, batch=batch, lr=lr,
                                      lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                      dtype=dtype, device=device, compile=compile, loss=loss, margin=margin)
@@ -429,7 +430,7 @@ def adaptive(
 
     prob = make_problem(problem, domain, T)
     g = parse_floats(grid, "--grid")
-    sl = SLConfig.for_problem(prob.name, getattr(prob, "domain", None), sampling="adaptive", epochs=epochs, lr=lr,
+    sl = SLConfig.for_problem(prob, sampling="adaptive", epochs=epochs, lr=lr,
                               batch=batch, seed=seed, **_net_over(width, depth, activation))
     if polish_epochs < 0:
         raise ValueError("--polish-epochs must be >= 0")
@@ -438,7 +439,7 @@ def adaptive(
     if finetune_iters < 0:
         raise ValueError("--finetune-iters must be >= 0")
     if finetune_iters:
-        ft = FinetuneConfig.for_problem(prob.name, getattr(prob, "domain", None), iters=finetune_iters,
+        ft = FinetuneConfig.for_problem(prob, iters=finetune_iters,
                                         batch=finetune_batch, lr=finetune_lr, lr_final=finetune_lr_final,
                                         loss=finetune_loss, margin=finetune_margin, seed=seed)
     cfg = AdaptiveConfig(n=n, grid=tuple(g), jobs=jobs, seed=seed, points=points, sl=sl, later_epochs=later_epochs,

@@ -25,9 +25,6 @@ import numpy as np
 
 from .problems import Problem, get_problem
 
-# Default interval length h = 0.5 s with degree 4; see benchmarks/solver_speed.py
-# for the convergence of J in N.
-_DEFAULT_H = {"satellite": 0.5, "quadrotor": 0.5}
 
 STATUS_OK = "ok"
 
@@ -90,7 +87,7 @@ class SolverOptions:
     def intervals(self, problem: Problem) -> int:
         if self.N is not None:
             return int(self.N)
-        h = _DEFAULT_H.get(problem.name, problem.T / 50)
+        h = problem.defaults("solver").get("h", problem.T / 50)
         return max(10, int(math.ceil(problem.T / h - 1e-9)))
 
     def to_json(self) -> str:

@@ -48,18 +48,11 @@ class SLConfig:
     threads: int | None = 1
 
     @classmethod
-    def for_problem(cls, name: str, domain: str | None = None, sampling: str = "uniform", **over) -> "SLConfig":
-        """The paper's settings for ``satellite`` or ``quadrotor`` (domain ``small``/``large``)."""
-        name = {"sat": "satellite", "quad": "quadrotor"}.get(name, name)
-        if name == "satellite":
-            cfg = cls(epochs=100, lr=1e-2, batch=1024)
-        elif name == "quadrotor" and (domain or "large") == "small":
-            cfg = cls(epochs=1000, lr=1e-3, batch=4096)
-        elif name == "quadrotor":
-            cfg = cls(epochs=2000, lr=5e-3 if sampling == "adaptive" else 1e-2, batch=4096)
-        else:
-            cfg = cls()
-        return _override(cfg, over)
+    def for_problem(cls, problem, domain: str | None = None, sampling: str = "uniform", **over) -> "SLConfig":
+        """The problem's own settings (``Problem.defaults("sl")``, or ``"sl_adaptive"`` for
+        adaptive data; the paper's for the satellite and quadrotor), then ``over``."""
+        p = _problem(problem, domain)
+        return _override(cls(), {**p.defaults("sl_adaptive" if sampling == "adaptive" else "sl"), **_given(over)})
 
     def polish(self, epochs: int, lr: float = 1e-3) -> "SLConfig":
         """This configuration for a last pass over the data: ``epochs`` epochs from ``lr``,
@@ -124,15 +117,12 @@ class DOConfig:
     loss: str = "mean"
 
     @classmethod
-    def for_problem(cls, name: str, domain: str | None = None, **over) -> "DOConfig":
-        name = {"sat": "satellite", "quad": "quadrotor"}.get(name, name)
-        if name == "satellite":
-            cfg = cls(iters=2000, batch=1024, lr=1e-2, method="rk45")
-        elif name == "quadrotor":
-            cfg = cls(iters=3000, batch=2048, lr=1e-2, method="rk23")
-        else:
-            cfg = cls(iters=500, batch=256, lr=1e-2, method="rk45")
-        return _override(cfg, over)
+    def for_problem(cls, problem, domain: str | None = None, **over) -> "DOConfig":
+        """The problem's own settings (``Problem.defaults("do")``), then ``over``; a problem that
+        declares none gets 500 iterations of batch 256 with RK45."""
+        p = _problem(problem, domain)
+        base = {"iters": 500, "batch": 256, "method": "rk45"}
+        return _override(cls(), {**base, **p.defaults("do"), **_given(over)})
 
 
 @dataclass
@@ -153,10 +143,23 @@ class FinetuneConfig(DOConfig):
     loss: str = "log"
 
     @classmethod
-    def for_problem(cls, name: str, domain: str | None = None, **over) -> "FinetuneConfig":
-        name = {"sat": "satellite", "quad": "quadrotor"}.get(name, name)
-        cfg = cls(method="rk45" if name == "satellite" else "rk23")
-        return _override(cfg, over)
+    def for_problem(cls, problem, domain: str | None = None, **over) -> "FinetuneConfig":
+        """The problem's own settings (``Problem.defaults("finetune")``), then ``over``."""
+        p = _problem(problem, domain)
+        return _override(cls(), {**p.defaults("finetune"), **_given(over)})
+
+
+def _given(over: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in over.items() if v is not None}
+
+
+def _problem(problem, domain: str | None):
+    """A Problem instance from an instance or a registry name (with the quadrotor's domain)."""
+    if not isinstance(problem, str):
+        return problem
+    from factory.problems import get_problem
+
+    return get_problem(problem, domain=domain) if domain is not None else get_problem(problem)
 
 
 def _override(cfg, over: dict[str, Any]):

@@ -348,7 +348,7 @@ def evaluate_cost(policy, problem, x0, method: str | None = None, rtol: float = 
     without gradients, in ``dtype``; returns a numpy array (NaN where a chunk diverged)."""
     import numpy as np
 
-    method = method or ("rk45" if getattr(problem, "name", "") == "satellite" else "rk23")
+    method = method or problem.defaults("finetune").get("method", "rk23")
     x0 = torch.as_tensor(np.asarray(x0, dtype=np.float64) if not isinstance(x0, torch.Tensor) else x0)
     x0 = x0.to(dtype)
     pol = copy.deepcopy(policy).to(dtype) if hasattr(policy, "to") else policy

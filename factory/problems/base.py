@@ -57,6 +57,17 @@ class Problem(ABC):
     def _M(self, x: list, ops: Ops) -> Any:
         """Terminal cost (one component)."""
 
+    def defaults(self, section: str) -> dict[str, Any]:
+        """Problem-owned defaults of one options section, as ``{field: value}``.
+
+        Sections: ``"solver"`` (``SolverOptions``; plus ``h``, the collocation interval length
+        [s]), ``"sl"`` / ``"sl_adaptive"`` (``SLConfig`` for uniform / adaptive data), ``"do"``
+        (``DOConfig``), ``"finetune"`` (``FinetuneConfig``), ``"eval"`` (``EvalConfig``). The
+        options layer starts from the dataclass defaults, applies these, then the user's
+        choices. A problem that declares nothing gets ``{}`` here.
+        """
+        return {}
+
     def params(self) -> dict:
         """JSON-serialisable constructor keyword arguments that rebuild this instance
         (``type(self)(**self.params())``): domain, T, weights..."""

@@ -51,6 +51,19 @@ class Quadrotor(Problem):
         self.u_lb = None if u_lb is None else np.asarray(u_lb, dtype=float)
         self.u_ub = None if u_ub is None else np.asarray(u_ub, dtype=float)
 
+    def defaults(self, section: str) -> dict:
+        """The paper's settings (appendix C, "Experimental Settings"); h: J converged to < 1e-7 in N."""
+        small = self.domain == "small"
+        table = {
+            "solver": {"h": 0.5},
+            "sl": {"epochs": 1000, "lr": 1e-3, "batch": 4096} if small else {"epochs": 2000, "lr": 1e-2, "batch": 4096},
+            "sl_adaptive": ({"epochs": 1000, "lr": 1e-3, "batch": 4096} if small
+                            else {"epochs": 2000, "lr": 5e-3, "batch": 4096}),
+            "do": {"iters": 3000, "batch": 2048, "lr": 1e-2, "method": "rk23"},
+            "finetune": {"method": "rk23"},
+        }
+        return dict(table.get(section, {}))
+
     def params(self) -> dict:
         return {"domain": self.domain, "T": self.T, "terminal_weights": list(self.terminal_weights),
                 "u_lb": None if self.u_lb is None else self.u_lb.tolist(),

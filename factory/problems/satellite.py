@@ -44,6 +44,18 @@ class Satellite(Problem):
             self.u_ub = np.full(3, float(u_max))
             self.u_lb = -self.u_ub
 
+    # The paper's settings (appendix C, "Experimental Settings"); h: J converged to < 1e-7 in N.
+    _DEFAULTS = {
+        "solver": {"h": 0.5},
+        "sl": {"epochs": 100, "lr": 1e-2, "batch": 1024},
+        "sl_adaptive": {"epochs": 100, "lr": 1e-2, "batch": 1024},
+        "do": {"iters": 2000, "batch": 1024, "lr": 1e-2, "method": "rk45"},
+        "finetune": {"method": "rk45"},
+    }
+
+    def defaults(self, section: str) -> dict:
+        return dict(self._DEFAULTS.get(section, {}))
+
     def params(self) -> dict:
         return {"T": self.T, "weights": list(self.weights), "u_max": self.u_max}
 
