@@ -12,16 +12,16 @@ import importlib
 import inspect
 from importlib.metadata import entry_points
 
-from .base import Problem
+from .base import CANONICAL_NAMES, Problem, canonical_name, problem_key
 from .lq import LinearQuadratic
 from .ops import get_ops, ops_for
 from .quadrotor import Quadrotor
 from .satellite import Satellite
 
-ALIASES = {"sat": Satellite, "satellite": Satellite, "quad": Quadrotor, "quadrotor": Quadrotor,
-           "lq": LinearQuadratic}
+BUILTIN = {"satellite": Satellite, "quadrotor": Quadrotor, "lq": LinearQuadratic}  # registry name -> class
+ALIASES = {**BUILTIN, **{short: BUILTIN[full] for short, full in CANONICAL_NAMES.items()}}
 
-__all__ = ["Problem", "Satellite", "Quadrotor", "LinearQuadratic", "get_problem", "get_ops", "ops_for"]
+__all__ = ["Problem", "canonical_name", "problem_key", "Satellite", "Quadrotor", "LinearQuadratic", "get_problem", "get_ops", "ops_for"]
 
 
 def _resolve_class(name: str):

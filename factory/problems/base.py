@@ -119,11 +119,46 @@ class Problem(ABC):
         ref = self.name if builtin else f"{cls.__module__}:{cls.__qualname__}"
         return {"problem": ref, "params": self.params()}
 
+    def key(self) -> str:
+        """The identity of this problem instance: equal keys mean the same dynamics, costs, horizon,
+        domain and bounds. A canonical JSON of :meth:`describe` plus the control bounds, floats
+        rounded to 12 significant digits; used for caches, file and checkpoint checks."""
+        return problem_key(self.describe(), self.u_lb, self.u_ub)
+
     def params_json(self) -> str:
         return json.dumps(self.params(), sort_keys=True)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.params().items())})"
+
+
+CANONICAL_NAMES = {"sat": "satellite", "quad": "quadrotor"}  # the one alias table (short -> registry name)
+
+
+def canonical_name(name: str) -> str:
+    """The registry name of a built-in problem alias (``"sat"`` -> ``"satellite"``); others unchanged."""
+    return CANONICAL_NAMES.get(name, name)
+
+
+def _norm(v):
+    if isinstance(v, (float, np.floating)):
+        return float(f"{float(v):.12g}")
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_norm(i) for i in (v.tolist() if isinstance(v, np.ndarray) else v)]
+    if isinstance(v, dict):
+        return {str(k): _norm(i) for k, i in sorted(v.items())}
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    return v
+
+
+def problem_key(desc: dict, u_lb=None, u_ub=None) -> str:
+    """Canonical identity string of a problem description ``{"problem": ..., "params": ...}``
+    (as stored in files and checkpoints), aliases resolved, floats rounded to 12 digits."""
+    body = {"problem": canonical_name(str(desc.get("problem"))), "params": _norm(desc.get("params", {}))}
+    if u_lb is not None or u_ub is not None:
+        body["bounds"] = [_norm(u_lb), _norm(u_ub)]
+    return json.dumps(body, sort_keys=True, separators=(",", ":"))
 
 
 def quadratic(ops: Ops, v: list, w) -> Any:
