@@ -63,6 +63,17 @@ def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
 
 
 # --------------------------------------------------------------------------- ocfactory demo
+from factory.options import GenerateOptions as _GenOpts, SolverOptions as _SolverOpts  # noqa: E402
+
+_SO, _GO = _SolverOpts(), _GenOpts()  # the defaults of the factory's commands
+
+
+def _interrupted(e: KeyboardInterrupt, resume: str):
+    """Ctrl-C / SIGTERM: say how to resume, exit 130."""
+    typer.echo(f"interrupted ({e}); {resume}", err=True)
+    raise typer.Exit(130)
+
+
 @factory_app.command()
 @cli_errors
 def demo(count: int = typer.Option(3, help="states per setting"), seed: int = typer.Option(0)):
@@ -71,7 +82,10 @@ def demo(count: int = typer.Option(3, help="states per setting"), seed: int = ty
 
     if count <= 0:
         raise ValueError(f"count must be > 0, got {count}")
-    run_demo(count, seed, echo=typer.echo)
+    try:
+        run_demo(count, seed, echo=typer.echo)
+    except KeyboardInterrupt as e:
+        _interrupted(e, "rerun the command to start again")
 
 
 # --------------------------------------------------------------------------- ocfactory solve
@@ -83,22 +97,34 @@ def solve(
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
     T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
     t0: float = typer.Option(0.0, "--t0", help="start time [s]"),
-    N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
-    degree: int = typer.Option(4, help="collocation degree"),
-    scheme: str = typer.Option("legendre", help="legendre|radau"),
-    marching: str = typer.Option("auto", help="auto|none|space|time"),
-    restarts: int = typer.Option(0, help="extra solves from perturbed guesses (best kept)"),
+    N: Optional[int] = typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
+    degree: int = typer.Option(_SO.degree, help="collocation degree"),
+    scheme: str = typer.Option(_SO.scheme, help="legendre|radau"),
+    tol: float = typer.Option(_SO.tol, help="IPOPT tolerance"),
+    max_iter: int = typer.Option(_SO.max_iter, "--max-iter", help="IPOPT iterations per NLP"),
+    marching: str = typer.Option(_SO.marching, help="auto|none|space|time"),
+    restarts: int = typer.Option(_SO.restarts, help="extra solves from perturbed guesses (best kept)"),
+    defect_tol: float = typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted verification defect"),
+    refine: int = typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
     plot: Optional[str] = typer.Option(None, "--plot", help="write a PNG of states and controls"),
 ):
     """Solve one open-loop problem and print its cost, status and time."""
     from factory import solve as _solve
+    from factory.files import check_output
 
+    opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
+                       restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
+    if plot:
+        check_output(plot, "plot")
     prob = make_problem(problem, domain, T)
-    sol = _solve(prob, parse_floats(x0, "x0"), t0=t0, N=N, degree=degree, scheme=scheme, marching=marching,
-                 restarts=restarts)
+    try:
+        sol = _solve(prob, parse_floats(x0, "x0"), t0=t0, options=opts)
+    except KeyboardInterrupt as e:
+        _interrupted(e, "nothing was written")
     typer.echo(f"problem {prob.name} {prob.params_json()}")
     typer.echo(f"status {sol.status}  J {sol.J:.10g}  ipopt {sol.ipopt_status}  iterations {sol.iterations}  "
-               f"method {sol.method}  defect {sol.defect:.2e}  time {sol.solve_time:.3f} s")
+               f"method {sol.method}  intervals {sol.intervals}  defect {sol.defect:.2e}  "
+               f"time {sol.solve_time:.3f} s")
     if plot:
         from factory.plotting import plot_solution
 
@@ -117,40 +143,43 @@ def generate(
                                       "default datasets/<problem>[_<domain>]_T<T>.h5"),
     n: Optional[int] = typer.Option(None, "--n", help="trajectories (sampled uniformly from the domain; "
                                                      "with --initial-states: use the first n)"),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="worker processes (loky) or parallel tasks (dask)"),
+    jobs: int = typer.Option(_GO.jobs, "--jobs", "-j", help="worker processes (loky) or parallel tasks (dask)"),
     seed: int = typer.Option(0, help="seed of the sampled initial states"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
     T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
     initial_states: Optional[str] = typer.Option(None, "--initial-states",
                                                  help="solve these states: .npy, .csv or an HDF5 file's x0"),
     start_time: float = typer.Option(0.0, "--start-time", help="start time t0: solve on [t0, T]"),
-    points: int = typer.Option(101, "--points", help="samples per trajectory (K equally spaced times t0..T)"),
-    backend: str = typer.Option("loky", help="loky (local processes) | dask (a dask.distributed cluster)"),
+    points: int = typer.Option(_GO.points, "--points", help="samples per trajectory (K equally spaced times t0..T)"),
+    backend: str = typer.Option(_GO.backend, help="loky (local processes) | dask (a dask.distributed cluster)"),
     scheduler: Optional[str] = typer.Option(None, help="dask scheduler address, e.g. tcp://HOST:8786"),
-    N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
-    degree: Optional[int] = typer.Option(None, help="collocation degree [4]"),
-    scheme: Optional[str] = typer.Option(None, help="legendre|radau [legendre]"),
-    tol: Optional[float] = typer.Option(None, help="IPOPT tolerance [1e-9]"),
-    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="IPOPT iterations per NLP [500]"),
-    marching: Optional[str] = typer.Option(None, help="auto|none|space|time [auto]"),
-    restarts: Optional[int] = typer.Option(None, help="extra solves from perturbed guesses, best kept [0]"),
-    defect_tol: Optional[float] = typer.Option(None, "--defect-tol", help="largest accepted verification defect"),
-    warm: str = typer.Option("fallback", "--warm", help="warm start from the nearest solved neighbour: "
-                                                          "fallback (after a failed cold solve) | first | best | off"),
-    refine: Optional[int] = typer.Option(None, help="re-solves with doubled N after a failed verification [1]"),
-    chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help="states per worker task"),
+    N: Optional[int] = typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
+    degree: int = typer.Option(_SO.degree, help="collocation degree"),
+    scheme: str = typer.Option(_SO.scheme, help="legendre|radau"),
+    tol: float = typer.Option(_SO.tol, help="IPOPT tolerance"),
+    max_iter: int = typer.Option(_SO.max_iter, "--max-iter", help="IPOPT iterations per NLP"),
+    marching: str = typer.Option(_SO.marching, help="auto|none|space|time"),
+    restarts: int = typer.Option(_SO.restarts, help="extra solves from perturbed guesses, best kept"),
+    defect_tol: float = typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted verification defect"),
+    warm: str = typer.Option(_GO.warm, "--warm", help="warm start from the nearest solved neighbour: "
+                                                      "fallback (after a failed cold solve) | first | best | off"),
+    refine: int = typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
+    chunk_size: Optional[int] = typer.Option(_GO.chunk_size, "--chunk-size",
+                                             help="states per worker task (default: guided)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing file made otherwise"),
     append: bool = typer.Option(False, "--append", help="add other initial states to an existing file"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or summary"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
-    from factory.collocation import SolverOptions
-    from factory.generate import generate as _generate, load_initial_states
+    from factory.generate import ClusterLost, generate as _generate, load_initial_states
 
+    # every option is validated before any file is read or written
+    opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
+                       restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
+    gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, warm=warm, chunk_size=chunk_size,
+                   overwrite=overwrite, append=append, quiet=quiet).validate()
     if n is not None and n <= 0:
         raise ValueError(f"--n must be >= 1, got {n}")
-    if jobs <= 0:
-        raise ValueError(f"--jobs must be >= 1, got {jobs}")
     if initial_states is None and n is None:
         raise ValueError("give --n (sampled states) or --initial-states FILE")
     prob = make_problem(problem, domain, T)
@@ -159,14 +188,13 @@ def generate(
         out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
         os.makedirs("datasets", exist_ok=True)
     x0s = load_initial_states(initial_states, prob.n) if initial_states else None
-    given = {"N": N, "degree": degree, "scheme": scheme, "tol": tol, "max_iter": max_iter, "marching": marching,
-             "restarts": restarts, "defect_tol": defect_tol, "refine": refine}
-    # unset options keep SolverOptions' defaults, so the CLI and the Python API make the same files
-    opts = SolverOptions(**{k: v for k, v in given.items() if v is not None}).validate()
-    res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
-                    points=points, jobs=jobs, options=opts, backend=backend, scheduler=scheduler, quiet=quiet,
-                    overwrite=overwrite, append=append, warm=warm,
-                    chunk_size=chunk_size)
+    try:
+        res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
+                        options=opts, settings=gen)
+    except KeyboardInterrupt as e:
+        _interrupted(e, f"the rows solved so far are kept in {out}; rerun the same command to resume")
+    except ClusterLost as e:
+        fail(str(e), 1)
     if res["file_rows"] and res["file_ok"] == 0:
         raise typer.Exit(1)
 

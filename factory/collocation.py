@@ -2,9 +2,10 @@
 
 The NLP is built once per (problem, N, d, scheme) with the initial state x0 and the start time
 t0 as parameters and re-solved for many x0; a solve can be warm-started from a previous one
-(primal and dual).  Per interval k of length h = (T - t0) / N the state is a degree-d polynomial
-through X_k (at tau=0) and X_kj (at the collocation points tau_j), the control a degree-(d-1)
-polynomial through U_kj (values at the collocation points, never piecewise constant).
+(primal and dual) or started from given guesses (e.g. a neighbour's trajectory shifted).
+Per interval k of length h = (T - t0) / N the state is a degree-d polynomial through X_k
+(at tau=0) and X_kj (at the collocation points tau_j), the control a degree-(d-1) polynomial
+through U_kj (values at the collocation points, never piecewise constant; docs/conventions.md).
 
 Costate: with IPOPT's Lagrangian J + lam_g^T g and the collocation defect written as
 g_kj = h f(X_kj, U_kj) - sum_r C_rj X_kr, the costate at a collocation point is
@@ -15,83 +16,59 @@ u* satisfies dH/du = L_u + lambda^T f_u = 0 with H = L + lambda^T f.
 from __future__ import annotations
 
 import json
-import math
 import time
-from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Sequence
 
 import casadi as ca
 import numpy as np
 
+from . import interrupt
+from .compiled import compiled
+from .lagrange import LagrangeBasis, collocation_nodes
+from .options import SolverOptions
 from .problems import Problem, get_problem
 
+__all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transcription", "transcription", "solve",
+           "verify", "STATUS_OK"]
 
 STATUS_OK = "ok"
+#: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
+GUESS_MODES = ("fallback", "first", "best")
 
 
-@dataclass
-class SolverOptions:
-    """Every setting of the open-loop solver (all recorded in dataset files).
+@dataclass(frozen=True)
+class NLPResult:
+    """One IPOPT solve: primal w (nw,), multipliers lam_x (nw,) and lam_g (ng,), cost J,
+    converged (IPOPT success and finite w), IPOPT's return status, its iterations."""
 
-    N: collocation intervals (None: T / default step of the problem, at least 10).
-    degree: collocation degree d (points per interval).
-    scheme: "legendre" or "radau".
-    tol: IPOPT convergence tolerance.
-    max_iter: IPOPT iteration limit per NLP solve.
-    marching: "auto" (direct solve, then space- and time-marching as fallbacks), "none",
-        "space" (always march from the target state), "time" (always grow the horizon).
-    march_steps: initial number of marching steps (halved adaptively on failure).
-    restarts: extra solves (at most 100 IPOPT iterations each) from initial guesses bent by
-        random smooth detours; the best cost is kept.
-    verify: re-simulate the control with a tight adaptive integrator, compare states and cost.
-    verify_rtol: tolerance of that re-simulation.
-    verify_method: "cvodes" (compiled SUNDIALS, default) or "scipy" (solve_ivp DOP853).
-    defect_tol: largest accepted verification defect (relative cost / scaled state error).
-    seed: seed of the restart perturbations.
-    refine: on a failed verification, re-solve up to this many times with 2x the intervals,
-        starting from the coarse solution's polynomials (the result keeps the finer grid).
-    ipopt: extra IPOPT options (override the defaults below, e.g. {"mumps_pivot_order": 7}).
-    """
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    J: float
+    converged: bool
+    status: str
+    iterations: int
 
-    N: int | None = None
-    degree: int = 4
-    scheme: str = "legendre"
-    tol: float = 1e-9
-    max_iter: int = 500
-    marching: str = "auto"
-    march_steps: int = 4
-    restarts: int = 0
-    verify: bool = True
-    verify_rtol: float = 1e-10
-    verify_method: str = "cvodes"
-    defect_tol: float = 1e-5
-    seed: int = 0
-    refine: int = 1
-    ipopt: dict = field(default_factory=dict)
 
-    def validate(self) -> "SolverOptions":
-        if self.N is not None and self.N < 1:
-            raise ValueError(f"N must be >= 1, got {self.N}")
-        if not 1 <= self.degree <= 9:
-            raise ValueError(f"degree must be in 1..9, got {self.degree}")
-        if self.scheme not in ("legendre", "radau"):
-            raise ValueError(f"scheme must be legendre or radau, got {self.scheme!r}")
-        if self.marching not in ("auto", "none", "space", "time"):
-            raise ValueError(f"marching must be auto, none, space or time, got {self.marching!r}")
-        if self.verify_method not in ("cvodes", "scipy"):
-            raise ValueError(f"verify_method must be cvodes or scipy, got {self.verify_method!r}")
-        if self.restarts < 0 or self.march_steps < 1 or self.refine < 0:
-            raise ValueError("restarts and refine must be >= 0 and march_steps >= 1")
-        return self
+@dataclass(frozen=True)
+class Attempt:
+    """One stage of a solve's strategy: what was tried, IPOPT's last status, iterations used."""
 
-    def intervals(self, problem: Problem) -> int:
-        if self.N is not None:
-            return int(self.N)
-        h = problem.defaults("solver").get("h", problem.T / 50)
-        return max(10, int(math.ceil(problem.T / h - 1e-9)))
+    method: str
+    status: str
+    iterations: int
 
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+
+@dataclass(frozen=True)
+class Guess:
+    """A primal initial guess for :func:`solve`: the decision vector w on the grid (N, degree,
+    scheme); ``method`` names the result when it wins; ``max_iter`` caps its IPOPT iterations."""
+
+    w: np.ndarray
+    grid: tuple
+    method: str = "guess"
+    max_iter: int | None = None
 
 
 @dataclass
@@ -102,9 +79,12 @@ class Solution:
     lam: (K, n) costate dV/dx.  V: (K,) optimal cost-to-go.  J: total cost (= V[0]).
     status: "ok" or a failure reason.  success: status == "ok".
     ipopt_status: IPOPT's return status of the last NLP solve.  iterations: IPOPT iterations
-    summed over all NLP solves (marching included).  solve_time: wall time [s].
-    defect: verification defect (max of relative cost error and scaled state error).
-    method: "direct", "warm", "space-march", "time-march" (what produced the result).
+    summed over all NLP solves (marching, guesses, restarts and refinement included).
+    solve_time: wall time [s].  defect: verification defect (max of relative cost error and
+    scaled state error).  method: what produced the result: "direct", "warm", "space-march",
+    "time-march", "restart<i>", a guess's method (e.g. "warm-neighbour"), "+refined" appended
+    after refinement.  intervals: collocation intervals N of the result (refinement doubles
+    them).  attempts: every stage tried, in order.
     """
 
     problem: Problem
@@ -122,136 +102,141 @@ class Solution:
     solve_time: float
     defect: float = float("nan")
     method: str = "direct"
-    # primal-dual NLP vectors, for warm starts
-    _w: np.ndarray | None = field(default=None, repr=False)
-    _lam_x: np.ndarray | None = field(default=None, repr=False)
-    _lam_g: np.ndarray | None = field(default=None, repr=False)
-    _key: tuple | None = field(default=None, repr=False)
+    intervals: int = 0
+    attempts: tuple = ()
+    grid: tuple = ()  # (N, degree, scheme) of the result's transcription
+    _nlp: NLPResult | None = field(default=None, repr=False)  # primal-dual NLP vectors, for warm starts
 
     @property
     def success(self) -> bool:
         return self.status == STATUS_OK
 
+    @property
+    def converged(self) -> bool:
+        """The NLP converged (ok, or only the verification failed: refinement may fix that)."""
+        return self._nlp is not None
+
+    @property
+    def transcription(self) -> "Transcription":
+        return transcription(self.problem, *self.grid)
+
+    @property
+    def w(self) -> np.ndarray | None:
+        """The NLP decision vector (layout: :class:`Transcription`), None if nothing converged."""
+        return None if self._nlp is None else self._nlp.w
+
     def control(self, t) -> np.ndarray:
         """The collocation control u(t) (piecewise polynomial) at times t: (k,) -> (k, m)."""
-        return get_transcription(self.problem, self._key).control_at(self._w, self.t0, np.atleast_1d(t))
+        return self.transcription.control_at(self.w, self.t0, np.atleast_1d(t))
 
     def resample(self, K: int) -> dict:
         """Values on K equally spaced times (t0..T): dict of t (K,), x, u, lam, V.
 
         x, u and V come from the collocation polynomials; lam is linearly interpolated."""
-        tr = get_transcription(self.problem, self._key)
+        tr = self.transcription
         tk = np.linspace(self.t0, self.problem.T, K)
-        x = tr.state_at(self._w, self.t0, tk)
-        u = tr.control_at(self._w, self.t0, tk)
+        x = tr.state_at(self.w, self.t0, tk)
+        u = tr.control_at(self.w, self.t0, tk)
         lam = np.stack([np.interp(tk, self.t, self.lam[:, i]) for i in range(self.problem.n)], axis=1)
         V = np.interp(tk, self.t, self.V)
         return {"t": tk, "x": x, "u": u, "lam": lam, "V": V}
 
+    def shifted(self, x0, max_iter: int | None = None) -> Guess:
+        """A primal guess for a nearby initial state: this trajectory shifted by (x0 - self.x0),
+        the shift fading linearly to zero at T (so x(t0) = x0).  No duals: IPOPT starts its
+        barrier afresh (duals from a distant neighbour made solves slower)."""
+        tr = self.transcription
+        w = self.w.copy()
+        dx = np.asarray(x0, float) - self.x0
+        w[tr.ix_bound] += (1.0 - tr.frac_bound)[:, None] * dx
+        w[tr.ix_x] += (1.0 - tr.frac_coll)[:, :, None] * dx
+        return Guess(w, self.grid, "warm-neighbour", max_iter)
+
 
 # ------------------------------------------------------------------------------------------
 class Transcription:
-    """The collocation NLP of one (problem, N, d, scheme), built once, solvable many times."""
+    """The collocation NLP of one (problem, N, d, scheme), built once, solvable many times.
 
-    def __init__(self, problem: Problem, N: int, degree: int, scheme: str, tol: float, max_iter: int,
-                 ipopt: dict | None = None):
+    Decision vector w, per interval k: X_k (n), then for j = 1..d: X_kj (n), U_kj (m); then X_N
+    (index arrays ix_bound (N+1, n), ix_x (N, d, n), ix_u (N, d, m)).  Constraints g: x(t0) = x0
+    (n), then per interval d defects (n each) and the continuity (n) (ig_bound, ig_coll)."""
+
+    def __init__(self, problem: Problem, N: int, degree: int, scheme: str):
         self.problem, self.N, self.d, self.scheme = problem, N, degree, scheme
         n, m, d = problem.n, problem.m, degree
-        tau = np.array([0.0] + list(ca.collocation_points(d, scheme)))
+        tau = collocation_nodes(d, scheme)
         self.tau = tau
-        # C[r, j]: derivative of the r-th Lagrange basis (all d+1 points) at tau_j;
-        # D[r]: its value at tau = 1; w[j]: quadrature weights of the d collocation points.
-        C = np.zeros((d + 1, d + 1))
-        D = np.zeros(d + 1)
-        for r in range(d + 1):
-            p = np.poly1d([1.0])
-            for s in range(d + 1):
-                if s != r:
-                    p *= np.poly1d([1.0, -tau[s]]) / (tau[r] - tau[s])
-            D[r] = p(1.0)
-            dp = np.polyder(p)
-            C[r] = [dp(tau[j]) for j in range(d + 1)]
-        self.C, self.D = C, D
-        # Lagrange basis on the d collocation points only (control, running cost).
-        self._cbasis = []
-        for j in range(1, d + 1):
-            p = np.poly1d([1.0])
-            for s in range(1, d + 1):
-                if s != j:
-                    p *= np.poly1d([1.0, -tau[s]]) / (tau[j] - tau[s])
-            self._cbasis.append(p)
-        self.w = np.array([np.polyint(p)(1.0) for p in self._cbasis])
-        # cbasis_coef[p, j]: coefficient of s^p in the j-th control basis polynomial
-        self.cbasis_coef = np.array([[b.coeffs[::-1][p] if p < len(b.coeffs) else 0.0 for b in self._cbasis]
-                                     for p in range(d)])
-
-        x_sym, u_sym = ca.SX.sym("x", n), ca.SX.sym("u", m)
-        self.f_fun = ca.Function("f", [x_sym, u_sym], [problem.f(x_sym, u_sym)])
-        self.L_fun = ca.Function("L", [x_sym, u_sym], [problem.L(x_sym, u_sym)])
-        self.M_fun = ca.Function("M", [x_sym], [problem.M(x_sym)])
-        self.Mx_fun = ca.Function("Mx", [x_sym], [ca.gradient(problem.M(x_sym), x_sym)])
+        self.state_basis = LagrangeBasis(tau)  # all d+1 points (state)
+        self.control_basis = LagrangeBasis(tau[1:])  # the d collocation points (control, running cost)
+        # C[r, j]: derivative of the r-th state basis polynomial at tau_j; D[r]: its value at 1;
+        # w[j]: quadrature weights of the d collocation points
+        self.C = self.state_basis.derivatives(tau)
+        self.D = self.state_basis.values([1.0])[0]
+        self.w = self.control_basis.integrals([1.0])[:, 0]
+        self.cbasis_coef = self.control_basis.coefficients()  # [p, j]: coefficient of s^p
+        self.frac_bound = np.linspace(0.0, 1.0, N + 1)  # normalised times of the boundaries (N+1,)
+        self.frac_coll = (np.arange(N)[:, None] + tau[None, 1:]) / N  # and of the collocation points (N, d)
+        self._layout()
+        self.fns = compiled(problem)
 
         P = ca.SX.sym("p", n + 1)  # (x0, t0)
         h = (problem.T - P[n]) / N
-        # decision vector layout per interval: X_k (n), then for j=1..d: X_kj (n), U_kj (m); then X_N
-        stride = n + d * (n + m)
-        self.nw = N * stride + n
-        self.stride = stride
         W = ca.SX.sym("w", self.nw)
-        g, J = [W[0:n] - P[0:n]], 0
+        f, L = self.fns.f, self.fns.L
+        g, J = [W[self.ix_bound[0]] - P[0:n]], 0
         for k in range(N):
-            base = k * stride
-            Xk = W[base: base + n]
-            Xc = [W[base + n + (j - 1) * (n + m): base + n + (j - 1) * (n + m) + n] for j in range(1, d + 1)]
-            Uc = [W[base + n + (j - 1) * (n + m) + n: base + n + j * (n + m)] for j in range(1, d + 1)]
-            Xend = D[0] * Xk
+            Xk = W[self.ix_bound[k]]
+            Xc = [W[self.ix_x[k, j]] for j in range(d)]
+            Uc = [W[self.ix_u[k, j]] for j in range(d)]
+            Xend = self.D[0] * Xk
             for j in range(1, d + 1):
-                xp = C[0, j] * Xk
+                xp = self.C[0, j] * Xk
                 for r in range(1, d + 1):
-                    xp = xp + C[r, j] * Xc[r - 1]
-                g.append(h * self.f_fun(Xc[j - 1], Uc[j - 1]) - xp)
-                J = J + self.w[j - 1] * h * self.L_fun(Xc[j - 1], Uc[j - 1])
-                Xend = Xend + D[j] * Xc[j - 1]
-            Xnext = W[(k + 1) * stride: (k + 1) * stride + n]
-            g.append(Xnext - Xend)
-        J = J + self.M_fun(W[N * stride: N * stride + n])
-        self.ng = n + N * (d * n + n)
+                    xp = xp + self.C[r, j] * Xc[r - 1]
+                g.append(h * f(Xc[j - 1], Uc[j - 1]) - xp)
+                J = J + self.w[j - 1] * h * L(Xc[j - 1], Uc[j - 1])
+                Xend = Xend + self.D[j] * Xc[j - 1]
+            g.append(W[self.ix_bound[k + 1]] - Xend)
+        J = J + self.fns.M(W[self.ix_bound[N]])
         self.nlp = {"x": W, "p": P, "f": J, "g": ca.vertcat(*g)}
-        self.J_fun = ca.Function("J", [W, P], [J])
         self.lbx = np.full(self.nw, -np.inf)
         self.ubx = np.full(self.nw, np.inf)
         if problem.u_lb is not None or problem.u_ub is not None:
-            ulb = -np.inf * np.ones(m) if problem.u_lb is None else problem.u_lb
-            uub = np.inf * np.ones(m) if problem.u_ub is None else problem.u_ub
-            for k in range(N):
-                for j in range(1, d + 1):
-                    s = k * stride + n + (j - 1) * (n + m) + n
-                    self.lbx[s: s + m], self.ubx[s: s + m] = ulb, uub
-        self._opts = {"tol": tol, "max_iter": max_iter, **(ipopt or {})}
-        self._solvers: dict[bool, Any] = {}
-        self._index()
+            self.lbx[self.ix_u] = -np.inf * np.ones(m) if problem.u_lb is None else problem.u_lb
+            self.ubx[self.ix_u] = np.inf * np.ones(m) if problem.u_ub is None else problem.u_ub
+        self._solvers: dict[tuple, Any] = {}
+        self._Lmap = self.fns.L.map(N * d)
+        self._interior = [j for j in range(d) if tau[j + 1] < 1 - 1e-12]
+        # integrals of the control basis up to the interior nodes (I, d)
+        self._Aint = self.control_basis.integrals(tau[1:][self._interior]).T
 
-    # -- index arrays into w / lam_g ----------------------------------------------------------
-    def _index(self):
-        n, m, d, N, s = self.problem.n, self.problem.m, self.d, self.N, self.stride
-        self.ix_bound = np.array([[k * s + i for i in range(n)] for k in range(N + 1)])  # (N+1, n)
-        self.ix_x = np.array([[[k * s + n + (j - 1) * (n + m) + i for i in range(n)] for j in range(1, d + 1)]
-                              for k in range(N)])  # (N, d, n)
-        self.ix_u = self.ix_x[:, :, :1] + n + np.arange(m)  # (N, d, m)
-        # g layout: [init (n)] then per interval: d defects (n each), continuity (n)
-        per = d * n + n
-        self.ig_bound = np.array([list(range(n))] + [[n + k * per + d * n + i for i in range(n)] for k in range(N)])
-        self.ig_coll = np.array([[[n + k * per + (j - 1) * n + i for i in range(n)] for j in range(1, d + 1)]
-                                 for k in range(N)])  # (N, d, n)
+    # -- the layout of w and g, spelled once ---------------------------------------------------
+    def _layout(self):
+        n, m, d, N = self.problem.n, self.problem.m, self.d, self.N
+        s = n + d * (n + m)  # stride of one interval in w
+        self.nw = N * s + n
+        self.ix_bound = np.arange(N + 1)[:, None] * s + np.arange(n)[None, :]  # (N+1, n)
+        first = np.arange(N)[:, None] * s + n + np.arange(d)[None, :] * (n + m)  # (N, d): start of X_kj
+        self.ix_x = first[:, :, None] + np.arange(n)  # (N, d, n)
+        self.ix_u = first[:, :, None] + n + np.arange(m)  # (N, d, m)
+        per = d * n + n  # constraints per interval
+        self.ng = n + N * per
+        self.ig_bound = np.concatenate([np.arange(n)[None, :], n + np.arange(N)[:, None] * per + d * n
+                                        + np.arange(n)[None, :]])  # (N+1, n)
+        self.ig_coll = (n + np.arange(N)[:, None, None] * per + np.arange(d)[None, :, None] * n
+                        + np.arange(n)[None, None, :])  # (N, d, n)
 
-    def solver(self, kind: str):
-        """The IPOPT solver of ``kind``: "cold", "warm" (primal-dual warm start) or "restart"
-        (cold, at most 100 iterations: a restart that does not converge fast is not worth it)."""
-        if kind not in self._solvers:
+    def solver(self, kind: str, opts: SolverOptions):
+        """The IPOPT solver of ``kind`` with the tolerance, iteration limit and extra IPOPT
+        options of ``opts``: "cold", "warm" (primal-dual warm start) or "restart" (cold, at most
+        100 iterations: a restart that does not converge fast is not worth it)."""
+        key = (kind, float(opts.tol), int(opts.max_iter), json.dumps(opts.ipopt, sort_keys=True))
+        if key not in self._solvers:
             # exact Hessian; MUMPS with the QAMD ordering (measured ~25% faster per iteration than
             # IPOPT's automatic choice on the quadrotor NLP); output silenced
             ipopt = {"print_level": 0, "sb": "yes", "linear_solver": "mumps", "hessian_approximation": "exact",
-                     "mu_strategy": "adaptive", "mumps_pivot_order": 6, **self._opts}
+                     "mu_strategy": "adaptive", "mumps_pivot_order": 6, "tol": opts.tol, "max_iter": opts.max_iter,
+                     **opts.ipopt}
             if kind == "restart":
                 ipopt["max_iter"] = min(int(ipopt["max_iter"]), 100)
             if kind == "warm":
@@ -259,9 +244,26 @@ class Transcription:
                               "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
                               "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
                               "mu_init": 1e-6})
-            self._solvers[kind] = ca.nlpsol("colloc", "ipopt", self.nlp,
-                                            {"ipopt": ipopt, "print_time": False, "expand": True})
-        return self._solvers[kind]
+            stop = interrupt.stop_callback(self.nw, self.ng, self.problem.n + 1)
+            S = ca.nlpsol("colloc", "ipopt", self.nlp, {"ipopt": ipopt, "print_time": False, "expand": True,
+                                                        "iteration_callback": stop})
+            self._solvers[key] = (S, stop)  # the callback must live as long as the solver
+        return self._solvers[key][0]
+
+    def nlp_solve(self, x0, t0, w0, opts: SolverOptions, kind: str = "cold", lam_x0=None, lam_g0=None) -> NLPResult:
+        """One IPOPT solve from w0 (and multipliers for kind "warm"); SIGINT/SIGTERM stop it
+        (:mod:`factory.interrupt`)."""
+        S = self.solver(kind, opts)
+        args = dict(x0=w0, p=np.concatenate([x0, [t0]]), lbg=0.0, ubg=0.0, lbx=self.lbx, ubx=self.ubx)
+        if kind == "warm":
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+        with interrupt.native():
+            res = S(**args)
+        st = S.stats()
+        w = np.asarray(res["x"]).ravel()
+        return NLPResult(w, np.asarray(res["lam_x"]).ravel(), np.asarray(res["lam_g"]).ravel(), float(res["f"]),
+                         bool(st["success"]) and bool(np.all(np.isfinite(w))), st["return_status"],
+                         int(st["iter_count"]))
 
     def sim_chain(self, rtol: float):
         """CasADi function (y0 (n+1), U (m*d, N), h) -> Y (n+1, N): CVODES integration of the
@@ -271,14 +273,9 @@ class Transcription:
             n, m, d = self.problem.n, self.problem.m, self.d
             s, y, U, h = ca.SX.sym("s"), ca.SX.sym("y", n + 1), ca.SX.sym("U", m, d), ca.SX.sym("h")
             u = 0
-            for j in range(d):
-                b = 1
-                for q in range(d):
-                    if q != j:
-                        b = b * (s - self.tau[q + 1]) / (self.tau[j + 1] - self.tau[q + 1])
+            for j, b in enumerate(self.control_basis.at(s)):
                 u = u + b * U[:, j]
-            x = y[:n]
-            ode = h * ca.vertcat(self.f_fun(x, u), self.L_fun(x, u))
+            ode = h * self.fns.fL(y[:n], u)
             F = ca.integrator("sim", "cvodes", {"x": y, "t": s, "p": ca.vertcat(ca.vec(U), h), "ode": ode}, 0.0, 1.0,
                               {"abstol": rtol, "reltol": rtol, "max_num_steps": 100000,
                                "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional"})
@@ -300,11 +297,9 @@ class Transcription:
         p = self.problem
         w = np.zeros(self.nw)
         xt = p.x_target
-        fr_b = np.linspace(0, 1, self.N + 1)
-        fr_c = (np.arange(self.N)[:, None] + self.tau[None, 1:]) / self.N  # (N, d)
         prof = (lambda s: 1 - s) if shape == "linear" else (lambda s: np.where(s < 0.5, 1.0, 2 * (1 - s)))
-        w[self.ix_bound] = xt + prof(fr_b)[:, None] * (x0 - xt)
-        w[self.ix_x] = xt + prof(fr_c)[:, :, None] * (x0 - xt)
+        w[self.ix_bound] = xt + prof(self.frac_bound)[:, None] * (x0 - xt)
+        w[self.ix_x] = xt + prof(self.frac_coll)[:, :, None] * (x0 - xt)
         ud = p.u_d
         if p.u_lb is not None:
             ud = np.maximum(ud, p.u_lb)
@@ -338,27 +333,21 @@ class Transcription:
         hold exactly at the collocation points; between them the polynomial may overshoot)."""
         k, tau = self._locate(t0, t)
         U = w[self.ix_u[k]]  # (K, d, m)
-        basis = np.stack([b(tau) for b in self._cbasis], axis=1)  # (K, d)
-        u = np.einsum("kd,kdm->km", basis, U)
+        u = np.einsum("kd,kdm->km", self.control_basis.values(tau), U)
         if self.problem.u_lb is not None or self.problem.u_ub is not None:
             u = np.clip(u, self.problem.u_lb, self.problem.u_ub)
         return u
 
     def state_at(self, w, t0, t):
+        """State polynomials at times t (K,) -> (K, n)."""
         k, tau = self._locate(t0, t)
         X = np.concatenate([w[self.ix_bound[k]][:, None, :], w[self.ix_x[k]]], axis=1)  # (K, d+1, n)
-        basis = []
-        for r in range(self.d + 1):
-            b = np.ones_like(tau)
-            for s_ in range(self.d + 1):
-                if s_ != r:
-                    b = b * (tau - self.tau[s_]) / (self.tau[r] - self.tau[s_])
-            basis.append(b)
-        return np.einsum("kd,kdn->kn", np.stack(basis, axis=1), X)
+        return np.einsum("kd,kdn->kn", self.state_basis.at(tau), X)
 
     # -- unpack a primal-dual solution onto the node grid ---------------------------------------
     def unpack(self, w, lam_g, x0, t0):
-        p, N, d = self.problem, self.N, self.d
+        """(t, x, u, lam, V) on the node grid from a primal-dual NLP solution."""
+        p, N = self.problem, self.N
         h = (p.T - t0) / N
         t = self.node_times(t0)
         x = self.state_at(w, t0, t)
@@ -368,26 +357,21 @@ class Transcription:
         # costate: boundaries from continuity multipliers, collocation points from defect multipliers
         lam_b = -lam_g[self.ig_bound]  # (N+1, n)
         lam_c = lam_g[self.ig_coll] / self.w[None, :, None]  # (N, d, n)
-        interior = [j for j in range(d) if self.tau[j + 1] < 1 - 1e-12]
         lam = []
         for k in range(N):
             lam.append(lam_b[k])
-            lam.extend(lam_c[k, j] for j in interior)
-        lam.append(np.asarray(self.Mx_fun(w[self.ix_bound[N]])).ravel())
+            lam.extend(lam_c[k, j] for j in self._interior)
+        lam.append(np.asarray(self.fns.Mx(w[self.ix_bound[N]])).ravel())
         lam = np.array(lam)
         # cost-to-go: V(t_k) from the quadrature; inside intervals the integral of L's interpolant
-        if not hasattr(self, "_Lmap"):
-            self._Lmap = self.L_fun.map(N * d)
-            self._Aint = np.array([[np.polyint(b)(self.tau[j + 1]) for b in self._cbasis] for j in interior])
-        Lc = np.array(self._Lmap(w[self.ix_x].reshape(-1, p.n).T, w[self.ix_u].reshape(-1, p.m).T)).reshape(N, d)
-        Mval = float(self.M_fun(w[self.ix_bound[N]]))
+        Lc = np.array(self._Lmap(w[self.ix_x].reshape(-1, p.n).T, w[self.ix_u].reshape(-1, p.m).T)).reshape(N, self.d)
+        Mval = float(self.fns.M(w[self.ix_bound[N]]))
         int_k = h * Lc @ self.w  # (N,)
         Vb = Mval + np.concatenate([np.cumsum(int_k[::-1])[::-1], [0.0]])  # (N+1,)
-        Aint = self._Aint  # (I, d): integrals of the control basis up to the interior nodes
         V = []
         for k in range(N):
             V.append(Vb[k])
-            V.extend(Vb[k] - h * (Aint @ Lc[k]))
+            V.extend(Vb[k] - h * (self._Aint @ Lc[k]))
         V.append(Mval)
         return t, x, u, lam, np.array(V)
 
@@ -395,58 +379,21 @@ class Transcription:
 _CACHE: dict[tuple, Transcription] = {}
 
 
-def _key(problem: Problem, opts: SolverOptions) -> tuple:
-    bounds = [None if b is None else np.asarray(b, float).tolist() for b in (problem.u_lb, problem.u_ub)]
-    return (json.dumps([problem.describe(), bounds], sort_keys=True), opts.intervals(problem), opts.degree,
-            opts.scheme, opts.tol, opts.max_iter, json.dumps(opts.ipopt, sort_keys=True))
-
-
-def get_transcription(problem: Problem, key: tuple) -> Transcription:
-    """The cached transcription for ``key`` (built on first use in this process)."""
+def transcription(problem: Problem, N: int, degree: int, scheme: str) -> Transcription:
+    """The cached transcription of (problem, N, degree, scheme), built on first use in this
+    process (keyed by :meth:`Problem.key`)."""
+    key = (problem.key(), int(N), int(degree), str(scheme))
     if key not in _CACHE:
-        _, N, d, scheme, tol, max_iter, ipopt = key
-        _CACHE[key] = Transcription(problem, N, d, scheme, tol, max_iter, json.loads(ipopt))
+        _CACHE[key] = Transcription(problem, int(N), int(degree), str(scheme))
     return _CACHE[key]
 
 
+def grid_of(problem: Problem, opts: SolverOptions) -> tuple:
+    """(N, degree, scheme) of ``opts`` for ``problem``."""
+    return (opts.intervals(problem), opts.degree, opts.scheme)
+
+
 # ------------------------------------------------------------------------------------------
-def _nlp_solve(tr: Transcription, x0, t0, w0, lam_x0=None, lam_g0=None, kind: str | None = None):
-    """One IPOPT solve. Returns (w, lam_x, lam_g, J, ok, status, iters)."""
-    warm = lam_g0 is not None
-    S = tr.solver(kind or ("warm" if warm else "cold"))
-    args = dict(x0=w0, p=np.concatenate([x0, [t0]]), lbg=0.0, ubg=0.0, lbx=tr.lbx, ubx=tr.ubx)
-    if warm:
-        args.update(lam_x0=lam_x0, lam_g0=lam_g0)
-    res = S(**args)
-    st = S.stats()
-    w = np.asarray(res["x"]).ravel()
-    return (w, np.asarray(res["lam_x"]).ravel(), np.asarray(res["lam_g"]).ravel(), float(res["f"]),
-            bool(st["success"]) and np.all(np.isfinite(w)), st["return_status"], int(st["iter_count"]))
-
-
-def _march(tr, x0, t0, start, kind, steps, budget):
-    """Continuation from a solved ``start`` = (x0_s, t0_s, w, lam_x, lam_g) to (x0, t0).
-
-    Space: x0_s -> x0 along a straight line.  Time: t0_s -> t0 (horizon grows).  Step lengths
-    halve on failure.  Returns (result tuple or None, iterations used)."""
-    xs, ts, w, lx, lg = start
-    s, ds, iters = 0.0, 1.0 / steps, 0
-    while s < 1.0 - 1e-12:
-        if ds < 1.0 / (steps * 64) or iters > budget:
-            return None, iters
-        s_new = min(1.0, s + ds)
-        xi = xs + s_new * (x0 - xs) if kind == "space" else x0
-        ti = t0 if kind == "space" else ts + s_new * (t0 - ts)
-        r = _nlp_solve(tr, xi, ti, w, lx, lg)
-        iters += r[6]
-        if r[4]:
-            s, (w, lx, lg) = s_new, r[:3]
-            ds *= 1.5
-        else:
-            ds *= 0.5
-    return r, iters
-
-
 def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "cvodes") -> float:
     """Re-simulate the collocation control with a tight adaptive integrator; return the defect.
 
@@ -458,13 +405,14 @@ def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "
     boundaries t_k, where collocation is most accurate; J_sim is the exact cost of a feasible
     control, hence an upper bound of the true optimum.
     """
-    tr = get_transcription(problem, sol._key)
+    tr = sol.transcription
     n, N = problem.n, tr.N
     h = (problem.T - sol.t0) / N
-    Xb = sol._w[tr.ix_bound]  # (N+1, n)
+    w = sol.w
+    Xb = w[tr.ix_bound]  # (N+1, n)
     y0 = np.concatenate([sol.x0, [0.0]])
     if method == "cvodes":
-        P = np.vstack([sol._w[tr.ix_u].reshape(N, -1).T, np.full((1, N), h)])  # (m*d + 1, N)
+        P = np.vstack([w[tr.ix_u].reshape(N, -1).T, np.full((1, N), h)])  # (m*d + 1, N)
         try:
             Y = np.asarray(tr.sim_chain(rtol)(y0, P))  # (n+1, N)
         except RuntimeError:
@@ -474,7 +422,7 @@ def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "
         from scipy.integrate import solve_ivp
 
         # control polynomial coefficients per interval: u(s) = sum_p coef[k, p] s^p
-        coef = np.einsum("pj,kjm->kpm", tr.cbasis_coef, sol._w[tr.ix_u])  # (N, d, m)
+        coef = np.einsum("pj,kjm->kpm", tr.cbasis_coef, w[tr.ix_u])  # (N, d, m)
         powers = np.arange(tr.d)
         f, L = problem.f, problem.L
         ys = [y0]
@@ -501,108 +449,240 @@ def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "
     return max(state_err, cost_err)
 
 
+# ------------------------------------------------------------------------------------------ strategy
+class _Run:
+    """The bookkeeping of one solve: the stages tried, iterations summed."""
+
+    def __init__(self, prob: Problem, x0: np.ndarray, t0: float, opts: SolverOptions):
+        self.prob, self.x0, self.t0, self.opts, self.base = prob, x0, t0, opts, opts
+        self.tr = transcription(prob, *grid_of(prob, opts))
+        self.attempts: list[Attempt] = []
+        self.iterations = 0
+        self.guessed = False  # a guess stage ran
+
+    def reset_grid(self) -> None:
+        """Back to the options' own grid (after a refinement moved to a finer one)."""
+        self.opts = self.base
+        self.tr = transcription(self.prob, *grid_of(self.prob, self.base))
+
+    def record(self, method: str, r: NLPResult | None, iterations: int | None = None) -> NLPResult | None:
+        it = r.iterations if iterations is None else iterations
+        self.iterations += it
+        self.attempts.append(Attempt(method, "-" if r is None else r.status, it))
+        return r if r is not None and r.converged else None
+
+    def nlp(self, x0, t0, w0, opts=None, kind="cold", lam_x0=None, lam_g0=None) -> NLPResult:
+        return self.tr.nlp_solve(x0, t0, w0, opts or self.opts, kind, lam_x0, lam_g0)
+
+    # -- stages: each returns a converged NLPResult or None -------------------------------
+    def direct(self):
+        return self.record("direct", self.nlp(self.x0, self.t0, self.tr.initial_guess(self.x0, self.t0)))
+
+    def march(self, start: tuple, kind: str) -> tuple[NLPResult | None, int]:
+        """Continuation from a solved ``start`` = (x0_s, t0_s, NLPResult) to (x0, t0).
+
+        Space: x0_s -> x0 along a straight line.  Time: t0_s -> t0 (the horizon grows).  Step
+        lengths grow by 1.5 after a success and halve after a failure; the march gives up below
+        1 / (64 steps) or after 20 max_iter iterations.  Returns (result or None, iterations)."""
+        xs, ts, r = start
+        steps, budget = self.opts.march_steps, 20 * self.opts.max_iter
+        s, ds, iters = 0.0, 1.0 / steps, 0
+        while s < 1.0 - 1e-12:
+            if ds < 1.0 / (steps * 64) or iters > budget:
+                return None, iters
+            s_new = min(1.0, s + ds)
+            xi = xs + s_new * (self.x0 - xs) if kind == "space" else self.x0
+            ti = self.t0 if kind == "space" else ts + s_new * (self.t0 - ts)
+            step = self.nlp(xi, ti, r.w, kind="warm", lam_x0=r.lam_x, lam_g0=r.lam_g)
+            iters += step.iterations
+            if step.converged:
+                s, r = s_new, step
+                ds *= 1.5
+            else:
+                ds *= 0.5
+        return r, iters
+
+    def marched(self, method: str, start: tuple | None, kind: str, start_iters: int):
+        if start is None:
+            self.iterations += start_iters
+            self.attempts.append(Attempt(method, "failed:start", start_iters))
+            return None
+        r, it = self.march(start, kind)
+        return self.record(method, r, start_iters + it)
+
+    def space(self):
+        xt = self.prob.x_target
+        r0 = self.nlp(xt, self.t0, self.tr.initial_guess(xt, self.t0))
+        return self.marched("space-march", (xt, self.t0, r0) if r0.converged else None, "space", r0.iterations)
+
+    def time_march(self):
+        ts = self.prob.T - (self.prob.T - self.t0) / (4 * self.opts.march_steps)
+        r0 = self.nlp(self.x0, ts, self.tr.initial_guess(self.x0, ts))
+        return self.marched("time-march", (self.x0, ts, r0) if r0.converged else None, "time", r0.iterations)
+
+    def warm(self, ws: Solution):
+        """Primal-dual warm start from a solution on the same grid; on failure (marching "auto")
+        space-march from its initial state."""
+        r = self.record("warm", self.nlp(self.x0, self.t0, ws.w, kind="warm", lam_x0=ws._nlp.lam_x,
+                                         lam_g0=ws._nlp.lam_g))
+        if r is None and self.opts.marching == "auto":
+            r = self.marched("space-march", (ws.x0, ws.t0, ws._nlp), "space", 0)
+        return r
+
+    def guess(self, g: Guess):
+        """A capped cold solve from a primal guess (moved onto this grid if needed)."""
+        self.guessed = True
+        w0 = g.w if g.grid == self.tr_grid else self.tr.guess_from(transcription(self.prob, *g.grid), g.w, self.t0)
+        opts = self.opts if g.max_iter is None else replace(self.opts, max_iter=min(self.opts.max_iter, g.max_iter))
+        return self.record(g.method, self.nlp(self.x0, self.t0, w0, opts))
+
+    @property
+    def tr_grid(self) -> tuple:
+        return (self.tr.N, self.tr.d, self.tr.scheme)
+
+    def restarts(self, best: tuple | None) -> tuple | None:
+        """``restarts`` solves from smooth random detours; the lowest cost kept (method, r)."""
+        prob, tr, opts = self.prob, self.tr, self.opts
+        rng = np.random.default_rng(opts.seed)
+        scale = np.maximum(np.abs(prob.x0_ub - prob.x0_lb), 1e-3)
+        fc, fb = tr.frac_coll, tr.frac_bound
+        for i in range(opts.restarts):
+            # a smooth detour: the state guess bent by 4 s (1 - s) * 0.3 * width * z, z ~ N(0, I)
+            w0 = tr.initial_guess(self.x0, self.t0, shape="hold" if i % 2 == 0 else "linear")
+            z = 0.3 * rng.standard_normal(prob.n) * scale
+            w0[tr.ix_x] += (4 * fc * (1 - fc))[:, :, None] * z
+            w0[tr.ix_bound] += (4 * fb * (1 - fb))[:, None] * z
+            r = self.record(f"restart{i + 1}", self.nlp(self.x0, self.t0, w0, kind="restart"))
+            if r is not None and (best is None or r.J < best[1].J - 1e-9 * abs(best[1].J)):
+                best = (f"restart{i + 1}", r)
+        return best
+
+    # -- results ------------------------------------------------------------------------------
+    def solution(self, method: str, r: NLPResult | None, tstart: float) -> Solution:
+        prob, tr = self.prob, self.tr
+        grid = (tr.N, tr.d, tr.scheme)
+        if r is None:
+            t = tr.node_times(self.t0)
+            K = len(t)
+            nan = lambda *s: np.full(s, np.nan)  # noqa: E731
+            return Solution(prob, self.x0, self.t0, t, nan(K, prob.n), nan(K, prob.m), nan(K, prob.n), nan(K),
+                            float("nan"), "failed:not_converged", "failed", self.iterations,
+                            time.perf_counter() - tstart, method=method, intervals=tr.N,
+                            attempts=tuple(self.attempts), grid=grid)
+        t, x, u, lam, V = tr.unpack(r.w, r.lam_g, self.x0, self.t0)
+        sol = Solution(prob, self.x0, self.t0, t, x, u, lam, V, r.J, STATUS_OK, r.status, self.iterations, 0.0,
+                       method=method, intervals=tr.N, attempts=tuple(self.attempts), grid=grid, _nlp=r)
+        if self.opts.verify:
+            sol.defect = verify(prob, sol, self.opts.verify_rtol, self.opts.verify_method)
+            if not sol.defect <= self.opts.defect_tol:
+                sol.status = "failed:verification"
+        sol.solve_time = time.perf_counter() - tstart
+        return sol
+
+    def refined(self, sol: Solution, tstart: float) -> Solution:
+        """Up to ``refine`` re-solves with 2x the intervals while the verification fails."""
+        for _ in range(self.opts.refine if self.opts.verify else 0):
+            if sol.status != "failed:verification":
+                break
+            coarse = self.tr
+            self.opts = replace(self.opts, N=2 * coarse.N)
+            self.tr = transcription(self.prob, *grid_of(self.prob, self.opts))
+            r = self.record("refine", self.nlp(self.x0, self.t0, self.tr.guess_from(coarse, sol.w, self.t0)))
+            if r is None:
+                self.opts, self.tr = replace(self.opts, N=coarse.N), coarse
+                sol.iterations, sol.attempts = self.iterations, tuple(self.attempts)
+                break
+            sol = self.solution(sol.method if sol.method.endswith("+refined") else sol.method + "+refined", r, tstart)
+        return sol
+
+
+def _base_stages(run: _Run, marching: str) -> list:
+    """The solver's own stages for ``marching``, in order, as (method, callable)."""
+    return {"auto": [run.direct, run.space, run.time_march], "none": [run.direct], "space": [run.space],
+            "time": [run.time_march]}[marching]
+
+
+def _chain(run: _Run, stages: list) -> tuple | None:
+    """Run stages in order up to the first converged one -> (method, NLPResult) or None."""
+    for stage in stages:
+        r = stage()
+        if r is not None:
+            return run.attempts[-1].method, r
+    return None
+
+
+def _rank(s: Solution) -> tuple:
+    return (not s.success, not s.converged, s.J if np.isfinite(s.J) else np.inf)
+
+
 def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
-          warm_start: Solution | None = None, options: SolverOptions | None = None, **kw) -> Solution:
+          warm_start: Solution | None = None, options: SolverOptions | None = None,
+          guesses: Sequence[Guess] = (), guess_mode: str = "fallback", **kw) -> Solution:
     """Solve one open-loop optimal control problem from x0 at t0 on [t0, T].
 
     problem: a name (see :func:`factory.problems.get_problem`) or a Problem.
     x0: (n,) initial state.  T: final time (None: the problem's).  t0: start time (< T).
-    warm_start: a Solution of the same problem/discretisation to start from (primal + dual).
+    warm_start: a Solution of the same problem and grid to start from (primal + dual); if it
+    fails (marching "auto"), a space-march from its initial state follows.
     options: SolverOptions; keyword arguments override its fields (e.g. ``N=80``).
-    Returns a Solution; a failed solve has ``success == False`` and ``status`` says why.
-    Raises ValueError on bad input.
+    guesses: primal guesses (e.g. a neighbour's :meth:`Solution.shifted`), each tried once;
+    guess_mode: where: "fallback" after a failed direct solve (before marching), "first"
+    before it, "best" after the whole strategy, the lower verified cost kept.  With
+    ``marching`` other than "auto" or with restarts, "fallback" tries them last.
+
+    The strategy (the solver's own, in order, up to the first NLP that converges): the warm
+    start, the direct solve, space-marching from the target, time-marching; then ``restarts``
+    (the lowest cost kept); then verification and, on a failed verification, refinement.
+    Returns a Solution that says in ``method``, ``intervals`` and ``attempts`` what it used; a
+    failed solve has ``success == False`` and ``status`` says why.  Raises ValueError on bad
+    input; :class:`factory.interrupt.Interrupted` on SIGINT/SIGTERM inside
+    :func:`factory.interrupt.handled`.
     """
     tstart = time.perf_counter()
     prob = get_problem(problem, T=T) if (T is not None or not isinstance(problem, Problem)) else problem
     opts = replace(options or SolverOptions(), **kw).validate()
     x0 = prob.check_x0(x0)
     t0 = float(t0)
-    if not np.isfinite(t0) or t0 >= prob.T:
-        raise ValueError(f"start time t0={t0} must be finite and < T={prob.T}")
-    key = _key(prob, opts)
-    tr = get_transcription(prob, key)
-    iters, result, method = 0, None, "direct"
+    if not (0.0 <= t0 < prob.T):
+        raise ValueError(f"start time t0={t0} must be in [0, T={prob.T:g})")
+    if guess_mode not in GUESS_MODES:
+        raise ValueError(f"guess_mode must be one of {', '.join(GUESS_MODES)}, got {guess_mode!r}")
+    with interrupt.handled():
+        return _strategy(_Run(prob, x0, t0, opts), warm_start, list(guesses), guess_mode, tstart)
 
-    def accept(r):
-        return r if r is not None and r[4] else None
 
-    if warm_start is not None and warm_start._key == key and opts.marching != "space":
-        r = _nlp_solve(tr, x0, t0, warm_start._w, warm_start._lam_x, warm_start._lam_g)
-        iters += r[6]
-        result, method = accept(r), "warm"
-        if result is None and opts.marching == "auto":
-            # march from the neighbour's initial state
-            r2, it = _march(tr, x0, t0, (warm_start.x0, warm_start.t0, warm_start._w, warm_start._lam_x,
-                                          warm_start._lam_g), "space", opts.march_steps, 20 * opts.max_iter)
-            iters += it
-            result, method = accept(r2), "space-march"
-    if result is None and opts.marching in ("auto", "none"):
-        r = _nlp_solve(tr, x0, t0, tr.initial_guess(x0, t0))
-        iters += r[6]
-        result, method = accept(r), "direct"
-    if result is None and opts.marching in ("auto", "space"):
-        xt = prob.x_target
-        w0 = tr.initial_guess(xt, t0)
-        r0 = _nlp_solve(tr, xt, t0, w0)
-        iters += r0[6]
-        if r0[4]:
-            r, it = _march(tr, x0, t0, (xt, t0, *r0[:3]), "space", opts.march_steps, 20 * opts.max_iter)
-            iters += it
-            result, method = accept(r), "space-march"
-    if result is None and opts.marching in ("auto", "time"):
-        ts = prob.T - (prob.T - t0) / (4 * opts.march_steps)
-        r0 = _nlp_solve(tr, x0, ts, tr.initial_guess(x0, ts))
-        iters += r0[6]
-        if r0[4]:
-            r, it = _march(tr, x0, t0, (x0, ts, *r0[:3]), "time", opts.march_steps, 20 * opts.max_iter)
-            iters += it
-            result, method = accept(r), "time-march"
-    best = result
+def _strategy(run: _Run, warm_start: Solution | None, guesses: list, mode: str, tstart: float) -> Solution:
+    opts = run.opts
+    plain = opts.marching == "auto" and opts.restarts == 0
+    tried = [lambda g=g: run.guess(g) for g in guesses]
+    stages = []
+    if warm_start is not None and warm_start.converged and warm_start.grid == run.tr_grid \
+            and warm_start.problem.key() == run.prob.key() and opts.marching != "space":
+        stages.append(lambda: run.warm(warm_start))
+    if mode == "first":
+        stages += tried
+    base = _base_stages(run, opts.marching)
+    stages += base[:1] + tried + base[1:] if mode != "first" and plain else base
+    found = _chain(run, stages)
     if opts.restarts:
-        rng = np.random.default_rng(opts.seed)
-        scale = np.maximum(np.abs(prob.x0_ub - prob.x0_lb), 1e-3)
-        fc = (np.arange(tr.N)[:, None] + tr.tau[None, 1:]) / tr.N  # (N, d) normalised times
-        fb = np.linspace(0.0, 1.0, tr.N + 1)
-        for i in range(opts.restarts):
-            # a smooth detour: the state guess bent by 4 s (1 - s) * 0.3 * width * z, z ~ N(0, I)
-            w0 = tr.initial_guess(x0, t0, shape="hold" if i % 2 == 0 else "linear")
-            z = 0.3 * rng.standard_normal(prob.n) * scale
-            w0[tr.ix_x] += (4 * fc * (1 - fc))[:, :, None] * z
-            w0[tr.ix_bound] += (4 * fb * (1 - fb))[:, None] * z
-            r = _nlp_solve(tr, x0, t0, w0, kind="restart")
-            iters += r[6]
-            if r[4] and (best is None or r[3] < best[3] - 1e-9 * abs(best[3])):
-                best, method = r, f"restart{i + 1}"
-    if best is None:
-        t = tr.node_times(t0)
-        nanK = np.full(len(t), np.nan)
-        return Solution(prob, x0, t0, t, np.full((len(t), prob.n), np.nan), np.full((len(t), prob.m), np.nan),
-                        np.full((len(t), prob.n), np.nan), nanK, float("nan"), "failed:not_converged",
-                        "failed", iters, time.perf_counter() - tstart, method=method, _key=key)
-    sol = _make_solution(prob, tr, key, best, x0, t0, iters, method, opts)
-    for _ in range(opts.refine if opts.verify else 0):
-        if sol.status != "failed:verification":
-            break
-        fine = replace(opts, N=2 * tr.N)
-        key2 = _key(prob, fine)
-        tr2 = get_transcription(prob, key2)
-        r = _nlp_solve(tr2, x0, t0, tr2.guess_from(tr, sol._w, t0))
-        iters += r[6]
-        if not r[4]:
-            break
-        tr, key = tr2, key2
-        sol = _make_solution(prob, tr, key, r, x0, t0, iters, method + "+refined", opts)
+        found = run.restarts(found)
+    if found is None and mode != "first" and not plain:
+        found = _chain(run, tried)
+    method = found[0] if found else (run.attempts[-1].method if run.attempts else "direct")
+    sol = run.refined(run.solution(method, found[1] if found else None, tstart), tstart)
+    if mode == "best" and tried and not run.guessed:
+        sol = _best_of(run, sol, tried, tstart)
     sol.solve_time = time.perf_counter() - tstart
     return sol
 
 
-def _make_solution(prob, tr, key, res, x0, t0, iters, method, opts) -> Solution:
-    w, lam_x, lam_g, J = res[:4]
-    t, x, u, lam, V = tr.unpack(w, lam_g, x0, t0)
-    sol = Solution(prob, x0, t0, t, x, u, lam, V, J, STATUS_OK, res[5], iters, 0.0, method=method,
-                   _w=w, _lam_x=lam_x, _lam_g=lam_g, _key=key)
-    if opts.verify:
-        sol.defect = verify(prob, sol, opts.verify_rtol, opts.verify_method)
-        if not sol.defect <= opts.defect_tol:
-            sol.status = "failed:verification"
+def _best_of(run: _Run, sol: Solution, tried: list, tstart: float) -> Solution:
+    """The guesses after the strategy's result: a converged guess with a lower verified cost wins."""
+    run.reset_grid()
+    found = _chain(run, tried)
+    other = None if found is None else run.refined(run.solution(found[0], found[1], tstart), tstart)
+    if other is not None and other.converged and _rank(other) < _rank(sol) and not (
+            other.success == sol.success and other.J >= sol.J - 1e-9 * abs(sol.J)):
+        return other
+    sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
     return sol

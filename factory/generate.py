@@ -1,59 +1,58 @@
 """Solve many open-loop problems in parallel into one resumable HDF5 file.
 
-``generate(problem, x0s, out=...)`` (and ``ocfactory generate``):
+``generate(problem, x0s, out=...)`` (and ``ocfactory generate``) is three steps:
 
-* the pending initial states are ordered along a greedy nearest-neighbour chain (in the domain
-  box scaled to [0, 1]) and cut into chunks of consecutive states;
-* each chunk goes to a worker process (joblib ``loky``, one BLAS thread each, or a
-  dask.distributed cluster through joblib's ``dask`` backend); a worker builds the collocation
-  NLP once (the transcription cache of :mod:`factory.collocation` lives as long as the worker)
-  and solves its chunk in chain order.  Only the small problem description and the solver
-  settings travel to workers, never solver objects;
-* warm start (mode "fallback", the default): a state whose cold direct solve does not
-  converge is solved from the nearest already solved state of its chunk (within
-  ``warm_radius``), that trajectory shifted to start at the new state as a primal guess, with
-  capped iterations; then space-marching from the target and time-marching (the fallbacks of
-  :func:`factory.solve`).  Mode "first" tries the neighbour before the cold solve (16-34 %
-  less CPU, but other local minima for a few % of quad-large states), "best" both;
-* refinement: a solution that fails verification (discretisation error above
-  ``defect_tol``) is re-solved by :func:`factory.solve` with twice the intervals from its own
-  interpolant (``SolverOptions.refine``, ``--refine``);
-* the main process is the only writer: rows are buffered and committed in atomic snapshots
-  (see :mod:`factory.dataset`), so a run killed at any moment leaves a readable file and the
-  same call resumes it, solving only the missing indices.
+* **plan**: validate every option (:mod:`factory.options`) and the states, check the output
+  path and decide new file / resume / extend / append, all before anything is written; order
+  the pending states along a greedy nearest-neighbour chain (in the domain box scaled to
+  [0, 1]) and cut the chain into chunks whose sizes depend only on the number of pending
+  states (never on the worker count, so results are the same at any ``jobs``);
+* **run**: each chunk goes to a worker (in this process for one local job, else joblib
+  ``loky`` processes with one BLAS thread each, or a dask.distributed cluster); a worker
+  builds the collocation NLP once (the transcription cache of :mod:`factory.collocation`)
+  and solves its chunk in chain order with :func:`factory.solve`, passing the nearest solved
+  state of the chunk (within ``warm_radius``), shifted, as a guess (``warm`` mode: "fallback"
+  after a failed direct solve, "first" before it, "best" both, "off").  Only the small
+  problem description and the settings travel to workers, never solver objects;
+* **write**: the main process is the only writer: rows are buffered and committed in atomic
+  snapshots (see :mod:`factory.dataset`), so a run killed at any moment leaves a readable file
+  and the same call resumes it, solving only the missing indices.  SIGINT / SIGTERM stop the
+  run within a second (also inside an IPOPT solve), the committed rows are kept.
 """
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 import os
 import signal
-import threading
 import time
-from dataclasses import asdict, replace
-from typing import Any
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Iterator
 
 import numpy as np
 
 from . import dataset as ds
-from .collocation import SolverOptions, solve
+from . import interrupt
+from .collocation import Solution, solve
+from .files import check_output
+from .options import (CHUNK_DIVISOR, DEFAULT_POINTS, DEFAULT_WARM_MAX_ITER, DEFAULT_WARM_RADIUS, MAX_CHUNK,
+                      WARM_MODES, GenerateOptions, SolverOptions)
 from .problems import Problem, from_description, get_problem
+from .progress import Progress
 
-#: Default number of samples per trajectory on the output grid (K equally spaced times t0..T).
-DEFAULT_POINTS = 101
-#: Default warm-start radius (Euclidean distance in the domain box scaled to [0, 1]^n).
-DEFAULT_WARM_RADIUS = 1.0
-DEFAULT_WARM_MAX_ITER = 60
-#: Warm-start modes (the nearest solved neighbour of the chunk, its trajectory shifted):
-#: "fallback" (default) after a failed cold solve; "first" before the cold solve (16-34 % less
-#: CPU, but ~3-4 % of quad-large states then land in another local minimum, better or worse,
-#: and results depend on the chunking); "best": both, the lower cost kept; "off".
-WARM_MODES = ("fallback", "first", "best", "off")
+__all__ = ["generate", "GenerateOptions", "chain_order", "chunks", "domain_scale", "load_initial_states",
+           "solve_chunk", "DEFAULT_POINTS", "DEFAULT_WARM_RADIUS", "DEFAULT_WARM_MAX_ITER", "WARM_MODES"]
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "BLIS_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+#: Test hook: after the first commit, "pause:PATH" creates PATH and waits for a signal;
+#: "INT" / "TERM" sends that signal to this process.
+AFTER_FIRST_COMMIT = "OCFACTORY_AFTER_FIRST_COMMIT"
+
+
+class ClusterLost(RuntimeError):
+    """A dask run whose cluster has had no worker for ``dask_timeout`` seconds."""
 
 
 # ------------------------------------------------------------------------------------------ worker
@@ -77,26 +76,12 @@ def _problem_from(desc_json: str) -> Problem:
     return _PROBLEMS[desc_json]
 
 
-def _scale(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+def domain_scale(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """(lb, width) of the domain box, (n,) each: z = (x - lb) / width maps it to [0, 1]^n
+    (a zero width counts as 1)."""
     lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
     width = ub - lb
     return lb, np.where(width > 1e-12, width, 1.0)
-
-
-def _shifted_guess(sol, x0):
-    """A primal-only warm start: the neighbour's trajectory shifted by (x0 - x0_nb), the shift
-    fading linearly to zero at T (so it satisfies x(t0) = x0).  No duals: IPOPT starts its
-    barrier afresh (duals from a distant neighbour made solves slower, see the benchmark)."""
-    from .collocation import get_transcription
-
-    tr = get_transcription(sol.problem, sol._key)
-    w = sol._w.copy()
-    dx = np.asarray(x0, float) - sol.x0
-    fb = np.linspace(0.0, 1.0, tr.N + 1)
-    fc = (np.arange(tr.N)[:, None] + tr.tau[None, 1:]) / tr.N
-    w[tr.ix_bound] += (1.0 - fb)[:, None] * dx
-    w[tr.ix_x] += (1.0 - fc)[:, :, None] * dx
-    return dataclasses.replace(sol, x0=np.asarray(x0, float), _w=w, _lam_x=None, _lam_g=None)
 
 
 def _method_code(method: str) -> int:
@@ -110,109 +95,62 @@ def _method_code(method: str) -> int:
     return -1
 
 
-def _converged(s) -> bool:
-    """Converged NLP (ok, or only the verification failed: refinement can fix that)."""
-    return s is not None and (s.success or s.status == "failed:verification")
+@dataclass(frozen=True)
+class ChunkSpec:
+    """What a worker needs (JSON-able, small): the problem description, the solver options,
+    K, and the warm-start settings."""
+
+    problem: str
+    options: dict
+    points: int
+    warm: str
+    warm_radius: float
+    warm_max_iter: int
 
 
-def _warm_attempt(prob, x0, t0, opts: SolverOptions, spec: dict, neighbour):
-    """Solve from the neighbour's shifted trajectory, iterations capped (None if it raised)."""
-    from .collocation import _key
-
-    wopts = replace(opts, max_iter=min(opts.max_iter, int(spec["warm_max_iter"])), marching="none", restarts=0)
-    try:
-        guess = dataclasses.replace(_shifted_guess(neighbour, x0), _key=_key(prob, wopts))
-        return solve(prob, x0, t0=t0, warm_start=guess, options=wopts)
-    except (RuntimeError, ValueError, AttributeError, KeyError, IndexError, TypeError):
-        return None
+def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Solution) -> dict:
+    row = {"index": int(idx), "x0": x0, "t0": float(t0), "t": np.linspace(float(t0), prob.T, K),
+           "status": ds.status_reason(sol.status), "iterations": sol.iterations, "defect": sol.defect,
+           "intervals": sol.intervals, "method": _method_code(sol.method)}
+    if sol.success:
+        res = sol.resample(K)
+        row.update(J=sol.J, t=res["t"], x=res["x"], u=res["u"], lam=res["lam"], V=res["V"])
+    return row
 
 
-def _solve_state(prob, x0, t0, opts: SolverOptions, spec: dict, neighbour):
-    """Solve one state with warm start, fallbacks and refinement -> (Solution, method, intervals, iters).
-
-    warm "fallback" (default): cold direct solve; if it does not converge, the nearest solved
-    neighbour's shifted trajectory; then space-marching from the target and time-marching
-    (``factory.solve``'s own fallbacks).  warm "first": the neighbour first, then the same chain.
-    warm "best": the "fallback" chain and the neighbour, the lower verified cost kept.
-    A user's ``marching`` other than "auto", or ``restarts``, runs ``factory.solve`` unchanged
-    first, with the neighbour as the last resort."""
-    iters, sol, method = 0, None, None
-    mode = spec["warm"]
-    tried = False  # the neighbour was tried
-
-    def take(s, how=None):
-        nonlocal iters, sol, method
-        if s is None:
-            return False
-        iters += s.iterations
-        if sol is None or _converged(s) or not _converged(sol):
-            sol, method = s, (how or s.method)
-        return _converged(s)
-
-    if neighbour is not None and mode == "first":
-        tried = True
-        take(_warm_attempt(prob, x0, t0, opts, spec, neighbour), "warm-neighbour")
-    if not _converged(sol):
-        plain = opts.marching == "auto" and opts.restarts == 0
-        if not take(solve(prob, x0, t0=t0, options=replace(opts, marching="none") if plain else opts)):
-            if neighbour is not None and not tried:
-                tried = True
-                take(_warm_attempt(prob, x0, t0, opts, spec, neighbour), "warm-neighbour")
-            if plain and not _converged(sol):
-                if not take(solve(prob, x0, t0=t0, options=replace(opts, marching="space"))):
-                    take(solve(prob, x0, t0=t0, options=replace(opts, marching="time")))
-    if neighbour is not None and mode == "best" and not tried and sol is not None:
-        s = _warm_attempt(prob, x0, t0, opts, spec, neighbour)
-        if s is not None:
-            iters += s.iterations
-            rank = lambda q: (not q.success, not _converged(q), q.J if np.isfinite(q.J) else np.inf)  # noqa: E731
-            if _converged(s) and rank(s) < rank(sol) and not (
-                    s.success == sol.success and s.J >= sol.J - 1e-9 * abs(sol.J)):
-                sol, method = s, "warm-neighbour"
-    if method == "warm-neighbour" and sol.method != "warm":
-        method = sol.method  # the capped attempt fell back to its own direct solve
-    N_used = int(sol._key[1]) if sol._key else opts.intervals(prob)  # key[1]: intervals used
-    return sol, method, N_used, iters
-
-
-def solve_chunk(spec: dict, tasks: list) -> list[dict]:
+def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     """Worker: solve ``tasks`` = [(index, x0, t0), ...] in order; return one row dict per task.
 
-    ``spec`` holds only JSON-able settings (problem description, solver options, K, warm-start
-    settings).  Failed solves give rows with NaN trajectories and their status."""
+    Each state gets the nearest solved state of this chunk (within ``warm_radius``, scaled
+    domain) as a shifted guess.  Failed solves give rows with NaN trajectories and their status."""
     _limit_threads()
-    prob = _problem_from(spec["problem"])
-    opts = SolverOptions(**spec["options"])
-    K = int(spec["points"])
-    lb, sc = _scale(prob)
-    warm = spec["warm"] in ("first", "fallback", "best")
-    radius = float(spec["warm_radius"])
-    solved: list[tuple[np.ndarray, Any]] = []
+    prob = _problem_from(spec.problem)
+    opts = SolverOptions(**spec.options)
+    K = int(spec.points)
+    lb, sc = domain_scale(prob)
+    solved: list[tuple[np.ndarray, Solution]] = []
     rows = []
     for idx, x0, t0 in tasks:
         tstart = time.perf_counter()
         x0 = np.asarray(x0, float)
         z = (x0 - lb) / sc
-        nb = None
-        if warm and solved:
+        guesses = []
+        if spec.warm != "off" and solved:
             d = [float(np.linalg.norm(z - zz)) for zz, _ in solved]
             j = int(np.argmin(d))
-            if d[j] <= radius:
-                nb = solved[j][1]
-        row = {"index": int(idx), "x0": x0, "t0": float(t0), "t": np.linspace(float(t0), prob.T, K)}
+            if d[j] <= spec.warm_radius:
+                guesses = [solved[j][1].shifted(x0, spec.warm_max_iter)]
         try:
-            sol, method, N, iters = _solve_state(prob, x0, float(t0), opts, spec, nb)
-            reason = ds.status_reason(sol.status)
-            row.update(status=reason, iterations=iters, defect=sol.defect, intervals=N,
-                       method=_method_code(method))
+            sol = solve(prob, x0, t0=float(t0), options=opts, guesses=guesses,
+                        guess_mode="fallback" if spec.warm == "off" else spec.warm)
+            row = _row(idx, x0, t0, K, prob, sol)
             if sol.success:
-                res = sol.resample(K)
-                row.update(J=sol.J, t=res["t"], x=res["x"], u=res["u"], lam=res["lam"], V=res["V"])
                 solved.append((z, sol))
                 if len(solved) > 32:
                     solved.pop(0)
         except Exception as e:  # noqa: BLE001 - a row is never lost: record the failure
-            row.update(status="error", error=f"{type(e).__name__}: {e}")
+            row = {"index": int(idx), "x0": x0, "t0": float(t0), "t": np.linspace(float(t0), prob.T, K),
+                   "status": "error", "error": f"{type(e).__name__}: {e}"}
         row["solve_time"] = time.perf_counter() - tstart
         rows.append(row)
     return rows
@@ -313,67 +251,6 @@ def _check_states(prob: Problem, x0s) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def solver_settings(prob: Problem, opts: SolverOptions, warm: str, warm_radius: float, warm_max_iter: int) -> dict:
-    """Every setting that determines the solutions (the ``solver`` attribute)."""
-    s = asdict(opts)
-    s.update(intervals=opts.intervals(prob), warm_start=str(warm), warm_radius=float(warm_radius),
-             warm_max_iter=int(warm_max_iter))
-    return s
-
-
-# ------------------------------------------------------------------------------------------ progress
-class _Progress:
-    def __init__(self, total: int, done: int, quiet: bool, label: str):
-        self.quiet = quiet
-        self.total, self.ok, self.failed, self.time = total, 0, 0, 0.0
-        self.count = 0
-        self._p = None
-        if not quiet:
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                       TimeRemainingColumn)
-            from rich.console import Console
-
-            self._p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                               TextColumn("ok {task.fields[ok]} failed {task.fields[failed]} "
-                                          "mean {task.fields[mean]} s"),
-                               TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                               console=Console(stderr=True), transient=False)
-            self._p.start()
-            self._task = self._p.add_task(label, total=total, ok=0, failed=0, mean="-")
-
-    def update(self, rows):
-        for r in rows:
-            self.count += 1
-            self.time += float(r.get("solve_time", 0.0))
-            if r["status"] == "ok":
-                self.ok += 1
-            else:
-                self.failed += 1
-        if self._p is not None:
-            self._p.update(self._task, advance=len(rows), ok=self.ok, failed=self.failed,
-                           mean=f"{self.time / max(self.count, 1):.3f}")
-
-    def close(self):
-        if self._p is not None:
-            self._p.stop()
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt():
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 # ------------------------------------------------------------------------------------------ main API
 def _connect(scheduler):
     try:
@@ -437,51 +314,35 @@ def _find_request(f, x0s: np.ndarray, t0s: np.ndarray):
     return None
 
 
-def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | None = None, t0=0.0,
-             points: int = DEFAULT_POINTS, jobs: int = 1, options: SolverOptions | None = None,
-             backend: str = "loky", scheduler=None, quiet: bool = False, overwrite: bool = False,
-             append: bool = False, round: int = 0, origin=None, warm: "str | bool" = "fallback",
-             warm_radius: float = DEFAULT_WARM_RADIUS, warm_max_iter: int = DEFAULT_WARM_MAX_ITER,
-             refine: int | None = None, chunk_size: int | None = None, flush_interval: float = 1.0,
-             domain: str | None = None, T: float | None = None) -> dict:
-    """Solve the open-loop problems from many initial states into the HDF5 file ``out``.
+def solver_settings(prob: Problem, opts: SolverOptions, gen: GenerateOptions) -> dict:
+    """Every setting that determines the solutions (the ``solver`` attribute)."""
+    s = asdict(opts)
+    s.update(intervals=opts.intervals(prob), warm_start=str(gen.warm), warm_radius=float(gen.warm_radius),
+             warm_max_iter=int(gen.warm_max_iter))
+    return s
 
-    problem: a name or a Problem (``domain``/``T`` apply to a name).
-    x0s: (N, n) initial states; None: sample ``n`` uniformly from the domain with ``seed``
-    (default 0; recorded in the file, -1 for given states unless ``seed`` is passed).
-    t0: start time, a number or (N,) array (solve on [t0, T]).  points: K samples per trajectory.
-    jobs: worker processes (loky) or concurrent tasks (dask).  backend: "loky" or "dask"
-    (then ``scheduler`` = "tcp://HOST:PORT" or a ``distributed.Client``).
-    Resuming: if ``out`` exists with the same problem and settings and the same requested
-    states, only the missing indices are solved; other settings are refused (ValueError, file
-    untouched) unless ``overwrite``; other states are refused unless ``append`` (adds them as a
-    new request).  round/origin: recorded per row (adaptive sampling).
-    Returns a summary dict (counts of this run and of the file).
-    """
-    t_begin = time.perf_counter()
-    if out is None:
-        raise ValueError("an output file (out=...) is required")
-    out = os.fspath(out)
-    prob = get_problem(problem, domain=domain, T=T)
-    opts = replace(options or SolverOptions()).validate()
-    if int(jobs) <= 0:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
-    jobs = int(jobs)
-    if int(points) < 2:
-        raise ValueError(f"points must be >= 2, got {points}")
-    if backend not in ("loky", "dask"):
-        raise ValueError(f"backend must be loky or dask, got {backend!r}")
-    warm = {True: "fallback", False: "off", None: "off"}.get(warm, warm) if not isinstance(warm, str) else warm
-    if warm not in WARM_MODES:
-        raise ValueError(f"warm must be one of {', '.join(WARM_MODES)}, got {warm!r}")
-    if refine is not None:  # shorthand for options.refine
-        if int(refine) < 0:
-            raise ValueError(f"refine must be >= 0, got {refine}")
-        opts = replace(opts, refine=int(refine))
-    if chunk_size is not None and int(chunk_size) < 1:
-        raise ValueError(f"chunk size must be >= 1, got {chunk_size}")
-    if warm_max_iter < 1 or not warm_radius >= 0:
-        raise ValueError("warm_max_iter must be >= 1 and warm_radius >= 0")
+
+# ------------------------------------------------------------------------------------------ plan
+@dataclass
+class Plan:
+    """A validated request: the problem, the requested states and start times (R,), the
+    origins, the file's attributes, and how the file is used ("new", "same", "extend",
+    "append"; request position ``seg_pos`` and first index ``start``)."""
+
+    prob: Problem
+    out: str
+    x0s: np.ndarray
+    t0s: np.ndarray
+    origins: np.ndarray
+    attrs: dict
+    info: dict
+    mode: str = "new"
+    seg_pos: int | None = None
+    start: int = 0
+
+
+def _states(prob: Problem, x0s, n, seed, t0, origin) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | None]:
+    """(x0s (R, n), t0s (R,), origins (R,), seed) of a request; ValueError if malformed."""
     if x0s is None:
         if n is None or int(n) <= 0:
             raise ValueError(f"n must be >= 1, got {n}")
@@ -498,17 +359,22 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
         t0s = np.broadcast_to(np.asarray(t0, dtype=float), (R,)).copy()
     except ValueError:
         raise ValueError(f"t0 must be a number or {R} numbers") from None
-    if not np.all(np.isfinite(t0s)) or np.any(t0s >= prob.T):
-        raise ValueError(f"start time t0 must be finite and < T={prob.T}")
+    if not np.all((t0s >= 0) & (t0s < prob.T)):
+        raise ValueError(f"start time t0 must be in [0, T={prob.T:g})")
     origins = np.full(R, -1, dtype=np.int64) if origin is None else np.asarray(origin, dtype=np.int64).reshape(-1)
     if len(origins) != R:
         raise ValueError(f"origin must have {R} entries")
-    solver = solver_settings(prob, opts, warm, warm_radius, warm_max_iter)
-    attrs = ds.make_attrs(prob, solver, int(points), seed)
+    return x0s, t0s, origins, seed
 
-    # ---- decide: new file, resume, extend or append (read-only checks; nothing written yet)
-    mode, seg_pos, start = "new", None, 0
-    if os.path.exists(out) and not overwrite:
+
+def plan(prob: Problem, out: str, x0s, n, seed, t0, origin, round_: int, opts: SolverOptions,
+         gen: GenerateOptions) -> Plan:
+    """Validate a request and decide how the file is used (read-only: nothing is written)."""
+    x0s, t0s, origins, seed = _states(prob, x0s, n, seed, t0, origin)
+    attrs = ds.make_attrs(prob, solver_settings(prob, opts, gen), int(gen.points), seed)
+    info = {"seed": -1 if seed is None else int(seed), "round": int(round_), "created": ds._created()}
+    p = Plan(prob, out, x0s, t0s, origins, attrs, info)
+    if os.path.exists(out) and not gen.overwrite:
         with ds.open_dataset(out) as f:
             bad = ds.settings_mismatch(f.attrs, attrs)
             if bad:
@@ -517,78 +383,92 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
             found = _find_request(f, x0s, t0s)
             nreq = len(json.loads(ds._py(f.attrs.get("requests", "[]"))))
         if found is not None:
-            mode, seg_pos, start, sx, st = found
-            x0s, t0s = x0s.copy(), t0s.copy()
-            x0s[:len(sx)], t0s[:len(st)] = sx, st
-        elif nreq == 0 or append:
-            mode = "append"
+            p.mode, p.seg_pos, p.start, sx, st = found
+            p.x0s, p.t0s = x0s.copy(), t0s.copy()
+            p.x0s[:len(sx)], p.t0s[:len(st)] = sx, st  # the stored states (equal to 1e-10)
+        elif nreq == 0 or gen.append:
+            p.mode = "append"
         else:
             raise ValueError(f"{out} holds other initial states (another --seed, --n or --initial-states); "
                              f"use --append to add these, --overwrite to replace the file, or another --out")
-    elif os.path.exists(out) and overwrite and os.path.isdir(out):
-        raise ValueError(f"{out} is a directory")
-    out_dir = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(out_dir):
-        raise ValueError(f"output directory {out_dir} does not exist")
+    return p
 
-    client, own_client = (None, False)
-    if backend == "dask":
-        client, own_client = _connect(scheduler)
 
-    info = {"seed": -1 if seed is None else int(seed), "round": int(round), "created": ds._created()}
+def chunks(order: np.ndarray, chunk_size: int | None = None) -> list[np.ndarray]:
+    """Consecutive pieces of the chain.  Default: guided self-scheduling, each chunk about
+    remaining / CHUNK_DIVISOR states, at most MAX_CHUNK: large chunks first (neighbours for warm
+    starts, little overhead), single states at the end (no worker idles while another finishes
+    a long chunk).  Independent of the worker count, so the same states make the same chunks."""
+    out, pos, L = [], 0, len(order)
+    while pos < L:
+        c = int(chunk_size) if chunk_size else max(1, min(MAX_CHUNK, math.ceil((L - pos) / CHUNK_DIVISOR)))
+        out.append(order[pos:pos + c])
+        pos += c
+    return out
+
+
+def _tasks(p: Plan, todo: list[int], chunk_size: int | None) -> list[list]:
+    """The pending states in chain order, cut into chunks of (index, x0, t0) tasks."""
+    lb, sc = domain_scale(p.prob)
+    order = np.asarray(todo)[chain_order((p.x0s[todo] - lb) / sc)]
+    return [[(int(p.start + i), p.x0s[i], float(p.t0s[i])) for i in ch] for ch in chunks(order, chunk_size)]
+
+
+def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
+    if p.mode == "new":
+        w = ds.TrajectoryWriter(p.out, attrs=p.attrs, K=int(gen.points), n=p.prob.n, m=p.prob.m,
+                                min_interval=gen.flush_interval)
+    else:
+        w = ds.TrajectoryWriter(p.out, min_interval=gen.flush_interval)
     try:
-        if mode == "new":
-            writer = ds.TrajectoryWriter(out, attrs=attrs, K=int(points), n=prob.n, m=prob.m,
-                                         min_interval=flush_interval)
-        else:
-            writer = ds.TrajectoryWriter(out, min_interval=flush_interval)
+        if p.mode in ("new", "append"):
+            p.start = w.add_request(p.x0s, p.t0s, p.info)
+            if p.mode == "append" and int(w.attrs.get("seed", -1)) != p.info["seed"]:
+                w.set_attr("seed", -1)  # several seeds: see the "requests" attribute
+        elif p.mode == "extend":
+            c = int(w.requests[p.seg_pos]["count"])
+            w.extend_request(p.seg_pos, p.x0s[c:], p.t0s[c:], ds.states_hash(p.x0s, p.t0s))
+        w.flush()
     except BaseException:
-        if own_client:
-            client.close()
+        w.abort()
         raise
-    done_before = 0
+    return w
+
+
+# ------------------------------------------------------------------------------------------ main API
+def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | None = None, t0=0.0,
+             options: SolverOptions | None = None, settings: GenerateOptions | None = None, round: int = 0,
+             origin=None, domain: str | None = None, T: float | None = None, **kw) -> dict:
+    """Solve the open-loop problems from many initial states into the HDF5 file ``out``.
+
+    problem: a name or a Problem (``domain``/``T`` apply to a name).
+    x0s: (N, n) initial states; None: sample ``n`` uniformly from the domain with ``seed``
+    (default 0; recorded in the file, -1 for given states unless ``seed`` is passed).
+    t0: start time, a number or (N,) array (solve on [t0, T]).
+    options: the solver's settings.  settings: the run's (:class:`GenerateOptions`: points,
+    jobs, backend, scheduler, warm, chunk_size, quiet, overwrite, append, ...); keyword
+    arguments override its fields (``jobs=2, quiet=True``).
+    Resuming: if ``out`` exists with the same problem and settings and the same requested
+    states, only the missing indices are solved; other settings are refused (ValueError, file
+    untouched) unless ``overwrite``; other states are refused unless ``append`` (adds them as a
+    new request).  round/origin: recorded per row (adaptive sampling).
+    Returns a summary dict (counts of this run and of the file).  SIGINT / SIGTERM raise
+    :class:`factory.interrupt.Interrupted` after committing the rows received.
+    """
+    t_begin = time.perf_counter()
+    unknown = set(kw) - {f for f in GenerateOptions.__dataclass_fields__}
+    if unknown:
+        raise ValueError(f"unknown generate option(s): {', '.join(sorted(unknown))}")
+    gen = replace(settings or GenerateOptions(), **kw).validate()
+    opts = replace(options or SolverOptions()).validate()
+    if out is None:
+        raise ValueError("an output file (out=...) is required")
+    out = check_output(out, "output file")
+    prob = get_problem(problem, domain=domain, T=T)
+    p = plan(prob, out, x0s, n, seed, t0, origin, round, opts, gen)
+    client, own_client = _connect(gen.scheduler) if gen.backend == "dask" else (None, False)
     try:
-        if mode in ("new", "append"):
-            start = writer.add_request(x0s, t0s, info)
-            if mode == "append" and int(writer.attrs.get("seed", -1)) != info["seed"]:
-                writer.set_attr("seed", -1)  # several seeds: see the "requests" attribute
-        elif mode == "extend":
-            with ds.open_dataset(out) as f:
-                c = int(json.loads(ds._py(f.attrs["requests"]))[seg_pos]["count"])
-            writer.extend_request(seg_pos, x0s[c:], t0s[c:], ds.states_hash(x0s, t0s))
-        writer.flush()
-        have = writer.indices
-        todo = [i for i in range(R) if (start + i) not in have]
-        done_before = R - len(todo)
-        result = {"out": out, "requested": R, "already_done": done_before, "solved": 0, "ok": 0, "failed": 0}
-        if todo:
-            lb, sc = _scale(prob)
-            z = (x0s[todo] - lb) / sc
-            order = np.asarray(todo)[chain_order(z)]
-            chunks = _chunks(order, jobs, chunk_size)
-            spec = {"problem": ds.canonical_json(prob.describe()), "options": asdict(opts),
-                    "points": int(points), "warm": warm, "warm_radius": float(warm_radius),
-                    "warm_max_iter": int(warm_max_iter)}
-            tasks = [[(int(start + i), x0s[i], float(t0s[i])) for i in ch] for ch in chunks]
-            prog = _Progress(len(todo), done_before, quiet, f"{prob.name} -> {os.path.basename(out)}")
-            t_solve = time.perf_counter()
-            try:
-                with _sigterm_as_interrupt():
-                    for rows in _run(spec, tasks, jobs, backend, client):
-                        writer.add_rows(_to_columns(rows, writer, int(round), origins, start))
-                        prog.update(rows)
-                        for r in rows:
-                            result["solved"] += 1
-                            result["ok" if r["status"] == "ok" else "failed"] += 1
-                        writer.maybe_flush()
-            finally:
-                prog.close()
-            result["wall_time"] = time.perf_counter() - t_solve
-        writer.close()
-    except BaseException:
-        with contextlib.suppress(Exception):
-            writer.close()
-        raise
+        result = _run_and_write(p, opts, gen, client)
     finally:
         if own_client:
             with contextlib.suppress(Exception):
@@ -596,26 +476,67 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     summary = ds.summarize(out)
     result.update(file_rows=summary["rows"], file_ok=summary["ok"], file_failed=summary["failed"],
                   total_time=time.perf_counter() - t_begin)
-    if not quiet:
-        wt = result.get("wall_time", 0.0)
+    if not gen.quiet:
+        wt = result["wall_time"]
         rate = f", {60.0 * result['solved'] / wt:.1f} trajectories/min" if wt > 0 else ""
         print(f"{out}: {summary['rows']} rows (ok {summary['ok']}, failed {summary['failed']}); this run solved "
-              f"{result['solved']} (ok {result['ok']}, failed {result['failed']}, {done_before} already done) "
-              f"in {wt:.1f} s{rate}", flush=True)
+              f"{result['solved']} (ok {result['ok']}, failed {result['failed']}, {result['already_done']} already "
+              f"done) in {wt:.1f} s{rate}", flush=True)
     return result
 
 
-def _chunks(order: np.ndarray, jobs: int, chunk_size: int | None) -> list:
-    """Consecutive pieces of the chain.  Default: guided self-scheduling, each chunk about
-    remaining / (4 jobs) states, at most 16: large chunks first (neighbours for warm starts,
-    little overhead), single states at the end (no worker idles while another finishes a long
-    chunk)."""
-    out, pos, L = [], 0, len(order)
-    while pos < L:
-        c = int(chunk_size) if chunk_size else max(1, min(16, math.ceil((L - pos) / (4 * jobs))))
-        out.append(order[pos:pos + c])
-        pos += c
-    return out
+def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -> dict:
+    """Open the writer, solve the pending states, commit their rows; the writer is closed
+    (pending rows committed) whatever happens."""
+    writer = _open_writer(p, gen)
+    try:
+        with interrupt.handled():
+            have = writer.indices
+            todo = [i for i in range(len(p.x0s)) if (p.start + i) not in have]
+            result = {"out": p.out, "requested": len(p.x0s), "already_done": len(p.x0s) - len(todo), "solved": 0,
+                      "ok": 0, "failed": 0, "wall_time": 0.0}
+            if todo:
+                spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
+                                 float(gen.warm_radius), int(gen.warm_max_iter))
+                t_solve = time.perf_counter()
+                _write(p, writer, _run(spec, _tasks(p, todo, gen.chunk_size), gen, client), result,
+                       Progress(f"{p.prob.name} -> {os.path.basename(p.out)}", len(todo), 0,
+                                verbosity=0 if gen.quiet else None))
+                result["wall_time"] = time.perf_counter() - t_solve
+        writer.close()
+    except BaseException:
+        with contextlib.suppress(Exception):
+            writer.close()
+        raise
+    return result
+
+
+def _write(p: Plan, writer: ds.TrajectoryWriter, results: Iterator[list], result: dict, prog: Progress) -> None:
+    """Buffer each chunk's rows, commit when due, report progress."""
+    hook = os.environ.get(AFTER_FIRST_COMMIT)
+    total_time = 0.0
+    with prog:
+        for rows in results:
+            writer.add_rows(_to_columns(rows, writer, int(p.info["round"]), p.origins, p.start))
+            for r in rows:
+                result["solved"] += 1
+                result["ok" if r["status"] == "ok" else "failed"] += 1
+                total_time += float(r.get("solve_time", 0.0))
+            prog.update(len(rows), ok=result["ok"], failed=result["failed"],
+                        mean=f"{total_time / max(result['solved'], 1):.3f} s")
+            if writer.maybe_flush() and hook:
+                _after_first_commit(hook)
+                hook = None
+
+
+def _after_first_commit(hook: str) -> None:
+    """The test hook (see AFTER_FIRST_COMMIT)."""
+    if hook.startswith("pause:"):
+        with open(hook[len("pause:"):], "w") as fh:
+            fh.write(str(os.getpid()))
+        while True:
+            signal.pause()
+    os.kill(os.getpid(), getattr(signal, f"SIG{hook}"))
 
 
 def _to_columns(rows: list[dict], writer, round_: int, origins: np.ndarray, start: int) -> dict:
@@ -648,19 +569,51 @@ def _to_columns(rows: list[dict], writer, round_: int, origins: np.ndarray, star
     return cols
 
 
-def _run(spec, tasks, jobs, backend, client):
-    """Yield each chunk's rows as it completes."""
-    if backend == "loky" and jobs == 1:
+
+
+def _run(spec: ChunkSpec, tasks: list, gen: GenerateOptions, client) -> Iterator[list]:
+    """Yield each chunk's rows as it completes (in this process for one local job)."""
+    if gen.backend == "loky" and gen.jobs == 1:
         for t in tasks:
             yield solve_chunk(spec, t)
         return
+    if gen.backend == "dask":
+        yield from _run_dask(spec, tasks, gen, client)
+        return
     from joblib import Parallel, delayed, parallel_config
 
-    if backend == "loky":
-        cfg = parallel_config(backend="loky", n_jobs=jobs, inner_max_num_threads=1)
-    else:
-        cfg = parallel_config(backend="dask", n_jobs=jobs, wait_for_workers_timeout=60, client=client)
-    with cfg:
+    with parallel_config(backend="loky", n_jobs=gen.jobs, inner_max_num_threads=1):
         par = Parallel(return_as="generator_unordered", pre_dispatch="2*n_jobs")
         yield from par(delayed(solve_chunk)(spec, t) for t in tasks)
 
+
+def _run_dask(spec: ChunkSpec, tasks: list, gen: GenerateOptions, client) -> Iterator[list]:
+    """At most ``jobs`` chunks in flight on the cluster; a cluster without any worker for
+    ``dask_timeout`` seconds fails the run (RuntimeError; the rows received are kept)."""
+    import asyncio
+
+    from distributed import wait
+
+    queue, running, lost_since = list(tasks), [], None
+    try:
+        while queue or running:
+            while queue and len(running) < gen.jobs:
+                running.append(client.submit(solve_chunk, spec, queue.pop(0), pure=False))
+            try:
+                with client.as_current():
+                    done, _ = wait(running, timeout=1.0, return_when="FIRST_COMPLETED")
+            except (TimeoutError, asyncio.TimeoutError):
+                done = set()
+            for fut in [f for f in running if f in done]:
+                running.remove(fut)
+                yield fut.result()
+            if done:
+                lost_since = None
+            elif not client.scheduler_info().get("workers"):
+                lost_since = lost_since or time.monotonic()
+                if time.monotonic() - lost_since > gen.dask_timeout:
+                    raise ClusterLost(f"no dask worker for {gen.dask_timeout:g} s: the cluster lost all its "
+                                       f"workers; rerun the same command to resume")
+    finally:
+        for fut in running:
+            fut.cancel()

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from factory import SolverOptions, get_problem, solve
-from factory.collocation import get_transcription, verify
+from dataclasses import replace
+
+from factory.collocation import verify
 from factory.problems import LinearQuadratic
 
 SAT = get_problem("sat")
@@ -56,7 +58,7 @@ def test_random_states_converge_and_satisfy_pmp(p):
         # PMP: dH/du = L_u + lambda^T f_u = 0, to round-off at the collocation points and to
         # discretisation accuracy at the interval boundaries (extrapolated u, continuity costate)
         r = np.abs(_dH_du(p, sol))
-        N = get_transcription(p, sol._key).N
+        N = sol.intervals
         boundary = np.isclose(sol.t[:, None], np.linspace(0, p.T, N + 1)[None]).any(axis=1)
         scale = max(np.abs(sol.u - p.u_d).max(), 1e-3)
         assert r[~boundary].max() < 1e-9 * max(scale, 1.0)
@@ -78,10 +80,10 @@ def test_corrupted_solution_is_caught():
     x0 = SAT.sample_x0(1, 4)[0]
     sol = solve(SAT, x0)
     assert verify(SAT, sol) < 1e-5 and verify(SAT, sol, method="scipy") < 1e-5
-    tr = get_transcription(SAT, sol._key)
-    bad = sol._w.copy()
+    tr = sol.transcription
+    bad = sol.w.copy()
     bad[tr.ix_u[5]] += 0.05  # a small control error on one interval
-    sol._w = bad
+    sol._nlp = replace(sol._nlp, w=bad)
     assert verify(SAT, sol) > 1e-4
     assert verify(SAT, sol, method="scipy") > 1e-4
 
@@ -127,10 +129,10 @@ def test_control_bounds_are_respected():
     sol = solve(p, x0, N=80)  # the saturated control has kinks: finer intervals
     free = solve(SAT, x0)
     assert sol.success, (sol.status, sol.defect)
-    tr = get_transcription(p, sol._key)
-    assert np.abs(sol._w[tr.ix_u]).max() <= 0.2 + 1e-6  # at the collocation points
+    tr = sol.transcription
+    assert np.abs(sol.w[tr.ix_u]).max() <= 0.2 + 1e-6  # at the collocation points
     assert np.abs(sol.u).max() <= 0.2 + 1e-12  # reported values are clipped
-    assert np.abs(sol._w[tr.ix_u]).max() >= 0.2 - 1e-6  # the bound is active
+    assert np.abs(sol.w[tr.ix_u]).max() >= 0.2 - 1e-6  # the bound is active
     assert sol.J > free.J
 
 
@@ -170,7 +172,8 @@ def test_failed_verification_is_refined():
     assert coarse.status == "failed:verification"
     fine = solve(SAT, x0, N=10, refine=2, defect_tol=1e-6)
     assert fine.success and fine.method.endswith("+refined")
-    assert get_transcription(SAT, fine._key).N in (20, 40)
+    assert fine.intervals in (20, 40) and fine.transcription.N == fine.intervals
+    assert [a.method for a in fine.attempts][-1] == "refine"
     assert fine.J == pytest.approx(solve(SAT, x0).J, rel=1e-6)
 
 

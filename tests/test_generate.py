@@ -138,8 +138,8 @@ def test_initial_states_files_and_start_time(tmp_path):
 
 def test_failed_solves_are_kept(tmp_path):
     out = tmp_path / "f.h5"
-    prob_opts = SolverOptions(max_iter=1, marching="none")
-    res = generate("sat", n=3, out=out, options=prob_opts, refine=0, warm=False, quiet=True, points=11)
+    prob_opts = SolverOptions(max_iter=1, marching="none", refine=0)
+    res = generate("sat", n=3, out=out, options=prob_opts, warm="off", quiet=True, points=11)
     assert res["failed"] == 3
     with h5py.File(out) as f:
         codes = json.loads(f.attrs["status_codes"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import math
 from importlib.metadata import entry_points
 
 from .base import CANONICAL_NAMES, Problem, canonical_name, problem_key
@@ -43,6 +44,8 @@ def _resolve_class(name: str):
 
 def get_problem(name: "str | Problem", domain: str | None = None, T: float | None = None, **params) -> Problem:
     """Build a problem instance from a name (or pass an instance through, re-timed if T given)."""
+    if T is not None and not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
+        raise ValueError(f"T must be > 0 and finite, got {T}")
     if isinstance(name, Problem):
         if T is None and domain is None and not params:
             return name
@@ -52,8 +55,6 @@ def get_problem(name: "str | Problem", domain: str | None = None, T: float | Non
         if domain is not None:
             merged["domain"] = domain
         return type(name)(**merged)
-    if T is not None and not T > 0:
-        raise ValueError(f"T must be > 0, got {T}")
     cls = _resolve_class(str(name))
     kwargs = dict(params)
     if T is not None:
