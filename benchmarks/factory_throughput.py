@@ -84,18 +84,18 @@ def warm_study(name: str, n: int, seed: int, modes=("fallback", "first", "best")
     from dataclasses import asdict
 
     from factory import SolverOptions
-    from factory.generate import _scale, chain_order, solve_chunk
+    from factory.generate import ChunkSpec, chain_order, domain_scale, solve_chunk
     from factory.problems import get_problem
 
     s = SETTINGS[name]
     prob = get_problem(s["problem"], domain=s["domain"], T=s["T"])
     xs = prob.sample_x0(n, seed)
-    lb, sc = _scale(prob)
+    lb, sc = domain_scale(prob)
     order = chain_order((xs - lb) / sc)
 
     def spec(mode):
-        return {"problem": json.dumps(prob.describe(), sort_keys=True), "options": asdict(SolverOptions()),
-                "points": 101, "warm": mode, "warm_radius": 1.0, "warm_max_iter": 60}
+        return ChunkSpec(problem=json.dumps(prob.describe(), sort_keys=True), options=asdict(SolverOptions()),
+                         points=101, warm=mode, warm_radius=1.0, warm_max_iter=60)
 
     for mode in modes:  # build every NLP first
         solve_chunk(spec(mode), [(int(i), xs[i], 0.0) for i in order[:4]])

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import factory  # noqa: E402
 from factory import collocation as col  # noqa: E402
-from factory.indirect import _functions, solve_indirect  # noqa: E402
+from factory.indirect import pmp_functions, solve_indirect  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 
 SETTINGS = {
@@ -49,8 +49,8 @@ def _build_time(prob) -> float:
     """Wall time of building the collocation NLP and its solvers (done once per process)."""
     opts = col.SolverOptions()
     t = time.perf_counter()
-    tr = col.get_transcription(prob, col._key(prob, opts))
-    tr.solver("cold"), tr.solver("warm"), tr.sim_chain(opts.verify_rtol)
+    tr = col.transcription(prob, *col.grid_of(prob, opts))
+    tr.solver("cold", opts), tr.solver("warm", opts), tr.sim_chain(opts.verify_rtol)
     return time.perf_counter() - t
 
 
@@ -64,7 +64,7 @@ def run_setting(key: str, n: int, seed: int, bvp_timeout: float, perturb: float,
 
     build = _build_time(prob)
     t = time.perf_counter()
-    _functions(prob)
+    pmp_functions(prob)
     bvp_build = time.perf_counter() - t
     warm_x = prob.sample_x0(1, rng)[0]
     factory.solve(prob, warm_x)  # warm-up: first IPOPT call, CVODES, allocations

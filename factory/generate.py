@@ -46,8 +46,8 @@ __all__ = ["generate", "GenerateOptions", "chain_order", "chunks", "domain_scale
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "BLIS_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
-#: Test hook: after the first commit, "pause:PATH" creates PATH and waits for a signal;
-#: "INT" / "TERM" sends that signal to this process.
+#: Test hook (environment variable): the first chunk's rows are committed at once, then
+#: "pause:PATH" creates PATH and waits for a signal, "INT" / "TERM" sends that signal to this process.
 AFTER_FIRST_COMMIT = "OCFACTORY_AFTER_FIRST_COMMIT"
 
 
@@ -524,9 +524,12 @@ def _write(p: Plan, writer: ds.TrajectoryWriter, results: Iterator[list], result
                 total_time += float(r.get("solve_time", 0.0))
             prog.update(len(rows), ok=result["ok"], failed=result["failed"],
                         mean=f"{total_time / max(result['solved'], 1):.3f} s")
-            if writer.maybe_flush() and hook:
+            if hook:  # test hook: commit the first chunk at once, then act
+                writer.flush()
                 _after_first_commit(hook)
                 hook = None
+            else:
+                writer.maybe_flush()
 
 
 def _after_first_commit(hook: str) -> None:

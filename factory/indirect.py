@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_bvp
 
+from .compiled import compiled
 from .problems import Problem, get_problem
 
 STATUS_OK = "ok"
@@ -80,24 +81,41 @@ class IndirectSolution:
         """States, costates and controls at times t (k,) from the dense solution: dict of (k, .)."""
         y = self.sol(np.atleast_1d(np.asarray(t, float)))
         n = self.problem.n
-        return {"x": y[:n].T, "lam": y[n:].T, "u": np.asarray(_functions(self.problem)["u"](y)).T}
+        return {"x": y[:n].T, "lam": y[n:].T, "u": np.asarray(pmp_functions(self.problem).u(y)).T}
 
 
 # ------------------------------------------------------------------------------------------
-_CACHE: dict[str, dict] = {}
+@dataclass(frozen=True)
+class PMPFunctions:
+    """CasADi Functions of the PMP boundary value problem of one problem, y = (x, lam) (2n,):
+    u(y) (m,) the minimiser u*(x, lam); rhs(y) (2n,); jac(y) (2n, 2n) its Jacobian;
+    L(y) the running cost at u*; M(x), Mx(x) (n,), Mxx(x) (n, n) the terminal cost and its
+    derivatives.  All accept (., k) columns."""
+
+    u: ca.Function
+    rhs: ca.Function
+    jac: ca.Function
+    L: ca.Function
+    M: ca.Function
+    Mx: ca.Function
+    Mxx: ca.Function
 
 
-def _functions(problem: Problem, newton_steps: int = 5) -> dict:
-    """CasADi Functions of one problem, built once per process and cached:
-    u(y) (m,), rhs(y) (2n,), jac(y) (2n, 2n), L(y), M(x), Mx(x) (n,), Mxx(x) (n, n), y = (x, lam)."""
-    bounds = [None if b is None else list(b) for b in (problem.u_lb, problem.u_ub)]
-    key = repr((problem.describe()["problem"], problem.params_json(), newton_steps, bounds))
+_CACHE: dict[tuple, PMPFunctions] = {}
+
+
+def pmp_functions(problem: Problem, newton_steps: int = 5) -> PMPFunctions:
+    """The PMP Functions of ``problem`` from its compiled view (:func:`factory.compiled.compiled`),
+    built once per process and cached by (``problem.key()``, newton_steps)."""
+    key = (problem.key(), int(newton_steps))
     if key in _CACHE:
         return _CACHE[key]
     n, m = problem.n, problem.m
+    cp = compiled(problem)
     x, lam, u = ca.SX.sym("x", n), ca.SX.sym("lam", n), ca.SX.sym("u", m)
     y = ca.vertcat(x, lam)
-    H = problem.L(x, u) + ca.dot(lam, problem.f(x, u))
+    f, L, M = cp.f(x, u), cp.L(x, u), cp.M(x)
+    H = L + ca.dot(lam, f)
     Hu = ca.gradient(H, u)
     Huu = ca.jacobian(Hu, u)
     steps = newton_steps if ca.depends_on(Huu, u) else 1
@@ -109,28 +127,28 @@ def _functions(problem: Problem, newton_steps: int = 5) -> dict:
     if problem.u_ub is not None:
         us = ca.fmin(us, ca.DM(problem.u_ub))
     Hx = ca.substitute(ca.gradient(H, x), u, us)  # partial dH/dx at u = u*(x, lam)
-    rhs = ca.vertcat(ca.substitute(problem.f(x, u), u, us), -Hx)
-    Mx = ca.gradient(problem.M(x), x)
-    fns = {
-        "u": ca.Function("ustar", [y], [us]),
-        "rhs": ca.Function("rhs", [y], [rhs]),
-        "jac": ca.Function("rhs_jac", [y], [ca.jacobian(rhs, y)]),
-        "L": ca.Function("Ly", [y], [ca.substitute(problem.L(x, u), u, us)]),
-        "M": ca.Function("M", [x], [problem.M(x)]),
-        "Mx": ca.Function("Mx", [x], [Mx]),
-        "Mxx": ca.Function("Mxx", [x], [ca.jacobian(Mx, x)]),
-    }
+    rhs = ca.vertcat(ca.substitute(f, u, us), -Hx)
+    Mx = ca.gradient(M, x)
+    fns = PMPFunctions(
+        u=ca.Function("ustar", [y], [us]),
+        rhs=ca.Function("rhs", [y], [rhs]),
+        jac=ca.Function("rhs_jac", [y], [ca.jacobian(rhs, y)]),
+        L=ca.Function("Ly", [y], [ca.substitute(L, u, us)]),
+        M=cp.M,
+        Mx=cp.Mx,
+        Mxx=ca.Function("Mxx", [x], [ca.jacobian(Mx, x)]),
+    )
     _CACHE[key] = fns
     return fns
 
 
-def _cost(fns: dict, sol, mesh: np.ndarray, n: int) -> float:
+def _cost(fns: PMPFunctions, sol, mesh: np.ndarray, n: int) -> float:
     """M(x(T)) + int L dt by Gauss quadrature per mesh interval of the dense solution."""
     a, b = mesh[:-1, None], mesh[1:, None]
     tq = (0.5 * (a + b) + 0.5 * (b - a) * _GAUSS_T).ravel()
-    Lq = np.asarray(fns["L"](sol(tq))).reshape(-1, _GAUSS_T.size)
+    Lq = np.asarray(fns.L(sol(tq))).reshape(-1, _GAUSS_T.size)
     integral = float(np.sum(0.5 * (b - a).ravel() * (Lq @ _GAUSS_W)))
-    return integral + float(fns["M"](sol(mesh[-1:])[:n]))
+    return integral + float(fns.M(sol(mesh[-1:])[:n]))
 
 
 def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0, tol: float = 1e-6,
@@ -159,34 +177,34 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
         raise ValueError(f"start time t0={t0} must be finite and < T={prob.T}")
     if not (tol > 0 and march_tol > 0 and steps >= 1 and 2 <= nodes <= max_nodes):
         raise ValueError("need tol, march_tol > 0, steps >= 1 and 2 <= nodes <= max_nodes")
-    fns = _functions(prob)
+    fns = pmp_functions(prob)
     n = prob.n
     deadline = None if time_limit is None else tstart + float(time_limit)
 
     def fun(t, y):
         if deadline is not None and time.perf_counter() > deadline:
             raise _Timeout
-        return np.asarray(fns["rhs"](y))
+        return np.asarray(fns.rhs(y))
 
     def fun_jac(t, y):
         k = y.shape[1]
-        return np.asarray(fns["jac"](y)).reshape(2 * n, k, 2 * n).transpose(0, 2, 1)
+        return np.asarray(fns.jac(y)).reshape(2 * n, k, 2 * n).transpose(0, 2, 1)
 
     eye, zero = np.eye(n), np.zeros((n, n))
     dya = np.block([[eye, zero], [zero, zero]])
 
     def make_bc(xs):
         def bc(ya, yb):
-            return np.concatenate([ya[:n] - xs, yb[n:] - np.asarray(fns["Mx"](yb[:n])).ravel()])
+            return np.concatenate([ya[:n] - xs, yb[n:] - np.asarray(fns.Mx(yb[:n])).ravel()])
 
         def bc_jac(ya, yb):
-            return dya, np.block([[zero, zero], [-np.asarray(fns["Mxx"](yb[:n])), eye]])
+            return dya, np.block([[zero, zero], [-np.asarray(fns.Mxx(yb[:n])), eye]])
         return bc, bc_jac
 
     xt = prob.x_target
     mesh = np.linspace(t0, prob.T, nodes)
     # trivial solution at the target, as a "dense solution" callable
-    y_t = np.concatenate([xt, np.asarray(fns["Mx"](xt)).ravel()])
+    y_t = np.concatenate([xt, np.asarray(fns.Mx(xt)).ravel()])
     prev = [(0.0, lambda tt: np.repeat(y_t[:, None], np.size(tt), axis=1))]
     s, ds, calls, iters, nsteps, status, last = 0.0, 1.0 / steps, 0, 0, 0, "failed:not_converged", None
     codes = {1: "failed:max_nodes", 2: "failed:singular", 3: "failed:bc_tol"}
@@ -242,5 +260,5 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
                                 status, nsteps, calls, iters, elapsed)
     y = last.y
     J = _cost(fns, last.sol, last.x, n)
-    return IndirectSolution(prob, x0, t0, last.x, y[:n].T.copy(), np.asarray(fns["u"](y)).T.copy(), y[n:].T.copy(),
+    return IndirectSolution(prob, x0, t0, last.x, y[:n].T.copy(), np.asarray(fns.u(y)).T.copy(), y[n:].T.copy(),
                             J, STATUS_OK, nsteps, calls, iters, time.perf_counter() - tstart, sol=last.sol)

@@ -15,7 +15,6 @@ are reported as inf and counted, never crashing the run.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -116,13 +115,11 @@ _FL_CACHE: dict = {}
 
 def _batched_dynamics(problem, B: int):
     """CasADi function (x (n, B), u (m, B)) -> ([f; L] (n + 1, B)), compiled once per size."""
-    import casadi as ca
+    from factory.compiled import compiled
 
-    key = (json.dumps(problem.describe(), sort_keys=True), B)
+    key = (problem.key(), B)
     if key not in _FL_CACHE:
-        x, u = ca.SX.sym("x", problem.n), ca.SX.sym("u", problem.m)
-        F = ca.Function("fL", [x, u], [ca.vertcat(problem.f(x, u), problem.L(x, u))])
-        _FL_CACHE[key] = F.map(B)
+        _FL_CACHE[key] = compiled(problem).fL.map(B)
     return _FL_CACHE[key]
 
 

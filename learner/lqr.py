@@ -17,6 +17,8 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from factory.compiled import compiled
+
 
 class ZeroController:
     """u(t, x) = u_d (no feedback). Batched: t float, x (B, n) -> (B, m)."""
@@ -34,7 +36,8 @@ def linearise(problem):
     """(A, B, Q, R, S, Qf) of the problem at (x_target, u_d); the cost is x'Qx + u'Ru + 2x'Su."""
     n, m = problem.n, problem.m
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
-    f, L, M = problem.f(x, u), problem.L(x, u), problem.M(x)
+    cp = compiled(problem)
+    f, L, M = cp.f(x, u), cp.L(x, u), cp.M(x)
     fun = ca.Function("lin", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u), ca.hessian(L, x)[0],
                                       ca.hessian(L, u)[0], ca.jacobian(ca.gradient(L, x), u), ca.hessian(M, x)[0]])
     A, B, Lxx, Luu, Lxu, Mxx = (np.array(v) for v in fun(problem.x_target, problem.u_d))

@@ -184,3 +184,88 @@ def test_bounds_set_after_construction_are_not_ignored():
     p.u_lb, p.u_ub = -0.3 * np.ones(3), 0.3 * np.ones(3)
     bounded = solve(p, x0, N=80)
     assert np.abs(bounded.u).max() <= 0.3 + 1e-12 < np.abs(free.u).max()
+
+
+def test_solve_reports_its_strategy_and_takes_guesses():
+    x0 = SAT.sample_x0(1, 13)[0]
+    base = solve(SAT, x0)
+    assert base.method == "direct" and base.intervals == 40
+    assert [(a.method, a.iterations) for a in base.attempts] == [("direct", base.iterations)]
+    near = x0 + 0.01
+    g = base.shifted(near, max_iter=60)
+    assert np.allclose(g.w[base.transcription.ix_bound[0]], near)  # the shift starts at the new state
+    first = solve(SAT, near, guesses=[g], guess_mode="first")
+    cold = solve(SAT, near)
+    assert first.success and first.method == "warm-neighbour" and first.attempts[0].method == "warm-neighbour"
+    assert first.J == pytest.approx(cold.J, rel=1e-8) and first.iterations < cold.iterations
+    # "fallback": the guess only after a failed direct solve (4 iterations are too few)
+    fb = solve(SAT, near, guesses=[g], max_iter=4)
+    assert [a.method for a in fb.attempts] == ["direct", "warm-neighbour"] and fb.method == "warm-neighbour"
+    assert fb.attempts[0].status != "Solve_Succeeded" and fb.iterations == sum(a.iterations for a in fb.attempts)
+    with pytest.raises(ValueError, match="guess_mode"):
+        solve(SAT, near, guesses=[g], guess_mode="sometimes")
+
+
+def test_one_layout_of_the_decision_vector():
+    from factory.collocation import transcription
+
+    tr = transcription(QUAD_S, 5, 3, "radau")
+    ix = np.concatenate([tr.ix_bound.ravel(), tr.ix_x.ravel(), tr.ix_u.ravel()])
+    assert sorted(ix.tolist()) == list(range(tr.nw))
+    ig = np.concatenate([tr.ig_bound.ravel(), tr.ig_coll.ravel()])
+    assert sorted(ig.tolist()) == list(range(tr.ng)) and tr.nlp["g"].shape[0] == tr.ng
+
+
+def test_lagrange_basis():
+    from factory.lagrange import LagrangeBasis, collocation_nodes
+
+    tau = collocation_nodes(4, "legendre")
+    b = LagrangeBasis(tau)
+    s = np.linspace(0, 1, 7)
+    np.testing.assert_allclose(b.at(s), b.values(s), atol=1e-12)
+    np.testing.assert_allclose(b.at(tau), np.eye(5), atol=1e-12)
+    np.testing.assert_allclose(b.at(s).sum(axis=1), 1.0, atol=1e-12)
+    # exact for degree-4 polynomials: p = s^3, p' = 3 s^2, int_0^1 p = 1/4
+    p = tau ** 3
+    np.testing.assert_allclose(p @ b.derivatives(s), 3 * s ** 2, atol=1e-10)
+    assert p @ b.integrals([1.0])[:, 0] == pytest.approx(0.25, rel=1e-12)
+    sym = ca.SX.sym("s")
+    f = ca.Function("f", [sym], [ca.vertcat(*b.at(sym))])
+    np.testing.assert_allclose(np.array(f(0.3)).ravel(), b.at(np.array([0.3]))[0], atol=1e-14)
+
+
+def test_sigint_stops_ipopt_mid_solve():
+    import os
+    import signal
+
+    from factory import interrupt
+
+    x0 = QUAD_L.sample_x0(1, 14)[0]
+    calls = []
+
+    def hook():
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    interrupt.ITERATION_HOOKS.append(hook)
+    try:
+        with pytest.raises(interrupt.Interrupted, match="SIGINT"):
+            solve(QUAD_L, x0, marching="none", max_iter=3000)
+    finally:
+        interrupt.ITERATION_HOOKS.remove(hook)
+    assert len(calls) == 3  # IPOPT stopped at the iteration that saw the signal
+    assert solve(QUAD_L, x0).success  # the flag does not outlive the interrupted call
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(tol=-1.0), "tol"), (dict(tol=float("nan")), "tol"), (dict(tol=float("inf")), "tol"),
+    (dict(max_iter=0), "max_iter"), (dict(defect_tol=float("nan")), "defect_tol"), (dict(defect_tol=0.0), "defect_tol"),
+    (dict(verify_rtol=-1e-9), "verify_rtol"), (dict(march_steps=0), "march_steps"), (dict(restarts=-1), "restarts"),
+    (dict(refine=-1), "refine"), (dict(N=2.5), "N"), (dict(marching="sideways"), "marching"),
+    (dict(verify_method="euler"), "verify_method"), (dict(degree=12), "degree"),
+])
+def test_solver_options_refuse_bad_values(bad, match):
+    with pytest.raises(ValueError, match=match) as e:
+        SolverOptions(**bad).validate()
+    assert "\n" not in str(e.value)

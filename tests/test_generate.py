@@ -203,36 +203,40 @@ def test_merge_cli(tmp_path):
 
 
 def _rows(path):
-    try:
-        with h5py.File(path, "r") as f:
-            return int(f["index"].shape[0])
-    except (OSError, KeyError):
-        return 0
+    with h5py.File(path, "r") as f:
+        return int(f["index"].shape[0])
+
+
+def _wait_for(path, proc, limit=120):
+    """Wait until the run's test hook has created ``path`` (an event, not a guess at timing)."""
+    t_end = time.time() + limit
+    while not os.path.exists(path) and proc.poll() is None and time.time() < t_end:
+        time.sleep(0.02)
+    assert os.path.exists(path), proc.communicate()
 
 
 def test_kill_and_resume(tmp_path):
+    """SIGKILL after the first commit (the run paused by the test hook): the file is readable
+    and the same command resumes it."""
     out = tmp_path / "k.h5"
-    n = 24  # quadrotor small domain: ~0.1-0.3 s a solve, so the kill lands mid-run
+    n = 12
     cmd = [BIN, "generate", "-p", "quad", "--domain", "small", "--points", "11", "--n", str(n), "--jobs", "2",
            "--out", str(out), "--chunk-size", "1", "-q"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    marker = tmp_path / "paused"
+    env = dict(os.environ, OMP_NUM_THREADS="1", OCFACTORY_AFTER_FIRST_COMMIT=f"pause:{marker}")
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    t_end = time.time() + 90
     try:
-        while time.time() < t_end and proc.poll() is None and _rows(out) < 2:
-            time.sleep(0.05)
-        killed_at = _rows(out)
-        assert proc.poll() is None, proc.communicate()
+        _wait_for(marker, proc)
         os.killpg(proc.pid, signal.SIGKILL)  # the whole run: main process and its workers
-        proc.wait(10)
+        proc.wait(30)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert 2 <= killed_at < n
     with h5py.File(out, "r") as f:  # readable after SIGKILL
         partial = f["index"][()]
-    assert len(partial) == len(set(partial.tolist())) < n
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert len(partial) == 1  # the first chunk, committed before the pause
+    env.pop("OCFACTORY_AFTER_FIRST_COMMIT")
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     with h5py.File(out, "r") as f:
         idx = f["index"][()]
@@ -240,6 +244,99 @@ def test_kill_and_resume(tmp_path):
         assert np.allclose(f["requested_x0"][()][idx], f["x0"][()])
         assert (f["status"][()] == 0).mean() > 0.9
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]
+
+
+@pytest.mark.parametrize("jobs, sig", [(1, "INT"), (2, "INT"), (1, "TERM")])
+def test_interrupt_keeps_rows_and_exits_130(tmp_path, jobs, sig):
+    out = tmp_path / "i.h5"
+    cmd = [sys.executable, "-c", "from cli import factory_app; factory_app()", "generate", *SAT, "--n", "6",
+           "--jobs", str(jobs), "--chunk-size", "2", "--out", str(out), "-q"]
+    env = dict(os.environ, OCFACTORY_AFTER_FIRST_COMMIT=sig)
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 130, r.stderr
+    assert "rerun the same command to resume" in r.stderr and "Traceback" not in r.stderr
+    assert _rows(out) == 2  # the first chunk
+    env.pop("OCFACTORY_AFTER_FIRST_COMMIT")
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert sorted(h5py.File(out, "r")["index"][()].tolist()) == list(range(6))
+
+
+def test_sigint_mid_solve_at_jobs_1(tmp_path):
+    """An interrupt inside IPOPT (the default --jobs 1 runs in this process) stops the run;
+    the chunks committed before are kept."""
+    from factory import interrupt
+
+    out = tmp_path / "m.h5"
+    calls = []
+
+    def hook():
+        calls.append(1)
+        if len(calls) == 40:  # in the third solve (each takes ~15 iterations)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    interrupt.ITERATION_HOOKS.append(hook)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            generate("sat", n=6, out=out, points=11, chunk_size=1, flush_interval=0.0, quiet=True)
+    finally:
+        interrupt.ITERATION_HOOKS.remove(hook)
+    assert len(calls) == 40
+    assert 1 <= _rows(out) < 6
+    assert generate("sat", n=6, out=out, points=11, quiet=True)["file_ok"] == 6
+
+
+def test_same_dataset_at_any_jobs(tmp_path):
+    """Chunks and neighbours do not depend on the worker count: with cold solves capped at 4
+    iterations (so the neighbour fallback does the work) --jobs 1 and --jobs 2 give the same rows."""
+    from factory.problems import get_problem
+
+    x0s = get_problem("sat").sample_x0(1, 5) + 0.01 * np.random.default_rng(1).standard_normal((16, 6))
+    np.save(tmp_path / "x0.npy", x0s)
+    got = []
+    for jobs in (1, 2):
+        out = tmp_path / f"j{jobs}.h5"
+        code, text = run("generate", *SAT, "--initial-states", tmp_path / "x0.npy", "--max-iter", 4, "--jobs", jobs,
+                         "--out", out, "-q")
+        assert code == 0, text
+        with h5py.File(out) as f:
+            o = np.argsort(f["index"][()])
+            got.append({k: f[k][()][o] for k in ("index", "x0", "J", "x", "u", "status", "method", "iterations")})
+    methods = json.loads(h5py.File(tmp_path / "j1.h5").attrs["method_codes"])
+    assert [methods[str(c)] for c in got[0]["method"]].count("warm-neighbour") >= 3
+    for k in got[0]:
+        np.testing.assert_array_equal(got[0][k], got[1][k], err_msg=k)
+
+
+def test_bad_options_refused_before_any_file_is_touched(tmp_path):
+    out = tmp_path / "o.h5"
+    cases = [["--tol", -1], ["--tol", "nan"], ["--max-iter", 0], ["--defect-tol", "nan"], ["--start-time", -5],
+             ["--T", "inf"], ["--n", 0], ["--jobs", 0], ["--chunk-size", 0], ["--warm", "sometimes"],
+             ["--degree", 0], ["--scheme", "gauss"], ["--marching", "up"], ["--restarts", -1], ["--refine", -1],
+             ["--points", 1], ["--backend", "mpi"]]
+    for args in cases:
+        code, text = run("generate", *SAT, "--n", 2, "--out", out, *args)
+        assert code == 2, (args, text)
+        assert text.count("\n") <= 2 and "error:" in text and "Traceback" not in text, (args, text)
+        assert not out.exists(), args
+    # an existing file is not touched, and the corrected command then resumes it
+    assert run("generate", *SAT, "--n", 2, "--out", out, "-q")[0] == 0
+    before = digest(out)
+    code, text = run("generate", *SAT, "--n", 2, "--out", out, "--tol", "nan")
+    assert code == 2 and "tol" in text and digest(out) == before
+    code, text = run("generate", *SAT, "--n", 2, "--out", out)
+    assert code == 0 and "2 already done" in text
+    for bad_out in ("/dev/null", str(tmp_path / "nodir" / "x.h5"), str(tmp_path)):
+        code, text = run("generate", *SAT, "--n", 2, "--out", bad_out)
+        assert code == 2 and "error:" in text, (bad_out, text)
+    with pytest.raises(ValueError, match="unknown generate option"):
+        generate("sat", n=2, out=tmp_path / "p.h5", refine=2)
+
+
+def test_progress_reports_counts(tmp_path, capsys):
+    generate("sat", n=2, out=tmp_path / "p.h5", points=11, quiet=False)
+    err = capsys.readouterr().err
+    assert "2/2" in err and "ok 2" in err and "failed 0" in err and "mean" in err
 
 
 def test_dask_local_cluster(tmp_path):
