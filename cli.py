@@ -144,7 +144,7 @@ def generate(
     n: Optional[int] = typer.Option(None, "--n", help="trajectories (sampled uniformly from the domain; "
                                                      "with --initial-states: use the first n)"),
     jobs: int = typer.Option(_GO.jobs, "--jobs", "-j", help="worker processes (loky) or parallel tasks (dask)"),
-    seed: int = typer.Option(0, help="seed of the sampled initial states"),
+    seed: Optional[int] = typer.Option(None, help="seed of the sampled initial states [0]"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
     T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
     initial_states: Optional[str] = typer.Option(None, "--initial-states",

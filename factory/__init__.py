@@ -1,6 +1,8 @@
 """ocfactory: open-loop optimal control solutions at scale (CasADi collocation + IPOPT)."""
 from .problems import Problem, get_problem
-from .collocation import Solution, SolverOptions, solve
+from .options import GenerateOptions, SolverOptions
+from .collocation import Guess, Solution, solve
 
 __version__ = "0.1.0"
-__all__ = ["Problem", "get_problem", "solve", "Solution", "SolverOptions", "__version__"]
+__all__ = ["Problem", "get_problem", "solve", "Solution", "Guess", "SolverOptions", "GenerateOptions",
+           "__version__"]

@@ -28,7 +28,7 @@ import os
 import signal
 import time
 from dataclasses import asdict, dataclass, replace
-from typing import Any, Iterator
+from typing import Iterator
 
 import numpy as np
 
@@ -36,13 +36,12 @@ from . import dataset as ds
 from . import interrupt
 from .collocation import Solution, solve
 from .files import check_output
-from .options import (CHUNK_DIVISOR, DEFAULT_POINTS, DEFAULT_WARM_MAX_ITER, DEFAULT_WARM_RADIUS, MAX_CHUNK,
-                      WARM_MODES, GenerateOptions, SolverOptions)
+from .options import CHUNK_DIVISOR, MAX_CHUNK, GenerateOptions, SolverOptions
 from .problems import Problem, from_description, get_problem
 from .progress import Progress
 
-__all__ = ["generate", "GenerateOptions", "chain_order", "chunks", "domain_scale", "load_initial_states",
-           "solve_chunk", "DEFAULT_POINTS", "DEFAULT_WARM_RADIUS", "DEFAULT_WARM_MAX_ITER", "WARM_MODES"]
+__all__ = ["generate", "GenerateOptions", "ChunkSpec", "ClusterLost", "chain_order", "chunks", "domain_scale",
+           "load_initial_states", "plan", "solve_chunk"]
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "BLIS_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")

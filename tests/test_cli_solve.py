@@ -38,3 +38,41 @@ def test_demo_runs():
     r = runner.invoke(factory_app, ["demo", "--count", "1"])
     assert r.exit_code == 0, r.output
     assert r.output.count(" ok ") == 3
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--tol", "-1"], "tol"), (["--tol", "nan"], "tol"), (["--max-iter", "0"], "max_iter"),
+    (["--defect-tol", "nan"], "defect_tol"), (["--T", "inf"], "T must be > 0"), (["--t0", "-5"], "start time"),
+    (["--degree", "0"], "degree"), (["--scheme", "gauss"], "scheme"), (["--N", "0"], "N must be"),
+])
+def test_solve_bad_options(args, msg):
+    r = runner.invoke(factory_app, ["solve", "--problem", "sat", "--x0", "0.1,0,0,0,0,0", *args])
+    assert r.exit_code == 2, r.output
+    assert msg in r.output and "Traceback" not in r.output
+
+
+def test_solve_plot_path_checked_before_solving(tmp_path, monkeypatch):
+    import factory
+
+    monkeypatch.setattr(factory, "solve", lambda *a, **k: pytest.fail("solved before checking --plot"))
+    for bad in (tmp_path / "no" / "s.png", tmp_path, "/dev/null"):
+        r = runner.invoke(factory_app, ["solve", "--problem", "sat", "--x0", "0.1,0,0,0,0,0", "--plot", str(bad)])
+        assert r.exit_code == 2 and "error:" in r.output, (bad, r.output)
+
+
+def test_solve_ctrl_c_mid_ipopt_exits_130():
+    import os
+    import signal
+
+    from factory import interrupt
+
+    def hook():
+        os.kill(os.getpid(), signal.SIGINT)
+
+    interrupt.ITERATION_HOOKS.append(hook)
+    try:
+        r = runner.invoke(factory_app, ["solve", "--problem", "quad", "--x0", "1,2,3,0,0,0,0.1,0.1,0.1,0,0,0"])
+    finally:
+        interrupt.ITERATION_HOOKS.remove(hook)
+    assert r.exit_code == 130, r.output
+    assert "interrupted" in r.output

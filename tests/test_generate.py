@@ -351,6 +351,20 @@ def test_dask_local_cluster(tmp_path):
         assert sorted(f["index"][()]) == [0, 1, 2] and (f["status"][()] == 0).all()
 
 
+def test_dask_without_workers_fails_with_a_clear_message(tmp_path):
+    """A cluster with no worker (all lost) fails the run after dask_timeout; the file keeps its rows."""
+    distributed = pytest.importorskip("distributed")
+    from factory.generate import ClusterLost
+
+    out = tmp_path / "d0.h5"
+    with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1", dashboard_address=None) as cluster:
+        with pytest.raises(ClusterLost, match="lost all its workers"):
+            generate("sat", n=2, out=out, points=11, jobs=2, backend="dask", scheduler=cluster.scheduler_address,
+                     dask_timeout=0.5, quiet=True)
+    with h5py.File(out) as f:  # readable; the request is recorded, so the same command resumes
+        assert f["index"].shape == (0,) and f["requested_x0"].shape == (2, 6)
+
+
 def test_neighbour_rescues_failed_cold_solves(tmp_path):
     """warm "fallback": cold solves capped at 4 iterations fail; the nearest solved neighbour
     (shifted) converges within the cap, far cheaper than marching."""
