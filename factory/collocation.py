@@ -35,6 +35,9 @@ __all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transc
 STATUS_OK = "ok"
 #: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
 GUESS_MODES = ("fallback", "first", "best")
+#: IPOPT iterations between two calls of the interrupt check (each call costs ~0.4 ms of array
+#: conversions: every iteration would add ~3 % to a quadrotor solve; a stop still comes within ms).
+CALLBACK_STEP = 5
 
 
 @dataclass(frozen=True)
@@ -246,7 +249,7 @@ class Transcription:
                               "mu_init": 1e-6})
             stop = interrupt.stop_callback(self.nw, self.ng, self.problem.n + 1)
             S = ca.nlpsol("colloc", "ipopt", self.nlp, {"ipopt": ipopt, "print_time": False, "expand": True,
-                                                        "iteration_callback": stop})
+                                                        "iteration_callback": stop, "iteration_callback_step": CALLBACK_STEP})
             self._solvers[key] = (S, stop)  # the callback must live as long as the solver
         return self._solvers[key][0]
 

@@ -272,7 +272,7 @@ def test_sigint_mid_solve_at_jobs_1(tmp_path):
 
     def hook():
         calls.append(1)
-        if len(calls) == 40:  # in the third solve (each takes ~15 iterations)
+        if len(calls) == 8:  # in the third solve (each takes ~15 iterations, a check every 5)
             os.kill(os.getpid(), signal.SIGINT)
 
     interrupt.ITERATION_HOOKS.append(hook)
@@ -281,7 +281,7 @@ def test_sigint_mid_solve_at_jobs_1(tmp_path):
             generate("sat", n=6, out=out, points=11, chunk_size=1, flush_interval=0.0, quiet=True)
     finally:
         interrupt.ITERATION_HOOKS.remove(hook)
-    assert len(calls) == 40
+    assert len(calls) == 8
     assert 1 <= _rows(out) < 6
     assert generate("sat", n=6, out=out, points=11, quiet=True)["file_ok"] == 6
 
