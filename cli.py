@@ -70,7 +70,7 @@ _SO, _GO = _SolverOpts(), _GenOpts()  # the defaults of the factory's commands
 
 def _interrupted(e: KeyboardInterrupt, resume: str):
     """Ctrl-C / SIGTERM: say how to resume, exit 130."""
-    typer.echo(f"interrupted ({e}); {resume}", err=True)
+    typer.echo(f"{str(e) or 'interrupted'}; {resume}", err=True)
     raise typer.Exit(130)
 
 
