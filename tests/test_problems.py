@@ -101,8 +101,11 @@ def test_registry_names_and_errors():
     assert get_problem("quadrotor", domain="small", T=8).T == 8.0
     with pytest.raises(ValueError, match="unknown problem"):
         get_problem("nope")
-    with pytest.raises(ValueError, match="T must be > 0"):
-        get_problem("sat", T=0)
+    for bad_T in (0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="T must be > 0 and finite"):
+            get_problem("sat", T=bad_T)
+    with pytest.raises(ValueError, match="T must be > 0 and finite"):
+        get_problem(get_problem("sat"), T=float("inf"))  # a re-timed instance too
     with pytest.raises(ValueError, match="domain"):
         get_problem("quad", domain="medium")
     with pytest.raises(ValueError, match="no domain"):
