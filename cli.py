@@ -152,7 +152,9 @@ def generate(
     start_time: float = typer.Option(0.0, "--start-time", help="start time t0: solve on [t0, T]"),
     points: int = typer.Option(_GO.points, "--points", help="samples per trajectory (K equally spaced times t0..T)"),
     backend: str = typer.Option(_GO.backend, help="loky (local processes) | dask (a dask.distributed cluster)"),
-    scheduler: Optional[str] = typer.Option(None, help="dask scheduler address, e.g. tcp://HOST:8786"),
+    scheduler: Optional[str] = typer.Option(_GO.scheduler, help="dask scheduler address, e.g. tcp://HOST:8786"),
+    dask_timeout: float = typer.Option(_GO.dask_timeout, "--dask-timeout",
+                                       help="seconds without any dask worker before the run fails"),
     N: Optional[int] = typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
     degree: int = typer.Option(_SO.degree, help="collocation degree"),
     scheme: str = typer.Option(_SO.scheme, help="legendre|radau"),
@@ -166,9 +168,9 @@ def generate(
     refine: int = typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
     chunk_size: Optional[int] = typer.Option(_GO.chunk_size, "--chunk-size",
                                              help="states per worker task (default: guided)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing file made otherwise"),
-    append: bool = typer.Option(False, "--append", help="add other initial states to an existing file"),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or summary"),
+    overwrite: bool = typer.Option(_GO.overwrite, "--overwrite", help="replace an existing file made otherwise"),
+    append: bool = typer.Option(_GO.append, "--append", help="add other initial states to an existing file"),
+    quiet: bool = typer.Option(_GO.quiet, "--quiet", "-q", help="no progress bar or summary"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
     from factory.generate import ClusterLost, generate as _generate, load_initial_states
@@ -176,8 +178,8 @@ def generate(
     # every option is validated before any file is read or written
     opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
                        restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
-    gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, warm=warm, chunk_size=chunk_size,
-                   overwrite=overwrite, append=append, quiet=quiet).validate()
+    gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, dask_timeout=dask_timeout, warm=warm,
+                   chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet).validate()
     if n is not None and n <= 0:
         raise ValueError(f"--n must be >= 1, got {n}")
     if initial_states is None and n is None:

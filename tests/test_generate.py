@@ -313,7 +313,8 @@ def test_bad_options_refused_before_any_file_is_touched(tmp_path):
     cases = [["--tol", -1], ["--tol", "nan"], ["--max-iter", 0], ["--defect-tol", "nan"], ["--start-time", -5],
              ["--T", "inf"], ["--n", 0], ["--jobs", 0], ["--chunk-size", 0], ["--warm", "sometimes"],
              ["--degree", 0], ["--scheme", "gauss"], ["--marching", "up"], ["--restarts", -1], ["--refine", -1],
-             ["--points", 1], ["--backend", "mpi"]]
+             ["--points", 1], ["--backend", "mpi"], ["--backend", "dask", "--scheduler", "tcp://127.0.0.1:9",
+                                                      "--dask-timeout", 0], ["--scheduler", "tcp://127.0.0.1:9"]]
     for args in cases:
         code, text = run("generate", *SAT, "--n", 2, "--out", out, *args)
         assert code == 2, (args, text)
