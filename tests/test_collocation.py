@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from factory import SolverOptions, get_problem, solve
-from factory.collocation import get_transcription, verify
+from dataclasses import replace
+
+from factory.collocation import verify
 from factory.problems import LinearQuadratic
 
 SAT = get_problem("sat")
@@ -56,7 +58,7 @@ def test_random_states_converge_and_satisfy_pmp(p):
         # PMP: dH/du = L_u + lambda^T f_u = 0, to round-off at the collocation points and to
         # discretisation accuracy at the interval boundaries (extrapolated u, continuity costate)
         r = np.abs(_dH_du(p, sol))
-        N = get_transcription(p, sol._key).N
+        N = sol.intervals
         boundary = np.isclose(sol.t[:, None], np.linspace(0, p.T, N + 1)[None]).any(axis=1)
         scale = max(np.abs(sol.u - p.u_d).max(), 1e-3)
         assert r[~boundary].max() < 1e-9 * max(scale, 1.0)
@@ -78,10 +80,10 @@ def test_corrupted_solution_is_caught():
     x0 = SAT.sample_x0(1, 4)[0]
     sol = solve(SAT, x0)
     assert verify(SAT, sol) < 1e-5 and verify(SAT, sol, method="scipy") < 1e-5
-    tr = get_transcription(SAT, sol._key)
-    bad = sol._w.copy()
+    tr = sol.transcription
+    bad = sol.w.copy()
     bad[tr.ix_u[5]] += 0.05  # a small control error on one interval
-    sol._w = bad
+    sol._nlp = replace(sol._nlp, w=bad)
     assert verify(SAT, sol) > 1e-4
     assert verify(SAT, sol, method="scipy") > 1e-4
 
@@ -127,10 +129,10 @@ def test_control_bounds_are_respected():
     sol = solve(p, x0, N=80)  # the saturated control has kinks: finer intervals
     free = solve(SAT, x0)
     assert sol.success, (sol.status, sol.defect)
-    tr = get_transcription(p, sol._key)
-    assert np.abs(sol._w[tr.ix_u]).max() <= 0.2 + 1e-6  # at the collocation points
+    tr = sol.transcription
+    assert np.abs(sol.w[tr.ix_u]).max() <= 0.2 + 1e-6  # at the collocation points
     assert np.abs(sol.u).max() <= 0.2 + 1e-12  # reported values are clipped
-    assert np.abs(sol._w[tr.ix_u]).max() >= 0.2 - 1e-6  # the bound is active
+    assert np.abs(sol.w[tr.ix_u]).max() >= 0.2 - 1e-6  # the bound is active
     assert sol.J > free.J
 
 
@@ -170,7 +172,8 @@ def test_failed_verification_is_refined():
     assert coarse.status == "failed:verification"
     fine = solve(SAT, x0, N=10, refine=2, defect_tol=1e-6)
     assert fine.success and fine.method.endswith("+refined")
-    assert get_transcription(SAT, fine._key).N in (20, 40)
+    assert fine.intervals in (20, 40) and fine.transcription.N == fine.intervals
+    assert [a.method for a in fine.attempts][-1] == "refine"
     assert fine.J == pytest.approx(solve(SAT, x0).J, rel=1e-6)
 
 
@@ -181,3 +184,88 @@ def test_bounds_set_after_construction_are_not_ignored():
     p.u_lb, p.u_ub = -0.3 * np.ones(3), 0.3 * np.ones(3)
     bounded = solve(p, x0, N=80)
     assert np.abs(bounded.u).max() <= 0.3 + 1e-12 < np.abs(free.u).max()
+
+
+def test_solve_reports_its_strategy_and_takes_guesses():
+    x0 = SAT.sample_x0(1, 13)[0]
+    base = solve(SAT, x0)
+    assert base.method == "direct" and base.intervals == 40
+    assert [(a.method, a.iterations) for a in base.attempts] == [("direct", base.iterations)]
+    near = x0 + 0.01
+    g = base.shifted(near, max_iter=60)
+    assert np.allclose(g.w[base.transcription.ix_bound[0]], near)  # the shift starts at the new state
+    first = solve(SAT, near, guesses=[g], guess_mode="first")
+    cold = solve(SAT, near)
+    assert first.success and first.method == "warm-neighbour" and first.attempts[0].method == "warm-neighbour"
+    assert first.J == pytest.approx(cold.J, rel=1e-8) and first.iterations < cold.iterations
+    # "fallback": the guess only after a failed direct solve (4 iterations are too few)
+    fb = solve(SAT, near, guesses=[g], max_iter=4)
+    assert [a.method for a in fb.attempts] == ["direct", "warm-neighbour"] and fb.method == "warm-neighbour"
+    assert fb.attempts[0].status != "Solve_Succeeded" and fb.iterations == sum(a.iterations for a in fb.attempts)
+    with pytest.raises(ValueError, match="guess_mode"):
+        solve(SAT, near, guesses=[g], guess_mode="sometimes")
+
+
+def test_one_layout_of_the_decision_vector():
+    from factory.collocation import transcription
+
+    tr = transcription(QUAD_S, 5, 3, "radau")
+    ix = np.concatenate([tr.ix_bound.ravel(), tr.ix_x.ravel(), tr.ix_u.ravel()])
+    assert sorted(ix.tolist()) == list(range(tr.nw))
+    ig = np.concatenate([tr.ig_bound.ravel(), tr.ig_coll.ravel()])
+    assert sorted(ig.tolist()) == list(range(tr.ng)) and tr.nlp["g"].shape[0] == tr.ng
+
+
+def test_lagrange_basis():
+    from factory.lagrange import LagrangeBasis, collocation_nodes
+
+    tau = collocation_nodes(4, "legendre")
+    b = LagrangeBasis(tau)
+    s = np.linspace(0, 1, 7)
+    np.testing.assert_allclose(b.at(s), b.values(s), atol=1e-12)
+    np.testing.assert_allclose(b.at(tau), np.eye(5), atol=1e-12)
+    np.testing.assert_allclose(b.at(s).sum(axis=1), 1.0, atol=1e-12)
+    # exact for degree-4 polynomials: p = s^3, p' = 3 s^2, int_0^1 p = 1/4
+    p = tau ** 3
+    np.testing.assert_allclose(p @ b.derivatives(s), 3 * s ** 2, atol=1e-10)
+    assert p @ b.integrals([1.0])[:, 0] == pytest.approx(0.25, rel=1e-12)
+    sym = ca.SX.sym("s")
+    f = ca.Function("f", [sym], [ca.vertcat(*b.at(sym))])
+    np.testing.assert_allclose(np.array(f(0.3)).ravel(), b.at(np.array([0.3]))[0], atol=1e-14)
+
+
+def test_sigint_stops_ipopt_mid_solve():
+    import os
+    import signal
+
+    from factory import interrupt
+
+    x0 = QUAD_L.sample_x0(1, 14)[0]
+    calls = []
+
+    def hook():
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    interrupt.ITERATION_HOOKS.append(hook)
+    try:
+        with pytest.raises(interrupt.Interrupted, match="SIGINT"):
+            solve(QUAD_L, x0, marching="none", max_iter=3000)
+    finally:
+        interrupt.ITERATION_HOOKS.remove(hook)
+    assert len(calls) == 3  # IPOPT stopped at the iteration that saw the signal
+    assert solve(QUAD_L, x0).success  # the flag does not outlive the interrupted call
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(tol=-1.0), "tol"), (dict(tol=float("nan")), "tol"), (dict(tol=float("inf")), "tol"),
+    (dict(max_iter=0), "max_iter"), (dict(defect_tol=float("nan")), "defect_tol"), (dict(defect_tol=0.0), "defect_tol"),
+    (dict(verify_rtol=-1e-9), "verify_rtol"), (dict(march_steps=0), "march_steps"), (dict(restarts=-1), "restarts"),
+    (dict(refine=-1), "refine"), (dict(N=2.5), "N"), (dict(marching="sideways"), "marching"),
+    (dict(verify_method="euler"), "verify_method"), (dict(degree=12), "degree"),
+])
+def test_solver_options_refuse_bad_values(bad, match):
+    with pytest.raises(ValueError, match=match) as e:
+        SolverOptions(**bad).validate()
+    assert "\n" not in str(e.value)
