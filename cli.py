@@ -1,55 +1,137 @@
 """Command-line entry points: ``ocfactory`` (open-loop solutions, datasets) and ``oclearn``.
 
-Every command turns bad input (ValueError, missing files) into one line on stderr and exit
-code 2, never a traceback.
+Global options go before the command name (``ocfactory -q generate ...``): ``--version``,
+``-q/--quiet`` (errors only) and ``-v/--verbose`` (tracebacks of internal errors too); they set
+:func:`factory.progress.set_verbosity`, which every command's progress reporter obeys.
+
+Every command is wrapped by :func:`cli_errors`: bad input (ValueError, OSError, KeyError, a
+refused output path, a full disk) is one line ``error: ...`` on stderr and exit code 2, Ctrl-C
+says how to resume and exits 130, anything else is one line ``error: internal error: ...`` and
+exit code 1 (the traceback only with ``-v``); never a traceback otherwise. Usage errors of the
+command line itself (an unknown option, ``--n abc``) are one ``error:`` line and exit code 2 too.
 """
 from __future__ import annotations
 
 import functools
 import os
 import sys
-from typing import Optional
+import traceback
+from typing import Any, Optional, Sequence
 
 import typer
+from typer.core import TyperGroup
 
-factory_app = typer.Typer(add_completion=False, no_args_is_help=True,
+from factory import __version__
+from factory.files import DiskFull, OutputError
+from factory.progress import set_verbosity, verbosity
+
+INTERRUPTED = "interrupted; rerun the same command to resume"
+# click's base of usage errors, as typer raises them (recent typer versions vendor click)
+_ClickException = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
+class _OneLineErrors(TyperGroup):
+    """Usage errors of the command line as one ``error: ...`` line on stderr (exit code 2)."""
+
+    def main(self, args: Optional[Sequence[str]] = None, prog_name: Optional[str] = None,
+             complete_var: Optional[str] = None, standalone_mode: bool = True, **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _ClickException as e:
+            ctx = getattr(e, "ctx", None)
+            if type(e).__name__ == "NoArgsIsHelpError":  # the bare command: its help (rich prints it itself)
+                if e.format_message().strip():
+                    typer.echo(e.format_message())
+                sys.exit(0)
+            hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+            typer.echo(f"error: {e.format_message().strip()}{hint}", err=True)
+            sys.exit(e.exit_code)
+        except typer.Abort:
+            typer.echo(f"error: {INTERRUPTED}", err=True)
+            sys.exit(130)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+factory_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors,
                           help="ocfactory: solve open-loop optimal control problems and build HDF5 datasets.")
-learn_app = typer.Typer(add_completion=False, no_args_is_help=True,
+learn_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors,
                         help="oclearn: train, fine-tune and evaluate neural feedback controllers.")
 
 
+def _version_option(prog: str):
+    def show(value: bool) -> None:
+        if value:
+            typer.echo(f"{prog} {__version__}")
+            raise typer.Exit()
+
+    return typer.Option(False, "--version", callback=show, is_eager=True, help="print the version and exit")
+
+
+_QUIET = typer.Option(False, "--quiet", "-q", help="errors only: no progress or summaries (before the command)")
+_VERBOSE = typer.Option(False, "--verbose", "-v", help="more output, tracebacks of internal errors (before the command)")
+
+
+def _set_verbosity(quiet: bool, verbose: bool) -> None:
+    if quiet and verbose:
+        raise typer.BadParameter("--quiet and --verbose exclude each other")
+    set_verbosity(0 if quiet else 2 if verbose else 1)
+
+
 @factory_app.callback()
-def _factory_main():
+def _factory_main(version: bool = _version_option("ocfactory"), quiet: bool = _QUIET, verbose: bool = _VERBOSE):
     """ocfactory: solve open-loop optimal control problems and build HDF5 datasets."""
+    _set_verbosity(quiet, verbose)
 
 
 @learn_app.callback()
-def _learn_main():
+def _learn_main(version: bool = _version_option("oclearn"), quiet: bool = _QUIET, verbose: bool = _VERBOSE):
     """oclearn: train, fine-tune and evaluate neural feedback controllers."""
+    _set_verbosity(quiet, verbose)
 
 
 def fail(msg: str, code: int = 2):
+    """Print ``error: msg`` on stderr and exit with ``code``."""
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(code)
 
 
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
 def cli_errors(fn):
-    """Decorator: ValueError / OSError / KeyError -> one-line error, exit code 2."""
+    """Decorator of every command: exceptions -> one line on stderr and an exit code.
+
+    ValueError (a refused output path included), OSError (a full disk included) and KeyError:
+    exit code 2. KeyboardInterrupt: how to resume (the exception's own message if it carries
+    one), exit code 130. Anything else: ``error: internal error: <Type>: <msg>``, exit code 1,
+    with the traceback above it only at verbosity 2 (``-v``).
+    """
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
         try:
             return fn(*a, **kw)
-        except (typer.Exit, typer.Abort, SystemExit):
+        except (typer.Exit, typer.Abort, _ClickException, SystemExit):
             raise
-        except (ValueError, OSError, KeyError) as e:
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            fail(msg)
+        except KeyboardInterrupt as e:
+            fail(str(e).strip() or INTERRUPTED, 130)
+        except (DiskFull, OutputError, ValueError, OSError, KeyError) as e:
+            fail(_first_line(e))
+        except Exception as e:  # noqa: BLE001 - the last line of defence: no traceback for users
+            if verbosity() >= 2:
+                traceback.print_exc()
+            fail(f"internal error: {type(e).__name__}: {_first_line(e)} (rerun with -v for the traceback)", 1)
 
+    wrapper.cli_errors = True  # marks a wrapped command (tests check that every command is)
     return wrapper
 
 
 def parse_floats(text: str, what: str) -> list[float]:
+    """Comma- (or semicolon-) separated numbers; ValueError naming ``what`` otherwise."""
     try:
         return [float(v) for v in text.replace(";", ",").split(",") if v.strip()]
     except ValueError:
@@ -57,6 +139,7 @@ def parse_floats(text: str, what: str) -> list[float]:
 
 
 def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
+    """The problem named on the command line (an alias, ``module:Class`` or an entry point)."""
     from factory.problems import get_problem
 
     return get_problem(problem, domain=domain, T=T)
@@ -467,14 +550,6 @@ def learn_demo(
     if min(n_train, n_val, jobs, epochs, finetune_batch) <= 0 or finetune_iters < 0:
         raise ValueError("sizes must be positive")
     run_demo(DemoConfig(out, n_train, n_val, jobs, epochs, finetune_iters, finetune_batch, seed), echo=typer.echo)
-
-
-def main_factory():  # pragma: no cover
-    factory_app()
-
-
-def main_learn():  # pragma: no cover
-    learn_app()
 
 
 if __name__ == "__main__":  # pragma: no cover
