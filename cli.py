@@ -138,6 +138,12 @@ def parse_floats(text: str, what: str) -> list[float]:
         raise ValueError(f"{what} must be comma-separated numbers, got {text!r}") from None
 
 
+def _command_line(prog: str, command: str) -> str:
+    """The command as typed (global options before it kept), for reports."""
+    argv = sys.argv[1:]
+    return " ".join([prog, *argv]) if command in argv else f"{prog} {command}"
+
+
 def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
     """The problem named on the command line (an alias, ``module:Class`` or an entry point)."""
     from factory.problems import get_problem
@@ -440,38 +446,42 @@ def export(
 
 
 # --------------------------------------------------------------------------- oclearn evaluate
+# unset options take EvalConfig's defaults (the numbers in the help are checked against it by the tests)
 @learn_app.command()
 @cli_errors
 def evaluate(
     policy: list[str] = typer.Option([], "--policy", help="policy checkpoint (repeat for several)"),
+    label: list[str] = typer.Option([], "--label", help="name of each --policy in the report, in order "
+                                                        "(default: the file names)"),
     data: Optional[str] = typer.Option(None, "--data", help="ocfactory HDF5 file of validation states with J*"),
-    out: str = typer.Option("report", "--out", help="report directory"),
-    noise: str = typer.Option("0", "--noise", help="noise levels sigma, comma-separated"),
-    baselines: str = typer.Option("zero,lqr", "--baselines", help="zero,lqr or '' for none"),
-    seed: int = typer.Option(0, "--seed"),
+    out: str = typer.Option("report", "--out", help="report folder"),
+    noise: Optional[str] = typer.Option(None, "--noise", help="noise levels sigma, comma-separated [0]"),
+    baselines: Optional[str] = typer.Option(None, "--baselines", help="zero,lqr or '' for none [zero,lqr]"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="seed of the noise [0]"),
     initial_states: Optional[str] = typer.Option(None, "--initial-states", help=".npy/.csv initial states"),
     reference_costs: Optional[str] = typer.Option(None, "--reference-costs", help=".npy/.csv optimal costs"),
     problem: Optional[str] = typer.Option(None, "--problem", help="problem (default: from the data or policy)"),
     domain: Optional[str] = typer.Option(None, help="problem domain"),
     T: Optional[float] = typer.Option(None, "--T", help="final time"),
-    rtol: float = typer.Option(1e-10, help="evaluation integrator tolerance (DOP853, rtol = atol)"),
-    noise_rate: float = typer.Option(50.0, help="zero-order-hold rate of the noise [Hz]"),
+    rtol: Optional[float] = typer.Option(None, help="evaluation integrator tolerance (DOP853, rtol = atol) [1e-10]"),
+    noise_rate: Optional[float] = typer.Option(None, help="zero-order-hold rate of the noise [Hz] [50]"),
 ):
     """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV."""
-    from learner.evaluation import EvalConfig, run_evaluation
-
-    noises = parse_floats(noise, "--noise")
-    if any(s < 0 for s in noises) or not noises:
-        raise ValueError("--noise levels must be >= 0")
-    prob = make_problem(problem, domain, T) if problem else None
-    cfg = EvalConfig(rtol=rtol, atol=rtol, noise_rate=noise_rate, seed=seed)
-    ev = run_evaluation(policy, data, out, noises, [b.strip() for b in baselines.split(",") if b.strip()],
-                        seed, initial_states, reference_costs, prob, config=cfg, echo=typer.echo,
-                        command="oclearn evaluate " + " ".join(sys.argv[2:]))
+    from learner.evaluation import EvalConfig, evaluate_policies
     from learner.report import markdown_table
 
-    typer.echo(markdown_table(ev["results"]))
-    typer.echo(f"report written to {out}/")
+    given = {"rtol": rtol, "atol": rtol, "noise_rate": noise_rate, "seed": seed,
+             "noises": None if noise is None else tuple(parse_floats(noise, "--noise")),
+             "baselines": None if baselines is None else tuple(b for b in baselines.split(",") if b.strip())}
+    cfg = EvalConfig(**{k: v for k, v in given.items() if v is not None}).validate()
+    prob = make_problem(problem, domain, T) if problem else None
+    talk = verbosity() > 0
+    ev = evaluate_policies(policy, data, out, cfg, labels=label, initial_states=initial_states,
+                           reference_costs=reference_costs, problem=prob, echo=typer.echo if talk else None,
+                           command=_command_line("oclearn", "evaluate"))
+    if talk:
+        typer.echo(markdown_table(ev["results"]))
+        typer.echo(f"report written to {out}/")
 
 
 # --------------------------------------------------------------------------- oclearn adaptive

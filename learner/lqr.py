@@ -1,4 +1,5 @@
-"""Baseline controllers: zero control (u = u_d) and finite-horizon LQR.
+"""Baseline controllers: zero control (u = u_d) and finite-horizon LQR, both saturated to the
+problem's control bounds when it has them (np.clip to u_lb / u_ub).
 
 The LQR is designed on the linearisation at the target (x = x_target, u = u_d) with the
 problem's own weights (the second-order expansion of L and M there):
@@ -9,13 +10,15 @@ problem's own weights (the second-order expansion of L and M there):
 
 The Riccati ODE is integrated backward with scipy's DOP853 (rtol 1e-10) and K(t) is read off
 its dense output.  Note u_d: the paper writes u = -K(t) x, i.e. without the hover thrust, which
-explains its poor quadrotor LQR numbers (SPEC.md).
+explains its poor quadrotor LQR numbers (docs/conventions.md).
 """
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
+
+from .evaluation import saturate
 
 
 class ZeroController:
@@ -24,10 +27,11 @@ class ZeroController:
     name = "zero"
 
     def __init__(self, problem):
+        self.problem = problem
         self.u_d = np.asarray(problem.u_d, float)
 
     def __call__(self, t, x):
-        return np.broadcast_to(self.u_d, (np.shape(x)[0], self.u_d.size)).copy()
+        return saturate(self.problem, np.broadcast_to(self.u_d, (np.shape(x)[0], self.u_d.size)).copy())
 
 
 def linearise(problem):
@@ -42,7 +46,8 @@ def linearise(problem):
 
 
 class LQRController:
-    """Finite-horizon LQR u = u_d - K(t)(x - x_target) on [t0, T]. Batched like ZeroController."""
+    """Finite-horizon LQR u = sat(u_d - K(t)(x - x_target)) on [t0, T] (sat: the control bounds, if
+    any; the gain ignores them). Batched like ZeroController."""
 
     name = "lqr"
 
@@ -76,4 +81,4 @@ class LQRController:
         return self._Rinv @ (self._B.T @ self.P(t) + self._S.T)
 
     def __call__(self, t, x):
-        return self.u_d - (np.asarray(x, float) - self.x_target) @ self.K(float(t)).T
+        return saturate(self.problem, self.u_d - (np.asarray(x, float) - self.x_target) @ self.K(float(t)).T)

@@ -1,12 +1,19 @@
-"""Evaluation reports: Markdown and JSON tables, per-state CSV, CDF and trajectory plots."""
+"""Evaluation reports: Markdown and JSON tables, per-state CSV, CDF and trajectory plots.
+
+Every file is written atomically (:func:`factory.files.atomic_write`): a reader sees the old
+file or the new one, never a part, and a full disk is a one-line :class:`factory.files.DiskFull`.
+"""
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
 
 import numpy as np
+
+from factory.files import atomic_write, check_output_dir, write_text
 
 COLUMNS = ("mean", "std", "max", "min", "median", "p90")
 
@@ -18,14 +25,28 @@ def _fmt(v) -> str:
 
 
 def markdown_table(results: list[dict]) -> str:
-    head = "| controller | sigma | " + " | ".join(COLUMNS) + " | blown up | states | seconds |"
-    sep = "|" + "---|" * (len(COLUMNS) + 5)
+    """One row per (controller, sigma): ratio statistics, blown-up closed loops, states whose
+    reference is not optimal (ratio below 1 - (1e-6 + defect)), states, seconds."""
+    head = ("| controller | sigma | " + " | ".join(COLUMNS)
+            + " | blown up | ref. not optimal | states | seconds |")
+    sep = "|" + "---|" * (len(COLUMNS) + 6)
     rows = [head, sep]
     for r in results:
         st = r["stats"]
         rows.append(f"| {r['controller']} | {r['sigma']:g} | " + " | ".join(_fmt(st[c]) for c in COLUMNS)
-                    + f" | {st['n_inf']} | {st['n']} | {r['seconds']:.1f} |")
+                    + f" | {st['n_inf']} | {st['n_ref_not_optimal']} | {st['n']} | {r['seconds']:.1f} |")
     return "\n".join(rows)
+
+
+def _not_optimal_lines(results: list[dict]) -> list[str]:
+    bad = [r for r in results if r["stats"]["n_ref_not_optimal"]]
+    if not bad:
+        return []
+    return ["**Reference not optimal**: a closed loop cost less than the reference optimum by more than "
+            "1e-6 + the reference's verification defect on these states (a local minimum or an inexact "
+            "solve; they are not a better controller):", ""] + [
+        f"- {r['controller']}, sigma {r['sigma']:g}: {r['stats']['n_ref_not_optimal']} states, lowest ratio "
+        f"{_fmt(float(np.min(r['ratio'])))}" for r in bad] + [""]
 
 
 def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarray, meta: dict,
@@ -33,7 +54,7 @@ def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarr
     """Write report.md, report.json, costs.csv, cdf_sigma*.png (and trajectories.png).
 
     Returns {name: path} of the files written."""
-    os.makedirs(out_dir, exist_ok=True)
+    os.makedirs(check_output_dir(out_dir, "report folder"), exist_ok=True)
     results = evaluation["results"]
     paths = {}
     table = markdown_table(results)
@@ -44,28 +65,44 @@ def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarr
           f"atol={evaluation['config']['atol']:g} (one adaptive step size for the whole batch); with noise, "
           f"noise held at {evaluation['config']['noise_rate']:g} Hz and classical RK4 with "
           f"{evaluation['config']['noise_substeps']} steps per hold interval; noise seed "
-          f"{evaluation['config']['seed']}.", "", table, ""]
+          f"{evaluation['config']['seed']}.", "", table, "", *_not_optimal_lines(results)]
     if meta.get("command"):
         md += [f"Made by: `{meta['command']}`", ""]
     paths["markdown"] = os.path.join(out_dir, "report.md")
-    with open(paths["markdown"], "w") as f:
-        f.write("\n".join(md))
+    write_text(paths["markdown"], "\n".join(md), "report")
     paths["json"] = os.path.join(out_dir, "report.json")
-    with open(paths["json"], "w") as f:
-        json.dump({"meta": meta, "config": evaluation["config"],
-                   "results": [{k: v for k, v in r.items() if k not in ("J", "ratio")} for r in results]},
-                  f, indent=2, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else v)
+    write_text(paths["json"], json.dumps(_finite_or_null({
+        "meta": meta, "config": evaluation["config"],
+        "results": [{k: v for k, v in r.items() if k not in ("J", "ratio")} for r in results]}), indent=2,
+        default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)), "report")
     paths["csv"] = os.path.join(out_dir, "costs.csv")
-    with open(paths["csv"], "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["state", *[f"x0_{i}" for i in range(x0.shape[1])], "J_ref", "controller", "sigma", "J", "ratio"])
-        for r in results:
-            for i in range(len(x0)):
-                w.writerow([i, *x0[i], J_ref[i], r["controller"], r["sigma"], r["J"][i], r["ratio"][i]])
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["state", *[f"x0_{i}" for i in range(x0.shape[1])], "J_ref", "controller", "sigma", "J", "ratio"])
+    for r in results:
+        for i in range(len(x0)):
+            w.writerow([i, *x0[i], J_ref[i], r["controller"], r["sigma"], r["J"][i], r["ratio"][i]])
+    write_text(paths["csv"], buf.getvalue(), "per-state costs")
     paths.update(plot_cdfs(out_dir, results))
     if trajectories:
         paths["trajectories"] = plot_trajectories(os.path.join(out_dir, "trajectories.png"), **trajectories)
     return paths
+
+
+def _finite_or_null(v):
+    """JSON-safe copy: inf / NaN floats become null (valid JSON, unlike json's Infinity)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite_or_null(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite_or_null(x) for x in v]
+    return v
+
+
+def _save_figure(fig, path: str, dpi: int) -> None:
+    with atomic_write(path, "plot") as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
 
 
 def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
@@ -99,8 +136,10 @@ def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
         ax.legend()
         fig.tight_layout()
         p = os.path.join(out_dir, f"cdf_sigma{s:g}.png")
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+        try:
+            _save_figure(fig, p, 110)
+        finally:
+            plt.close(fig)
         paths[f"cdf_{s:g}"] = p
     return paths
 
@@ -126,6 +165,8 @@ def plot_trajectories(path: str, problem, t: np.ndarray, curves: dict) -> str:
     axes[0, 0].legend(fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    try:
+        _save_figure(fig, path, 100)
+    finally:
+        plt.close(fig)
     return path

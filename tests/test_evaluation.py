@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from factory import solve
 from factory.problems import LinearQuadratic, get_problem
-from learner.evaluation import EvalConfig, evaluate_costs, ratio_stats, run_evaluation, simulate
+from learner.evaluation import EvalConfig, closed_loop_costs, evaluate_policies, ratio_stats, simulate
 from learner.lqr import LQRController, ZeroController, linearise
 
 
@@ -30,7 +30,7 @@ def test_lqr_is_optimal_on_lq_toy():
     x0 = p.sample_x0(8, 0)
     c = LQRController(p)
     np.testing.assert_allclose(c.P(0.0), p.riccati(0.0), rtol=1e-7, atol=1e-9)
-    J = evaluate_costs(p, c, x0)
+    J = closed_loop_costs(p, c, x0)
     J_star = np.array([p.optimal_cost(x) for x in x0])
     np.testing.assert_allclose(J / J_star, 1.0, atol=1e-6)
 
@@ -48,8 +48,8 @@ def test_zero_control_of_satellite_is_far_from_optimal():
     p = get_problem("sat")
     x0 = p.sample_x0(3, 1)
     J_star = np.array([solve(p, x).J for x in x0])
-    J0 = evaluate_costs(p, ZeroController(p), x0)
-    Jl = evaluate_costs(p, LQRController(p), x0)
+    J0 = closed_loop_costs(p, ZeroController(p), x0)
+    Jl = closed_loop_costs(p, LQRController(p), x0)
     assert np.all(J0 / J_star > 5)
     assert np.all(Jl / J_star >= 1 - 1e-6) and np.all(Jl / J_star < 1.5)
 
@@ -73,9 +73,9 @@ def test_noise_is_seeded_and_hurts():
     p = get_problem("sat", T=5.0)
     x0 = p.sample_x0(2, 3)
     c = LQRController(p)
-    a = evaluate_costs(p, c, x0, sigma=0.05, config=EvalConfig(seed=1, noise_rate=10))
-    b = evaluate_costs(p, c, x0, sigma=0.05, config=EvalConfig(seed=1, noise_rate=10))
-    c0 = evaluate_costs(p, c, x0, config=EvalConfig(rtol=1e-7, atol=1e-7))
+    a = closed_loop_costs(p, c, x0, sigma=0.05, config=EvalConfig(seed=1, noise_rate=10))
+    b = closed_loop_costs(p, c, x0, sigma=0.05, config=EvalConfig(seed=1, noise_rate=10))
+    c0 = closed_loop_costs(p, c, x0, config=EvalConfig(rtol=1e-7, atol=1e-7))
     np.testing.assert_allclose(a, b)
     assert np.all(a > c0)
 
@@ -128,9 +128,9 @@ def test_reference_states_files(tmp_path):
     J = np.array([solve(p, x).J for x in x0])
     np.save(tmp_path / "x0.npy", x0)
     np.savetxt(tmp_path / "J.csv", J, delimiter=",")
-    ev = run_evaluation([], None, str(tmp_path / "r"), baselines=("lqr",), initial_states=str(tmp_path / "x0.npy"),
-                        reference_costs=str(tmp_path / "J.csv"), problem="sat", echo=None,
-                        config=EvalConfig(rtol=1e-7, atol=1e-7))
+    ev = evaluate_policies([], None, str(tmp_path / "r"), EvalConfig(rtol=1e-7, atol=1e-7, baselines=("lqr",)),
+                           initial_states=str(tmp_path / "x0.npy"), reference_costs=str(tmp_path / "J.csv"),
+                           problem="sat", echo=None)
     assert ev["results"][0]["stats"]["n"] == 2
 
 
