@@ -141,3 +141,155 @@ def test_batched_evaluation_matches_single_states():
     Jb, _ = simulate(p, c, x0, config=EvalConfig(rtol=1e-10, atol=1e-10))
     Js = [simulate(p, c, x[None], config=EvalConfig(rtol=1e-12, atol=1e-12))[0][0] for x in x0]
     np.testing.assert_allclose(Jb, Js, rtol=1e-8)
+
+
+# ----------------------------------------------------------------------------- control bounds, references
+def _bounded_references(n=3):
+    p = get_problem("sat", T=5.0, u_max=0.5)
+    x0 = p.sample_x0(n, 4)
+    sols = [solve(p, x) for x in x0]
+    assert all(s.success for s in sols)
+    return p, x0, np.array([s.J for s in sols]), np.array([s.defect for s in sols])
+
+
+def test_controls_are_saturated_to_the_bounds():
+    p, x0, J_star, defect = _bounded_references()
+    lqr = LQRController(p)
+    u = lqr(0.0, x0)
+    assert np.all(np.abs(u) <= 0.5) and np.any(np.abs(u) == 0.5)  # the bound is active
+    free = LQRController(get_problem("sat", T=5.0))  # designed without bounds, not saturating itself
+    assert np.any(np.abs(free(0.0, x0)) > 0.5)
+    cfg = EvalConfig(rtol=1e-8, atol=1e-8)
+    for c in (lqr, free):  # evaluation applies the bounds to any controller
+        ratio = closed_loop_costs(p, c, x0, config=cfg) / J_star
+        assert np.all(ratio >= 1 - (1e-6 + defect)), ratio
+    np.testing.assert_allclose(closed_loop_costs(p, free, x0, config=cfg), closed_loop_costs(p, lqr, x0, config=cfg))
+
+
+def test_ratios_below_one_count_as_reference_not_optimal(capsys):
+    from learner.evaluation import evaluate_controllers
+    from learner.report import markdown_table, write_report
+
+    p, x0, J_bounded, defect = _bounded_references()
+    free = get_problem("sat", T=5.0)  # without bounds the LQR beats the bounded optimum: not a better controller
+    ev = evaluate_controllers(free, {"lqr": LQRController(free)}, x0, np.zeros(3), J_bounded,
+                              EvalConfig(rtol=1e-8, atol=1e-8), defect=defect, echo=None)
+    st = ev["results"][0]["stats"]
+    assert st["n_ref_not_optimal"] == 3 and st["min"] < 1
+    assert "| ref. not optimal |" in markdown_table(ev["results"]).splitlines()[0]
+    assert ratio_stats(np.array([1.0, 1 - 1e-7, 0.9]))["n_ref_not_optimal"] == 1
+    assert ratio_stats(np.array([0.99]), tol=np.array([0.02]))["n_ref_not_optimal"] == 0  # within the defect
+
+
+def test_report_lists_reference_not_optimal(tmp_path):
+    from learner.evaluation import evaluate_controllers
+    from learner.report import write_report
+
+    p = LinearQuadratic()
+    x0 = p.sample_x0(2, 0)
+    J_star = np.array([p.optimal_cost(x) for x in x0])
+    ev = evaluate_controllers(p, {"lqr": LQRController(p)}, x0, np.zeros(2), J_star * 1.5,
+                              EvalConfig(rtol=1e-8, atol=1e-8), echo=None)
+    write_report(str(tmp_path / "r"), ev, x0, J_star * 1.5, {"problem": "lq"})
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "Reference not optimal" in md and "lqr, sigma 0: 2 states" in md
+    assert not [f for f in (tmp_path / "r").iterdir() if ".tmp" in f.name]  # atomic writes leave no temp files
+
+
+# ----------------------------------------------------------------------------- options, labels, progress, Ctrl-C
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("bad", [dict(rtol=0.0), dict(rtol=float("nan")), dict(atol=-1e-8), dict(rtol=1e-20),
+                                 dict(noises=(float("nan"),)), dict(noises=(float("inf"),)), dict(noises=(-0.1,)),
+                                 dict(noises=()), dict(noises=(0.0, 0.0)), dict(noise_rate=0.0),
+                                 dict(noise_rate=float("inf")), dict(noise_substeps=0), dict(baselines=("pid",)),
+                                 dict(baselines=("lqr", "lqr")), dict(blowup=0.0), dict(seed=-1), dict(n_plot=-1)])
+def test_eval_config_refuses_bad_settings(bad):
+    with pytest.raises(ValueError):
+        EvalConfig(**bad).validate()
+
+
+def test_cli_takes_its_defaults_from_eval_config():
+    import typer
+
+    from cli import learn_app
+
+    params = {p.name: p for p in typer.main.get_command(learn_app).commands["evaluate"].params}
+    cfg = EvalConfig()
+    assert all(params[k].default is None for k in ("rtol", "noise", "baselines", "seed", "noise_rate"))
+    assert f"[{cfg.rtol:g}]" in params["rtol"].help and cfg.rtol == cfg.atol == 1e-10
+    assert f"[{cfg.noise_rate:g}]" in params["noise_rate"].help and f"[{cfg.seed}]" in params["seed"].help
+    assert f"[{','.join(cfg.baselines)}]" in params["baselines"].help
+    assert f"[{','.join(f'{s:g}' for s in cfg.noises)}]" in params["noise"].help
+
+
+def _lq_reference(tmp_path):
+    p = LinearQuadratic()
+    x0 = p.sample_x0(2, 0)
+    np.save(tmp_path / "x0.npy", x0)
+    np.save(tmp_path / "J.npy", np.array([p.optimal_cost(x) for x in x0]))
+    from learner import Policy
+
+    pol = tmp_path / "pol.pt"
+    Policy.for_problem(p, x_lb=p.x0_lb, x_ub=p.x0_ub, width=4, depth=1).save(pol)
+    return ["--initial-states", str(tmp_path / "x0.npy"), "--reference-costs", str(tmp_path / "J.npy"),
+            "--problem", "lq", "--rtol", "1e-7"], str(pol)
+
+
+def test_cli_labels_name_the_policies(tmp_path):
+    from cli import learn_app
+
+    args, pol = _lq_reference(tmp_path)
+    out = tmp_path / "rep"
+    r = CliRunner().invoke(learn_app, ["evaluate", *args, "--policy", pol, "--label", "SL (3 x 4)",
+                                       "--policy", pol, "--label", "copy", "--out", str(out), "--baselines", ""])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((out / "report.json").read_text())
+    assert [x["controller"] for x in rep["results"]] == ["SL (3 x 4)", "copy"]
+    for extra in (["--policy", pol, "--label", "one"], ["--label", "a", "--label", "a", "--policy", pol],
+                  ["--label", "zero"]):
+        r = CliRunner().invoke(learn_app, ["evaluate", *args, "--policy", pol, *extra, "--out", str(tmp_path / "x")])
+        assert r.exit_code == 2 and r.output.count("error:") == 1, r.output
+        assert not (tmp_path / "x").exists()
+
+
+def test_progress_lines_per_controller_and_noise_level_without_a_terminal(capsys):
+    from learner.evaluation import evaluate_controllers
+
+    p = LinearQuadratic()
+    x0 = p.sample_x0(2, 0)
+    J_star = np.array([p.optimal_cost(x) for x in x0])
+    evaluate_controllers(p, {"zero": ZeroController(p), "lqr": LQRController(p)}, x0, np.zeros(2), J_star,
+                         EvalConfig(rtol=1e-7, atol=1e-7, noises=(0.0, 0.01), noise_rate=5), echo=print)
+    err = capsys.readouterr().err.splitlines()
+    for name in ("zero", "lqr"):
+        for s in ("0 ", "0.01"):
+            assert any(line.strip().startswith(name) and f"sigma={s}" in line for line in err), err
+    assert any(line.startswith("evaluate: 4/4 (100%)") for line in err), err
+
+
+def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(tmp_path, monkeypatch):
+    import learner.evaluation as evaluation
+    from cli import learn_app
+
+    args, pol = _lq_reference(tmp_path)
+
+    def interrupted(*a, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluation, "closed_loop_costs", interrupted)
+    r = CliRunner().invoke(learn_app, ["evaluate", *args, "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 130 and "error: interrupted" in r.output and "rerun" in r.output, r.output
+    assert "Traceback" not in r.output and not (tmp_path / "rep").exists()
+
+
+def test_report_folder_must_be_a_folder(tmp_path):
+    from cli import learn_app
+
+    args, _ = _lq_reference(tmp_path)
+    (tmp_path / "file").write_text("keep")
+    for out in (str(tmp_path / "file"), "/dev/null", str(tmp_path / "missing" / "rep")):
+        r = CliRunner().invoke(learn_app, ["evaluate", *args, "--out", out])
+        assert r.exit_code == 2 and "error:" in r.output, r.output
+    assert (tmp_path / "file").read_text() == "keep" and not (tmp_path / "missing").exists()
