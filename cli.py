@@ -455,16 +455,16 @@ def evaluate(
                                                         "(default: the file names)"),
     data: Optional[str] = typer.Option(None, "--data", help="ocfactory HDF5 file of validation states with J*"),
     out: str = typer.Option("report", "--out", help="report folder"),
-    noise: Optional[str] = typer.Option(None, "--noise", help="noise levels sigma, comma-separated [0]"),
-    baselines: Optional[str] = typer.Option(None, "--baselines", help="zero,lqr or '' for none [zero,lqr]"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="seed of the noise [0]"),
+    noise: Optional[str] = typer.Option(None, "--noise", help="noise levels sigma, comma-separated (default: 0)"),
+    baselines: Optional[str] = typer.Option(None, "--baselines", help="baselines, comma-separated, '' for none (default: zero,lqr)"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="seed of the noise (default: 0)"),
     initial_states: Optional[str] = typer.Option(None, "--initial-states", help=".npy/.csv initial states"),
     reference_costs: Optional[str] = typer.Option(None, "--reference-costs", help=".npy/.csv optimal costs"),
     problem: Optional[str] = typer.Option(None, "--problem", help="problem (default: from the data or policy)"),
     domain: Optional[str] = typer.Option(None, help="problem domain"),
     T: Optional[float] = typer.Option(None, "--T", help="final time"),
-    rtol: Optional[float] = typer.Option(None, help="evaluation integrator tolerance (DOP853, rtol = atol) [1e-10]"),
-    noise_rate: Optional[float] = typer.Option(None, help="zero-order-hold rate of the noise [Hz] [50]"),
+    rtol: Optional[float] = typer.Option(None, help="evaluation integrator tolerance, DOP853, rtol = atol (default: 1e-10)"),
+    noise_rate: Optional[float] = typer.Option(None, help="zero-order-hold rate of the noise [Hz] (default: 50)"),
 ):
     """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV."""
     from learner.evaluation import EvalConfig, evaluate_policies

@@ -3,6 +3,7 @@ import json
 
 import h5py
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from factory import solve
@@ -168,7 +169,7 @@ def test_controls_are_saturated_to_the_bounds():
 
 def test_ratios_below_one_count_as_reference_not_optimal(capsys):
     from learner.evaluation import evaluate_controllers
-    from learner.report import markdown_table, write_report
+    from learner.report import markdown_table
 
     p, x0, J_bounded, defect = _bounded_references()
     free = get_problem("sat", T=5.0)  # without bounds the LQR beats the bounded optimum: not a better controller
@@ -197,9 +198,6 @@ def test_report_lists_reference_not_optimal(tmp_path):
 
 
 # ----------------------------------------------------------------------------- options, labels, progress, Ctrl-C
-import pytest  # noqa: E402
-
-
 @pytest.mark.parametrize("bad", [dict(rtol=0.0), dict(rtol=float("nan")), dict(atol=-1e-8), dict(rtol=1e-20),
                                  dict(noises=(float("nan"),)), dict(noises=(float("inf"),)), dict(noises=(-0.1,)),
                                  dict(noises=()), dict(noises=(0.0, 0.0)), dict(noise_rate=0.0),
@@ -218,10 +216,11 @@ def test_cli_takes_its_defaults_from_eval_config():
     params = {p.name: p for p in typer.main.get_command(learn_app).commands["evaluate"].params}
     cfg = EvalConfig()
     assert all(params[k].default is None for k in ("rtol", "noise", "baselines", "seed", "noise_rate"))
-    assert f"[{cfg.rtol:g}]" in params["rtol"].help and cfg.rtol == cfg.atol == 1e-10
-    assert f"[{cfg.noise_rate:g}]" in params["noise_rate"].help and f"[{cfg.seed}]" in params["seed"].help
-    assert f"[{','.join(cfg.baselines)}]" in params["baselines"].help
-    assert f"[{','.join(f'{s:g}' for s in cfg.noises)}]" in params["noise"].help
+    assert f"(default: {cfg.rtol:g})" in params["rtol"].help and cfg.rtol == cfg.atol == 1e-10
+    assert f"(default: {cfg.noise_rate:g})" in params["noise_rate"].help
+    assert f"(default: {cfg.seed})" in params["seed"].help
+    assert f"(default: {','.join(cfg.baselines)})" in params["baselines"].help
+    assert f"(default: {','.join(f'{s:g}' for s in cfg.noises)})" in params["noise"].help
 
 
 def _lq_reference(tmp_path):
