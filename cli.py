@@ -16,7 +16,7 @@ import functools
 import os
 import sys
 import traceback
-from typing import Any, Optional, Sequence
+from typing import Any, NoReturn, Optional, Sequence
 
 import typer
 from typer.core import TyperGroup
@@ -91,7 +91,7 @@ def _learn_main(version: bool = _version_option("oclearn"), quiet: bool = _QUIET
     _set_verbosity(quiet, verbose)
 
 
-def fail(msg: str, code: int = 2):
+def fail(msg: str, code: int = 2) -> NoReturn:
     """Print ``error: msg`` on stderr and exit with ``code``."""
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(code)
