@@ -13,6 +13,7 @@ command line itself (an unknown option, ``--n abc``) are one ``error:`` line and
 from __future__ import annotations
 
 import functools
+import math
 import os
 import sys
 import traceback
@@ -145,9 +146,12 @@ def _command_line(prog: str, command: str) -> str:
 
 
 def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
-    """The problem named on the command line (an alias, ``module:Class`` or an entry point)."""
+    """The problem named on the command line (an alias, ``module:Class`` or an entry point);
+    ``--T`` must be a finite number > 0."""
     from factory.problems import get_problem
 
+    if T is not None and not (math.isfinite(T) and T > 0):
+        raise ValueError(f"--T must be a finite number > 0, got {T}")
     return get_problem(problem, domain=domain, T=T)
 
 

@@ -239,7 +239,6 @@ CASES = [
 # cases that fail on this branch and are validated by other engineers' work in parallel
 # (the lead removes the marks after merging): "<app> <args>" -> area
 PENDING: dict[str, str] = {
-    'ocfactory solve -p sat --x0 0,0,0,0,0,0 --T inf': 'solver (options validate())',
     'ocfactory solve -p sat --x0 0,0,0,0,0,0 --plot adir': 'solver (options validate())',
     'ocfactory solve -p sat --x0 0,0,0,0,0,0 --plot null': 'solver (options validate())',
     'ocfactory solve -p sat --x0 0,0,0,0,0,0 --plot missing/x.png': 'solver (options validate())',
@@ -248,7 +247,6 @@ PENDING: dict[str, str] = {
     'ocfactory generate -p sat --n 1 --max-iter 0 --out g.h5': 'solver (options validate())',
     'ocfactory generate -p sat --n 1 --defect-tol nan --out g.h5': 'solver (options validate())',
     'ocfactory generate -p sat --n 1 --start-time -5 --out g.h5': 'solver (options validate())',
-    'ocfactory generate -p sat --n 1 --T inf --out g.h5': 'solver (options validate())',
     'oclearn pretrain --data {fx}/data.h5 --epochs 0': 'learner (config validate())',
     'oclearn pretrain --data {fx}/data.h5 --epochs -1': 'learner (config validate())',
     'oclearn pretrain --data {fx}/data.h5 --batch 0': 'learner (config validate())',
@@ -265,7 +263,6 @@ PENDING: dict[str, str] = {
     'oclearn direct -p lq --noise nan': 'learner (config validate())',
     'oclearn direct -p lq --method foo': 'learner (config validate())',
     'oclearn direct -p lq --method rk4 --step-size 0': 'learner (config validate())',
-    'oclearn direct -p lq --T inf': 'learner (config validate())',
     'oclearn direct -p lq --device foo': 'learner (config validate())',
     'oclearn direct -p lq --out null': 'learner (config validate())',
     'oclearn direct -p lq --out adir': 'learner (config validate())',
