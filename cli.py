@@ -147,11 +147,11 @@ def _command_line(prog: str, command: str) -> str:
 
 def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
     """The problem named on the command line (an alias, ``module:Class`` or an entry point);
-    ``--T`` must be a finite number > 0."""
+    ``--T`` must be finite and > 0."""
     from factory.problems import get_problem
 
     if T is not None and not (math.isfinite(T) and T > 0):
-        raise ValueError(f"--T must be a finite number > 0, got {T}")
+        raise ValueError(f"T must be > 0 and finite, got {T}")
     return get_problem(problem, domain=domain, T=T)
 
 
