@@ -132,15 +132,15 @@ def test_divergence_raises():
         rollout(lambda t, x: x[:, :1], p, x0, method="rk99")
 
 
-def test_evaluate_cost_numpy_and_divergence():
-    from learner.rollout import evaluate_cost
+def test_rollout_cost_numpy_and_divergence():
+    from learner.rollout import rollout_cost
 
     p = get_problem("lq", T=1.0)
     pi = Policy.for_problem(p, seed=0)
     x0 = p.sample_x0(5, 0)
-    J = evaluate_cost(pi, p, x0, method="rk45", chunk=2)
+    J = rollout_cost(pi, p, x0, method="rk45", chunk=2)
     assert J.shape == (5,) and np.all(np.isfinite(J)) and np.all(J > 0)
     assert next(pi.parameters()).dtype == torch.float32  # the caller's policy is left alone
     J_ref = rollout(pi.double(), p, torch.as_tensor(x0), method="rk45", rtol=1e-7, atol=1e-7).J.detach().numpy()
     np.testing.assert_allclose(J, J_ref, rtol=1e-6)
-    assert np.all(np.isnan(evaluate_cost(lambda t, x: x[:, :1] * float("nan"), p, x0)))
+    assert np.all(np.isnan(rollout_cost(lambda t, x: x[:, :1] * float("nan"), p, x0)))
