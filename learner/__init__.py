@@ -6,18 +6,25 @@ Deployment API::
     pi = Policy.load("ft.pt")
     u = pi(t, x)          # numpy or torch; t (B,), x (B, n) -> u (B, m); or unbatched
 
-Training entry points live in :mod:`learner.train` (``pretrain``, ``direct``, ``finetune``),
-rollouts in :mod:`learner.rollout`, configurations in :mod:`learner.config`; they are imported
-lazily so that ``import learner`` only needs torch and numpy.
+The package face: ``Policy``; the functions ``rollout``, ``rollout_cost``, ``pretrain``,
+``direct``, ``finetune``, ``export_policy``, ``adaptive``, ``run_pipeline_demo``, ``resolve_device``;
+the result ``RolloutResult``; the configurations ``NetConfig``, ``SLConfig``, ``DOConfig``,
+``FinetuneConfig``, ``AdaptiveConfig``, ``DemoConfig``.  ``rollout`` and ``adaptive`` share their
+module's name, so they are bound here at import (a later ``import learner.rollout`` then leaves
+the function in place); the rest is imported lazily, so that ``import learner`` only needs torch
+and numpy.  The modules themselves: ``sys.modules["learner.rollout"]``, ``learner.train``, ...
 """
+from .adaptive import AdaptiveConfig, adaptive
 from .policy import Policy
+from .rollout import RolloutResult, rollout, rollout_cost
 
-__all__ = ["Policy", "rollout", "pretrain", "direct", "finetune", "SLConfig", "DOConfig", "FinetuneConfig"]
+_EAGER = ["Policy", "rollout", "rollout_cost", "RolloutResult", "adaptive", "AdaptiveConfig"]
+_LAZY = {"pretrain": "train", "direct": "train", "finetune": "train",
+         "NetConfig": "config", "SLConfig": "config", "DOConfig": "config", "FinetuneConfig": "config",
+         "DemoConfig": "pipeline", "run_pipeline_demo": "pipeline",
+         "export_policy": "export", "resolve_device": "device"}
 
-_LAZY = {"rollout": "rollout", "RolloutResult": "rollout", "evaluate_cost": "rollout",
-         "pretrain": "train", "direct": "train", "finetune": "train",
-         "SLConfig": "config", "DOConfig": "config", "FinetuneConfig": "config",
-         "export_policy": "export"}
+__all__ = [*_EAGER, *_LAZY]
 
 
 def __getattr__(name):

@@ -9,8 +9,62 @@ decayed x0.5 every 500 epochs; SL batch 1024 (satellite) / 4096 (quadrotor); SL 
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+import math
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from typing import Any
+
+DTYPES = ("float32", "float64", "float", "double")
+LOSSES = ("mean", "log")
+
+
+# ----------------------------------------------------------------------------- checks
+def _fail(name: str, why: str, value) -> None:
+    raise ValueError(f"{name} {why}, got {value!r}")
+
+
+def _int(name: str, v, lo: int) -> None:
+    """An integer >= lo (bools refused)."""
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        _fail(name, f"must be an integer >= {lo}", v)
+
+
+def _num(name: str, v, lo: float = 0.0, hi: float = math.inf, lo_open: bool = True, hi_open: bool = False,
+         optional: bool = False) -> None:
+    """A finite number in the interval (lo, hi] (the ends open or closed as told); None if optional."""
+    if v is None and optional:
+        return
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        _fail(name, "must be a finite number", v)
+    if (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi):
+        lo_s = f"> {lo:g}" if lo_open else f">= {lo:g}"
+        hi_s = "" if hi == math.inf else (f" and < {hi:g}" if hi_open else f" and <= {hi:g}")
+        _fail(name, f"must be {lo_s}{hi_s}", v)
+
+
+def _choice(name: str, v, choices) -> None:
+    if v not in choices:
+        raise ValueError(f"unknown {name} {v!r} (choose {', '.join(choices)})")
+
+
+def _runtime(cfg, prefix: str) -> None:
+    """device, dtype and threads of a configuration."""
+    from .device import resolve_device
+
+    _choice(prefix + "dtype", cfg.dtype, DTYPES)
+    try:
+        resolve_device(cfg.device)
+    except ValueError as e:
+        raise ValueError(f"{prefix}device: {e}") from None
+    if cfg.threads is not None:
+        _int(prefix + "threads", cfg.threads, 1)
+
+
+def default(cls, name: str):
+    """The default of field ``name`` of dataclass ``cls`` (the command line shows and uses it)."""
+    for f in fields(cls):
+        if f.name == name:
+            return f.default_factory() if f.default is MISSING else f.default
+    raise KeyError(f"{cls.__name__} has no field {name!r}")
 
 
 @dataclass
@@ -20,6 +74,15 @@ class NetConfig:
     width: int = 64
     depth: int = 3
     activation: str = "tanh"
+
+    def validate(self, prefix: str = "") -> "NetConfig":
+        """ValueError (one line, naming the option) unless this makes a network; returns self."""
+        from .policy import ACTIVATIONS
+
+        _int(prefix + "width", self.width, 1)
+        _int(prefix + "depth", self.depth, 1)
+        _choice(prefix + "activation", self.activation, tuple(ACTIVATIONS))
+        return self
 
 
 @dataclass
@@ -47,6 +110,20 @@ class SLConfig:
     dtype: str = "float32"
     threads: int | None = 1
 
+    def validate(self, prefix: str = "") -> "SLConfig":
+        """ValueError (one line, naming the option) for a value that makes no sense; returns self."""
+        _int(prefix + "epochs", self.epochs, 1)
+        _num(prefix + "lr", self.lr)
+        _int(prefix + "batch", self.batch, 1)
+        _int(prefix + "lr_step", self.lr_step, 1)
+        _num(prefix + "lr_gamma", self.lr_gamma, hi=1.0)
+        _int(prefix + "val_every", self.val_every, 1)
+        _num(prefix + "weight_decay", self.weight_decay, lo_open=False)
+        _int(prefix + "seed", self.seed, 0)
+        self.net.validate(prefix)
+        _runtime(self, prefix)
+        return self
+
     @classmethod
     def for_problem(cls, problem, domain: str | None = None, sampling: str = "uniform", **over) -> "SLConfig":
         """The problem's own settings (``Problem.defaults("sl")``, or ``"sl_adaptive"`` for
@@ -57,8 +134,8 @@ class SLConfig:
     def polish(self, epochs: int, lr: float = 1e-3) -> "SLConfig":
         """This configuration for a last pass over the data: ``epochs`` epochs from ``lr``,
         halved every epochs / 4 (so the last quarter runs at lr / 8)."""
-        if epochs <= 0 or not lr > 0:
-            raise ValueError(f"polish needs epochs >= 1 and lr > 0, got {epochs}, {lr}")
+        _int("polish epochs", epochs, 1)
+        _num("polish lr", lr)
         return replace(self, epochs=int(epochs), lr=float(lr), lr_step=max(1, int(epochs) // 4), lr_gamma=0.5)
 
 
@@ -115,6 +192,45 @@ class DOConfig:
     dtype: str = "float32"
     threads: int | None = 1
     loss: str = "mean"
+
+    def validate(self, prefix: str = "") -> "DOConfig":
+        """ValueError (one line, naming the option) for a value that makes no sense, an unknown
+        choice or an impossible combination; returns self."""
+        from .rk import NORMS, TABLEAUS, method_name
+
+        _int(prefix + "iters", self.iters, 1)
+        _int(prefix + "batch", self.batch, 1)
+        _num(prefix + "lr", self.lr)
+        _num(prefix + "lr_final", self.lr_final, optional=True)
+        if self.lr_final is not None and self.lr_final > self.lr:
+            raise ValueError(f"{prefix}lr_final must be <= lr ({self.lr:g}), got {self.lr_final:g}")
+        _num(prefix + "margin", self.margin, lo_open=False, hi=1.0, hi_open=True)
+        try:
+            meth = method_name(self.method)
+        except ValueError as e:
+            raise ValueError(f"{prefix}method: {e}") from None
+        _num(prefix + "rtol", self.rtol)
+        _num(prefix + "atol", self.atol)
+        _choice(prefix + "norm", self.norm, NORMS)
+        _num(prefix + "step_size", self.step_size, optional=True)
+        if self.step_size is None and TABLEAUS[meth].e is None:
+            raise ValueError(f"{prefix}method {self.method!r} is fixed-step only: give a step_size")
+        _int(prefix + "val_every", self.val_every, 1)
+        _int(prefix + "n_val", self.n_val, 1)
+        _num(prefix + "val_rtol", self.val_rtol)
+        _num(prefix + "clip_grad", self.clip_grad, optional=True)
+        _num(prefix + "noise", self.noise, lo_open=False)
+        _num(prefix + "explode_factor", self.explode_factor, lo=1.0)
+        _num(prefix + "lr_backoff", self.lr_backoff, hi=1.0, hi_open=True)
+        _int(prefix + "max_rejects", self.max_rejects, 0)
+        _int(prefix + "max_steps", self.max_steps, 1)
+        _int(prefix + "seed", self.seed, 0)
+        _choice(prefix + "loss", self.loss, LOSSES)
+        if not isinstance(self.compile, bool):
+            _fail(prefix + "compile", "must be True or False", self.compile)
+        self.net.validate(prefix)
+        _runtime(self, prefix)
+        return self
 
     @classmethod
     def for_problem(cls, problem, domain: str | None = None, **over) -> "DOConfig":
@@ -177,10 +293,5 @@ def _override(cfg, over: dict[str, Any]):
 
 
 def to_dict(cfg) -> dict[str, Any]:
+    """A configuration as a JSON-ready dict (nested NetConfig included)."""
     return asdict(cfg)
-
-
-def from_dict(cls, d: dict[str, Any]):
-    d = dict(d)
-    net = NetConfig(**d.pop("net", {}))
-    return cls(net=net, **{k: v for k, v in d.items() if k in {f.name for f in fields(cls)}})

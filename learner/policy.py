@@ -1,6 +1,6 @@
 """Neural feedback policy u(t, x) = u_d + s_u * net(scaled t, scaled x).
 
-Conventions (shared/SPEC.md): the network maps the scaled input (t, x) through ``depth``
+Conventions (docs/conventions.md): the network maps the scaled input (t, x) through ``depth``
 hidden layers of ``width`` units (default 3 x 64, tanh) to a linear output ``o`` of size m;
 the control is ``u = u_d + s_u * o`` so that a zero output is the nominal control (hover for
 the quadrotor).  Inputs are scaled to [-1, 1] with t -> 2 t / T - 1 and
@@ -226,13 +226,13 @@ class Policy(nn.Module):
         return ck
 
     def save(self, path, extra: dict | None = None) -> None:
-        """Write a checkpoint (atomically: a crash never leaves a half-written policy)."""
-        import os
+        """Write a checkpoint atomically (``factory.files.atomic_write``): a crash or a full disk
+        never leaves a half-written policy or a temporary file; the latter raises
+        ``factory.files.DiskFull``, and a device or directory path is refused (ValueError)."""
+        from factory.files import atomic_write
 
-        path = os.fspath(path)
-        tmp = f"{path}.tmp{os.getpid()}"
-        torch.save(self.checkpoint(extra), tmp)
-        os.replace(tmp, path)
+        with atomic_write(path, "policy checkpoint") as tmp:
+            torch.save(self.checkpoint(extra), tmp)
 
     @staticmethod
     def read_checkpoint(path) -> dict[str, Any]:
@@ -325,33 +325,18 @@ def fused_apply(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, 
     return u
 
 
-def _canon(desc: dict | None) -> tuple:
+def check_problem(recorded: dict | None, problem) -> None:
+    """Raise ValueError unless ``problem`` (a Problem or a description dict) is the one
+    ``recorded`` describes (``factory.problems.problem_key``: aliases resolved, floats to 12 digits)."""
     import json
 
-    if not desc:
-        return ("?", "{}")
-    name = str(desc.get("problem"))
-    aliases = {"sat": "satellite", "quad": "quadrotor"}
-    name = aliases.get(name, name)
-    params = json.loads(json.dumps(desc.get("params", {}), sort_keys=True))
+    from factory.problems import canonical_name, problem_key
 
-    def norm(v):
-        if isinstance(v, float):
-            return round(v, 12)
-        if isinstance(v, list):
-            return [norm(i) for i in v]
-        if isinstance(v, dict):
-            return {k: norm(i) for k, i in sorted(v.items())}
-        return v
-
-    return name, json.dumps(norm(params), sort_keys=True)
-
-
-def check_problem(recorded: dict | None, problem) -> None:
-    """Raise ValueError unless ``problem`` (Problem or description) matches ``recorded``."""
     want = problem.describe() if hasattr(problem, "describe") else problem
-    if recorded is None:
+    if recorded is None or problem_key(recorded) == problem_key(want):
         return
-    a, b = _canon(recorded), _canon(want)
-    if a != b:
-        raise ValueError(f"policy was trained for problem {a[0]} {a[1]}, not {b[0]} {b[1]}")
+
+    def show(desc: dict) -> str:
+        return f"{canonical_name(str(desc.get('problem')))} {json.dumps(desc.get('params', {}), sort_keys=True)}"
+
+    raise ValueError(f"policy was trained for problem {show(recorded)}, not {show(want)}")

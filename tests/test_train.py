@@ -166,7 +166,7 @@ def test_cli_direct_and_finetune(sat_data, tmp_path):
     assert lrs == pytest.approx([1e-3, 5.5e-4])  # the cosine from lr to lr_final
     r = runner.invoke(learn_app, ["finetune", "--policy", str(pre), "--out", str(tmp_path / "ft2.pt"),
                                   "--lr", "1e-4", "--lr-final", "1e-3"])
-    assert r.exit_code == 2 and "lr_final must be in" in r.output
+    assert r.exit_code == 2 and "lr_final must be <= lr" in r.output
     h = Policy.load(ft, problem=p).history
     assert "pretrain" in h and h["finetune"]["config"]["method"] == "rk45" and h["finetune"]["iters_done"] >= 0
     r = runner.invoke(learn_app, ["direct", "--problem", "nosuch", "--out", str(do)])
@@ -260,7 +260,7 @@ def test_pretrain_warm_start_from_init(lq_data, tmp_path):
 def test_resume_check_reads_old_checkpoints_as_they_ran(lq_data):
     from dataclasses import asdict
 
-    from learner.train import SettingsMismatch, _check_resume
+    from learner.checkpoint import SettingsMismatch, check_resume as _check_resume
 
     p, _, _ = lq_data
     pi = Policy.for_problem(p, width=4, depth=1)
