@@ -201,12 +201,19 @@ def merge(
 
 
 # --------------------------------------------------------------------------- oclearn (learner)
-def _progress_default() -> bool:
-    return sys.stderr.isatty()
-
-
+# Defaults of the learner commands come from the configuration dataclasses (learner.config,
+# learner.adaptive.AdaptiveConfig, learner.pipeline.DemoConfig) and the problem's own settings
+# (Problem.defaults): every option below is None unless given, and the dataclass decides.
 def _net_over(width, depth, activation) -> dict:
     return {k: v for k, v in {"width": width, "depth": depth, "activation": activation}.items() if v is not None}
+
+
+def _given(**kw) -> dict:
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+_PROGRESS = typer.Option(True, "--progress/--no-progress", help="report progress (a bar on a terminal, "
+                                                                  "periodic lines otherwise)")
 
 
 @learn_app.command()
@@ -215,20 +222,20 @@ def pretrain(
     data: str = typer.Option(..., "--data", help="training trajectories (HDF5 from ocfactory)"),
     out: str = typer.Option("pre.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
     val_data: Optional[str] = typer.Option(None, "--val-data", help="validation trajectories (HDF5)"),
-    epochs: Optional[int] = typer.Option(None, help="epochs (default: the paper's for the problem)"),
-    lr: Optional[float] = typer.Option(None, help="Adam learning rate"),
-    batch: Optional[int] = typer.Option(None, help="samples per step"),
+    epochs: Optional[int] = typer.Option(None, help="epochs [the problem's]"),
+    lr: Optional[float] = typer.Option(None, help="Adam learning rate [the problem's]"),
+    batch: Optional[int] = typer.Option(None, help="samples per step [the problem's]"),
     lr_step: Optional[int] = typer.Option(None, "--lr-step", help="StepLR period [epochs]"),
     lr_gamma: Optional[float] = typer.Option(None, "--lr-gamma", help="StepLR factor"),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="epochs between validations"),
     seed: Optional[int] = typer.Option(None, help="random seed"),
-    width: Optional[int] = typer.Option(None, help="hidden units per layer (64)"),
-    depth: Optional[int] = typer.Option(None, help="hidden layers (3)"),
+    width: Optional[int] = typer.Option(None, help="hidden units per layer"),
+    depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
     dtype: Optional[str] = typer.Option(None, help="float32|float64"),
-    device: Optional[str] = typer.Option(None, help="cpu|cuda"),
+    device: Optional[str] = typer.Option(None, help="cpu|cuda|cuda:N|mps"),
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
-    progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="progress bar"),
+    progress: bool = _PROGRESS,
 ):
     """Supervised pre-training: MSE on scaled u over the (t, x, u) samples of ok trajectories."""
     from learner.config import SLConfig
@@ -241,8 +248,7 @@ def pretrain(
     cfg = SLConfig.for_problem(from_description(desc), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
                                lr_gamma=lr_gamma, val_every=val_every, seed=seed, dtype=dtype, device=device,
                                **_net_over(width, depth, activation))
-    _pretrain(data, out, cfg, val_data=val_data, resume=resume,
-              progress=_progress_default() if progress is None else progress, log=typer.echo)
+    _pretrain(data, out, cfg, val_data=val_data, resume=resume, progress=progress, log=typer.echo)
 
 
 _DO_OPTS = dict(
@@ -251,8 +257,8 @@ _DO_OPTS = dict(
     lr=typer.Option(None, help="Adam learning rate"),
     lr_final=typer.Option(None, "--lr-final", help="cosine decay of lr down to this value"),
     method=typer.Option(None, help="rk23|rk45 (adaptive) or rk4|midpoint|euler with --step-size"),
-    rtol=typer.Option(None, help="rollout rtol (1e-5)"),
-    atol=typer.Option(None, help="rollout atol (1e-5)"),
+    rtol=typer.Option(None, help="rollout rtol"),
+    atol=typer.Option(None, help="rollout atol"),
     step_size=typer.Option(None, "--step-size", help="fixed step (s) instead of adaptive"),
     val_every=typer.Option(None, "--val-every", help="iterations between validations"),
     n_val=typer.Option(None, "--n-val", help="validation initial states"),
@@ -260,7 +266,7 @@ _DO_OPTS = dict(
     noise=typer.Option(None, help="measurement noise sigma (controller sees x + U(-sigma, sigma))"),
     seed=typer.Option(None, help="random seed"),
     dtype=typer.Option(None, help="float32|float64"),
-    device=typer.Option(None, help="cpu|cuda"),
+    device=typer.Option(None, help="cpu|cuda|cuda:N|mps"),
     compile=typer.Option(None, "--compile/--no-compile", help="torch.compile the rollout steps (~1 min once, then faster)"),
     loss=typer.Option(None, "--loss", help="mean (batch mean of J) | log (batch mean of log J)"),
     margin=typer.Option(None, "--margin", help="draw training x0 from the box widened by this fraction per side"),
@@ -284,11 +290,11 @@ def direct(
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
     compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
     margin: Optional[float] = _DO_OPTS["margin"],
-    width: Optional[int] = typer.Option(None, help="hidden units per layer (64)"),
-    depth: Optional[int] = typer.Option(None, help="hidden layers (3)"),
+    width: Optional[int] = typer.Option(None, help="hidden units per layer"),
+    depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
-    progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="progress bar"),
+    progress: bool = _PROGRESS,
 ):
     """Direct policy optimisation from a random policy: loss = mean closed-loop J of fresh x0 batches."""
     from learner.config import DOConfig
@@ -300,8 +306,7 @@ def direct(
                                val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
                                **_net_over(width, depth, activation))
-    _direct(prob, out, cfg, resume=resume, progress=_progress_default() if progress is None else progress,
-            log=typer.echo)
+    _direct(prob, out, cfg, resume=resume, progress=progress, log=typer.echo)
 
 
 @learn_app.command()
@@ -320,7 +325,7 @@ def finetune(
     compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
     margin: Optional[float] = _DO_OPTS["margin"],
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
-    progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help="progress bar"),
+    progress: bool = _PROGRESS,
 ):
     """Fine-tune a pre-trained policy with the direct objective (Pre-train and Fine-tune)."""
     from learner.config import FinetuneConfig
@@ -333,25 +338,24 @@ def finetune(
                                      lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                      dtype=dtype, device=device, compile=compile, loss=loss, margin=margin)
-    _finetune(pi, out, cfg, problem=prob, resume=resume,
-              progress=_progress_default() if progress is None else progress, log=typer.echo)
+    _finetune(pi, out, cfg, problem=prob, resume=resume, progress=progress, log=typer.echo)
 
 
 @learn_app.command()
 @cli_errors
 def export(
     policy: str = typer.Option(..., "--policy", help="policy checkpoint"),
-    fmt: str = typer.Option("onnx", "--format", help="onnx|torchscript"),
+    fmt: Optional[str] = typer.Option(None, "--format", help="onnx|torchscript [onnx]"),
     out: Optional[str] = typer.Option(None, "--out", help="output file (default: POLICY with .onnx / .ts)"),
 ):
     """Export a policy (t (B,), x (B, n) -> u (B, m), float32) to ONNX or TorchScript."""
-    from learner.export import export_policy
+    from learner.export import DEFAULT_FORMAT, FORMATS, export_policy
 
-    if fmt.lower() not in ("onnx", "torchscript"):
-        raise ValueError(f"unknown export format {fmt!r} (onnx or torchscript)")
+    fmt = (fmt or DEFAULT_FORMAT).lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r} (choose {', '.join(FORMATS)})")
     if out is None:
-        stem = policy[:-3] if policy.endswith(".pt") else policy
-        out = stem + (".onnx" if fmt.lower() == "onnx" else ".ts")
+        out = (policy[:-3] if policy.endswith(".pt") else policy) + FORMATS[fmt]
     export_policy(policy, out, fmt)
     typer.echo(f"exported {policy} -> {out} ({fmt})")
 
@@ -398,23 +402,25 @@ def adaptive(
     problem: str = typer.Option("quad", "--problem", "-p", help="problem name or module:Class"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
     T: Optional[float] = typer.Option(None, "--T", help="final time [s]"),
-    n: int = typer.Option(1000, "--n", help="initial states (as many as a uniform dataset's)"),
-    grid: str = typer.Option("0,10,14,16", "--grid", help="time grid 0 < t_1 < ... < T"),
-    jobs: int = typer.Option(2, "--jobs", help="factory worker processes"),
+    n: Optional[int] = typer.Option(None, "--n", help="initial states (as many as a uniform dataset's)"),
+    grid: Optional[str] = typer.Option(None, "--grid", help="time grid 0 < t_1 < ... < T [the paper's 0,10,14,16]"),
+    jobs: Optional[int] = typer.Option(None, "--jobs", help="factory worker processes"),
     out: str = typer.Option(..., "--out", help="directory of the run (resumable)"),
-    seed: int = typer.Option(0, "--seed"),
-    points: int = typer.Option(81, "--points", help="samples per trajectory"),
-    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 (default: the paper's)"),
+    seed: Optional[int] = typer.Option(None, "--seed"),
+    points: Optional[int] = typer.Option(None, "--points", help="samples per trajectory"),
+    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [the problem's]"),
     later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
     lr: Optional[float] = typer.Option(None, help="SL learning rate"),
     batch: Optional[int] = typer.Option(None, help="SL batch"),
-    width: Optional[int] = typer.Option(None, help="hidden units per layer (64)"),
-    depth: Optional[int] = typer.Option(None, help="hidden layers (3)"),
+    width: Optional[int] = typer.Option(None, help="hidden units per layer"),
+    depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
-    polish_epochs: int = typer.Option(0, "--polish-epochs",
-                                      help="after the rounds, SL epochs on all the data at a decaying lr (0: none)"),
-    polish_lr: float = typer.Option(1e-3, "--polish-lr", help="first lr of the polish (halved 3 times)"),
-    finetune_iters: int = typer.Option(0, "--finetune-iters", help="fine-tune the final policy (0: no)"),
+    polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs",
+                                                help="after the rounds, SL epochs on all the data at a decaying lr "
+                                                     "(none by default; 0: none)"),
+    polish_lr: Optional[float] = typer.Option(None, "--polish-lr", help="first lr of the polish (halved 3 times)"),
+    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters",
+                                                 help="fine-tune the final policy (none by default; 0: none)"),
     finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
     finetune_lr: Optional[float] = typer.Option(None, "--finetune-lr"),
     finetune_lr_final: Optional[float] = typer.Option(None, "--finetune-lr-final", help="cosine decay down to this"),
@@ -429,21 +435,19 @@ def adaptive(
     from learner.config import FinetuneConfig, SLConfig
 
     prob = make_problem(problem, domain, T)
-    g = parse_floats(grid, "--grid")
     sl = SLConfig.for_problem(prob, sampling="adaptive", epochs=epochs, lr=lr,
                               batch=batch, seed=seed, **_net_over(width, depth, activation))
-    if polish_epochs < 0:
-        raise ValueError("--polish-epochs must be >= 0")
-    polish = sl.polish(polish_epochs, polish_lr) if polish_epochs else None
-    ft = None
-    if finetune_iters < 0:
-        raise ValueError("--finetune-iters must be >= 0")
-    if finetune_iters:
-        ft = FinetuneConfig.for_problem(prob, iters=finetune_iters,
-                                        batch=finetune_batch, lr=finetune_lr, lr_final=finetune_lr_final,
-                                        loss=finetune_loss, margin=finetune_margin, seed=seed)
-    cfg = AdaptiveConfig(n=n, grid=tuple(g), jobs=jobs, seed=seed, points=points, sl=sl, later_epochs=later_epochs,
-                         polish=polish, finetune=ft)
+    if polish_lr is not None and not polish_epochs:
+        raise ValueError("--polish-lr needs --polish-epochs")
+    polish = sl.polish(polish_epochs, **_given(lr=polish_lr)) if polish_epochs else None
+    ft_opts = _given(batch=finetune_batch, lr=finetune_lr, lr_final=finetune_lr_final, loss=finetune_loss,
+                     margin=finetune_margin)
+    if ft_opts and not finetune_iters:
+        raise ValueError(f"--finetune-{next(iter(ft_opts)).replace('_', '-')} needs --finetune-iters")
+    ft = FinetuneConfig.for_problem(prob, iters=finetune_iters, seed=seed, **ft_opts) if finetune_iters else None
+    cfg = AdaptiveConfig(**_given(n=n, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None,
+                                  jobs=jobs, seed=seed, points=points, later_epochs=later_epochs),
+                         sl=sl, polish=polish, finetune=ft)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
     typer.echo(f"final policy: {meta['final']}")
 
@@ -452,21 +456,21 @@ def adaptive(
 @learn_app.command("demo")
 @cli_errors
 def learn_demo(
-    out: str = typer.Option("demo", "--out", help="directory for data, policies and the report"),
-    n_train: int = typer.Option(100, "--n-train"),
-    n_val: int = typer.Option(100, "--n-val"),
-    jobs: int = typer.Option(2, "--jobs"),
-    epochs: int = typer.Option(100, "--epochs"),
-    finetune_iters: int = typer.Option(20, "--finetune-iters"),
-    finetune_batch: int = typer.Option(256, "--finetune-batch"),
-    seed: int = typer.Option(0, "--seed"),
+    out: Optional[str] = typer.Option(None, "--out", help="directory for data, policies and the report [demo]"),
+    n_train: Optional[int] = typer.Option(None, "--n-train", help="training trajectories"),
+    n_val: Optional[int] = typer.Option(None, "--n-val", help="held-out validation states"),
+    jobs: Optional[int] = typer.Option(None, "--jobs", help="solver processes"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="supervised epochs"),
+    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations"),
+    finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch", help="initial states per iteration"),
+    seed: Optional[int] = typer.Option(None, "--seed"),
 ):
     """The main job: satellite data -> pretrain -> fine-tune -> evaluate (a few minutes)."""
-    from learner.pipeline import DemoConfig, run_demo
+    from learner.pipeline import DemoConfig, run_pipeline_demo
 
-    if min(n_train, n_val, jobs, epochs, finetune_batch) <= 0 or finetune_iters < 0:
-        raise ValueError("sizes must be positive")
-    run_demo(DemoConfig(out, n_train, n_val, jobs, epochs, finetune_iters, finetune_batch, seed), echo=typer.echo)
+    run_pipeline_demo(DemoConfig(**_given(out=out, n_train=n_train, n_val=n_val, jobs=jobs, epochs=epochs,
+                                          finetune_iters=finetune_iters, finetune_batch=finetune_batch,
+                                          seed=seed)), echo=typer.echo)
 
 
 def main_factory():  # pragma: no cover

@@ -26,14 +26,15 @@ its last checkpoint, and finished stages are skipped.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .config import FinetuneConfig, SLConfig, to_dict
+from .config import FinetuneConfig, SLConfig, _int, to_dict
 
 
 @dataclass
@@ -64,14 +65,26 @@ class AdaptiveConfig:
     finetune: FinetuneConfig | None = None
 
     def validate(self, T: float) -> "AdaptiveConfig":
-        g = [float(v) for v in self.grid]
-        if len(g) < 2 or g[0] != 0.0 or abs(g[-1] - T) > 1e-9 or any(b <= a for a, b in zip(g, g[1:])):
-            raise ValueError(f"grid must increase from 0 to T={T:g}, got {self.grid}")
-        if self.n <= 0 or self.jobs <= 0 or self.points < 2:
-            raise ValueError("n and jobs must be >= 1 and points >= 2")
-        from .policy import check_net  # here, before round 0's solves, not after them
-
-        check_net(self.sl.net.width, self.sl.net.depth, self.sl.net.activation)
+        """ValueError (one line, naming the option) for any stage's bad setting, so that nothing
+        is refused after round 0's solves and training; the grid is stored as floats."""
+        try:
+            g = [float(v) for v in self.grid]
+        except (TypeError, ValueError):
+            raise ValueError(f"grid must be numbers, got {self.grid!r}") from None
+        if (len(g) < 2 or not all(math.isfinite(v) for v in g) or g[0] != 0.0 or abs(g[-1] - T) > 1e-9
+                or any(b <= a for a, b in zip(g, g[1:]))):
+            raise ValueError(f"grid must increase from 0 to T={T:g}, got {', '.join(f'{v:g}' for v in g)}")
+        _int("n", self.n, 1)
+        _int("jobs", self.jobs, 1)
+        _int("points", self.points, 2)
+        _int("seed", self.seed, 0)
+        if self.later_epochs is not None:
+            _int("later_epochs", self.later_epochs, 1)
+        self.sl.validate("sl.")
+        if self.polish is not None:
+            self.polish.validate("polish.")
+        if self.finetune is not None:
+            self.finetune.validate("finetune.")
         self.grid = tuple(g)
         return self
 
@@ -106,17 +119,49 @@ def _horizon(problem, t_end: float):
 
 def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, options=None, quiet: bool = False,
              log=print) -> dict:
-    """Run (or resume) the adaptive loop into ``out_dir``. Returns a summary with timings."""
-    from factory.dataset import merge, read_dataset
-    from factory.generate import generate
+    """Run (or resume) the adaptive loop into ``out_dir``. Returns a summary with timings.
+
+    Every stage's settings (``config``, the solver ``options``) and the output folder are checked
+    before round 0.  Ctrl-C / SIGTERM: :class:`learner.callbacks.TrainingInterrupted` saying how to
+    resume (the finished stages and the last checkpoints are kept)."""
+    from factory.files import check_output_dir
+
+    from .callbacks import TrainingInterrupted
+
+    prob = _problem(problem)
+    cfg = (config or AdaptiveConfig()).validate(prob.T)
+    if options is not None:
+        options.validate()
+    check_output_dir(out_dir, "adaptive run folder")
+    try:
+        return _run(prob, out_dir, cfg, options, quiet, log or (lambda s: None))
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(f"interrupted; rerun the same command (same output folder {out_dir}) to "
+                                  "resume: finished stages and the last checkpoints are kept") from None
+
+
+def _problem(problem):
     from factory.problems import get_problem
+
+    return get_problem(problem)
+
+
+def _copy(src: str, dst: str) -> None:
+    """Copy a file atomically (a full disk leaves ``dst`` as it was and raises DiskFull)."""
+    from factory.files import atomic_write
+
+    with atomic_write(dst, "file") as tmp:
+        shutil.copyfile(src, tmp)
+
+
+def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> dict:
+    from factory.dataset import merge, read_dataset
+    from factory.files import write_text
+    from factory.generate import generate
 
     from .policy import Policy
     from .train import finetune, pretrain
 
-    prob = get_problem(problem)
-    cfg = (config or AdaptiveConfig()).validate(prob.T)
-    log = log or (lambda s: None)
     os.makedirs(out_dir, exist_ok=True)
     meta_path = os.path.join(out_dir, "adaptive.json")
     settings = _settings(prob, cfg)
@@ -144,10 +189,7 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
     meta["settings"] = settings
 
     def save_meta():
-        tmp = meta_path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(meta, f, indent=2)
-        os.replace(tmp, meta_path)
+        write_text(meta_path, json.dumps(meta, indent=2), "adaptive run settings")
 
     save_meta()
     x0 = prob.sample_x0(cfg.n, cfg.seed)  # (n, n_x)
@@ -162,6 +204,7 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
             log(f"round {k}: done (kept {pol_k})")
             continue
         # -- data of round k
+        log(f"round {k} of {len(cfg.grid) - 1} (t_k={tk:g}): solving, then training -> {pol_k}")
         tic = time.perf_counter()
         if k == 0:
             states, origin = x0, np.arange(cfg.n)
@@ -178,20 +221,17 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
         gen_time = time.perf_counter() - tic
         parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)]
         if k == 0:
-            shutil.copyfile(data_k, train_k + ".tmp")
-            os.replace(train_k + ".tmp", train_k)
+            _copy(data_k, train_k)
         else:
             merge(parts, train_k, overwrite=True)
         # -- training of round k (warm start from round k-1)
         tic = time.perf_counter()
         sl = cfg.sl
         if k > 0 and cfg.later_epochs is not None:
-            from dataclasses import replace
-
             sl = replace(sl, epochs=cfg.later_epochs)
         last = pol_k[:-3] + ".last.pt"
         policy = pretrain(train_k, pol_k, sl, resume=os.path.exists(last), init=policy if k > 0 else None,
-                          log=None if quiet else log)
+                          log=None if quiet else log, progress=not quiet)
         train_time = time.perf_counter() - tic
         ok = read_dataset(data_k, fields=["status"])["status"]
         meta["timings"][f"round{k}"] = {"t_k": tk, "states": int(len(states)), "ok": int((ok == 0).sum()),
@@ -210,16 +250,18 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
         if not (meta["timings"].get(stage, {}).get("done") and os.path.exists(out)):
             tic = time.perf_counter()
             resume = os.path.exists(out[:-3] + ".last.pt")
+            log(f"{stage}: {current} -> {out}")
             if stage == "polish":
                 merged = os.path.join(out_dir, f"train_round{len(cfg.grid) - 2}.h5")
-                pretrain(merged, out, stage_cfg, resume=resume, init=current, log=None if quiet else log)
+                pretrain(merged, out, stage_cfg, resume=resume, init=current, log=None if quiet else log,
+                         progress=not quiet)
             else:
-                finetune(current, out, stage_cfg, problem=prob, resume=resume, log=None if quiet else log)
+                finetune(current, out, stage_cfg, problem=prob, resume=resume, log=None if quiet else log,
+                         progress=not quiet)
             meta["timings"][stage] = {"seconds": time.perf_counter() - tic, "done": True}
             save_meta()
         current = out
-    shutil.copyfile(current, final + ".tmp")
-    os.replace(final + ".tmp", final)
+    _copy(current, final)
     meta["final"] = final
     save_meta()
     return meta

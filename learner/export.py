@@ -33,10 +33,25 @@ def metadata(policy: Policy) -> dict[str, str]:
             "outputs": "u (B, m) float32"}
 
 
+FORMATS = {"onnx": ".onnx", "torchscript": ".ts"}  # format -> default file suffix
+DEFAULT_FORMAT = "onnx"
+
+
 def export_policy(policy: "Policy | str", out: str, fmt: str = "onnx", opset: int | None = None) -> str:
-    """Write ``policy`` (a Policy or checkpoint path) to ``out`` as ``onnx`` or ``torchscript``."""
+    """Write ``policy`` (a Policy or checkpoint path) to ``out`` as ``onnx`` or ``torchscript``.
+
+    The format and the output path (not a device or directory, its folder must exist) are
+    checked before the policy is read; the file is written atomically (a full disk leaves no
+    partial file and raises factory.files.DiskFull).  Returns ``out``."""
     import logging
     import warnings
+
+    from factory.files import check_output
+
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r} (choose {', '.join(FORMATS)})")
+    check_output(out, "exported model")
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -49,21 +64,21 @@ def export_policy(policy: "Policy | str", out: str, fmt: str = "onnx", opset: in
 
 
 def _export(policy, out, fmt, opset):
+    from factory.files import atomic_write
+
     if not isinstance(policy, Policy):
         policy = Policy.load(policy)
-    fmt = fmt.lower()
     wrap = ExportWrapper(policy)
     B = 3
     t = torch.linspace(0.0, policy.T, B)
     x = 0.5 * (policy.x_lb + policy.x_ub).expand(B, policy.n).clone()
     out = os.fspath(out)
-    if fmt in ("torchscript", "ts", "jit"):
+    if fmt == "torchscript":
         with torch.no_grad():
             traced = torch.jit.trace(wrap, (t, x))
-        torch.jit.save(traced, out, _extra_files={"oclearn.json": json.dumps(metadata(policy))})
+        with atomic_write(out, "exported model") as tmp:
+            torch.jit.save(traced, tmp, _extra_files={"oclearn.json": json.dumps(metadata(policy))})
         return out
-    if fmt != "onnx":
-        raise ValueError(f"unknown export format {fmt!r} (onnx or torchscript)")
     import onnx
 
     kw = {} if opset is None else {"opset_version": opset}
@@ -75,5 +90,6 @@ def _export(policy, out, fmt, opset):
     for k, v in metadata(policy).items():
         entry = model.metadata_props.add()
         entry.key, entry.value = k, v
-    onnx.save(model, out)
+    with atomic_write(out, "exported model") as tmp:
+        onnx.save(model, tmp)
     return out

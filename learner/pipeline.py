@@ -14,7 +14,10 @@ from dataclasses import dataclass
 
 @dataclass
 class DemoConfig:
-    """Sizes of the demo (defaults: a few minutes on 2 cores)."""
+    """Sizes of the demo (defaults: a few minutes on 2 cores).  out: the run's folder;
+    n_train / n_val: training trajectories and validation states; jobs: solver processes;
+    epochs: supervised epochs; finetune_iters / finetune_batch: fine-tuning iterations and x0
+    per iteration; seed: sampling and training seed."""
 
     out: str = "demo"
     n_train: int = 100
@@ -25,8 +28,33 @@ class DemoConfig:
     finetune_batch: int = 256
     seed: int = 0
 
+    def validate(self) -> "DemoConfig":
+        """ValueError (one line, naming the option) for a size that makes no sense; returns self."""
+        from factory.files import check_output_dir
 
-def run_demo(cfg: DemoConfig | None = None, echo=print) -> dict:
+        from .config import _int
+
+        for name in ("n_train", "n_val", "jobs", "epochs", "finetune_iters", "finetune_batch"):
+            _int(name, getattr(self, name), 1)
+        _int("seed", self.seed, 0)
+        check_output_dir(self.out, "demo folder")
+        return self
+
+
+def run_pipeline_demo(cfg: DemoConfig | None = None, echo=print) -> dict:
+    """generate -> pretrain -> fine-tune -> evaluate on the satellite into ``cfg.out``; returns
+    the evaluation summary with the stage times [s] under "times".  Ctrl-C / SIGTERM:
+    :class:`learner.callbacks.TrainingInterrupted` (rerunning resumes every stage)."""
+    from .callbacks import TrainingInterrupted
+
+    cfg = (cfg or DemoConfig()).validate()
+    try:
+        return _run(cfg, echo)
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(f"interrupted; rerun the same command (same --out {cfg.out}) to resume") from None
+
+
+def _run(cfg: DemoConfig, echo) -> dict:
     from factory.generate import generate
     from factory.problems import get_problem
 
@@ -34,7 +62,9 @@ def run_demo(cfg: DemoConfig | None = None, echo=print) -> dict:
     from .evaluation import run_evaluation
     from .train import finetune, pretrain
 
-    cfg = cfg or DemoConfig()
+    sl = SLConfig.for_problem("satellite", epochs=cfg.epochs, seed=cfg.seed).validate()
+    ft = FinetuneConfig.for_problem("satellite", iters=cfg.finetune_iters, batch=cfg.finetune_batch,
+                                    seed=cfg.seed, val_every=max(1, cfg.finetune_iters // 4), n_val=64).validate()
     os.makedirs(cfg.out, exist_ok=True)
     p = get_problem("satellite")
     path = lambda name: os.path.join(cfg.out, name)  # noqa: E731
@@ -46,14 +76,11 @@ def run_demo(cfg: DemoConfig | None = None, echo=print) -> dict:
     times["generate"] = time.perf_counter() - tic
     tic = time.perf_counter()
     echo(f"[2/4] supervised pre-training, {cfg.epochs} epochs")
-    sl = SLConfig.for_problem("satellite", epochs=cfg.epochs, seed=cfg.seed)
     pretrain(path("train.h5"), path("pretrained.pt"), sl, val_data=path("val.h5"),
              resume=os.path.exists(path("pretrained.last.pt")), log=None)
     times["pretrain"] = time.perf_counter() - tic
     tic = time.perf_counter()
     echo(f"[3/4] fine-tuning, {cfg.finetune_iters} iterations of batch {cfg.finetune_batch}")
-    ft = FinetuneConfig.for_problem("satellite", iters=cfg.finetune_iters, batch=cfg.finetune_batch,
-                                    seed=cfg.seed, val_every=max(1, cfg.finetune_iters // 4), n_val=64)
     finetune(path("pretrained.pt"), path("finetuned.pt"), ft, problem=p,
              resume=os.path.exists(path("finetuned.last.pt")), log=None)
     times["finetune"] = time.perf_counter() - tic

@@ -270,3 +270,199 @@ def test_resume_check_reads_old_checkpoints_as_they_ran(lq_data):
     _check_resume(pi, "finetune", FinetuneConfig(iters=50, loss="mean"), "x.last.pt")  # longer: fine
     with pytest.raises(SettingsMismatch, match=r"other settings \(loss\)"):
         _check_resume(pi, "finetune", FinetuneConfig(iters=5), "x.last.pt")  # today's default: log J
+
+
+# --------------------------------------------------------------------------- options layer
+@pytest.mark.parametrize("cls,over,name", [
+    (SLConfig, {"epochs": 0}, "epochs"), (SLConfig, {"batch": 0}, "batch"), (SLConfig, {"lr": float("nan")}, "lr"),
+    (SLConfig, {"lr": -1.0}, "lr"), (SLConfig, {"lr_gamma": 0.0}, "lr_gamma"), (SLConfig, {"val_every": 0}, "val_every"),
+    (SLConfig, {"weight_decay": float("inf")}, "weight_decay"), (SLConfig, {"dtype": "float16"}, "dtype"),
+    (SLConfig, {"device": "foo"}, "device"), (SLConfig, {"threads": 0}, "threads"),
+    (SLConfig, {"width": 0}, "width"), (SLConfig, {"activation": "sigmoid"}, "activation"),
+    (DOConfig, {"iters": 0}, "iters"), (DOConfig, {"batch": 0}, "batch"), (DOConfig, {"rtol": 0.0}, "rtol"),
+    (DOConfig, {"atol": float("nan")}, "atol"), (DOConfig, {"n_val": 0}, "n_val"), (DOConfig, {"noise": -1.0}, "noise"),
+    (DOConfig, {"method": "rk4"}, "method"), (DOConfig, {"method": "rk4", "step_size": 0.0}, "step_size"),
+    (DOConfig, {"method": "foo"}, "method"), (DOConfig, {"norm": "l1"}, "norm"), (DOConfig, {"loss": "median"}, "loss"),
+    (DOConfig, {"lr_final": 1.0}, "lr_final"), (DOConfig, {"margin": 1.0}, "margin"),
+    (DOConfig, {"clip_grad": 0.0}, "clip_grad"), (DOConfig, {"explode_factor": 0.5}, "explode_factor"),
+    (DOConfig, {"lr_backoff": 1.0}, "lr_backoff"), (DOConfig, {"max_steps": 0}, "max_steps"),
+    (FinetuneConfig, {"loss": "foo"}, "loss"), (FinetuneConfig, {"device": "cuda:99"}, "device"),
+])
+def test_validate_refuses_bad_options_naming_them(cls, over, name):
+    net = {k: over.pop(k) for k in ("width", "activation") if k in over}
+    cfg = cls(**over)
+    if net:
+        from dataclasses import replace
+
+        cfg.net = replace(cfg.net, **net)
+    with pytest.raises(ValueError, match=name) as e:
+        cfg.validate()
+    assert "\n" not in str(e.value)
+
+
+def test_validate_accepts_the_defaults():
+    for cls in (SLConfig, DOConfig, FinetuneConfig):
+        cls().validate()
+    DOConfig(method="rk4", step_size=0.1).validate()
+    for name in ("sat", "quad", "lq"):
+        p = get_problem(name)
+        SLConfig.for_problem(p).validate(), DOConfig.for_problem(p).validate(), FinetuneConfig.for_problem(p).validate()
+
+
+def test_resolve_device():
+    from learner.device import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="unknown device 'foo'"):
+        resolve_device("foo")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="^CUDA is not available$"):
+            resolve_device("cuda")
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["direct", "-p", "lq", "--iters", "0"], "iters must be an integer >= 1"),
+    (["direct", "-p", "lq", "--batch", "0"], "batch must be"),
+    (["direct", "-p", "lq", "--rtol", "0"], "rtol must be > 0"),
+    (["direct", "-p", "lq", "--n-val", "0"], "n_val must be"),
+    (["direct", "-p", "lq", "--noise", "-1"], "noise must be >= 0"),
+    (["direct", "-p", "lq", "--method", "rk4", "--step-size", "0"], "step_size must be > 0"),
+    (["direct", "-p", "lq", "--method", "rk4"], "fixed-step only"),
+    (["direct", "-p", "lq", "--device", "foo"], "unknown device 'foo'"),
+    (["direct", "-p", "lq", "--out", "/dev/full"], "not a regular file"),
+    (["direct", "-p", "lq", "--out", "/nonexistent_dir_xyz/do.pt"], "does not exist"),
+])
+def test_cli_direct_refuses_before_any_work(tmp_path, monkeypatch, args, msg):
+    import learner.train as tr
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(tr, "rollout", lambda *a, **k: pytest.fail("work started"))
+    if "/dev/full" in args and not __import__("os").path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    r = runner.invoke(learn_app, args)
+    assert r.exit_code == 2 and msg in r.output and r.output.count("\n") == 1, r.output
+    assert r.output.startswith("error: ")
+    assert list(tmp_path.iterdir()) == []  # nothing written
+    if "/dev/full" in args:
+        import stat
+
+        assert stat.S_ISCHR(__import__("os").stat("/dev/full").st_mode)
+
+
+def test_cli_device_cuda_without_cuda(tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    r = runner.invoke(learn_app, ["direct", "-p", "lq", "--device", "cuda", "--out", str(tmp_path / "d.pt")])
+    assert r.exit_code == 2 and r.output == "error: device: CUDA is not available\n", r.output
+
+
+@pytest.mark.parametrize("args,msg", [(["--epochs", "0"], "epochs must be"), (["--batch", "0"], "batch must be"),
+                                      (["--lr", "nan"], "lr must be a finite number")])
+def test_cli_pretrain_refuses_before_any_work(lq_data, tmp_path, args, msg):
+    _, train, _ = lq_data
+    r = runner.invoke(learn_app, ["pretrain", "--data", str(train), "--out", str(tmp_path / "p.pt")] + args)
+    assert r.exit_code == 2 and msg in r.output and r.output.count("\n") == 1, r.output
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- full disk, Ctrl-C, progress
+def _tiny_do(**kw):
+    return DOConfig(**{"iters": 4, "batch": 8, "lr": 1e-2, "method": "rk45", "rtol": 1e-4, "atol": 1e-4,
+                       "val_every": 2, "n_val": 4, "seed": 0, **kw})
+
+
+def _state(path):
+    return Policy.read_checkpoint(path)["state_dict"]
+
+
+def test_full_disk_keeps_old_files_and_leaves_no_temporaries(lq_data, tmp_path, monkeypatch):
+    import errno
+
+    import learner.policy as pol
+    from factory.files import DiskFull
+
+    p, _, _ = lq_data
+    out = tmp_path / "do.pt"
+    direct(p, out, _tiny_do(iters=2), log=None, progress=False)
+    before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
+    real_save = torch.save
+
+    def full(obj, f, *a, **k):  # writes a part, then the disk is full
+        with open(f, "wb") as fh:
+            fh.write(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pol.torch, "save", full)
+    with pytest.raises(DiskFull, match="^disk full while writing .*do"):
+        direct(p, out, _tiny_do(iters=4), resume=True, log=None, progress=False)
+    monkeypatch.setattr(pol.torch, "save", real_save)
+    after = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
+    assert not [n for n in after if ".tmp" in n]
+    for name in ("do.pt", "do.last.pt"):
+        assert after[name] == before[name]
+    # the CLI says it in one line, exit 2
+    monkeypatch.setattr(pol.torch, "save", full)
+    r = runner.invoke(learn_app, ["direct", "-p", "lq", "--T", "2", "--iters", "2", "--batch", "8", "--n-val", "4",
+                                  "--method", "rk45", "--rtol", "1e-4", "--atol", "1e-4", "--no-progress",
+                                  "--out", str(tmp_path / "cli.pt")])
+    errors = [line for line in r.output.splitlines() if line.startswith("error:")]
+    assert r.exit_code == 2 and errors == [f"error: disk full while writing {tmp_path / 'cli.pt'}"], r.output
+    assert not [f for f in tmp_path.iterdir() if ".tmp" in f.name]
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, sig):
+    import os
+    import signal
+
+    from learner.callbacks import Callback, TrainingInterrupted
+
+    p, _, _ = lq_data
+
+    class KillAt(Callback):  # the signal arrives during step 3 (after the checkpoint of step 2)
+        def on_step(self, rec):
+            if rec.done == 3:
+                os.kill(os.getpid(), getattr(signal, sig))
+
+    ref = direct(p, tmp_path / "ref.pt", _tiny_do(), log=None, progress=False)
+    old = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(TrainingInterrupted, match="--resume") as e:
+        direct(p, tmp_path / "do.pt", _tiny_do(), log=None, progress=False, callbacks=[KillAt()])
+    assert isinstance(e.value, KeyboardInterrupt) and "after 3 of 4" in str(e.value)
+    assert signal.getsignal(signal.SIGTERM) == old  # the handler is restored
+    assert Policy.read_checkpoint(tmp_path / "do.last.pt")["train_state"]["iter"] == 2
+    resumed = direct(p, tmp_path / "do.pt", _tiny_do(), resume=True, log=None, progress=False)
+    for a, b in zip(_state(tmp_path / "ref.last.pt").values(), _state(tmp_path / "do.last.pt").values()):
+        assert torch.equal(a, b)
+    assert all(torch.equal(a, b) for a, b in zip(ref.state_dict().values(), resumed.state_dict().values()))
+    ref_rows = [r[:-2] for r in csv.reader(open(tmp_path / "ref.csv"))]
+    rows = [r[:-2] for r in csv.reader(open(tmp_path / "do.csv"))]
+    strip = lambda rs: [r[:7] for r in rs]  # noqa: E731 - without seconds and event
+    assert strip(rows) == strip(ref_rows)
+
+
+def test_progress_plain_lines_and_quiet(lq_data, tmp_path, capsys):
+    from factory.progress import set_verbosity, verbosity
+
+    _, train, _ = lq_data
+    pretrain(train, tmp_path / "a.pt", SLConfig(epochs=2, batch=256, seed=0), log=None)
+    err = capsys.readouterr().err
+    assert "pretrain: 2/2 (100%)" in err and "loss" in err
+    level = verbosity()
+    set_verbosity(0)
+    try:
+        pretrain(train, tmp_path / "b.pt", SLConfig(epochs=2, batch=256, seed=0), log=print)
+    finally:
+        set_verbosity(level)
+    cap = capsys.readouterr()
+    assert cap.err == "" and "pre-training on" not in cap.out
+
+
+def test_package_face_exports_functions():
+    import importlib
+
+    importlib.import_module("learner.rollout")
+    importlib.import_module("learner.adaptive")
+    from learner import adaptive, rollout, rollout_cost, run_pipeline_demo
+
+    assert callable(rollout) and rollout.__name__ == "rollout" and adaptive.__name__ == "adaptive"
+    assert callable(rollout_cost) and run_pipeline_demo.__module__ == "learner.pipeline"
