@@ -79,3 +79,38 @@ def test_bad_grid():
         AdaptiveConfig(grid=(0, 5, 3, 16)).validate(16.0)
     with pytest.raises(ValueError, match="grid"):
         AdaptiveConfig(grid=(0, 10)).validate(16.0)
+    with pytest.raises(ValueError, match="grid"):
+        AdaptiveConfig(grid=(0, float("nan"), 16)).validate(16.0)
+
+
+@pytest.mark.parametrize("extra,msg", [
+    (["--finetune-iters", "2", "--finetune-loss", "foo"], "unknown finetune.loss 'foo'"),
+    (["--finetune-loss", "mean"], "--finetune-loss needs --finetune-iters"),
+    (["--polish-lr", "1e-3"], "--polish-lr needs --polish-epochs"),
+    (["--epochs", "0"], "sl.epochs must be an integer >= 1"),
+    (["--later-epochs", "0"], "later_epochs must be"),
+    (["--polish-epochs", "4", "--polish-lr", "nan"], "polish lr must be a finite number"),
+    (["--finetune-iters", "2", "--finetune-lr", "-1"], "finetune.lr must be > 0"),
+    (["--grid", "0,nan,4"], "grid must increase from 0 to T=4"),
+    (["--n", "0"], "n must be an integer >= 1"),
+])
+def test_every_stage_is_checked_before_round_0(tmp_path, monkeypatch, extra, msg):
+    import factory.generate
+
+    monkeypatch.setattr(factory.generate, "generate", lambda *a, **k: pytest.fail("round 0 started"))
+    args = [a for a in ARGS]
+    for opt in ("--grid", "--n"):  # replace, not repeat, an option of ARGS
+        if opt in extra:
+            i = args.index(opt)
+            del args[i:i + 2]
+    r = CliRunner().invoke(learn_app, args + ["--out", str(tmp_path / "run")] + extra)
+    assert r.exit_code == 2 and r.output == f"error: {r.output[7:]}" and msg in r.output, r.output
+    assert r.output.count("\n") == 1 and not (tmp_path / "run").exists()
+
+
+def test_adaptive_output_folder_is_checked(tmp_path):
+    (tmp_path / "file").write_text("x")
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(tmp_path / "file")])
+    assert r.exit_code == 2 and "not a directory" in r.output
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(tmp_path / "missing" / "run")])
+    assert r.exit_code == 2 and "does not exist" in r.output

@@ -124,3 +124,30 @@ def test_export_onnx_and_torchscript_match(tmp_path, quad_policy):
     np.testing.assert_allclose(u, ref, rtol=1e-5, atol=1e-5)
     r = runner.invoke(learn_app, ["export", "--policy", str(path), "--format", "pickle"])
     assert r.exit_code == 2 and "unknown export format" in r.output
+
+
+def test_export_refuses_bad_outputs_in_one_line(tmp_path, quad_policy):
+    from cli import learn_app
+
+    path = tmp_path / "q.pt"
+    quad_policy.save(path)
+    runner = CliRunner()
+    r = runner.invoke(learn_app, ["export", "--policy", str(path), "--out", str(tmp_path / "missing" / "q.onnx")])
+    assert r.exit_code == 2 and r.output.startswith("error: folder of exported model") and r.output.count("\n") == 1
+    r = runner.invoke(learn_app, ["export", "--policy", str(path), "--format", "ts"])
+    assert r.exit_code == 2 and "unknown export format 'ts'" in r.output
+    r = runner.invoke(learn_app, ["export", "--policy", str(path), "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "is a directory" in r.output
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["q.pt"]
+
+
+def test_policy_save_refuses_device_paths():
+    import os
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    with pytest.raises(ValueError, match="not a regular file"):
+        Policy.for_problem(get_problem("sat")).save("/dev/full")
+    import stat
+
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
