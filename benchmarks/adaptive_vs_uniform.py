@@ -37,6 +37,7 @@ from factory.dataset import summarize  # noqa: E402
 from factory.generate import generate  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 from learner.adaptive import AdaptiveConfig, adaptive  # noqa: E402
+from learner.checkpoint import SettingsMismatch  # noqa: E402
 from learner.config import FinetuneConfig, SLConfig  # noqa: E402
 from learner.evaluation import (  # noqa: E402
     EvalConfig,
@@ -45,7 +46,7 @@ from learner.evaluation import (  # noqa: E402
     run_evaluation,
 )
 from learner.policy import Policy  # noqa: E402
-from learner.train import SettingsMismatch, finetune, pretrain  # noqa: E402
+from learner.train import finetune, pretrain  # noqa: E402
 
 PAPER = {  # Table 3 (small, T=16) and Table 4 (large, T=16): mean / max of the cost ratio
     "small": {"uniform SL": "9.59 / 51.2", "uniform SL + FT": "2.31 / 6.93"},
