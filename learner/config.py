@@ -10,7 +10,7 @@ decayed x0.5 every 500 epochs; SL batch 1024 (satellite) / 4096 (quadrotor); SL 
 from __future__ import annotations
 
 import math
-from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 DTYPES = ("float32", "float64", "float", "double")
@@ -57,14 +57,6 @@ def _runtime(cfg, prefix: str) -> None:
         raise ValueError(f"{prefix}device: {e}") from None
     if cfg.threads is not None:
         _int(prefix + "threads", cfg.threads, 1)
-
-
-def default(cls, name: str):
-    """The default of field ``name`` of dataclass ``cls`` (the command line shows and uses it)."""
-    for f in fields(cls):
-        if f.name == name:
-            return f.default_factory() if f.default is MISSING else f.default
-    raise KeyError(f"{cls.__name__} has no field {name!r}")
 
 
 @dataclass
