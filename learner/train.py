@@ -55,6 +55,25 @@ def _hint(paths) -> str:
 
 
 # =========================================================================== supervised
+def _sl_start(tr, problem, cfg: SLConfig, paths, resume: bool, init) -> tuple[Policy, dict | None]:
+    """The policy a pre-training run starts from and its saved state (None unless resumed):
+    the last checkpoint (``resume``), a copy of ``init``, or a fresh network scaled to the data."""
+    if resume and os.path.exists(paths.last):
+        return read_resume(paths.last, "pretrain", problem, cfg)
+    if init is not None:
+        policy = Policy.load(init) if not isinstance(init, Policy) else copy.deepcopy(init)
+        check_problem(policy.problem_desc, problem)
+        torch.manual_seed(cfg.seed)
+        return policy, None
+    torch.manual_seed(cfg.seed)
+    u_lo, u_hi = tr.u.min(0), tr.u.max(0)
+    u_scale = np.maximum(u_hi - problem.u_d, problem.u_d - u_lo)
+    u_scale = np.where(u_scale > 1e-9, u_scale, 1.0)
+    return Policy(problem.n, problem.m, problem.T, tr.x.min(0), tr.x.max(0), u_d=problem.u_d, u_scale=u_scale,
+                  width=cfg.net.width, depth=cfg.net.depth, activation=cfg.net.activation,
+                  u_lb=problem.u_lb, u_ub=problem.u_ub, problem=problem.describe()), None
+
+
 def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: bool = False,
              progress: bool = True, log: Log | None = print, init: "Policy | str | None" = None,
              callbacks: Sequence[Callback] = ()) -> Policy:
@@ -82,21 +101,7 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
         check_problem(tr.problem, va.problem)
     dtype, device = _runtime(cfg)
 
-    state = None
-    if resume and os.path.exists(paths.last):
-        policy, state = read_resume(paths.last, "pretrain", problem, cfg)
-    elif init is not None:
-        policy = Policy.load(init) if not isinstance(init, Policy) else copy.deepcopy(init)
-        check_problem(policy.problem_desc, problem)
-        torch.manual_seed(cfg.seed)
-    else:
-        torch.manual_seed(cfg.seed)
-        u_lo, u_hi = tr.u.min(0), tr.u.max(0)
-        u_scale = np.maximum(u_hi - problem.u_d, problem.u_d - u_lo)
-        u_scale = np.where(u_scale > 1e-9, u_scale, 1.0)
-        policy = Policy(problem.n, problem.m, problem.T, tr.x.min(0), tr.x.max(0), u_d=problem.u_d,
-                        u_scale=u_scale, width=cfg.net.width, depth=cfg.net.depth, activation=cfg.net.activation,
-                        u_lb=problem.u_lb, u_ub=problem.u_ub, problem=problem.describe())
+    policy, state = _sl_start(tr, problem, cfg, paths, resume, init)
     policy = policy.to(device=device, dtype=dtype).train()
 
     def tens(a):
@@ -183,6 +188,27 @@ _LOSSES = {"mean": (lambda J: J.mean(), lambda v: v),
            "log": (lambda J: torch.log(J.clamp_min(1e-30)).mean(), lambda v: math.exp(min(v, 700.0)))}
 
 
+def _do_start(problem, cfg: DOConfig, paths, resume: bool, policy: Policy | None,
+              kind: str) -> tuple[Policy, dict | None]:
+    """The policy a direct / fine-tuning run starts from and its saved state (None unless
+    resumed): the last checkpoint (``resume``), a copy of ``policy``, or a fresh network."""
+    if resume and os.path.exists(paths.last):
+        return read_resume(paths.last, kind, problem, cfg)
+    if policy is None:
+        return Policy.for_problem(problem, width=cfg.net.width, depth=cfg.net.depth, activation=cfg.net.activation,
+                                  seed=cfg.seed), None
+    check_problem(policy.problem_desc, problem)
+    return copy.deepcopy(policy), None
+
+
+def _training_box(problem, margin: float, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(lb, ub) (n,) of the training batches' x0: the domain's box widened by ``margin`` of its
+    width on each side (validation states stay on the domain)."""
+    lb = torch.as_tensor(problem.x0_lb, dtype=dtype)
+    ub = torch.as_tensor(problem.x0_ub, dtype=dtype)
+    return lb - margin * (ub - lb), ub + margin * (ub - lb)
+
+
 def direct(problem, out, config: DOConfig | None = None, policy: Policy | None = None, resume: bool = False,
            progress: bool = True, log: Log | None = print, kind: str = "direct",
            callbacks: Sequence[Callback] = ()) -> Policy:
@@ -203,23 +229,13 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     paths = checked_paths(out)
     dtype, device = _runtime(cfg)
 
-    state = None
-    if resume and os.path.exists(paths.last):
-        policy, state = read_resume(paths.last, kind, problem, cfg)
-    elif policy is None:
-        policy = Policy.for_problem(problem, width=cfg.net.width, depth=cfg.net.depth,
-                                    activation=cfg.net.activation, seed=cfg.seed)
-    else:
-        check_problem(policy.problem_desc, problem)
-        policy = copy.deepcopy(policy)
+    policy, state = _do_start(problem, cfg, paths, resume, policy, kind)
     policy = policy.to(device=device, dtype=dtype).train()
     params = [p for p in policy.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     noise_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    lb = torch.as_tensor(problem.x0_lb, dtype=dtype)
-    ub = torch.as_tensor(problem.x0_ub, dtype=dtype)
-    lb, ub = lb - cfg.margin * (ub - lb), ub + cfg.margin * (ub - lb)  # training batches only
+    lb, ub = _training_box(problem, cfg.margin, dtype)
     xv = torch.as_tensor(validation_x0(problem, cfg.n_val, cfg.seed), dtype=dtype, device=device)
     it0, best0, curve, recent, lr_now, rejects = 0, math.inf, [], [], cfg.lr, 0
     if state is not None:
