@@ -212,12 +212,29 @@ def _given(**kw) -> dict:
     return {k: v for k, v in kw.items() if v is not None}
 
 
+def _resume_hint(fn):
+    """Decorator: a training run stopped by Ctrl-C / SIGTERM prints how to resume (one line on
+    stderr), then the KeyboardInterrupt goes on (exit code 130)."""
+
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        try:
+            return fn(*a, **kw)
+        except KeyboardInterrupt as e:
+            if str(e):
+                typer.echo(str(e), err=True)
+            raise KeyboardInterrupt() from None
+
+    return wrapper
+
+
 _PROGRESS = typer.Option(True, "--progress/--no-progress", help="report progress (a bar on a terminal, "
                                                                   "periodic lines otherwise)")
 
 
 @learn_app.command()
 @cli_errors
+@_resume_hint
 def pretrain(
     data: str = typer.Option(..., "--data", help="training trajectories (HDF5 from ocfactory)"),
     out: str = typer.Option("pre.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
@@ -275,6 +292,7 @@ _DO_OPTS = dict(
 
 @learn_app.command()
 @cli_errors
+@_resume_hint
 def direct(
     problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
@@ -311,6 +329,7 @@ def direct(
 
 @learn_app.command()
 @cli_errors
+@_resume_hint
 def finetune(
     policy: str = typer.Option(..., "--policy", help="pre-trained policy checkpoint"),
     out: str = typer.Option("ft.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
@@ -398,6 +417,7 @@ def evaluate(
 # --------------------------------------------------------------------------- oclearn adaptive
 @learn_app.command()
 @cli_errors
+@_resume_hint
 def adaptive(
     problem: str = typer.Option("quad", "--problem", "-p", help="problem name or module:Class"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
@@ -455,6 +475,7 @@ def adaptive(
 # --------------------------------------------------------------------------- oclearn demo
 @learn_app.command("demo")
 @cli_errors
+@_resume_hint
 def learn_demo(
     out: Optional[str] = typer.Option(None, "--out", help="directory for data, policies and the report [demo]"),
     n_train: Optional[int] = typer.Option(None, "--n-train", help="training trajectories"),

@@ -51,7 +51,7 @@ def _runtime(cfg) -> tuple[torch.dtype, torch.device]:
 
 
 def _hint(paths) -> str:
-    return f"rerun with --resume (resume=True) to continue from {paths.last}"
+    return f"rerun with --resume (Python: resume=True) to continue from {paths.last}"
 
 
 # =========================================================================== supervised

@@ -466,3 +466,25 @@ def test_package_face_exports_functions():
 
     assert callable(rollout) and rollout.__name__ == "rollout" and adaptive.__name__ == "adaptive"
     assert callable(rollout_cost) and run_pipeline_demo.__module__ == "learner.pipeline"
+
+
+def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
+    import learner.train as tr
+    from learner.callbacks import TrainingInterrupted
+
+    def interrupted(*a, **k):
+        raise TrainingInterrupted("interrupted after 2 of 5; rerun with --resume to continue from x.last.pt")
+
+    monkeypatch.setattr(tr, "direct", interrupted)
+    r = runner.invoke(learn_app, ["direct", "-p", "lq", "--out", str(tmp_path / "d.pt")])
+    assert isinstance(r.exception, KeyboardInterrupt) or r.exit_code == 130
+    assert r.stderr == "interrupted after 2 of 5; rerun with --resume to continue from x.last.pt\n"
+
+
+def test_demo_options_are_checked_first(tmp_path):
+    from learner.pipeline import DemoConfig
+
+    with pytest.raises(ValueError, match="finetune_iters must be an integer >= 1"):
+        DemoConfig(out=str(tmp_path / "d"), finetune_iters=0).validate()
+    r = runner.invoke(learn_app, ["demo", "--out", str(tmp_path / "d"), "--epochs", "0"])
+    assert r.exit_code == 2 and "epochs must be" in r.output and not (tmp_path / "d").exists()
