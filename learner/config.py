@@ -53,8 +53,8 @@ def _runtime(cfg, prefix: str) -> None:
     _choice(prefix + "dtype", cfg.dtype, DTYPES)
     try:
         resolve_device(cfg.device)
-    except ValueError as e:
-        raise ValueError(f"{prefix}device: {e}") from None
+    except ValueError as e:  # "CUDA is not available", "unknown device 'foo' (...)"
+        raise ValueError(f"{prefix}device: {e}" if prefix else str(e)) from None
     if cfg.threads is not None:
         _int(prefix + "threads", cfg.threads, 1)
 

@@ -286,7 +286,7 @@ def test_resume_check_reads_old_checkpoints_as_they_ran(lq_data):
     (DOConfig, {"lr_final": 1.0}, "lr_final"), (DOConfig, {"margin": 1.0}, "margin"),
     (DOConfig, {"clip_grad": 0.0}, "clip_grad"), (DOConfig, {"explode_factor": 0.5}, "explode_factor"),
     (DOConfig, {"lr_backoff": 1.0}, "lr_backoff"), (DOConfig, {"max_steps": 0}, "max_steps"),
-    (FinetuneConfig, {"loss": "foo"}, "loss"), (FinetuneConfig, {"device": "cuda:99"}, "device"),
+    (FinetuneConfig, {"loss": "foo"}, "loss"), (FinetuneConfig, {"device": "tpu"}, "device"),
 ])
 def test_validate_refuses_bad_options_naming_them(cls, over, name):
     net = {k: over.pop(k) for k in ("width", "activation") if k in over}
@@ -352,7 +352,7 @@ def test_cli_direct_refuses_before_any_work(tmp_path, monkeypatch, args, msg):
 def test_cli_device_cuda_without_cuda(tmp_path, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     r = runner.invoke(learn_app, ["direct", "-p", "lq", "--device", "cuda", "--out", str(tmp_path / "d.pt")])
-    assert r.exit_code == 2 and r.output == "error: device: CUDA is not available\n", r.output
+    assert r.exit_code == 2 and r.output == "error: CUDA is not available\n", r.output
 
 
 @pytest.mark.parametrize("args,msg", [(["--epochs", "0"], "epochs must be"), (["--batch", "0"], "batch must be"),
