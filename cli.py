@@ -161,10 +161,9 @@ from factory.options import GenerateOptions as _GenOpts, SolverOptions as _Solve
 _SO, _GO = _SolverOpts(), _GenOpts()  # the defaults of the factory's commands
 
 
-def _interrupted(e: KeyboardInterrupt, resume: str):
-    """Ctrl-C / SIGTERM: say how to resume, exit 130."""
-    typer.echo(f"{str(e) or 'interrupted'}; {resume}", err=True)
-    raise typer.Exit(130)
+def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:
+    """Ctrl-C / SIGTERM: the interruption with how to resume (``cli_errors`` prints it, exit 130)."""
+    raise KeyboardInterrupt(f"{str(e).strip() or 'interrupted'}; {resume}") from None
 
 
 @factory_app.command()
@@ -266,7 +265,8 @@ def generate(
     quiet: bool = typer.Option(_GO.quiet, "--quiet", "-q", help="no progress bar or summary"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
-    from factory.generate import ClusterLost, generate as _generate, load_initial_states
+    from factory.generate import ClusterLost, generate as _generate
+    from factory.statefiles import read_states
 
     # every option is validated before any file is read or written
     opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
@@ -282,7 +282,7 @@ def generate(
         dom = getattr(prob, "domain", None)
         out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
         os.makedirs("datasets", exist_ok=True)
-    x0s = load_initial_states(initial_states, prob.n) if initial_states else None
+    x0s = read_states(initial_states, prob.n) if initial_states else None
     try:
         res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
                         options=opts, settings=gen)
@@ -335,29 +335,12 @@ def _given(**kw) -> dict:
     return {k: v for k, v in kw.items() if v is not None}
 
 
-def _resume_hint(fn):
-    """Decorator: a training run stopped by Ctrl-C / SIGTERM prints how to resume (one line on
-    stderr), then the KeyboardInterrupt goes on (exit code 130)."""
-
-    @functools.wraps(fn)
-    def wrapper(*a, **kw):
-        try:
-            return fn(*a, **kw)
-        except KeyboardInterrupt as e:
-            if str(e):
-                typer.echo(str(e), err=True)
-            raise KeyboardInterrupt() from None
-
-    return wrapper
-
-
 _PROGRESS = typer.Option(True, "--progress/--no-progress", help="report progress (a bar on a terminal, "
                                                                   "periodic lines otherwise)")
 
 
 @learn_app.command()
 @cli_errors
-@_resume_hint
 def pretrain(
     data: str = typer.Option(..., "--data", help="training trajectories (HDF5 from ocfactory)"),
     out: str = typer.Option("pre.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
@@ -415,7 +398,6 @@ _DO_OPTS = dict(
 
 @learn_app.command()
 @cli_errors
-@_resume_hint
 def direct(
     problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
@@ -452,7 +434,6 @@ def direct(
 
 @learn_app.command()
 @cli_errors
-@_resume_hint
 def finetune(
     policy: str = typer.Option(..., "--policy", help="pre-trained policy checkpoint"),
     out: str = typer.Option("ft.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
@@ -544,7 +525,6 @@ def evaluate(
 # --------------------------------------------------------------------------- oclearn adaptive
 @learn_app.command()
 @cli_errors
-@_resume_hint
 def adaptive(
     problem: str = typer.Option("quad", "--problem", "-p", help="problem name or module:Class"),
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
@@ -602,7 +582,6 @@ def adaptive(
 # --------------------------------------------------------------------------- oclearn demo
 @learn_app.command("demo")
 @cli_errors
-@_resume_hint
 def learn_demo(
     out: Optional[str] = typer.Option(None, "--out", help="directory for data, policies and the report [demo]"),
     n_train: Optional[int] = typer.Option(None, "--n-train", help="training trajectories"),

@@ -41,9 +41,9 @@ from learner.checkpoint import SettingsMismatch  # noqa: E402
 from learner.config import FinetuneConfig, SLConfig  # noqa: E402
 from learner.evaluation import (  # noqa: E402
     EvalConfig,
-    evaluate_costs,
+    closed_loop_costs,
     policy_controller,
-    run_evaluation,
+    evaluate_policies,
 )
 from learner.policy import Policy  # noqa: E402
 from learner.train import finetune, pretrain  # noqa: E402
@@ -219,8 +219,8 @@ def run_setting(domain: str, args, log) -> dict:
     sets = [("val.h5", "report")] + ([("test.h5", "report_test")] if args.n_test else [])
     tables = []
     for data, rep in sets:
-        ev = timed(times, f"evaluation ({data})", run_evaluation, policies, path(data), path(rep),
-                   baselines=("zero", "lqr"), echo=None, command="benchmarks/adaptive_vs_uniform.py")
+        ev = timed(times, f"evaluation ({data})", evaluate_policies, policies, path(data), path(rep),
+                   echo=None, command="benchmarks/adaptive_vs_uniform.py")
         with open(path(f"{rep}/report.json")) as fh:
             dropped = json.load(fh)["meta"]["dropped"]
         tables.append({"data": data, "n_states": len(ev["results"][0]["J"]), "dropped": dropped,
@@ -230,7 +230,7 @@ def run_setting(domain: str, args, log) -> dict:
         xs = p.sample_x0(args.n_sweep, args.test_seed + 1)
         for pol_path in policies:
             ctl = policy_controller(Policy.load(pol_path, problem=p))
-            J = timed(times, "domain sweep", evaluate_costs, p, ctl, xs, 0.0, 0.0, EvalConfig(rtol=1e-7, atol=1e-7),
+            J = timed(times, "domain sweep", closed_loop_costs, p, ctl, xs, 0.0, 0.0, EvalConfig(rtol=1e-7, atol=1e-7),
                       fresh=not sweep)  # blown-up closed loops: inf
             med = float(np.nanmedian(J))
             sweep.append((names.get(os.path.basename(pol_path)[:-3]), med, float(np.nanquantile(J, 0.99)),

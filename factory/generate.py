@@ -41,7 +41,7 @@ from .problems import Problem, from_description, get_problem
 from .progress import Progress
 
 __all__ = ["generate", "GenerateOptions", "ChunkSpec", "ClusterLost", "chain_order", "chunks", "domain_scale",
-           "load_initial_states", "plan", "solve_chunk"]
+           "plan", "solve_chunk"]
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "BLIS_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -198,41 +198,6 @@ def _morton_order(z: np.ndarray, bits: int = 6) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ inputs
-def load_initial_states(path, n: int | None = None) -> np.ndarray:
-    """Initial states from a .npy, .csv (comma separated, optional header line) or HDF5 file
-    (its ``x0`` dataset, e.g. an ocfactory file).  Returns (N, n) float64; ValueError if unreadable."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"cannot read initial states: no such file {path}")
-    ext = os.path.splitext(path)[1].lower()
-    try:
-        if ext == ".npy":
-            arr = np.load(path, allow_pickle=False)
-        elif ext in (".csv", ".txt"):
-            try:
-                arr = np.loadtxt(path, delimiter=",", ndmin=2)
-            except ValueError:
-                arr = np.loadtxt(path, delimiter=",", ndmin=2, skiprows=1)
-        elif ext in (".h5", ".hdf5", ".hdf"):
-            import h5py
-
-            with h5py.File(path, "r") as f:
-                if "x0" not in f:
-                    raise ValueError("no dataset 'x0'")
-                arr = f["x0"][()]
-        else:
-            raise ValueError("unknown extension (use .npy, .csv or .h5)")
-        arr = np.asarray(arr, dtype=float)
-    except (OSError, ValueError, TypeError) as e:
-        raise ValueError(f"cannot read initial states from {path}: {str(e).splitlines()[0] if str(e) else e}") \
-            from None
-    if arr.ndim == 1 and n is not None and arr.size == n:
-        arr = arr.reshape(1, n)
-    if arr.ndim != 2:
-        raise ValueError(f"initial states in {path} must be a 2-D array (N, n), got shape {arr.shape}")
-    return arr
-
-
 def _check_states(prob: Problem, x0s) -> np.ndarray:
     try:
         arr = np.asarray(x0s, dtype=float)

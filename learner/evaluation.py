@@ -427,18 +427,3 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
             "command": command}
     ev["paths"] = write_report(out, ev, x0, J_ref, meta, traj)
     return ev
-
-
-def run_evaluation(policies, data, out, noises=(0.0,), baselines=BASELINES, seed: int = 0, initial_states=None,
-                   reference_costs=None, problem=None, n_plot: int = 3, config: EvalConfig | None = None,
-                   echo=print, command=None) -> dict:
-    """Transitional: the former name and signature of :func:`evaluate_policies`, until
-    learner/pipeline.py and benchmarks/adaptive_vs_uniform.py call that (then remove this)."""
-    base = asdict(config) if config is not None else {}
-    cfg = EvalConfig(**{**base, "noises": tuple(noises), "baselines": tuple(baselines), "seed": seed,
-                        "n_plot": n_plot})
-    return evaluate_policies(policies, data, out, cfg, initial_states=initial_states,
-                             reference_costs=reference_costs, problem=problem, echo=echo, command=command)
-
-
-evaluate_costs = closed_loop_costs  # transitional: the former name (benchmarks/adaptive_vs_uniform.py); remove then

@@ -59,7 +59,7 @@ def _run(cfg: DemoConfig, echo) -> dict:
     from factory.problems import get_problem
 
     from .config import FinetuneConfig, SLConfig
-    from .evaluation import run_evaluation
+    from .evaluation import evaluate_policies
     from .train import finetune, pretrain
 
     sl = SLConfig.for_problem("satellite", epochs=cfg.epochs, seed=cfg.seed).validate()
@@ -86,8 +86,9 @@ def _run(cfg: DemoConfig, echo) -> dict:
     times["finetune"] = time.perf_counter() - tic
     tic = time.perf_counter()
     echo(f"[4/4] closed-loop evaluation on {cfg.n_val} held-out states")
-    ev = run_evaluation([path("pretrained.pt"), path("finetuned.pt")], path("val.h5"), path("report"),
-                        baselines=("zero", "lqr"), echo=None, command="oclearn demo")
+    ev = evaluate_policies([path("pretrained.pt"), path("finetuned.pt")], path("val.h5"), path("report"),
+                           labels=["pretrained (SL)", f"finetuned (SL + {cfg.finetune_iters} DO iterations)"],
+                           echo=None, command="oclearn demo")
     times["evaluate"] = time.perf_counter() - tic
     from .report import markdown_table
 

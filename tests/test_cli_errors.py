@@ -236,47 +236,6 @@ CASES = [
     ("oclearn", "-q -v evaluate", 2),
 ]
 
-# cases that fail on this branch and are validated by other engineers' work in parallel
-# (the lead removes the marks after merging): "<app> <args>" -> area
-PENDING: dict[str, str] = {
-    'ocfactory solve -p sat --x0 0,0,0,0,0,0 --plot adir': 'solver (options validate())',
-    'ocfactory solve -p sat --x0 0,0,0,0,0,0 --plot null': 'solver (options validate())',
-    'ocfactory solve -p sat --x0 0,0,0,0,0,0 --plot missing/x.png': 'solver (options validate())',
-    'ocfactory generate -p sat --n 1 --tol -1 --out g.h5': 'solver (options validate())',
-    'ocfactory generate -p sat --n 1 --tol nan --out g.h5': 'solver (options validate())',
-    'ocfactory generate -p sat --n 1 --max-iter 0 --out g.h5': 'solver (options validate())',
-    'ocfactory generate -p sat --n 1 --defect-tol nan --out g.h5': 'solver (options validate())',
-    'ocfactory generate -p sat --n 1 --start-time -5 --out g.h5': 'solver (options validate())',
-    'oclearn pretrain --data {fx}/data.h5 --epochs 0': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --epochs -1': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --batch 0': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --lr inf': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --device foo': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --out null': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --out adir': 'learner (config validate())',
-    'oclearn pretrain --data {fx}/data.h5 --out missing/p.pt': 'learner (config validate())',
-    'oclearn direct -p lq --iters 0': 'learner (config validate())',
-    'oclearn direct -p lq --batch 0': 'learner (config validate())',
-    'oclearn direct -p lq --rtol 0': 'learner (config validate())',
-    'oclearn direct -p lq --n-val 0': 'learner (config validate())',
-    'oclearn direct -p lq --noise -1': 'learner (config validate())',
-    'oclearn direct -p lq --noise nan': 'learner (config validate())',
-    'oclearn direct -p lq --method foo': 'learner (config validate())',
-    'oclearn direct -p lq --method rk4 --step-size 0': 'learner (config validate())',
-    'oclearn direct -p lq --device foo': 'learner (config validate())',
-    'oclearn direct -p lq --out null': 'learner (config validate())',
-    'oclearn direct -p lq --out adir': 'learner (config validate())',
-    'oclearn finetune --policy {fx}/pol.pt --iters 0': 'learner (config validate())',
-    'oclearn finetune --policy {fx}/pol.pt --noise nan': 'learner (config validate())',
-    'oclearn finetune --policy {fx}/pol.pt --out null': 'learner (config validate())',
-    'oclearn finetune --policy {fx}/pol.pt --out adir': 'learner (config validate())',
-    'oclearn export --policy {fx}/pol.pt --out null': 'learner (export output check)',
-    'oclearn adaptive -p lq --n 2 --grid 0,nan,3 --jobs 1 --out ada': 'learner (adaptive stages validated before round 0)',
-    'oclearn adaptive -p lq --n 2 --grid 0,1,3 --jobs 1 --epochs 0 --out ada': 'learner (adaptive stages validated before round 0)',
-    'oclearn adaptive -p lq --n 2 --grid 0,1,3 --jobs 1 --finetune-iters 1 --finetune-loss foo --out ada': 'learner (adaptive stages validated before round 0)',
-}
-
-
 def _command_name(app: str, args: str) -> str:
     words = [w for w in args.split() if not w.startswith("-")]
     name = words[0] if words else ""
@@ -285,11 +244,7 @@ def _command_name(app: str, args: str) -> str:
 
 def _params():
     for app, args, code in CASES:
-        key = f"{app} {args}"
-        marks = []
-        if key in PENDING:
-            marks.append(pytest.mark.xfail(strict=False, reason=f"validated by {PENDING[key]} work"))
-        yield pytest.param(app, args, code, id=key, marks=marks)
+        yield pytest.param(app, args, code, id=f"{app} {args}")
 
 
 def _split(args: str, fx) -> list[str]:

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from cli import factory_app
 from factory import SolverOptions
-from factory.generate import chain_order, generate, load_initial_states
+from factory.generate import chain_order, generate
+from factory.statefiles import read_states
 
 runner = CliRunner()
 BIN = os.path.join(os.path.dirname(sys.executable), "ocfactory")
@@ -118,7 +119,7 @@ def test_initial_states_files_and_start_time(tmp_path):
     x0s = np.array([[0.3, -0.2, 0.1, 0.05, 0.0, -0.1], [-0.4, 0.3, 0.2, 0.0, 0.1, 0.1]])
     np.save(tmp_path / "s.npy", x0s)
     np.savetxt(tmp_path / "s.csv", x0s, delimiter=",", header="phi,theta,psi,w1,w2,w3", comments="")
-    assert np.array_equal(load_initial_states(tmp_path / "s.csv"), x0s)
+    assert np.array_equal(read_states(tmp_path / "s.csv"), x0s)
     out = tmp_path / "a.h5"
     code, text = run("generate", *SAT, "--initial-states", tmp_path / "s.npy", "--start-time", 12, "--out", out,
                      "-q")

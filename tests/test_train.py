@@ -478,7 +478,7 @@ def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
     monkeypatch.setattr(tr, "direct", interrupted)
     r = runner.invoke(learn_app, ["direct", "-p", "lq", "--out", str(tmp_path / "d.pt")])
     assert isinstance(r.exception, KeyboardInterrupt) or r.exit_code == 130
-    assert r.stderr == "interrupted after 2 of 5; rerun with --resume to continue from x.last.pt\n"
+    assert r.stderr == "error: interrupted after 2 of 5; rerun with --resume to continue from x.last.pt\n"
 
 
 def test_demo_options_are_checked_first(tmp_path):
