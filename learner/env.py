@@ -33,7 +33,8 @@ Conventions (:class:`EnvConfig` holds the choices):
   RK4 steps (default 4: 25 ms at dt = 0.1) on the augmented state (x, c), c' = L(x, u_k), so the
   cost and the state come from the same integrator; the last step also adds -M(x(T)). The
   episode return is -J of the piecewise-constant closed loop, to the accuracy of RK4 at dt /
-  substeps (1e-8 relative on the LQ toy at the defaults, see ``tests/test_env.py``).
+  substeps: against DOP853 at 1e-12 on the same held random actions, 9e-10 relative on the LQ
+  toy and 1.1e-7 on the satellite at the defaults (3.8e-7 / 1.3e-5 with one sub-step).
 * **Divergence guard**: a step that leaves a non-finite state or cost, or a state component
   beyond ``blowup`` (default 1e6, as the evaluator's), terminates the episode with reward
   ``-divergence_penalty`` (default 1e6) in place of the step's cost, ``info["diverged"] = True``,
