@@ -46,6 +46,16 @@ def test_unbounded_action_box_is_centred_on_u_d():
     np.testing.assert_allclose(control_spec(quad, EnvConfig(lqr_margin=1.0)).u_half, lqr.u_half / 2)
 
 
+def test_one_sided_bound_cuts_the_action_box():
+    inf = np.inf
+    quad = get_problem("quad", u_lb=[0.0, -inf, -inf, -inf], u_ub=[inf, inf, inf, 0.5])
+    spec = control_spec(quad, EnvConfig(u_half_width=30.0))
+    lo, hi = spec.control(-np.ones((1, 4)))[0], spec.control(np.ones((1, 4)))[0]
+    np.testing.assert_allclose(lo, [0.0, -30.0, -30.0, -30.0])
+    np.testing.assert_allclose(hi, [quad.u_d[0] + 30.0, 30.0, 30.0, 0.5])
+    check_env(ControlEnv(quad, EnvConfig(u_half_width=30.0)), skip_render_check=True)
+
+
 def held_cost(problem, x0, us, times):
     """J of the piecewise-constant control us[k] on [times[k], times[k+1]], by DOP853 at 1e-12."""
     n = problem.n
