@@ -320,7 +320,8 @@ class BatchedControlEnv(VecEnv):
         self.control_spec = control_spec(problem, self.config)
         self.dtype = dtype
         self.render_mode = None
-        super().__init__(num_envs, self.control_spec.observation_space(problem, self.config.blowup), self.control_spec.action_space())
+        super().__init__(num_envs, self.control_spec.observation_space(problem, self.config.blowup),
+                         self.control_spec.action_space())
         self._rngs = [seeding.np_random(None)[0] for _ in range(num_envs)]
         self._x = torch.zeros(num_envs, problem.n, dtype=dtype)
         self._k = np.zeros(num_envs, dtype=np.int64)

@@ -122,6 +122,7 @@ def test_reset_seeding_and_given_x0():
     x0 = np.arange(6) / 10.0
     obs, _ = env.reset(options={"x0": x0})
     np.testing.assert_array_equal(obs[1:], x0)
+    np.testing.assert_array_equal(env.state, x0)
     with pytest.raises(ValueError):
         env.reset(options={"x0": [1.0, 2.0]})
     with pytest.raises(ValueError):
@@ -168,6 +169,7 @@ def test_batched_reset_options():
     env.set_options([{"x0": [0.1, 0.2]}, {}, {"x0": [-0.3, 0.4]}])
     obs = env.reset()
     np.testing.assert_array_equal(obs[[0, 2], 1:], [[0.1, 0.2], [-0.3, 0.4]])
+    np.testing.assert_array_equal(env.states(), obs[:, 1:])
     assert obs.shape == (3, 3) and env.observation_space.contains(obs[1])
     with pytest.raises(ValueError):
         BatchedControlEnv(p, 0)
