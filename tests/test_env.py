@@ -257,3 +257,26 @@ def test_ppo_resume(tmp_path):
         train_ppo(p, PPOConfig(**{**TINY, "learning_rate": 1e-3}), out, resume=True, verbosity=0)
     with pytest.raises(ValueError):
         train_ppo(p, PPOConfig(**TINY), str(tmp_path / "no" / "dir.zip"), verbosity=0)
+
+
+def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch):
+    """Ctrl-C during training: OUT.last.zip is saved, OUT is not written, resume finishes the run."""
+    import learner.ppo as ppo
+
+    p = get_problem("lq")
+    out = str(tmp_path / "ppo.zip")
+    step = ppo._Report._on_step
+
+    def interrupted(self):
+        if self.num_timesteps >= 256:
+            raise KeyboardInterrupt
+        return step(self)
+
+    monkeypatch.setattr(ppo._Report, "_on_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_ppo(p, PPOConfig(**{**TINY, "checkpoint_every": 10_000}), out, verbosity=0)
+    monkeypatch.setattr(ppo._Report, "_on_step", step)
+    assert not (tmp_path / "ppo.zip").exists()
+    assert PPOController(last_path(out), p).model.num_timesteps == 256
+    train_ppo(p, PPOConfig(**{**TINY, "checkpoint_every": 10_000}), out, resume=True, verbosity=0)
+    assert PPOController(out, p).model.num_timesteps == 512
