@@ -30,7 +30,7 @@ from .options import SolverOptions
 from .problems import Problem, get_problem
 
 __all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transcription", "transcription", "solve",
-           "verify", "STATUS_OK"]
+           "verify", "open_loop_defect", "STATUS_OK"]
 
 STATUS_OK = "ok"
 #: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
@@ -83,8 +83,10 @@ class Solution:
     status: "ok" or a failure reason.  success: status == "ok".
     ipopt_status: IPOPT's return status of the last NLP solve.  iterations: IPOPT iterations
     summed over all NLP solves (marching, guesses, restarts and refinement included).
-    solve_time: wall time [s].  defect: verification defect (max of relative cost error and
-    scaled state error).  method: what produced the result: "direct", "warm", "space-march",
+    solve_time: wall time [s].  defect: the local verification defect (max of relative cost
+    error and scaled state error, every interval integrated from its own start; :func:`verify`).
+    open_loop_defect: the open-loop re-simulation figure (NaN unless
+    ``SolverOptions.verify_open_loop``; :func:`open_loop_defect`).  method: what produced the result: "direct", "warm", "space-march",
     "time-march", "restart<i>", a guess's method (e.g. "warm-neighbour"), "+refined" appended
     after refinement.  intervals: collocation intervals N of the result (refinement doubles
     them).  attempts: every stage tried, in order.
@@ -104,6 +106,7 @@ class Solution:
     iterations: int
     solve_time: float
     defect: float = float("nan")
+    open_loop_defect: float = float("nan")
     method: str = "direct"
     intervals: int = 0
     attempts: tuple = ()
@@ -268,10 +271,11 @@ class Transcription:
                          bool(st["success"]) and bool(np.all(np.isfinite(w))), st["return_status"],
                          int(st["iter_count"]))
 
-    def sim_chain(self, rtol: float):
-        """CasADi function (y0 (n+1), U (m*d, N), h) -> Y (n+1, N): CVODES integration of the
-        state and the running cost over each interval in turn under the control polynomials."""
-        key = ("chain", rtol)
+    def sim_step(self, rtol: float):
+        """CasADi function (y (n+1), p (m*d + 1)) -> y(end): CVODES integration of the state and
+        the running cost over one interval under its control polynomial (p = its control values
+        at the collocation points, then h)."""
+        key = ("step", rtol)
         if key not in self._solvers:
             n, m, d = self.problem.n, self.problem.m, self.d
             s, y, U, h = ca.SX.sym("s"), ca.SX.sym("y", n + 1), ca.SX.sym("U", m, d), ca.SX.sym("h")
@@ -281,10 +285,26 @@ class Transcription:
             ode = h * self.fns.fL(y[:n], u)
             F = ca.integrator("sim", "cvodes", {"x": y, "t": s, "p": ca.vertcat(ca.vec(U), h), "ode": ode}, 0.0, 1.0,
                               {"abstol": rtol, "reltol": rtol, "max_num_steps": 100000,
-                               "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional"})
+                               "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional",
+                               # a diverging open-loop re-simulation is a result (inf), not a message
+                               "show_eval_warnings": False, "disable_internal_warnings": True})
             yk, pk = ca.MX.sym("y", n + 1), ca.MX.sym("p", m * d + 1)
-            step = ca.Function("step", [yk, pk], [F(x0=yk, p=pk)["xf"]])
-            self._solvers[key] = step.mapaccum("chain", self.N)
+            self._solvers[key] = ca.Function("step", [yk, pk], [F(x0=yk, p=pk)["xf"]])
+        return self._solvers[key]
+
+    def sim_chain(self, rtol: float):
+        """(y0 (n+1), P (m*d + 1, N)) -> Y (n+1, N): the intervals in turn, each from the end of
+        the previous one (the open-loop re-simulation of the whole horizon)."""
+        key = ("chain", rtol)
+        if key not in self._solvers:
+            self._solvers[key] = self.sim_step(rtol).mapaccum("chain", self.N)
+        return self._solvers[key]
+
+    def sim_local(self, rtol: float):
+        """(Y0 (n+1, N), P (m*d + 1, N)) -> Y (n+1, N): every interval from its own start."""
+        key = ("local", rtol)
+        if key not in self._solvers:
+            self._solvers[key] = self.sim_step(rtol).map(self.N)
         return self._solvers[key]
 
     # -- grids ------------------------------------------------------------------------------
@@ -398,29 +418,44 @@ def grid_of(problem: Problem, opts: SolverOptions) -> tuple:
 
 # ------------------------------------------------------------------------------------------
 def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "cvodes") -> float:
-    """Re-simulate the collocation control with a tight adaptive integrator; return the defect.
+    """The local defect of a solution: integrate each interval from the collocation state at its
+    start with a tight adaptive integrator, under the solution's control polynomial, and compare.
 
-    The state and the running cost are integrated under the piecewise-polynomial control u(t)
-    of the solution, restarted at each interval boundary where u may jump.  ``method``:
-    "cvodes" (SUNDIALS CVODES through CasADi, compiled, the default) or "scipy" (scipy's
-    ``solve_ivp`` DOP853 on the problem's numpy backend, ~10x slower).  The defect is
-    max(|J_sim - J| / max(|J|, 1e-8), max_k |x_sim(t_k) - X_k| / (1 + |X_k|)) over the interval
-    boundaries t_k, where collocation is most accurate; J_sim is the exact cost of a feasible
-    control, hence an upper bound of the true optimum.
+    Returns max(max_k |x_sim,k(t_k+1) - X_k+1| / (1 + |X_k+1|), |J_q - J| / max(|J|, 1e-8)),
+    where J_q = sum_k (running cost integrated over interval k) + M(X_N) is a tight quadrature of
+    the solution's cost. Each interval starts afresh from the solution's own state, so round-off
+    is not amplified over the horizon: the figure means the same for open-loop stable and
+    unstable dynamics (an inverted pendulum re-simulated open loop over 5 s grows errors by
+    exp(4.6 t)). A wrong solution (another control, a state off its dynamics) still shows as a
+    large defect. ``method``: "cvodes" (SUNDIALS CVODES through CasADi, the default) or "scipy"
+    (``solve_ivp`` DOP853 on the numpy backend, ~10x slower). Non-finite results give inf.
     """
+    return _resimulate(problem, sol, rtol, method, local=True)
+
+
+def open_loop_defect(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "cvodes") -> float:
+    """The open-loop re-simulation figure: the whole horizon integrated from x0 under the control
+    polynomials (each interval from the end of the previous one), compared as in :func:`verify`.
+    Its cost is the exact cost of a feasible control (an upper bound of the optimum), but on
+    open-loop unstable dynamics round-off grows past any tolerance: reported, never a gate
+    (``SolverOptions.verify_open_loop``)."""
+    return _resimulate(problem, sol, rtol, method, local=False)
+
+
+def _resimulate(problem: Problem, sol: Solution, rtol: float, method: str, local: bool) -> float:
     tr = sol.transcription
     n, N = problem.n, tr.N
     h = (problem.T - sol.t0) / N
     w = sol.w
     Xb = w[tr.ix_bound]  # (N+1, n)
+    starts = np.hstack([Xb[:-1], np.zeros((N, 1))]) if local else None  # (N, n+1)
     y0 = np.concatenate([sol.x0, [0.0]])
     if method == "cvodes":
         P = np.vstack([w[tr.ix_u].reshape(N, -1).T, np.full((1, N), h)])  # (m*d + 1, N)
         try:
-            Y = np.asarray(tr.sim_chain(rtol)(y0, P))  # (n+1, N)
+            Y = np.asarray(tr.sim_local(rtol)(starts.T, P) if local else tr.sim_chain(rtol)(y0, P)).T  # (N, n+1)
         except RuntimeError:
             return float("inf")
-        ys = np.vstack([y0, Y.T])
     elif method == "scipy":
         from scipy.integrate import solve_ivp
 
@@ -428,7 +463,7 @@ def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "
         coef = np.einsum("pj,kjm->kpm", tr.cbasis_coef, w[tr.ix_u])  # (N, d, m)
         powers = np.arange(tr.d)
         f, L = problem.f, problem.L
-        ys = [y0]
+        Y, y = [], y0
         for k in range(N):
             ta, ck = sol.t0 + k * h, coef[k]
 
@@ -436,19 +471,21 @@ def verify(problem: Problem, sol: Solution, rtol: float = 1e-10, method: str = "
                 u = ((t - ta) / h) ** powers @ ck
                 return np.append(f(yy[:n], u), L(yy[:n], u))
 
-            r = solve_ivp(fun, (ta, ta + h), ys[-1], method="DOP853", rtol=rtol, atol=rtol)
+            r = solve_ivp(fun, (ta, ta + h), starts[k] if local else y, method="DOP853", rtol=rtol, atol=rtol)
             if not r.success:
                 return float("inf")
-            ys.append(r.y[:, -1])
-        ys = np.array(ys)
+            y = r.y[:, -1]
+            Y.append(y)
+        Y = np.array(Y)
     else:
         raise ValueError(f"unknown verification method {method!r} (cvodes or scipy)")
-    if not np.all(np.isfinite(ys)):
+    if not np.all(np.isfinite(Y)):
         return float("inf")
-    xs = ys[:, :n]
-    state_err = float(np.max(np.abs(xs - Xb) / (1 + np.abs(Xb))))
-    J_sim = ys[-1, n] + float(problem.M(xs[-1]))
-    cost_err = abs(J_sim - sol.J) / max(abs(sol.J), 1e-8)
+    xs = Y[:, :n]  # (N, n) states at the interval ends
+    state_err = float(np.max(np.abs(xs - Xb[1:]) / (1 + np.abs(Xb[1:]))))
+    running = float(np.sum(Y[:, n])) if local else float(Y[-1, n])
+    J_q = running + float(problem.M(Xb[-1] if local else xs[-1]))
+    cost_err = abs(J_q - sol.J) / max(abs(sol.J), 1e-8)
     return max(state_err, cost_err)
 
 
@@ -579,6 +616,8 @@ class _Run:
             sol.defect = verify(prob, sol, self.opts.verify_rtol, self.opts.verify_method)
             if not sol.defect <= self.opts.defect_tol:
                 sol.status = "failed:verification"
+            if self.opts.verify_open_loop:
+                sol.open_loop_defect = open_loop_defect(prob, sol, self.opts.verify_rtol, self.opts.verify_method)
         sol.solve_time = time.perf_counter() - tstart
         return sol
 

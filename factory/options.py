@@ -77,8 +77,13 @@ class SolverOptions:
     march_steps: initial number of marching steps (halved adaptively on failure).
     restarts: extra solves (at most 100 IPOPT iterations each) from initial guesses bent by
         random smooth detours; the best cost is kept.
-    verify: re-simulate the control with a tight adaptive integrator, compare states and cost.
-    verify_rtol: tolerance of that re-simulation.
+    verify: integrate every interval from its collocation state with a tight adaptive integrator
+        under the solution's control and compare states and cost (the local defect, the gate of
+        the status ``ok``; see :func:`factory.collocation.verify`).
+    verify_rtol: tolerance of that integration.
+    verify_open_loop: also report the open-loop re-simulation figure (the whole horizon from
+        x0; ``Solution.open_loop_defect``): off by default, never a gate (it grows past any
+        tolerance on open-loop unstable dynamics).
     verify_method: "cvodes" (compiled SUNDIALS, default) or "scipy" (solve_ivp DOP853).
     defect_tol: largest accepted verification defect (relative cost / scaled state error).
     seed: seed of the restart perturbations.
@@ -98,6 +103,7 @@ class SolverOptions:
     verify: bool = True
     verify_rtol: float = 1e-10
     verify_method: str = "cvodes"
+    verify_open_loop: bool = False
     defect_tol: float = 1e-5
     seed: int = 0
     refine: int = 1
@@ -116,6 +122,8 @@ class SolverOptions:
         _int("restarts", self.restarts, 0)
         if not isinstance(self.verify, bool):
             raise ValueError(f"verify must be true or false, got {self.verify!r}")
+        if not isinstance(self.verify_open_loop, bool):
+            raise ValueError(f"verify_open_loop must be true or false, got {self.verify_open_loop!r}")
         _pos("verify_rtol", self.verify_rtol)
         _choice("verify_method", self.verify_method, VERIFY_METHODS)
         _pos("defect_tol", self.defect_tol)

@@ -269,3 +269,42 @@ def test_solver_options_refuse_bad_values(bad, match):
     with pytest.raises(ValueError, match=match) as e:
         SolverOptions(**bad).validate()
     assert "\n" not in str(e.value)
+
+
+def test_unstable_problem_verifies_by_local_defect():
+    """The cart-pole (open-loop unstable, exp(4.6 t)): every solve from across its box is ok at
+    the defaults, with J converged in N, while the open-loop re-simulation figure of the same
+    solutions is far off (round-off amplified over 5 s): it is reported, never the gate."""
+    from examples import CartPole
+    from factory.collocation import open_loop_defect
+
+    p = CartPole()
+    corners = np.array([[1, 1, 0.6, 1], [-1, 0.5, -0.6, -1], [0.3, -1, 0.2, 0.7]], float)
+    for x0 in np.vstack([corners, p.sample_x0(2, 3)]):
+        sol = solve(p, x0)
+        assert sol.success, (x0, sol.status, sol.defect)
+        assert sol.defect < 1e-6
+        assert open_loop_defect(p, sol) > 1e-3  # the figure the gate used to be
+        fine = solve(p, x0, N=2 * sol.intervals)
+        assert abs(fine.J - sol.J) / sol.J < 1e-4  # bounds active: the control has kinks
+
+
+def test_local_defect_rejects_a_wrong_solution_of_an_unstable_problem():
+    from examples import CartPole
+
+    p = CartPole()
+    sol = solve(p, np.array([0.5, 0.0, 0.3, 0.0]))
+    assert sol.success
+    tr = sol.transcription
+    bad = sol.w.copy()
+    bad[tr.ix_u[10]] += 0.05  # a small control error on one interval
+    sol._nlp = replace(sol._nlp, w=bad)
+    assert verify(p, sol) > 1e-4 and verify(p, sol, method="scipy") > 1e-4
+
+
+def test_open_loop_figure_is_optional_and_reported():
+    x0 = SAT.sample_x0(1, 4)[0]
+    plain = solve(SAT, x0)
+    both = solve(SAT, x0, verify_open_loop=True)
+    assert np.isnan(plain.open_loop_defect) and 0 <= both.open_loop_defect < 1e-5
+    assert both.J == plain.J and both.defect == plain.defect
