@@ -176,12 +176,19 @@ def generate(
 def info(
     file: str = typer.Argument(..., help="an ocfactory HDF5 trajectory file"),
     as_json: bool = typer.Option(False, "--json", help="machine-readable summary"),
+    check: bool = typer.Option(False, "--check", help="read every dataset fully: 'ok', or exit 2 naming "
+                                                      "the corrupt dataset"),
 ):
     """Summary of a dataset file: problem, counts ok/failed, cost statistics, solve times."""
     import json as _json
 
-    from factory.dataset import format_summary, summarize
+    from factory.dataset import check_file, format_summary, summarize
 
+    if check:
+        c = check_file(file)
+        state = f", in progress: {c.shards} shards" if c.shards else ""
+        typer.echo(f"{file}: ok ({c.datasets} datasets read, {c.rows} rows, {c.requested} requested{state})")
+        return
     s = summarize(file)
     typer.echo(_json.dumps(s, indent=2, sort_keys=True) if as_json else format_summary(s))
 
@@ -190,12 +197,14 @@ def info(
 @cli_errors
 def merge(
     files: list[str] = typer.Argument(..., help="input files (same problem and settings)"),
-    out: str = typer.Option(..., "--out", "-o", help="merged file"),
+    out: str = typer.Option(..., "--out", "-o", help="merged file (a new path or a regular file)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT if it exists"),
 ):
     """Concatenate dataset files of the same problem and settings (refuses others)."""
     from factory.dataset import merge as _merge
+    from factory.files import check_output
 
+    check_output(out, "merge output")
     s = _merge(files, out, overwrite=overwrite)
     typer.echo(f"{out}: {s['rows']} rows (ok {s['ok']}, failed {s['failed']}) from {len(files)} files")
 

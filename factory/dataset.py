@@ -1,4 +1,4 @@
-"""The HDF5 trajectory file: layout, a crash-safe writer, readers, summary and merge.
+"""The HDF5 trajectory file: layout, a crash-safe writer, readers, checks, summary and merge.
 
 The layout is a public contract, documented in ``datasets/README.md``; a plain ``h5py`` user
 can read a file without this package.  In short, at the root:
@@ -8,7 +8,7 @@ attributes
     (JSON), ``n``, ``m``, ``points`` (K), ``solver`` (JSON of every setting), ``status_codes``
     (JSON ``{"0": "ok", "1": "not_converged", ...}``), ``software_version``, ``created``,
     ``seed``, ``requests`` (JSON list of the requested initial-state lists, for resuming).
-row datasets (N rows, one per solved initial state, ok or failed)
+row datasets (N rows, one per solved initial state, ok or failed; in ``index`` order once finished)
     ``x0 (N, n)``, ``t0 (N,)``, ``J (N,)``, ``status (N,)`` int8, ``t (N, K)``, ``x (N, K, n)``,
     ``u (N, K, m)``, ``lam (N, K, n)``, ``V (N, K)``, ``solve_time (N,)``, ``iterations (N,)``,
     ``defect (N,)``, ``round (N,)``, ``origin (N,)``, ``index (N,)``, ``intervals (N,)``,
@@ -16,11 +16,10 @@ row datasets (N rows, one per solved initial state, ok or failed)
 request datasets (R rows, every initial state ever requested, in order)
     ``requested_x0 (R, n)``, ``requested_t0 (R,)``; row ``i`` solved ``requested_x0[index[i]]``.
 
-Crash safety: the file on disk is never modified in place.  :class:`TrajectoryWriter` applies
-each batch to a copy (``FILE.tmp<pid>``) and renames it over the file (``os.replace`` is
-atomic), so at any moment, even under SIGKILL, ``FILE`` is a complete, readable snapshot and a
-reader that has it open keeps a consistent view.  The batch interval adapts so that copying
-costs at most ~5 % of the wall time.
+Crash safety: :class:`TrajectoryWriter` commits each batch as a small shard under a
+virtual-dataset master and writes one self-contained file when the run finishes
+(:mod:`factory.commit`); at any moment, even under SIGKILL, ``FILE`` is a complete file that
+plain h5py reads, and a failed write leaves the previous state.
 """
 from __future__ import annotations
 
@@ -31,12 +30,14 @@ import json
 import os
 import shutil
 import time
-from typing import Any, Iterable
+from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 
-FORMAT = "ocfactory-trajectories"
-FORMAT_VERSION = 1
+from . import commit as _commit
+from .files import check_output
+from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, Dims
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -44,31 +45,10 @@ STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
 METHOD_CODES = {0: "direct", 1: "warm", 2: "space-march", 3: "time-march", 4: "restart", 5: "refined",
                 6: "warm-neighbour", -1: "none"}
 
-# row datasets: name -> (dtype, trailing shape as a function of (K, n, m), fill value)
-ROW_FIELDS: dict[str, tuple[str, Any, Any]] = {
-    "x0": ("f8", lambda K, n, m: (n,), np.nan),
-    "t0": ("f8", lambda K, n, m: (), np.nan),
-    "J": ("f8", lambda K, n, m: (), np.nan),
-    "status": ("i1", lambda K, n, m: (), 3),
-    "t": ("f8", lambda K, n, m: (K,), np.nan),
-    "x": ("f8", lambda K, n, m: (K, n), np.nan),
-    "u": ("f8", lambda K, n, m: (K, m), np.nan),
-    "lam": ("f8", lambda K, n, m: (K, n), np.nan),
-    "V": ("f8", lambda K, n, m: (K,), np.nan),
-    "solve_time": ("f8", lambda K, n, m: (), np.nan),
-    "iterations": ("i4", lambda K, n, m: (), 0),
-    "defect": ("f8", lambda K, n, m: (), np.nan),
-    "round": ("i4", lambda K, n, m: (), 0),
-    "origin": ("i8", lambda K, n, m: (), -1),
-    "index": ("i8", lambda K, n, m: (), -1),
-    "intervals": ("i4", lambda K, n, m: (), 0),
-    "method": ("i1", lambda K, n, m: (), -1),
-}
-REQUEST_FIELDS = {"requested_x0": ("f8", lambda K, n, m: (n,)), "requested_t0": ("f8", lambda K, n, m: ())}
-
 #: Root attributes that must agree for two files (or a file and a run) to be combined.
-SETTINGS_KEYS = ("format", "format_version", "problem", "problem_params", "n", "m", "points", "solver")
-_JSON_ATTRS = ("problem_params", "solver", "status_codes", "method_codes", "requests", "merged_from")
+#: (Not the format version: a run of this version resumes or extends a file of an earlier one.)
+SETTINGS_KEYS = ("format", "problem", "problem_params", "n", "m", "points", "solver")
+_JSON_ATTRS = ("problem_params", "solver", "status_codes", "method_codes", "requests", "merged_from", "parts")
 
 
 def _str(v) -> str:
@@ -211,12 +191,43 @@ def open_dataset(path):
     return f
 
 
-def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = None) -> dict:
-    """Read a whole trajectory file into memory.
+def problem_description(attrs) -> dict:
+    """The problem description ``{"problem": name, "params": {...}}`` (for
+    :func:`factory.problems.from_description`) from a file's root attributes (raw or decoded):
+    the one place that rebuilds it."""
+    params = attrs.get("problem_params", {})
+    params = _py(params)
+    if isinstance(params, str):
+        params = json.loads(params) if params else {}
+    return {"problem": _str(attrs["problem"]), "params": params or {}}
 
-    Returns a dict with every row dataset (or only ``fields``) as numpy arrays, the request
-    datasets, ``"attrs"`` (root attributes, JSON decoded), ``"status_names"`` ((N,) reason
-    strings) and ``"problem"`` (the description dict for :func:`factory.problems.from_description`).
+
+def read_problem(path):
+    """The :class:`factory.problems.Problem` a trajectory file was made for."""
+    from .problems import from_description
+
+    with open_dataset(path) as f:
+        desc = problem_description(f.attrs)
+    return from_description(desc)
+
+
+def row_order(index: np.ndarray | None) -> np.ndarray | None:
+    """Permutation putting rows in ``index`` order (stable: equal indices keep file order);
+    None when the rows already are (or the file has no ``index``)."""
+    if index is None or len(index) < 2 or bool(np.all(index[1:] >= index[:-1])):
+        return None
+    return np.argsort(index, kind="stable")
+
+
+def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = None,
+                 optional: Iterable[str] = ()) -> dict:
+    """Read a whole trajectory file into memory, in one open, rows in ``index`` order.
+
+    Returns a dict with every row dataset (or only ``fields``, KeyError if one is missing, plus
+    those of ``optional`` the file has) as numpy arrays, the request datasets, ``"attrs"`` (root
+    attributes, JSON decoded), ``"status_names"`` ((N,) reason strings) and ``"problem"`` (the
+    description dict, :func:`problem_description`).  Rows are sorted by ``index`` (stable), so
+    the result does not depend on the order in which workers finished.
     ok_only: keep only rows with status 0."""
     with open_dataset(path) as f:
         attrs = read_attrs(f)
@@ -224,11 +235,17 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
         for k in names:
             if k not in f:
                 raise KeyError(f"{path}: no dataset {k!r}")
+        names += [k for k in optional if k in f and k not in names]
         out = {k: f[k][()] for k in names}
-        status = f["status"][()]
+        status = out["status"] if "status" in out else f["status"][()]
+        order = row_order(f["index"][()] if "index" in f else None)
         for k in REQUEST_FIELDS:
             if k in f:
                 out[k] = f[k][()]
+        desc = problem_description(f.attrs)
+    if order is not None:
+        out = {k: (v[order] if k in ROW_FIELDS else v) for k, v in out.items()}
+        status = status[order]
     if ok_only:
         keep = status == 0
         out = {k: (v[keep] if k in ROW_FIELDS else v) for k, v in out.items()}
@@ -236,17 +253,73 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
     codes = {int(k): v for k, v in attrs.get("status_codes", {}).items()}
     out["status_names"] = np.array([codes.get(int(s), f"code{int(s)}") for s in status], dtype=object)
     out["attrs"] = attrs
-    out["problem"] = {"problem": attrs["problem"], "params": attrs.get("problem_params", {})}
+    out["problem"] = desc
     return out
 
 
-def load_problem(path):
-    """The Problem a file was made for."""
-    from .problems import from_description
+@dataclass(frozen=True)
+class FileCheck:
+    """What :func:`check_file` read: ``datasets`` read fully, ``rows``, ``requested``, ``shards``
+    (0 for a finished file)."""
+
+    path: str
+    datasets: int
+    rows: int
+    requested: int
+    shards: int
+
+
+def check_file(path) -> FileCheck:
+    """Read every dataset of a trajectory file fully (and of its shards, for a run in progress)
+    and check that the row datasets agree; ValueError with one line naming the first corrupt
+    dataset."""
+    h5py = _h5()
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    count = 0
+
+    def read_all(f, where: str) -> None:
+        nonlocal count
+        names: list[str] = []
+        f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+        for name in names:
+            try:
+                with _commit.surfaced_errors():
+                    for _ in _commit.read_blocks(f[name]):
+                        pass
+            except Exception as e:  # h5py raises OSError / RuntimeError / ValueError on bad bytes
+                reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise ValueError(f"{where}: dataset {name!r} is corrupt ({reason})") from None
+            count += 1
 
     with open_dataset(path) as f:
-        a = read_attrs(f)
-    return from_description({"problem": a["problem"], "params": a.get("problem_params", {})})
+        parts = _commit.parts_from_json(_py(f.attrs["parts"])) if "parts" in f.attrs else []
+        for p in parts:
+            shard = os.path.join(folder, p.file)
+            if not os.path.isfile(shard):
+                raise ValueError(f"{path}: shard {p.file} is missing")
+            try:
+                s = h5py.File(shard, "r")
+            except OSError as e:
+                raise ValueError(f"{path}: shard {p.file} is not readable ({e})") from None
+            with s:
+                read_all(s, f"{path} (shard {p.file})")
+        read_all(f, path)
+        missing = [k for k in ALL_FIELDS if k not in f]
+        if missing:
+            raise ValueError(f"{path}: dataset {missing[0]!r} is missing")
+        rows = {k: int(f[k].shape[0]) for k in ROW_FIELDS}
+        if len(set(rows.values())) != 1:
+            k = min(rows, key=lambda k: rows[k])
+            raise ValueError(f"{path}: dataset {k!r} has {rows[k]} rows, others {max(rows.values())}")
+        R = int(f["requested_x0"].shape[0])
+        if int(f["requested_t0"].shape[0]) != R:
+            raise ValueError(f"{path}: dataset 'requested_t0' has {f['requested_t0'].shape[0]} rows, "
+                             f"requested_x0 {R}")
+        idx = f["index"][()]
+        if idx.size and (idx.min() < 0 or idx.max() >= R):
+            raise ValueError(f"{path}: dataset 'index' points outside requested_x0 ({idx.min()}..{idx.max()}, R={R})")
+    return FileCheck(path=path, datasets=count, rows=rows["index"], requested=R, shards=len(parts))
 
 
 # ------------------------------------------------------------------------------------------
@@ -255,105 +328,145 @@ class FileLocked(ValueError):
 
 
 class _Lock:
-    """Advisory exclusive lock ``FILE.lock`` (released by the OS when the process dies)."""
+    """Advisory exclusive lock ``FILE.lock`` (released by the OS when the process dies).
+
+    The holder unlinks the lock file when it releases it, so a finished run leaves no side
+    file.  A process that opened the file just before that unlink would lock a file nobody
+    else sees; so after locking, the acquirer checks that the path still names the inode it
+    locked, and retries otherwise: two processes never both hold the lock."""
 
     def __init__(self, path: str):
         self.path = path + ".lock"
         self.fd = None
 
-    def acquire(self):
+    def _open(self) -> int:
+        return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+
+    def _is_current(self, fd: int) -> bool:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return False
+        fs = os.fstat(fd)
+        return (st.st_dev, st.st_ino) == (fs.st_dev, fs.st_ino)
+
+    def acquire(self, attempts: int = 10):
         import fcntl
 
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(self.fd)
-            self.fd = None
-            raise FileLocked(f"{self.path[:-5]} is being written by another process") from None
-        return self
+        for _ in range(attempts):
+            fd = self._open()
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                break
+            if self._is_current(fd):
+                self.fd = fd
+                return self
+            os.close(fd)  # unlinked by its releasing holder after we opened it: try the new one
+        raise FileLocked(f"{self.path[:-5]} is being written by another process")
 
     def release(self):
         if self.fd is not None:
             with contextlib.suppress(OSError):
-                os.unlink(self.path)
+                os.unlink(self.path)  # while still holding it: see the class docstring
             os.close(self.fd)
             self.fd = None
 
 
-def _create_layout(f, attrs: dict, K: int, n: int, m: int, compression=("gzip", 4)):
-    for k, v in attrs.items():
-        f.attrs[k] = v
-    for name, (dt, shp, fill) in ROW_FIELDS.items():
-        tail = tuple(shp(K, n, m))
-        rows = max(1, min(1024, (1 << 17) // (8 * max(1, int(np.prod(tail))))))  # ~128 KiB chunks
-        f.create_dataset(name, shape=(0,) + tail, maxshape=(None,) + tail, dtype=dt, chunks=(rows,) + tail,
-                         compression=compression[0], compression_opts=compression[1], shuffle=True,
-                         fillvalue=fill)
-    for name, (dt, shp) in REQUEST_FIELDS.items():
-        tail = tuple(shp(K, n, m))
-        f.create_dataset(name, shape=(0,) + tail, maxshape=(None,) + tail, dtype=dt, chunks=(1024,) + tail,
-                         compression=compression[0], compression_opts=compression[1], shuffle=True)
-
-
-def _append(f, name, arr):
-    ds = f[name]
-    arr = np.asarray(arr, dtype=ds.dtype)
-    if arr.shape[1:] != ds.shape[1:]:
-        raise ValueError(f"dataset {name}: rows of shape {arr.shape[1:]}, file has {ds.shape[1:]}")
-    n0 = ds.shape[0]
-    ds.resize(n0 + arr.shape[0], axis=0)
-    ds[n0:] = arr
-
-
 class TrajectoryWriter:
-    """The only writer of one trajectory file; every change is an atomic snapshot.
+    """The only writer of one trajectory file; every commit is atomic and checked.
 
     ``TrajectoryWriter(path, attrs=..., K=..., n=..., m=...)`` creates a new file (replacing any
     existing one atomically at the first commit); ``TrajectoryWriter(path)`` appends to an
-    existing file.  :meth:`add_rows` buffers rows, :meth:`maybe_flush` commits when the batch
-    interval has passed, :meth:`flush` commits now, :meth:`close` flushes and unlocks.
+    existing file (finished or in progress).  :meth:`add_rows` buffers rows, :meth:`maybe_flush`
+    commits when the batch interval has passed, :meth:`flush` commits now (a shard under the
+    master, :mod:`factory.commit`), :meth:`close` commits and writes the one self-contained file
+    with rows in ``index`` order.  A failed commit raises :class:`factory.files.DiskFull` or
+    :class:`factory.commit.CommitError` ("... N rows are safe, rerun to resume"), the file as
+    it was; the rows stay pending.
     """
 
     def __init__(self, path, attrs: dict | None = None, K: int | None = None, n: int | None = None,
                  m: int | None = None, min_interval: float = 1.0, lock: bool = True):
-        self.path = os.fspath(path)
+        self.path = check_output(path, "output")
         self.min_interval = float(min_interval)
         self._lock = _Lock(self.path).acquire() if lock else None
         self._pending: list[dict] = []
-        self._ops: list = []
+        self._new_requests: list[tuple[np.ndarray, np.ndarray]] = []
         self._last_commit = time.monotonic()
         self._commit_cost = 0.0
-        self._tmp = f"{self.path}.tmp{os.getpid()}"
+        self._folder = os.path.join(os.path.dirname(os.path.abspath(self.path)), self._parts_dir)
+        self._next_part: int | None = None
+        self._attrs_changed = False
         self.commits = 0
         try:
-            self._cleanup_stale()
+            self._remove_stale_tmp()
             if attrs is not None:
-                self._new = (dict(attrs), int(K), int(n), int(m))
+                self._created = False  # nothing on disk for this file yet
                 self.attrs = dict(attrs)
-                self.K, self.n, self.m = int(K), int(n), int(m)
-                self._rows = 0
+                self.dims = Dims(int(K), int(n), int(m))
+                self._rows, self._requested_committed = 0, 0
                 self._indices: set[int] = set()
-                self._requested = 0
+                self._parts: list[_commit.Part] = []
+                self._self_contained = False
             else:
-                self._new = None
+                self._created = True
                 with open_dataset(self.path) as f:
-                    self.attrs = {k: _py(v) for k, v in f.attrs.items()}
-                    self.K, self.n, self.m = int(f.attrs["points"]), int(f.attrs["n"]), int(f.attrs["m"])
+                    self.attrs = {k: _py(v) for k, v in f.attrs.items() if k != "parts"}
+                    self.dims = Dims(int(f.attrs["points"]), int(f.attrs["n"]), int(f.attrs["m"]))
                     self._rows = int(f["index"].shape[0])
                     self._indices = set(int(i) for i in f["index"][()])
-                    self._requested = int(f["requested_x0"].shape[0])
+                    self._requested_committed = int(f["requested_x0"].shape[0])
+                    parts = _commit.parts_from_json(_py(f.attrs["parts"])) if "parts" in f.attrs else None
+                self._self_contained = parts is None
+                self._parts = parts or []
+                for p in self._parts:
+                    if not os.path.isfile(os.path.join(os.path.dirname(self._folder), p.file)):
+                        raise ValueError(f"{self.path}: shard {p.file} is missing (the file is damaged)")
+                self._remove_unreferenced_parts()
         except Exception:
             self._release()
             raise
+        self.K, self.n, self.m = self.dims.K, self.dims.n, self.dims.m
+        self._requested = self._requested_committed
 
-    def _cleanup_stale(self):
+    @property
+    def _parts_dir(self) -> str:
+        return os.path.basename(self.path) + ".parts"
+
+    def _remove_stale_tmp(self):
+        """Temporary files of killed runs: ``FILE.tmp<pid>`` (the file itself, or a master)."""
         d = os.path.dirname(os.path.abspath(self.path))
         base = os.path.basename(self.path) + ".tmp"
         for name in os.listdir(d):
             if name.startswith(base) and name[len(base):].isdigit():
                 with contextlib.suppress(OSError):
                     os.unlink(os.path.join(d, name))
+
+    def _remove_unreferenced_parts(self):
+        """Shards no master refers to (superseded by a merge, written by a killed commit, or of
+        a replaced run) and their temporary files."""
+        if not os.path.isdir(self._folder):
+            return
+        keep = {os.path.basename(p.file) for p in self._parts}
+        for name in os.listdir(self._folder):
+            if name not in keep:
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(self._folder, name))
+
+    def _new_part_name(self) -> str:
+        """A shard name not used in the folder (a master being replaced may still refer to any)."""
+        if self._next_part is None:
+            used = [int(n[:-3]) for n in (os.listdir(self._folder) if os.path.isdir(self._folder) else [])
+                    if n.endswith(".h5") and n[:-3].isdigit()]
+            self._next_part = max(used, default=0) + 1
+        name = f"{self._parts_dir}/{self._next_part:06d}.h5"
+        self._next_part += 1
+        return name
+
+    def _shard_path(self, part_file: str) -> str:
+        return os.path.join(os.path.dirname(self._folder), part_file)
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -373,6 +486,11 @@ class TrajectoryWriter:
     def requested(self) -> int:
         return self._requested
 
+    @property
+    def in_progress(self) -> bool:
+        """True while the file is a master over shards (committed, not yet finished)."""
+        return bool(self._parts)
+
     # -- changes ------------------------------------------------------------------------------
     def add_request(self, x0s: np.ndarray, t0s: np.ndarray, info: dict) -> int:
         """Record a requested list of initial states; returns its first index."""
@@ -382,7 +500,7 @@ class TrajectoryWriter:
         reqs = self.requests
         reqs.append({"start": start, "count": int(len(x0s)), "sha256": states_hash(x0s, t0s), **info})
         self.attrs["requests"] = canonical_json(reqs)
-        self._ops.append(("request", x0s, t0s))
+        self._new_requests.append((x0s, t0s))
         self._requested += len(x0s)
         return start
 
@@ -394,96 +512,162 @@ class TrajectoryWriter:
         reqs[seg_pos]["count"] += int(len(x0s))
         reqs[seg_pos]["sha256"] = full_hash
         self.attrs["requests"] = canonical_json(reqs)
-        self._ops.append(("request", np.asarray(x0s, float).reshape(-1, self.n),
-                          np.asarray(t0s, float).reshape(-1)))
+        self._new_requests.append((np.asarray(x0s, float).reshape(-1, self.n), np.asarray(t0s, float).reshape(-1)))
         self._requested += len(x0s)
 
     def set_attr(self, key, value):
         self.attrs[key] = value
+        self._attrs_changed = True
 
     def add_rows(self, rows: dict):
         """Buffer rows: a dict of arrays with a leading batch dimension (missing fields filled)."""
         idx = np.asarray(rows["index"], dtype=np.int64).reshape(-1)
         B = len(idx)
         batch = {}
-        for name, (dt, shp, fill) in ROW_FIELDS.items():
-            tail = tuple(shp(self.K, self.n, self.m))
+        for name in ROW_FIELDS:
+            tail, dt = self.dims.tail(name), self.dims.dtype(name)
             if name in rows:
                 arr = np.asarray(rows[name], dtype=dt).reshape((B,) + tail)
             else:
-                arr = np.full((B,) + tail, fill, dtype=dt)
+                arr = np.full((B,) + tail, self.dims.fill(name), dtype=dt)
             batch[name] = arr
         self._pending.append(batch)
         self._indices.update(int(i) for i in idx)
 
+    def _dirty(self) -> bool:
+        return bool(self._pending or self._new_requests or self._attrs_changed or not self._created)
+
+    def _pending_field(self, name: str) -> np.ndarray:
+        tail, dt = self.dims.tail(name), self.dims.dtype(name)
+        if name in ROW_FIELDS:
+            arrs = [b[name] for b in self._pending]
+        else:
+            arrs = [r[0] if name == "requested_x0" else r[1] for r in self._new_requests]
+        return np.concatenate(arrs, axis=0).astype(dt) if arrs else np.zeros((0,) + tail, dtype=dt)
+
+    def _file_attrs(self) -> dict:
+        return {**self.attrs, "format_version": FORMAT_VERSION}
+
     def maybe_flush(self) -> bool:
+        """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
+        the CPU time the last commit took (commits then cost at most ~5 % of the writer's CPU)."""
         now = time.monotonic()
-        if (self._pending or self._ops) and now - self._last_commit >= max(self.min_interval, 20 * self._commit_cost):
+        if self._dirty() and now - self._last_commit >= max(self.min_interval, 20 * self._commit_cost):
             self.flush()
             return True
         return False
 
     def flush(self):
-        """Commit pending rows and attribute changes as one atomic snapshot."""
-        if not (self._pending or self._ops or self._new):
+        """Commit pending rows, requests and attribute changes: one new shard (merged with its
+        level's others when there are FANOUT) and a new master, each written atomically and read
+        back before it replaces the previous state."""
+        if not self._dirty():
             return
-        h5py = _h5()
-        t_start = time.monotonic()
-        tmp = self._tmp
+        cpu_start = time.process_time()  # CPU, not wall: other processes' load must not stretch the interval
+        parts = list(self._parts)
+        B, Q = sum(len(b["index"]) for b in self._pending), sum(len(r[0]) for r in self._new_requests)
         try:
-            if self._new is not None:
-                with h5py.File(tmp, "w") as f:
-                    attrs, K, n, m = self._new
-                    _create_layout(f, attrs, K, n, m)
-            else:
-                shutil.copyfile(self.path, tmp)
-            with h5py.File(tmp, "r+") as f:
-                for op, x0s, t0s in self._ops:
-                    _append(f, "requested_x0", x0s)
-                    _append(f, "requested_t0", t0s)
-                if self._pending:
-                    for name in ROW_FIELDS:
-                        _append(f, name, np.concatenate([b[name] for b in self._pending], axis=0))
-                for k, v in self.attrs.items():
-                    if _py(f.attrs.get(k)) != v:
-                        f.attrs[k] = v
-            fd = os.open(tmp, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(tmp, self.path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-        self._rows += sum(len(b["index"]) for b in self._pending)
-        self._pending, self._ops, self._new = [], [], None
+            os.makedirs(self._folder, exist_ok=True)
+            if self._self_contained:  # the finished file joins the run as its first shard: a hard link
+                base = self._new_part_name()
+                _commit.link_or_copy(self.path, self._shard_path(base))
+                parts.append(_commit.Part(base, self._rows, self._requested_committed, _commit.BASE_LEVEL))
+            name = self._new_part_name()
+            _commit.write_file(self._shard_path(name), {}, self.dims,
+                               ((k, self._pending_field(k)) for k in ALL_FIELDS))
+            parts.append(_commit.Part(name, B, Q, 0))
+            parts = self._merge_tail(parts)
+            _commit.write_master(self.path, self._file_attrs(), self.dims, parts)
+        except BaseException as e:
+            err = _commit.commit_failure(e, self.path, self._rows)
+            if err is e:
+                raise
+            raise err from e
+        self._parts, self._self_contained, self._created = parts, False, True
+        self._rows += B
+        self._requested_committed += Q
+        self._pending, self._new_requests, self._attrs_changed = [], [], False
+        self._remove_unreferenced_parts()
         self.commits += 1
         self._last_commit = time.monotonic()
-        self._commit_cost = self._last_commit - t_start
+        self._commit_cost = time.process_time() - cpu_start
+
+    def _merge_tail(self, parts: list) -> list:
+        """Tiered merging: while the last FANOUT shards have one level, write them as one shard
+        of the next level (the shards merged are removed once the master no longer names them)."""
+        root = os.path.dirname(self._folder)
+        while len(parts) >= _commit.FANOUT:
+            tail = parts[-_commit.FANOUT:]
+            level = tail[0].level
+            if level == _commit.BASE_LEVEL or any(p.level != level for p in tail):
+                break
+            name = self._new_part_name()
+            _commit.write_file(self._shard_path(name), {}, self.dims,
+                               ((k, _commit.read_parts(root, tail, k, self.dims)) for k in ALL_FIELDS))
+            parts = parts[:-_commit.FANOUT] + [_commit.Part(name, sum(p.rows for p in tail),
+                                                            sum(p.requested for p in tail), level + 1)]
+        return parts
+
+    def _finish(self):
+        """Write the one self-contained file, rows in ``index`` order, over the master (from the
+        shards, or the finished file, and the pending rows).  If that fails, the pending rows are
+        committed as a shard when possible, so the error counts them among the safe ones."""
+        if self._created and not self._parts and not self._dirty():
+            return  # a finished file, nothing new
+        root = os.path.dirname(self._folder)
+        if self._self_contained:
+            sources = [_commit.Part(os.path.basename(self.path), self._rows, self._requested_committed,
+                                    _commit.BASE_LEVEL)]
+        else:
+            sources = self._parts
+        try:
+            index = np.concatenate([_commit.read_parts(root, sources, "index", self.dims),
+                                    self._pending_field("index")])
+            order = np.argsort(index, kind="stable")
+
+            def fields():
+                for k in ALL_FIELDS:
+                    a = np.concatenate([_commit.read_parts(root, sources, k, self.dims), self._pending_field(k)])
+                    yield k, (a[order] if k in ROW_FIELDS else a)
+
+            _commit.write_file(self.path, self._file_attrs(), self.dims, fields())
+        except BaseException as e:
+            if self._created and (self._pending or self._new_requests):
+                with contextlib.suppress(Exception):
+                    self.flush()
+            err = _commit.commit_failure(e, self.path, self._rows)
+            if err is e:
+                raise
+            raise err from e
+        self._rows += sum(len(b["index"]) for b in self._pending)
+        self._requested_committed = self._requested
+        self._parts, self._self_contained, self._created = [], True, True
+        self._pending, self._new_requests, self._attrs_changed = [], [], False
+        shutil.rmtree(self._folder, ignore_errors=True)
 
     def _release(self):
         if self._lock is not None:
             self._lock.release()
             self._lock = None
 
-    def close(self):
+    def close(self, finish: bool = True):
+        """Commit, write the finished self-contained file (``finish``; else leave the run in
+        progress, resumable, e.g. when interrupted) and unlock."""
         try:
-            self.flush()
+            self._finish() if finish else self.flush()
         finally:
             self._release()
 
     def abort(self):
-        """Drop what is pending (the file keeps its last snapshot) and unlock."""
-        self._pending, self._ops = [], []
+        """Drop what is pending (the file keeps its last committed state) and unlock."""
+        self._pending, self._new_requests = [], []
         self._release()
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        self.close(finish=exc_type is None)
 
 
 # ------------------------------------------------------------------------------------------
@@ -498,6 +682,7 @@ def summarize(path) -> dict:
         idx = f["index"][()]
         rnd = f["round"][()]
         R = int(f["requested_x0"].shape[0]) if "requested_x0" in f else len(status)
+        shards = len(_commit.parts_from_json(_py(f.attrs["parts"]))) if "parts" in f.attrs else 0
     codes = {int(k): v for k, v in a.get("status_codes", {}).items()}
     ok = status == 0
     failed = {}
@@ -520,7 +705,7 @@ def summarize(path) -> dict:
         "J": stats(J[ok]), "solve_time": stats(st), "solve_time_total": float(np.nansum(st)),
         "iterations": stats(it.astype(float)), "solver": a.get("solver"), "seed": a.get("seed"),
         "created": a.get("created"), "software_version": a.get("software_version"),
-        "format_version": a.get("format_version"),
+        "format_version": a.get("format_version"), "shards": shards,
     }
 
 
@@ -544,6 +729,9 @@ def format_summary(s: dict) -> str:
         f"solver     {canonical_json(solver)}",
         f"created    {s['created']}  seed {s['seed']}  ({s['software_version']})",
     ]
+    if s.get("shards"):
+        lines.append(f"state      in progress: {s['shards']} shards in {os.path.basename(s['path'])}.parts/ "
+                     "(rerun the command to finish it)")
     return "\n".join(lines)
 
 
@@ -556,7 +744,7 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
     """
     _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
-    out = os.fspath(out)
+    out = check_output(out, "merge output")
     if len(inputs) < 1:
         raise ValueError("merge needs at least one input file")
     for p in inputs:

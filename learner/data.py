@@ -2,7 +2,8 @@
 
 Root attributes: ``format="ocfactory-trajectories"``, ``problem``, ``problem_params`` (JSON),
 ``n``, ``m``; datasets ``x0 (N, n)``, ``t0 (N,)``, ``J (N,)``, ``status (N,)`` (int8, 0 = ok),
-``t (N, K)``, ``x (N, K, n)``, ``u (N, K, m)``, ``lam``, ``V``; failed rows are NaN.
+``t (N, K)``, ``x (N, K, n)``, ``u (N, K, m)``, ``lam``, ``V``, ``index (N,)``; failed rows are
+NaN.  Rows are taken in ``index`` order (``datasets/README.md``).
 """
 from __future__ import annotations
 
@@ -36,41 +37,35 @@ class Samples:
 
 
 def read_problem_description(path) -> dict:
-    """The problem description ``{"problem": name, "params": {...}}`` a file was made for."""
-    from factory.dataset import open_dataset, read_attrs
+    """The problem description ``{"problem": name, "params": {...}}`` a file was made for
+    (:func:`factory.dataset.problem_description`; :func:`factory.dataset.read_problem` gives the
+    Problem)."""
+    from factory.dataset import open_dataset, problem_description
 
     with open_dataset(path) as f:
-        a = read_attrs(f)
-    return {"problem": str(a["problem"]), "params": a.get("problem_params", {}) or {}}
+        return problem_description(f.attrs)
 
 
 def load_samples(path) -> Samples:
-    """Read the ok rows of a trajectory file and flatten them into samples (ValueError if none)."""
+    """Read the ok rows of a trajectory file (one open, rows in ``index`` order, so the samples
+    do not depend on the order the solves finished in) and flatten them into samples (ValueError
+    if none)."""
     from factory.dataset import read_dataset
 
     path = os.fspath(path)
     try:
-        d = read_dataset(path, ok_only=True, fields=["t", "x", "u", "status"])
+        d = read_dataset(path, ok_only=True, fields=["t", "x", "u", "status"], optional=["x0", "J"])
     except KeyError as e:
         raise ValueError(f"missing dataset: {e}") from None
-    extra = read_dataset(path, ok_only=True, fields=[k for k in ("x0", "J") if _has(path, k)])
     t = np.asarray(d["t"], dtype=np.float64)
     x = np.asarray(d["x"], dtype=np.float64)
     u = np.asarray(d["u"], dtype=np.float64)
-    x0 = np.asarray(extra["x0"], dtype=np.float64) if "x0" in extra else x[:, 0]
-    J = np.asarray(extra["J"], dtype=np.float64) if "J" in extra else np.full(len(x0), np.nan)
-    desc = {"problem": str(d["problem"]["problem"]), "params": d["problem"]["params"] or {}}
+    x0 = np.asarray(d["x0"], dtype=np.float64) if "x0" in d else x[:, 0]
+    J = np.asarray(d["J"], dtype=np.float64) if "J" in d else np.full(len(x0), np.nan)
     n, m = x.shape[-1], u.shape[-1]
     t, x, u = t.reshape(-1), x.reshape(-1, n), u.reshape(-1, m)
     fin = np.isfinite(t) & np.isfinite(x).all(1) & np.isfinite(u).all(1)
     t, x, u = t[fin], x[fin], u[fin]
     if t.size == 0:
         raise ValueError(f"{path}: no ok trajectories with finite samples")
-    return Samples(t=t, x=x, u=u, x0=x0, J=J, problem=desc, path=path)
-
-
-def _has(path, key: str) -> bool:
-    from factory.dataset import open_dataset
-
-    with open_dataset(path) as f:
-        return key in f
+    return Samples(t=t, x=x, u=u, x0=x0, J=J, problem=d["problem"], path=path)

@@ -67,10 +67,14 @@ def test_writer_appends_and_reopens(tmp_path):
     assert w.indices == {0, 1, 2} and w.requested == 3
     w.add_rows(_rows([1, 2], status=1))
     w.close()
-    d = ds.read_dataset(p)
-    assert d["index"].tolist() == [0, 1, 2, 1, 2]
-    assert list(d["status_names"]) == ["ok"] * 3 + ["not_converged"] * 2
-    assert np.isnan(d["x"][3]).all()
+    d = ds.read_dataset(p)  # rows in index order; equal indices keep their commit order
+    assert d["index"].tolist() == [0, 1, 1, 2, 2]
+    assert list(d["status_names"]) == ["ok", "ok", "not_converged", "ok", "not_converged"]
+    assert np.isnan(d["x"][2]).all() and not np.isnan(d["x"][1]).any()
+    with h5py.File(p, "r") as f:  # a finished file: sorted on disk, self-contained, no side files
+        assert f["index"][()].tolist() == [0, 1, 1, 2, 2] and "parts" not in f.attrs
+        assert not f["x"].is_virtual
+    assert sorted(os.listdir(tmp_path)) == ["a.h5"]
     ok = ds.read_dataset(p, ok_only=True)
     assert len(ok["index"]) == 3 and ok["problem"]["problem"] == "satellite"
     assert not os.path.exists(str(p) + ".lock")

@@ -1,0 +1,78 @@
+"""The datasets of an ocfactory trajectory file: names, dtypes, shapes, fill values, chunking.
+
+Shared by the writer (:mod:`factory.dataset`), the commit machinery (:mod:`factory.commit`)
+and the readers; the public contract is ``datasets/README.md``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+FORMAT = "ocfactory-trajectories"
+#: 1: rows in completion order, one file rewritten per commit.  2: a finished file has its rows
+#: in ``index`` order and per-chunk Fletcher-32 checksums; a run in progress is a small
+#: virtual-dataset master (attribute ``parts``) over shard files in ``FILE.parts/``.
+FORMAT_VERSION = 2
+
+# row datasets: name -> (dtype, trailing shape as a function of (K, n, m), fill value)
+ROW_FIELDS: dict[str, tuple[str, Callable[[int, int, int], tuple], Any]] = {
+    "x0": ("f8", lambda K, n, m: (n,), np.nan),
+    "t0": ("f8", lambda K, n, m: (), np.nan),
+    "J": ("f8", lambda K, n, m: (), np.nan),
+    "status": ("i1", lambda K, n, m: (), 3),
+    "t": ("f8", lambda K, n, m: (K,), np.nan),
+    "x": ("f8", lambda K, n, m: (K, n), np.nan),
+    "u": ("f8", lambda K, n, m: (K, m), np.nan),
+    "lam": ("f8", lambda K, n, m: (K, n), np.nan),
+    "V": ("f8", lambda K, n, m: (K,), np.nan),
+    "solve_time": ("f8", lambda K, n, m: (), np.nan),
+    "iterations": ("i4", lambda K, n, m: (), 0),
+    "defect": ("f8", lambda K, n, m: (), np.nan),
+    "round": ("i4", lambda K, n, m: (), 0),
+    "origin": ("i8", lambda K, n, m: (), -1),
+    "index": ("i8", lambda K, n, m: (), -1),
+    "intervals": ("i4", lambda K, n, m: (), 0),
+    "method": ("i1", lambda K, n, m: (), -1),
+}
+#: request datasets: name -> (dtype, trailing shape, fill value); R rows, every requested state.
+REQUEST_FIELDS: dict[str, tuple[str, Callable[[int, int, int], tuple], Any]] = {
+    "requested_x0": ("f8", lambda K, n, m: (n,), np.nan),
+    "requested_t0": ("f8", lambda K, n, m: (), np.nan),
+}
+ALL_FIELDS = {**ROW_FIELDS, **REQUEST_FIELDS}
+
+
+@dataclass(frozen=True)
+class Dims:
+    """K samples per trajectory, n states, m controls."""
+
+    K: int
+    n: int
+    m: int
+
+    def tail(self, name: str) -> tuple:
+        """Trailing shape of one row of dataset ``name``."""
+        return tuple(ALL_FIELDS[name][1](self.K, self.n, self.m))
+
+    def dtype(self, name: str) -> np.dtype:
+        return np.dtype(ALL_FIELDS[name][0])
+
+    def fill(self, name: str):
+        return ALL_FIELDS[name][2]
+
+
+def create_layout(f, attrs: dict, dims: Dims, compression: tuple = ("gzip", 4)) -> None:
+    """Write ``attrs`` and every (empty, resizable, chunked, compressed) dataset into h5py file ``f``."""
+    for k, v in attrs.items():
+        f.attrs[k] = v
+    for name in ALL_FIELDS:
+        tail = dims.tail(name)
+        if name in ROW_FIELDS:
+            rows = max(1, min(1024, (1 << 17) // (8 * max(1, int(np.prod(tail))))))  # ~128 KiB chunks
+        else:
+            rows = 1024
+        f.create_dataset(name, shape=(0,) + tail, maxshape=(None,) + tail, dtype=dims.dtype(name),
+                         chunks=(rows,) + tail, compression=compression[0], compression_opts=compression[1],
+                         shuffle=True, fletcher32=True, fillvalue=dims.fill(name))
