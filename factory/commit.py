@@ -26,6 +26,7 @@ those into exceptions, and the read-back catches what is still lost.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -43,8 +44,12 @@ from .layout import ALL_FIELDS, ROW_FIELDS, Dims, create_layout
 FANOUT = 16
 #: Level of a pre-existing self-contained file linked in as the first shard (never merged).
 BASE_LEVEL = 1 << 30
-#: Rows read at a time when checking or consolidating (bounded memory).
+#: Rows read at a time when checking a file (bounded memory).
 BLOCK_BYTES = 64 << 20
+#: Files with up to this much data are built in memory and written by one plain write (HDF5 can
+#: crash when a write fails inside it); larger ones (merged shards, the finished file) are
+#: written by HDF5 after a check of the free space.
+IN_MEMORY_BYTES = 256 << 20
 
 
 class CommitError(OSError):
@@ -129,29 +134,64 @@ def read_blocks(ds, rows_per_block: int | None = None) -> Iterator[np.ndarray]:
         yield ds[s:s + step]
 
 
-def write_file(path: str, attrs: dict, dims: Dims, fields: Iterable[tuple[str, np.ndarray]]) -> None:
+def row_bytes(dims: Dims) -> int:
+    """Uncompressed bytes of one row of every row dataset."""
+    return sum(int(np.prod(dims.tail(k), dtype=np.int64)) * dims.dtype(k).itemsize for k in ROW_FIELDS)
+
+
+def write_file(path: str, attrs: dict, dims: Dims, fields: Iterable[tuple[str, np.ndarray]],
+               data_bytes: int, disk_bytes: int | None = None) -> None:
     """Write a self-contained trajectory file atomically and check that it reads back bit for bit.
 
     fields: (dataset name, array with every row) pairs, produced one at a time (memory: one
-    dataset).  Datasets not given are written empty.  Raises on any write error; the previous
-    ``path`` is then untouched and no temporary file is left."""
-    h5py = _h5()
+    dataset).  Datasets not given are written empty.  data_bytes: the arrays' total size;
+    disk_bytes: the expected file size (default data_bytes) checked against the free space
+    first, when the file is too large to build in memory.  Raises on any write error; the
+    previous ``path`` is then untouched and no temporary file is left."""
     expected: dict[str, tuple[tuple, str]] = {}
+
+    def build(f):
+        create_layout(f, attrs, dims)
+        for name, arr in fields:
+            ds = f[name]
+            arr = np.asarray(arr, dtype=ds.dtype)
+            if arr.shape[1:] != ds.shape[1:]:
+                raise ValueError(f"dataset {name}: rows of shape {arr.shape[1:]}, file has {ds.shape[1:]}")
+            ds.resize(arr.shape[0], axis=0)
+            if arr.shape[0]:
+                ds[...] = arr
+            expected[name] = (arr.shape, _digest(arr))
+
     with atomic_write(path, "trajectory file") as tmp:
-        with surfaced_errors():
-            with h5py.File(tmp, "w") as f:
-                create_layout(f, attrs, dims)
-                for name, arr in fields:
-                    ds = f[name]
-                    arr = np.asarray(arr, dtype=ds.dtype)
-                    if arr.shape[1:] != ds.shape[1:]:
-                        raise ValueError(f"dataset {name}: rows of shape {arr.shape[1:]}, file has {ds.shape[1:]}")
-                    ds.resize(arr.shape[0], axis=0)
-                    if arr.shape[0]:
-                        ds[...] = arr
-                    expected[name] = (arr.shape, _digest(arr))
-                f.flush()
+        if data_bytes <= IN_MEMORY_BYTES:
+            _write_image(tmp, build)
+        else:
+            _ensure_space(tmp, disk_bytes if disk_bytes is not None else data_bytes)
+            with surfaced_errors():
+                with _h5().File(tmp, "w") as f:
+                    build(f)
+                    f.flush()
         _verify_file(tmp, expected)
+
+
+def _write_image(tmp: str, build) -> None:
+    """Build an HDF5 file in memory and write its bytes with one plain write: a full disk is
+    then an ordinary OSError, never a failed write inside HDF5 (which can crash the process)."""
+    with surfaced_errors():
+        with _h5().File(tmp, "w", driver="core", backing_store=False) as f:
+            build(f)
+            f.flush()
+            image = f.id.get_file_image()
+    with open(tmp, "wb") as fh:
+        fh.write(image)
+        fh.flush()
+
+
+def _ensure_space(path: str, need: int) -> None:
+    st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    free = st.f_bavail * st.f_frsize
+    if free < 1.1 * need + (1 << 20):
+        raise OSError(errno.ENOSPC, f"No space left on device ({need} bytes needed, {free} free)")
 
 
 def _verify_file(path: str, expected: dict) -> None:
@@ -196,15 +236,15 @@ def read_parts(folder: str, parts: list[Part], name: str, dims: Dims) -> np.ndar
 def write_master(path: str, attrs: dict, dims: Dims, parts: list[Part]) -> None:
     """Write the master of ``parts`` atomically: ``attrs`` plus ``parts`` and one virtual dataset
     per dataset; checked by reading the last shard's rows back through it."""
-    h5py = _h5()
+    def build(f):
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        f.attrs["parts"] = parts_to_json(parts)
+        for name in ALL_FIELDS:
+            _virtual_dataset(f, name, dims, parts)
+
     with atomic_write(path, "trajectory file") as tmp:
-        with surfaced_errors():
-            with h5py.File(tmp, "w") as f:
-                for k, v in attrs.items():
-                    f.attrs[k] = v
-                f.attrs["parts"] = parts_to_json(parts)
-                for name in ALL_FIELDS:
-                    _virtual_dataset(f, name, dims, parts)
+        _write_image(tmp, build)
         _verify_master(tmp, dims, parts)
 
 

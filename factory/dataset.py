@@ -425,7 +425,7 @@ class TrajectoryWriter:
                     if not os.path.isfile(os.path.join(os.path.dirname(self._folder), p.file)):
                         raise ValueError(f"{self.path}: shard {p.file} is missing (the file is damaged)")
                 self._remove_unreferenced_parts()
-        except Exception:
+        except BaseException:
             self._release()
             raise
         self.K, self.n, self.m = self.dims.K, self.dims.n, self.dims.m
@@ -448,6 +448,9 @@ class TrajectoryWriter:
         """Shards no master refers to (superseded by a merge, written by a killed commit, or of
         a replaced run) and their temporary files."""
         if not os.path.isdir(self._folder):
+            return
+        if not self._parts:  # a finished file: the folder is a leftover of an interrupted finish
+            shutil.rmtree(self._folder, ignore_errors=True)
             return
         keep = {os.path.basename(p.file) for p in self._parts}
         for name in os.listdir(self._folder):
@@ -574,7 +577,8 @@ class TrajectoryWriter:
                 parts.append(_commit.Part(base, self._rows, self._requested_committed, _commit.BASE_LEVEL))
             name = self._new_part_name()
             _commit.write_file(self._shard_path(name), {}, self.dims,
-                               ((k, self._pending_field(k)) for k in ALL_FIELDS))
+                               ((k, self._pending_field(k)) for k in ALL_FIELDS),
+                               data_bytes=B * _commit.row_bytes(self.dims) + Q * 8 * (self.n + 1))
             parts.append(_commit.Part(name, B, Q, 0))
             parts = self._merge_tail(parts)
             _commit.write_master(self.path, self._file_attrs(), self.dims, parts)
@@ -603,7 +607,9 @@ class TrajectoryWriter:
                 break
             name = self._new_part_name()
             _commit.write_file(self._shard_path(name), {}, self.dims,
-                               ((k, _commit.read_parts(root, tail, k, self.dims)) for k in ALL_FIELDS))
+                               ((k, _commit.read_parts(root, tail, k, self.dims)) for k in ALL_FIELDS),
+                               data_bytes=sum(p.rows for p in tail) * _commit.row_bytes(self.dims),
+                               disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in tail))
             parts = parts[:-_commit.FANOUT] + [_commit.Part(name, sum(p.rows for p in tail),
                                                             sum(p.requested for p in tail), level + 1)]
         return parts
@@ -630,7 +636,11 @@ class TrajectoryWriter:
                     a = np.concatenate([_commit.read_parts(root, sources, k, self.dims), self._pending_field(k)])
                     yield k, (a[order] if k in ROW_FIELDS else a)
 
-            _commit.write_file(self.path, self._file_attrs(), self.dims, fields())
+            B = sum(len(b["index"]) for b in self._pending)
+            _commit.write_file(self.path, self._file_attrs(), self.dims, fields(),
+                               data_bytes=len(index) * _commit.row_bytes(self.dims),
+                               disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in sources)
+                               + B * _commit.row_bytes(self.dims))
         except BaseException as e:
             if self._created and (self._pending or self._new_requests):
                 with contextlib.suppress(Exception):
