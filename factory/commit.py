@@ -38,7 +38,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .files import DiskFull, atomic_write, is_disk_full
-from .layout import ALL_FIELDS, ROW_FIELDS, Dims, create_layout
+from .layout import ALL_FIELDS, COMPRESSION, ROW_FIELDS, SHARD_COMPRESSION, Dims, create_layout
 
 #: Shards of one level merged into one of the next level.
 FANOUT = 16
@@ -140,18 +140,19 @@ def row_bytes(dims: Dims) -> int:
 
 
 def write_file(path: str, attrs: dict, dims: Dims, fields: Iterable[tuple[str, np.ndarray]],
-               data_bytes: int, disk_bytes: int | None = None) -> None:
+               data_bytes: int, disk_bytes: int | None = None, compression: tuple | None = COMPRESSION) -> None:
     """Write a self-contained trajectory file atomically and check that it reads back bit for bit.
 
     fields: (dataset name, array with every row) pairs, produced one at a time (memory: one
     dataset).  Datasets not given are written empty.  data_bytes: the arrays' total size;
     disk_bytes: the expected file size (default data_bytes) checked against the free space
-    first, when the file is too large to build in memory.  Raises on any write error; the
+    first, when the file is too large to build in memory.  compression: see
+    :func:`factory.layout.create_layout`.  Raises on any write error; the
     previous ``path`` is then untouched and no temporary file is left."""
     expected: dict[str, tuple[tuple, str]] = {}
 
     def build(f):
-        create_layout(f, attrs, dims)
+        create_layout(f, attrs, dims, compression)
         for name, arr in fields:
             ds = f[name]
             arr = np.asarray(arr, dtype=ds.dtype)

@@ -578,7 +578,8 @@ class TrajectoryWriter:
             name = self._new_part_name()
             _commit.write_file(self._shard_path(name), {}, self.dims,
                                ((k, self._pending_field(k)) for k in ALL_FIELDS),
-                               data_bytes=B * _commit.row_bytes(self.dims) + Q * 8 * (self.n + 1))
+                               data_bytes=B * _commit.row_bytes(self.dims) + Q * 8 * (self.n + 1),
+                               compression=_commit.SHARD_COMPRESSION)
             parts.append(_commit.Part(name, B, Q, 0))
             parts = self._merge_tail(parts)
             _commit.write_master(self.path, self._file_attrs(), self.dims, parts)
@@ -609,7 +610,8 @@ class TrajectoryWriter:
             _commit.write_file(self._shard_path(name), {}, self.dims,
                                ((k, _commit.read_parts(root, tail, k, self.dims)) for k in ALL_FIELDS),
                                data_bytes=sum(p.rows for p in tail) * _commit.row_bytes(self.dims),
-                               disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in tail))
+                               disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in tail),
+                               compression=_commit.SHARD_COMPRESSION)
             parts = parts[:-_commit.FANOUT] + [_commit.Part(name, sum(p.rows for p in tail),
                                                             sum(p.requested for p in tail), level + 1)]
         return parts

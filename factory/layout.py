@@ -63,8 +63,15 @@ class Dims:
         return ALL_FIELDS[name][2]
 
 
-def create_layout(f, attrs: dict, dims: Dims, compression: tuple = ("gzip", 4)) -> None:
-    """Write ``attrs`` and every (empty, resizable, chunked, compressed) dataset into h5py file ``f``."""
+#: Compression of a finished file; shards (rewritten when the run finishes) use a faster level.
+COMPRESSION = ("gzip", 4)
+SHARD_COMPRESSION = ("gzip", 1)
+
+
+def create_layout(f, attrs: dict, dims: Dims, compression: tuple | None = COMPRESSION) -> None:
+    """Write ``attrs`` and every (empty, resizable, chunked, compressed) dataset into h5py file ``f``.
+
+    compression: (filter, level), or None for none."""
     for k, v in attrs.items():
         f.attrs[k] = v
     for name in ALL_FIELDS:
@@ -74,5 +81,6 @@ def create_layout(f, attrs: dict, dims: Dims, compression: tuple = ("gzip", 4)) 
         else:
             rows = 1024
         f.create_dataset(name, shape=(0,) + tail, maxshape=(None,) + tail, dtype=dims.dtype(name),
-                         chunks=(rows,) + tail, compression=compression[0], compression_opts=compression[1],
-                         shuffle=True, fletcher32=True, fillvalue=dims.fill(name))
+                         chunks=(rows,) + tail, compression=compression[0] if compression else None,
+                         compression_opts=compression[1] if compression else None, shuffle=bool(compression),
+                         fletcher32=True, fillvalue=dims.fill(name))
