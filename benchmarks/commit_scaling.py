@@ -148,6 +148,7 @@ def main(argv=None) -> None:
                                                   "commit_scaling.md"))
     a = ap.parse_args(argv)
     scratch = tempfile.mkdtemp(prefix="commit_scaling_", dir=a.dir)
+    load_before = os.getloadavg()[0]
     old = load_old_module(OLD_REV)
     lines = []
     try:
@@ -169,21 +170,24 @@ def main(argv=None) -> None:
             os.makedirs(scratch)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    write_report(a, lines)
+    write_report(a, lines, load_before)
 
 
-def write_report(a, lines) -> None:
+def write_report(a, lines, load_before: float) -> None:
     cmd = "python benchmarks/commit_scaling.py " + " ".join(sys.argv[1:])
     out = [f"# Commit cost against file size\n",
            f"Command: `{cmd}`\n",
            f"Machine: {platform.machine()}, {os.cpu_count()} logical CPUs (shared), Python {platform.python_version()}, "
            f"h5py {h5py.__version__} (HDF5 {h5py.version.hdf5_version}); run {dt.datetime.utcnow():%Y-%m-%d %H:%M} UTC; "
-           f"load average before the report {os.getloadavg()[0]:.2f}.\n",
+           f"load average (1 min) {load_before:.2f} before the run, {os.getloadavg()[0]:.2f} after: other "
+           "people's jobs share the 2 cores, so times are noisy; bytes are exact.\n",
            f"Rows: synthetic quadrotor-shaped (K={K}, n={N_STATE}, m={M}), {a.batch} rows per commit. "
            "Bytes written: `wchar` of /proc/self/io (all bytes passed to write()).\n",
            "## Marginal commit on a finished file of N rows\n",
            f"Median of {a.commits} commits. old = the copy-per-commit writer of format version 1 "
-           f"(`git show {OLD_REV}:factory/dataset.py`), new = shard + virtual-dataset master.\n",
+           f"(`git show {OLD_REV}:factory/dataset.py`), new = shard + virtual-dataset master. The files of N rows "
+           "are built uncompressed (fast to build; 24.5 kB a row): the old commit copies the file, so its "
+           "cost follows that size; the new one links it.\n",
            "| scheme | N rows | file [MB] | ms / commit | ms / row | kB written / row |",
            "| --- | --- | --- | --- | --- | --- |"]
     for kind, name, n, r in lines:
@@ -193,14 +197,19 @@ def write_report(a, lines) -> None:
     out += ["", "## Whole run (new scheme): N rows committed from an empty file, then finished\n",
             "Rows arrive in a random (completion) order; the finish writes one file in index order. "
             "written / file: all bytes written by the run over the final file size.\n",
-            "| N rows | file [MB] | written [MB] | written / file | kB written / row | ms / row (commits) | "
-            "finish [s] | shards before the finish |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "old scheme (analytic, not run): commit c copies the file of c batches, so a run writes "
+            "about S b C(C+1)/2 bytes for C = N/b commits of b rows of S bytes each (S = this run's "
+            "file size per row).\n",
+            "| N rows | file [MB] | written [MB] | written / file | kB written / row | old scheme: written [MB] "
+            "| old: written / file | ms / row (commits) | finish [s] | shards before the finish |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for kind, name, n, r in lines:
         if kind == "run":
+            C = -(-n // a.batch)
+            old_mb = r["file_mb"] / n * a.batch * C * (C + 1) / 2
             out.append(f"| {n} | {r['file_mb']:.1f} | {r['written_mb']:.1f} | {r['written_per_file']:.2f} | "
-                       f"{r['kb_per_row']:.1f} | {r['ms_per_row_commits']:.2f} | {r['finish_s']:.2f} | "
-                       f"{r['max_shards']} |")
+                       f"{r['kb_per_row']:.1f} | {old_mb:.0f} | {old_mb / r['file_mb']:.0f} | "
+                       f"{r['ms_per_row_commits']:.2f} | {r['finish_s']:.2f} | {r['max_shards']} |")
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
     with open(a.out, "w") as fh:
         fh.write("\n".join(out) + "\n")
