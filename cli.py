@@ -202,9 +202,7 @@ def merge(
 ):
     """Concatenate dataset files of the same problem and settings (refuses others)."""
     from factory.dataset import merge as _merge
-    from factory.files import check_output
 
-    check_output(out, "merge output")
     s = _merge(files, out, overwrite=overwrite)
     typer.echo(f"{out}: {s['rows']} rows (ok {s['ok']}, failed {s['failed']}) from {len(files)} files")
 

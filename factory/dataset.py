@@ -750,7 +750,8 @@ def format_summary(s: dict) -> str:
 def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dict:
     """Concatenate trajectory files of the same problem and settings into ``out``.
 
-    Refuses (ValueError) files whose problem or settings differ.  Requests (lists of initial
+    Refuses (ValueError) files whose problem or settings differ, and an ``out`` that is not a
+    regular file or a new path in an existing folder (before reading anything).  Requests (lists of initial
     states) that appear in several inputs are merged into one, so merging two partial runs of
     the same command keeps each index once; ``index`` and ``requests`` are renumbered.
     """
