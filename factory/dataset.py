@@ -36,7 +36,7 @@ from typing import Iterable
 import numpy as np
 
 from . import commit as _commit
-from .files import check_output
+from .files import check_output, write_text
 from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, Dims
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
@@ -374,6 +374,19 @@ class _Lock:
             self.fd = None
 
 
+#: Test hook: with this environment variable set to a path, :meth:`TrajectoryWriter.maybe_flush`
+#: commits every batch of rows at once, and after each commit of rows the writer writes the
+#: number of committed rows to that path and waits until the path is deleted (a kill test then
+#: kills a run at a known state, without racing the clock).
+PAUSE_ENV = "OCFACTORY_PAUSE_AFTER_COMMIT"
+
+
+def _pause_after_commit(signal_path: str, rows: int) -> None:
+    write_text(signal_path, f"{rows}\n")
+    while os.path.exists(signal_path):
+        time.sleep(0.01)
+
+
 class TrajectoryWriter:
     """The only writer of one trajectory file; every commit is atomic and checked.
 
@@ -555,6 +568,9 @@ class TrajectoryWriter:
         """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
         the CPU time the last commit took (commits then cost at most ~5 % of the writer's CPU)."""
         now = time.monotonic()
+        if self._pending and os.environ.get(PAUSE_ENV):
+            self.flush()
+            return True
         if self._dirty() and now - self._last_commit >= max(self.min_interval, 20 * self._commit_cost):
             self.flush()
             return True
@@ -596,6 +612,8 @@ class TrajectoryWriter:
         self.commits += 1
         self._last_commit = time.monotonic()
         self._commit_cost = time.process_time() - cpu_start
+        if B and os.environ.get(PAUSE_ENV):
+            _pause_after_commit(os.environ[PAUSE_ENV], self._rows)
 
     def _merge_tail(self, parts: list) -> list:
         """Tiered merging: while the last FANOUT shards have one level, write them as one shard
