@@ -38,7 +38,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .files import DiskFull, atomic_write, is_disk_full
-from .layout import ALL_FIELDS, COMPRESSION, ROW_FIELDS, SHARD_COMPRESSION, Dims, create_layout
+from .layout import ALL_FIELDS, COMPRESSION, ROW_FIELDS, Dims, create_layout
 
 #: Shards of one level merged into one of the next level.
 FANOUT = 16

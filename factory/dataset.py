@@ -37,7 +37,7 @@ import numpy as np
 
 from . import commit as _commit
 from .files import check_output, write_text
-from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, Dims
+from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION, Dims
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -595,7 +595,7 @@ class TrajectoryWriter:
             _commit.write_file(self._shard_path(name), {}, self.dims,
                                ((k, self._pending_field(k)) for k in ALL_FIELDS),
                                data_bytes=B * _commit.row_bytes(self.dims) + Q * 8 * (self.n + 1),
-                               compression=_commit.SHARD_COMPRESSION)
+                               compression=SHARD_COMPRESSION)
             parts.append(_commit.Part(name, B, Q, 0))
             parts = self._merge_tail(parts)
             _commit.write_master(self.path, self._file_attrs(), self.dims, parts)
@@ -629,7 +629,7 @@ class TrajectoryWriter:
                                ((k, _commit.read_parts(root, tail, k, self.dims)) for k in ALL_FIELDS),
                                data_bytes=sum(p.rows for p in tail) * _commit.row_bytes(self.dims),
                                disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in tail),
-                               compression=_commit.SHARD_COMPRESSION)
+                               compression=SHARD_COMPRESSION)
             parts = parts[:-_commit.FANOUT] + [_commit.Part(name, sum(p.rows for p in tail),
                                                             sum(p.requested for p in tail), level + 1)]
         return parts
