@@ -174,7 +174,10 @@ def _h5():
 
 
 def open_dataset(path):
-    """Open a trajectory file read-only (an ``h5py.File``; use it as a context manager)."""
+    """Open a trajectory file read-only (an ``h5py.File``; use it as a context manager).
+
+    For a run in progress, checks that its shards are where the master says (HDF5 would read
+    the rows of a missing one as fill values)."""
     h5py = _h5()
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -185,10 +188,23 @@ def open_dataset(path):
         raise ValueError(f"{path}: cannot read as HDF5 ({e})") from None
     try:
         check_format(f, path)
+        _check_shards(f, path)
     except Exception:
         f.close()
         raise
     return f
+
+
+def _shards(f) -> list:
+    return _commit.parts_from_json(_py(f.attrs["parts"])) if "parts" in f.attrs else []
+
+
+def _check_shards(f, path: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    for p in _shards(f):
+        if not os.path.isfile(os.path.join(folder, p.file)):
+            raise ValueError(f"{path}: shard {p.file} is missing (a run in progress must stay beside its "
+                             f"{os.path.basename(path)}.parts folder; rerun the command where it started)")
 
 
 def problem_description(attrs) -> dict:
@@ -292,12 +308,10 @@ def check_file(path) -> FileCheck:
                 raise ValueError(f"{where}: dataset {name!r} is corrupt ({reason})") from None
             count += 1
 
-    with open_dataset(path) as f:
-        parts = _commit.parts_from_json(_py(f.attrs["parts"])) if "parts" in f.attrs else []
+    with open_dataset(path) as f:  # (checks that the shards exist)
+        parts = _shards(f)
         for p in parts:
             shard = os.path.join(folder, p.file)
-            if not os.path.isfile(shard):
-                raise ValueError(f"{path}: shard {p.file} is missing")
             try:
                 s = h5py.File(shard, "r")
             except OSError as e:
@@ -431,12 +445,8 @@ class TrajectoryWriter:
                     self._rows = int(f["index"].shape[0])
                     self._indices = set(int(i) for i in f["index"][()])
                     self._requested_committed = int(f["requested_x0"].shape[0])
-                    parts = _commit.parts_from_json(_py(f.attrs["parts"])) if "parts" in f.attrs else None
-                self._self_contained = parts is None
-                self._parts = parts or []
-                for p in self._parts:
-                    if not os.path.isfile(os.path.join(os.path.dirname(self._folder), p.file)):
-                        raise ValueError(f"{self.path}: shard {p.file} is missing (the file is damaged)")
+                    self._self_contained = "parts" not in f.attrs
+                    self._parts = _shards(f)
                 self._remove_unreferenced_parts()
         except BaseException:
             self._release()
@@ -712,7 +722,7 @@ def summarize(path) -> dict:
         idx = f["index"][()]
         rnd = f["round"][()]
         R = int(f["requested_x0"].shape[0]) if "requested_x0" in f else len(status)
-        shards = len(_commit.parts_from_json(_py(f.attrs["parts"]))) if "parts" in f.attrs else 0
+        shards = len(_shards(f))
     codes = {int(k): v for k, v in a.get("status_codes", {}).items()}
     ok = status == 0
     failed = {}

@@ -159,6 +159,8 @@ def test_info_check_in_progress_file(tmp_path):
     os.unlink(shard)
     r = CliRunner().invoke(factory_app, ["info", "--check", str(p)])
     assert r.exit_code == 2 and "shard" in r.output and "missing" in r.output
+    with pytest.raises(ValueError, match="shard .* is missing"):  # never fill values read as data
+        ds.read_dataset(p)
 
 
 def test_merge_cli_refuses_a_device(tmp_path):
