@@ -430,7 +430,7 @@ class TrajectoryWriter:
         try:
             self._remove_stale_tmp()
             if attrs is not None:
-                self._created = False  # nothing on disk for this file yet
+                self._on_disk = False  # nothing on disk for this file yet
                 self.attrs = dict(attrs)
                 self.dims = Dims(int(K), int(n), int(m))
                 self._rows, self._requested_committed = 0, 0
@@ -438,7 +438,7 @@ class TrajectoryWriter:
                 self._parts: list[_commit.Part] = []
                 self._self_contained = False
             else:
-                self._created = True
+                self._on_disk = True
                 with open_dataset(self.path) as f:
                     self.attrs = {k: _py(v) for k, v in f.attrs.items() if k != "parts"}
                     self.dims = Dims(int(f.attrs["points"]), int(f.attrs["n"]), int(f.attrs["m"]))
@@ -561,7 +561,7 @@ class TrajectoryWriter:
         self._indices.update(int(i) for i in idx)
 
     def _dirty(self) -> bool:
-        return bool(self._pending or self._new_requests or self._attrs_changed or not self._created)
+        return bool(self._pending or self._new_requests or self._attrs_changed or not self._on_disk)
 
     def _pending_field(self, name: str) -> np.ndarray:
         tail, dt = self.dims.tail(name), self.dims.dtype(name)
@@ -614,7 +614,7 @@ class TrajectoryWriter:
             if err is e:
                 raise
             raise err from e
-        self._parts, self._self_contained, self._created = parts, False, True
+        self._parts, self._self_contained, self._on_disk = parts, False, True
         self._rows += B
         self._requested_committed += Q
         self._pending, self._new_requests, self._attrs_changed = [], [], False
@@ -648,7 +648,7 @@ class TrajectoryWriter:
         """Write the one self-contained file, rows in ``index`` order, over the master (from the
         shards, or the finished file, and the pending rows).  If that fails, the pending rows are
         committed as a shard when possible, so the error counts them among the safe ones."""
-        if self._created and not self._parts and not self._dirty():
+        if self._on_disk and not self._parts and not self._dirty():
             return  # a finished file, nothing new
         root = os.path.dirname(self._folder)
         if self._self_contained:
@@ -672,7 +672,7 @@ class TrajectoryWriter:
                                disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in sources)
                                + B * _commit.row_bytes(self.dims))
         except BaseException as e:
-            if self._created and (self._pending or self._new_requests):
+            if self._on_disk and (self._pending or self._new_requests):
                 with contextlib.suppress(Exception):
                     self.flush()
             err = _commit.commit_failure(e, self.path, self._rows)
@@ -681,7 +681,7 @@ class TrajectoryWriter:
             raise err from e
         self._rows += sum(len(b["index"]) for b in self._pending)
         self._requested_committed = self._requested
-        self._parts, self._self_contained, self._created = [], True, True
+        self._parts, self._self_contained, self._on_disk = [], True, True
         self._pending, self._new_requests, self._attrs_changed = [], [], False
         shutil.rmtree(self._folder, ignore_errors=True)
 
