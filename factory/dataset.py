@@ -29,6 +29,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import time
 from dataclasses import dataclass
 from typing import Iterable
@@ -392,12 +393,19 @@ class _Lock:
 #: commits every batch of rows at once, and after each commit of rows the writer writes the
 #: number of committed rows to that path and waits until the path is deleted (a kill test then
 #: kills a run at a known state, without racing the clock).
-PAUSE_ENV = "OCFACTORY_PAUSE_AFTER_COMMIT"
+# Test hook: commit every batch, then "PATH": write the committed row count to PATH and wait
+# until PATH is removed (a test kills the run there); "signal:INT" / "signal:TERM": send that
+# signal to this process (a test of Ctrl-C / SIGTERM right after a commit).
+AFTER_COMMIT = "OCFACTORY_AFTER_COMMIT"
 
 
-def _pause_after_commit(signal_path: str, rows: int) -> None:
-    write_text(signal_path, f"{rows}\n")
-    while os.path.exists(signal_path):
+def _after_commit_hook(value: str, rows: int) -> None:
+    """The test hook (see AFTER_COMMIT)."""
+    if value.startswith("signal:"):
+        os.kill(os.getpid(), getattr(signal, f"SIG{value[len('signal:'):]}"))
+        return
+    write_text(value, f"{rows}\n")
+    while os.path.exists(value):
         time.sleep(0.01)
 
 
@@ -578,7 +586,7 @@ class TrajectoryWriter:
         """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
         the CPU time the last commit took (commits then cost at most ~5 % of the writer's CPU)."""
         now = time.monotonic()
-        if self._pending and os.environ.get(PAUSE_ENV):
+        if self._pending and os.environ.get(AFTER_COMMIT):
             self.flush()
             return True
         if self._dirty() and now - self._last_commit >= max(self.min_interval, 20 * self._commit_cost):
@@ -622,8 +630,8 @@ class TrajectoryWriter:
         self.commits += 1
         self._last_commit = time.monotonic()
         self._commit_cost = time.process_time() - cpu_start
-        if B and os.environ.get(PAUSE_ENV):
-            _pause_after_commit(os.environ[PAUSE_ENV], self._rows)
+        if B and os.environ.get(AFTER_COMMIT):
+            _after_commit_hook(os.environ[AFTER_COMMIT], self._rows)
 
     def _merge_tail(self, parts: list) -> list:
         """Tiered merging: while the last FANOUT shards have one level, write them as one shard

@@ -25,7 +25,6 @@ import contextlib
 import json
 import math
 import os
-import signal
 import time
 from dataclasses import asdict, dataclass, replace
 from typing import Iterator
@@ -45,9 +44,6 @@ __all__ = ["generate", "GenerateOptions", "ChunkSpec", "ClusterLost", "chain_ord
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "BLIS_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
-#: Test hook (environment variable): the first chunk's rows are committed at once, then
-#: "pause:PATH" creates PATH and waits for a signal, "INT" / "TERM" sends that signal to this process.
-AFTER_FIRST_COMMIT = "OCFACTORY_AFTER_FIRST_COMMIT"
 
 
 class ClusterLost(RuntimeError):
@@ -470,14 +466,13 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -
         writer.close()
     except BaseException:
         with contextlib.suppress(Exception):
-            writer.close()
+            writer.close(finish=False)  # commit what is pending as a shard: the run stays resumable
         raise
     return result
 
 
 def _write(p: Plan, writer: ds.TrajectoryWriter, results: Iterator[list], result: dict, prog: Progress) -> None:
     """Buffer each chunk's rows, commit when due, report progress."""
-    hook = os.environ.get(AFTER_FIRST_COMMIT)
     total_time = 0.0
     with prog:
         for rows in results:
@@ -488,22 +483,7 @@ def _write(p: Plan, writer: ds.TrajectoryWriter, results: Iterator[list], result
                 total_time += float(r.get("solve_time", 0.0))
             prog.update(len(rows), ok=result["ok"], failed=result["failed"],
                         mean=f"{total_time / max(result['solved'], 1):.3f} s")
-            if hook:  # test hook: commit the first chunk at once, then act
-                writer.flush()
-                _after_first_commit(hook)
-                hook = None
-            else:
-                writer.maybe_flush()
-
-
-def _after_first_commit(hook: str) -> None:
-    """The test hook (see AFTER_FIRST_COMMIT)."""
-    if hook.startswith("pause:"):
-        with open(hook[len("pause:"):], "w") as fh:
-            fh.write(str(os.getpid()))
-        while True:
-            signal.pause()
-    os.kill(os.getpid(), getattr(signal, f"SIG{hook}"))
+            writer.maybe_flush()
 
 
 def _to_columns(rows: list[dict], writer, round_: int, origins: np.ndarray, start: int) -> dict:

@@ -224,7 +224,7 @@ def test_kill_and_resume(tmp_path):
     cmd = [BIN, "generate", "-p", "quad", "--domain", "small", "--points", "11", "--n", str(n), "--jobs", "2",
            "--out", str(out), "--chunk-size", "1", "-q"]
     marker = tmp_path / "paused"
-    env = dict(os.environ, OMP_NUM_THREADS="1", OCFACTORY_AFTER_FIRST_COMMIT=f"pause:{marker}")
+    env = dict(os.environ, OMP_NUM_THREADS="1", OCFACTORY_AFTER_COMMIT=str(marker))
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         _wait_for(marker, proc)
@@ -236,7 +236,7 @@ def test_kill_and_resume(tmp_path):
     with h5py.File(out, "r") as f:  # readable after SIGKILL
         partial = f["index"][()]
     assert len(partial) == 1  # the first chunk, committed before the pause
-    env.pop("OCFACTORY_AFTER_FIRST_COMMIT")
+    env.pop("OCFACTORY_AFTER_COMMIT")
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     with h5py.File(out, "r") as f:
@@ -252,12 +252,12 @@ def test_interrupt_keeps_rows_and_exits_130(tmp_path, jobs, sig):
     out = tmp_path / "i.h5"
     cmd = [sys.executable, "-c", "from cli import factory_app; factory_app()", "generate", *SAT, "--n", "6",
            "--jobs", str(jobs), "--chunk-size", "2", "--out", str(out), "-q"]
-    env = dict(os.environ, OCFACTORY_AFTER_FIRST_COMMIT=sig)
+    env = dict(os.environ, OCFACTORY_AFTER_COMMIT=f"signal:{sig}")
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 130, r.stderr
     assert "rerun the same command to resume" in r.stderr and "Traceback" not in r.stderr
     assert _rows(out) == 2  # the first chunk
-    env.pop("OCFACTORY_AFTER_FIRST_COMMIT")
+    env.pop("OCFACTORY_AFTER_COMMIT")
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert sorted(h5py.File(out, "r")["index"][()].tolist()) == list(range(6))

@@ -17,7 +17,7 @@ def test_sigkill_at_a_commit_then_resume(tmp_path):
     out, flag = tmp_path / "k.h5", tmp_path / "paused"
     cmd = BIN + ["generate", "-p", "sat", "--points", "11", "--n", "6", "--jobs", "1", "--chunk-size", "1",
                  "--out", str(out), "-q"]
-    env = dict(os.environ, OMP_NUM_THREADS="1", **{ds.PAUSE_ENV: str(flag)})
+    env = dict(os.environ, OMP_NUM_THREADS="1", **{ds.AFTER_COMMIT: str(flag)})
     env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), env.get("PYTHONPATH", "")])
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -36,7 +36,7 @@ def test_sigkill_at_a_commit_then_resume(tmp_path):
         assert "parts" in f.attrs and f["x"].is_virtual
         partial = f["index"][()].tolist()
     assert len(partial) == committed == len(set(partial))
-    env.pop(ds.PAUSE_ENV)
+    env.pop(ds.AFTER_COMMIT)
     flag.unlink()
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
