@@ -368,14 +368,11 @@ def pretrain(
     progress: bool = _PROGRESS,
 ):
     """Supervised pre-training: MSE on scaled u over the (t, x, u) samples of ok trajectories."""
+    from factory.dataset import read_problem
     from learner.config import SLConfig
-    from learner.data import read_problem_description
     from learner.train import pretrain as _pretrain
 
-    from factory.problems import from_description
-
-    desc = read_problem_description(data)
-    cfg = SLConfig.for_problem(from_description(desc), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
+    cfg = SLConfig.for_problem(read_problem(data), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
                                lr_gamma=lr_gamma, val_every=val_every, seed=seed, dtype=dtype, device=device,
                                **_net_over(width, depth, activation))
     _pretrain(data, out, cfg, val_data=val_data, resume=resume, progress=progress, log=typer.echo)

@@ -36,16 +36,6 @@ class Samples:
         return int(self.t.shape[0])
 
 
-def read_problem_description(path) -> dict:
-    """The problem description ``{"problem": name, "params": {...}}`` a file was made for
-    (:func:`factory.dataset.problem_description`; :func:`factory.dataset.read_problem` gives the
-    Problem)."""
-    from factory.dataset import open_dataset, problem_description
-
-    with open_dataset(path) as f:
-        return problem_description(f.attrs)
-
-
 def load_samples(path) -> Samples:
     """Read the ok rows of a trajectory file (one open, rows in ``index`` order, so the samples
     do not depend on the order the solves finished in) and flatten them into samples (ValueError
