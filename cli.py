@@ -198,6 +198,8 @@ def solve(
     restarts: int = typer.Option(_SO.restarts, help="extra solves from perturbed guesses (best kept)"),
     defect_tol: float = typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted verification defect"),
     refine: int = typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
+    open_loop: bool = typer.Option(_SO.verify_open_loop, "--open-loop/--no-open-loop",
+                                   help="also report the open-loop re-simulation figure (never a gate)"),
     plot: Optional[str] = typer.Option(None, "--plot", help="write a PNG of states and controls"),
 ):
     """Solve one open-loop problem and print its cost, status and time."""
@@ -205,7 +207,8 @@ def solve(
     from factory.files import check_output
 
     opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
-                       restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
+                       restarts=restarts, defect_tol=defect_tol, refine=refine,
+                       verify_open_loop=open_loop).validate()
     if plot:
         check_output(plot, "plot")
     prob = make_problem(problem, domain, T)
@@ -216,7 +219,8 @@ def solve(
     typer.echo(f"problem {prob.name} {prob.params_json()}")
     typer.echo(f"status {sol.status}  J {sol.J:.10g}  ipopt {sol.ipopt_status}  iterations {sol.iterations}  "
                f"method {sol.method}  intervals {sol.intervals}  defect {sol.defect:.2e}  "
-               f"time {sol.solve_time:.3f} s")
+               + (f"open-loop defect {sol.open_loop_defect:.2e}  " if open_loop else "")
+               + f"time {sol.solve_time:.3f} s")
     if plot:
         from factory.plotting import plot_solution
 
