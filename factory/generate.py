@@ -37,7 +37,7 @@ from .collocation import Solution, solve
 from .files import check_output
 from .options import CHUNK_DIVISOR, MAX_CHUNK, GenerateOptions, SolverOptions
 from .problems import Problem, from_description, get_problem
-from .progress import Progress
+from .progress import Progress, verbosity
 
 __all__ = ["generate", "GenerateOptions", "ChunkSpec", "ClusterLost", "chain_order", "chunks", "domain_scale",
            "plan", "solve_chunk"]
@@ -436,7 +436,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     summary = ds.summarize(out)
     result.update(file_rows=summary["rows"], file_ok=summary["ok"], file_failed=summary["failed"],
                   total_time=time.perf_counter() - t_begin)
-    if not gen.quiet:
+    if not (gen.quiet or verbosity() == 0):
         wt = result["wall_time"]
         rate = f", {60.0 * result['solved'] / wt:.1f} trajectories/min" if wt > 0 else ""
         print(f"{out}: {summary['rows']} rows (ok {summary['ok']}, failed {summary['failed']}); this run solved "
@@ -459,9 +459,11 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
                                  float(gen.warm_radius), int(gen.warm_max_iter))
                 t_solve = time.perf_counter()
-                _write(p, writer, _run(spec, _tasks(p, todo, gen.chunk_size), gen, client), result,
-                       Progress(f"{p.prob.name} -> {os.path.basename(p.out)}", len(todo), 0,
-                                verbosity=0 if gen.quiet else None))
+                # closing(): on an error or an interrupt the pool / the cluster's futures are
+                # released now, not when the generator is garbage-collected
+                with contextlib.closing(_run(spec, _tasks(p, todo, gen.chunk_size), gen, client)) as rows:
+                    _write(p, writer, rows, result, Progress(f"{p.prob.name} -> {os.path.basename(p.out)}",
+                                                             len(todo), 0, verbosity=0 if gen.quiet else None))
                 result["wall_time"] = time.perf_counter() - t_solve
         writer.close()
     except BaseException:

@@ -58,6 +58,7 @@ def handled() -> Iterator[None]:
         yield
     finally:
         _state["installed"] = 0
+        _state["signal"] = None  # a stop belongs to the work it interrupted, not to later solves
         for s, h in old.items():
             signal.signal(s, h)
 

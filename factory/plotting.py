@@ -3,8 +3,13 @@ from __future__ import annotations
 
 
 def plot_solution(sol, path: str) -> None:
-    """Write a PNG with the states (top) and controls (bottom) of a Solution."""
-    import matplotlib
+    """Write a PNG with the states (top) and controls (bottom) of a Solution (atomically)."""
+    from .files import atomic_write
+
+    try:
+        import matplotlib
+    except ImportError:
+        raise ValueError("plots need matplotlib (pip install matplotlib)") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -25,5 +30,6 @@ def plot_solution(sol, path: str) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=4)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, "plot") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
