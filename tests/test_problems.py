@@ -149,3 +149,80 @@ def test_check_x0():
         p.check_x0([1, 2])
     with pytest.raises(ValueError, match="NaN"):
         p.check_x0([0, 0, 0, 0, 0, np.nan])
+
+
+# ---------------------------------------------------------------------------------- bad definitions
+class _Good(Problem):
+    name, n, m = "toy", 2, 1
+
+    def __init__(self, T: float = 1.0):
+        self.T = T
+        self.x0_lb, self.x0_ub = -np.ones(2), np.ones(2)
+        self.u_d = np.zeros(1)
+
+    def _f(self, x, u, ops):
+        return [x[1], u[0]]
+
+    def _L(self, x, u, ops):
+        return x[0] * x[0] + u[0] * u[0]
+
+    def _M(self, x, ops):
+        return x[0] * x[0] + x[1] * x[1]
+
+
+class _ShortF(_Good):
+    def _f(self, x, u, ops):
+        return [x[1]]
+
+
+class _VectorL(_Good):
+    def _L(self, x, u, ops):
+        return ops.pack([x[0], x[1]])
+
+
+class _WrongBox(_Good):
+    def __init__(self, T: float = 1.0):
+        super().__init__(T)
+        self.x0_ub = np.ones(3)
+
+
+class _NaNf(_Good):
+    def _f(self, x, u, ops):
+        return [ops.sqrt(x[0]), u[0]]  # NaN for x[0] < 0, inside the box
+
+
+class _UdOutside(_Good):
+    def __init__(self, T: float = 1.0):
+        super().__init__(T)
+        self.u_lb, self.u_ub = np.array([0.5]), np.array([1.0])
+
+
+@pytest.mark.parametrize("cls, match", [
+    (_ShortF, "f returns 1 components per state, expected n = 2"),
+    (_VectorL, "L must be one number per state"),
+    (_WrongBox, "x0_ub has 3 components, expected 2"),
+    (_NaNf, "f is not finite at x ="),
+    (_UdOutside, "u_d lies outside the control bounds"),
+])
+def test_bad_problem_definitions_are_one_line_errors(cls, match):
+    with pytest.raises(ValueError, match=match) as e:
+        get_problem(cls())
+    assert "problem toy" in str(e.value) and "\n" not in str(e.value)
+    _Good().check()  # the good one passes
+
+
+def test_bad_problem_on_the_command_line_is_exit_2(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    from typer.testing import CliRunner
+
+    from cli import factory_app
+
+    mod = types.ModuleType("bad_problems_for_test")
+    mod.NaNf = _NaNf
+    monkeypatch.setitem(sys.modules, "bad_problems_for_test", mod)
+    r = CliRunner().invoke(factory_app, ["generate", "-p", "bad_problems_for_test:NaNf", "--n", "2",
+                                         "--out", str(tmp_path / "x.h5")])
+    assert r.exit_code == 2 and "f is not finite" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "x.h5").exists()

@@ -48,13 +48,13 @@ def get_problem(name: "str | Problem", domain: str | None = None, T: float | Non
         raise ValueError(f"T must be > 0 and finite, got {T}")
     if isinstance(name, Problem):
         if T is None and domain is None and not params:
-            return name
+            return name.check()
         merged = {**name.params(), **params}
         if T is not None:
             merged["T"] = T
         if domain is not None:
             merged["domain"] = domain
-        return type(name)(**merged)
+        return type(name)(**merged).check()
     cls = _resolve_class(str(name))
     kwargs = dict(params)
     if T is not None:
@@ -69,7 +69,7 @@ def get_problem(name: "str | Problem", domain: str | None = None, T: float | Non
         raise ValueError(f"bad parameters for problem {name!r}: {e}") from None
     if not isinstance(prob, Problem):
         raise ValueError(f"{name!r} is not a factory.problems.Problem")
-    return prob
+    return prob.check()
 
 
 def from_description(desc: dict) -> Problem:
