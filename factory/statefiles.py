@@ -4,7 +4,9 @@
     J = read_values("costs.npy")            # (N,) float64
 
 Formats: ``.npy``; ``.csv`` / ``.txt`` (comma separated, an optional header line); ``.h5`` /
-``.hdf5`` / ``.hdf`` (the ``x0`` dataset of an ocfactory file, or ``J`` for :func:`read_values`).
+``.hdf5`` / ``.hdf`` (the ``x0`` dataset of an ocfactory trajectory file, or ``J`` for
+:func:`read_values`, read by :func:`factory.dataset.read_dataset`: format checked, shards of a
+run in progress checked, rows in ``index`` order).
 Anything unreadable is a one-line ``ValueError`` naming the file.
 """
 from __future__ import annotations
@@ -30,12 +32,12 @@ def _read(path: str | os.PathLike, what: str, dataset: str) -> np.ndarray:
             except ValueError:  # a header line
                 arr = np.loadtxt(p, delimiter=",", ndmin=2, skiprows=1)
         elif ext in _HDF5:
-            import h5py
+            from .dataset import read_dataset  # lazy: the dataset module is heavier and imports more
 
-            with h5py.File(p, "r") as f:
-                if dataset not in f:
-                    raise ValueError(f"no dataset {dataset!r}")
-                arr = f[dataset][()]
+            try:
+                arr = read_dataset(p, fields=[dataset])[dataset]
+            except KeyError:
+                raise ValueError(f"no dataset {dataset!r}") from None
         else:
             raise ValueError("unknown extension (use .npy, .csv or .h5)")
         arr = np.asarray(arr, dtype=float)
