@@ -389,10 +389,6 @@ class _Lock:
             self.fd = None
 
 
-#: Test hook: with this environment variable set to a path, :meth:`TrajectoryWriter.maybe_flush`
-#: commits every batch of rows at once, and after each commit of rows the writer writes the
-#: number of committed rows to that path and waits until the path is deleted (a kill test then
-#: kills a run at a known state, without racing the clock).
 # Test hook: commit every batch, then "PATH": write the committed row count to PATH and wait
 # until PATH is removed (a test kills the run there); "signal:INT" / "signal:TERM": send that
 # signal to this process (a test of Ctrl-C / SIGTERM right after a commit).
@@ -580,7 +576,8 @@ class TrajectoryWriter:
         return np.concatenate(arrs, axis=0).astype(dt) if arrs else np.zeros((0,) + tail, dtype=dt)
 
     def _file_attrs(self) -> dict:
-        return {**self.attrs, "format_version": FORMAT_VERSION}
+        """The root attributes this writer commits (``parts`` is the commit's own, never copied)."""
+        return {**{k: v for k, v in self.attrs.items() if k != "parts"}, "format_version": FORMAT_VERSION}
 
     def maybe_flush(self) -> bool:
         """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
@@ -783,13 +780,15 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dict:
+def merge(inputs: list, out, overwrite: bool = False) -> dict:
     """Concatenate trajectory files of the same problem and settings into ``out``.
 
-    Refuses (ValueError) files whose problem or settings differ, and an ``out`` that is not a
-    regular file or a new path in an existing folder (before reading anything).  Requests (lists of initial
-    states) that appear in several inputs are merged into one, so merging two partial runs of
-    the same command keeps each index once; ``index`` and ``requests`` are renumbered.
+    Refuses (ValueError) files whose problem, settings or status code tables differ (rows keep
+    their codes), and an ``out`` that is not a regular file or a new path in an existing folder
+    (before reading anything).  Requests (lists of initial states) that appear in several inputs
+    are merged into one, so merging two partial runs of the same command keeps each index once;
+    ``index`` and ``requests`` are renumbered.  The output is finished (self-contained, no
+    ``parts``) even when an input is a run in progress.
     """
     _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
@@ -810,20 +809,19 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
         if bad:
             raise ValueError(f"cannot merge {p} with {inputs[0]}: different {'; '.join(bad)}")
     K, n, m = int(metas[0]["points"]), int(metas[0]["n"]), int(metas[0]["m"])
-    attrs = dict(metas[0])
+    attrs = {k: v for k, v in metas[0].items() if k != "parts"}  # the output is finished, self-contained
     seeds = sorted({int(a.get("seed", -1)) for a in metas})
     attrs["seed"] = seeds[0] if len(seeds) == 1 else -1
     attrs["created"] = _created()
     attrs["software_version"] = software_version()
     attrs["merged_from"] = canonical_json([{"path": p, "created": a.get("created"), "seed": a.get("seed")}
                                            for p, a in zip(inputs, metas)])
-    # status codes: union (same code table in practice; remap if not)
-    codes: dict[str, int] = {}
-    for a in metas:
-        for c, r in json.loads(a.get("status_codes", "{}")).items():
-            codes.setdefault(r, int(c))
-    status_codes = {str(c): r for r, c in codes.items()}
-    attrs["status_codes"] = canonical_json(status_codes)
+    # rows keep their status codes: the inputs must share one code table
+    tables = [json.loads(a.get("status_codes", "{}")) for a in metas]
+    for p, t in zip(inputs[1:], tables[1:]):
+        if t != tables[0]:
+            raise ValueError(f"cannot merge {p} with {inputs[0]}: different status code tables "
+                             f"({canonical_json(t)} vs {canonical_json(tables[0])})")
     attrs["requests"] = "[]"
     w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"))
     try:
@@ -842,7 +840,6 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
                         start = w.add_request(rx[s:s + c], rt[s:s + c], info)
                         seen[seg["sha256"]] = start
                     remap[s:s + c] = start + np.arange(c)
-                own = {int(c): r for c, r in json.loads(a.get("status_codes", "{}")).items()}
                 idx = f["index"][()]
                 valid = (idx >= 0) & (idx < len(remap))
                 new_idx = np.full(len(idx), -1, dtype=np.int64)
@@ -859,8 +856,6 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
                 if keep.any():
                     rows = {k: f[k][()][keep] for k in ROW_FIELDS if k in f}
                     rows["index"] = new_idx[keep]
-                    rows["status"] = np.array([codes[own.get(int(c), "error")] if own.get(int(c), "error") in codes
-                                               else 3 for c in rows["status"]], dtype=np.int8)
                     w.add_rows(rows)
         w.close()
     except BaseException:

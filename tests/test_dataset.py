@@ -1,6 +1,7 @@
 """The HDF5 trajectory file: writer snapshots, readers, summary, merge (no solving: fast)."""
 import json
 import os
+import shutil
 
 import h5py
 import numpy as np
@@ -154,3 +155,49 @@ def test_not_a_trajectory_file(tmp_path):
         ds.read_dataset(p)
     with pytest.raises(FileNotFoundError):
         ds.read_dataset(tmp_path / "missing.h5")
+
+
+def test_merge_of_a_run_in_progress_is_finished_and_self_contained(tmp_path):
+    a, c = tmp_path / "a.h5", tmp_path / "c.h5"
+    attrs, _ = _attrs()
+    w = ds.TrajectoryWriter(a, attrs=attrs, K=K, n=6, m=3)
+    w.add_request(np.arange(18.0).reshape(3, 6), np.zeros(3), {"seed": 0, "round": 0})
+    w.add_rows(_rows([1, 2]))
+    w.flush()  # committed as a shard: the input is in progress
+    with h5py.File(a, "r") as f:
+        assert "parts" in f.attrs
+    ds.merge([a], c)
+    w.abort()
+    with h5py.File(c, "r") as f:
+        assert "parts" not in f.attrs and not f["x"].is_virtual
+    shutil.rmtree(tmp_path / "a.h5.parts")
+    os.remove(a)
+    d = ds.read_dataset(c)
+    assert d["index"].tolist() == [1, 2] and d["J"].tolist() == [1.0, 2.0]
+    assert ds.check_file(c).shards == 0
+
+
+def test_merge_keeps_status_codes_and_refuses_other_code_tables(tmp_path):
+    a, b, c = tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "c.h5"
+    _make(a, 2, seed=0, status=1)
+    _make(b, 2, seed=1, status=2)
+    ds.merge([a, b], c)
+    assert ds.read_dataset(c)["status_names"].tolist() == ["not_converged"] * 2 + ["verification"] * 2
+    with h5py.File(b, "a") as f:  # code 1 means another reason in b
+        f.attrs["status_codes"] = ds.canonical_json({"0": "ok", "1": "verification", "2": "not_converged",
+                                                     "3": "error"})
+    with pytest.raises(ValueError, match="different status code tables") as e:
+        ds.merge([a, b], tmp_path / "d.h5")
+    assert "\n" not in str(e.value) and not (tmp_path / "d.h5").exists()
+
+
+def test_writer_never_copies_a_parts_attribute_it_was_given(tmp_path):
+    attrs, _ = _attrs()
+    w = ds.TrajectoryWriter(tmp_path / "a.h5", attrs={**attrs, "parts": '[{"file": "elsewhere.h5"}]'},
+                            K=K, n=6, m=3)
+    w.add_request(np.zeros((1, 6)), np.zeros(1), {"seed": 0, "round": 0})
+    w.add_rows(_rows([0]))
+    w.close()
+    with h5py.File(tmp_path / "a.h5", "r") as f:
+        assert "parts" not in f.attrs
+    assert ds.read_dataset(tmp_path / "a.h5")["index"].tolist() == [0]
