@@ -39,6 +39,7 @@ import numpy as np
 from . import commit as _commit
 from .files import check_output, write_text
 from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION, Dims
+from .options import SolverOptions
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -113,13 +114,22 @@ def make_attrs(problem, solver: dict, points: int, seed: int | None) -> dict:
     }
 
 
+#: Solver settings that only add a reported figure (not part of the solution), with the value
+#: meaning "off": a file written before the setting existed (format 1) lacks the key, and compares
+#: as if it had this value, so ``generate`` resumes it.
+REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop}
+
+
 def _norm_setting(key, value):
     value = _py(value)
     if key in ("problem_params", "solver"):
         try:
-            return canonical_json(json.loads(value))
+            decoded = json.loads(value)
         except (TypeError, ValueError):
             return value
+        if key == "solver" and isinstance(decoded, dict):
+            decoded = {**REPORT_ONLY, **decoded}
+        return canonical_json(decoded)
     return value
 
 

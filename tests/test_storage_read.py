@@ -169,3 +169,29 @@ def test_merge_cli_refuses_a_device(tmp_path):
     r = CliRunner().invoke(factory_app, ["merge", str(p), "--out", "/dev/null", "--overwrite"])
     assert r.exit_code == 2 and r.output.startswith("error: merge output /dev/null exists and is not a regular")
     assert not os.path.isfile("/dev/null")
+
+
+def test_generate_resumes_a_format_1_file_made_before_verify_open_loop(tmp_path):
+    from factory import SolverOptions
+    from factory.generate import generate
+
+    """A format-1 file's ``solver`` lacks the report-only ``verify_open_loop``: it compares as
+    the default (off), so ``generate`` extends the file instead of refusing other settings."""
+    out = tmp_path / "old.h5"
+    sat = ["-p", "sat", "--points", K, "--out", out, "-q"]
+    runner = CliRunner()
+    r = runner.invoke(factory_app, [str(a) for a in ["generate", *sat, "--n", 2]])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "a") as f:  # as format 1 wrote it
+        solver = json.loads(f.attrs["solver"])
+        assert solver.pop("verify_open_loop") is False
+        f.attrs["solver"] = ds.canonical_json(solver)
+        f.attrs["format_version"] = 1
+    r = runner.invoke(factory_app, [str(a) for a in ["generate", *sat, "--n", 3]])
+    assert r.exit_code == 0, r.output
+    d = ds.read_dataset(out)
+    assert d["index"].tolist() == [0, 1, 2] and (d["status"] == 0).all()
+    assert d["attrs"]["format_version"] == ds.FORMAT_VERSION
+    # the key missing counts as off, not as anything: asking for the open-loop figure is refused
+    with pytest.raises(ValueError, match="verify_open_loop: False vs True"):
+        generate("sat", out=out, n=3, points=K, options=SolverOptions(verify_open_loop=True), quiet=True)
