@@ -790,15 +790,37 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _union_of_codes(inputs: list, metas: list) -> dict:
+    """The status code table of a merge: rows keep their codes, so the inputs' tables must agree
+    where they overlap (one reason a code, one code a reason; a code only one input added for a
+    new reason is kept).  ValueError naming the conflict otherwise."""
+    union: dict[str, str] = {}
+    owner: dict[str, str] = {}  # code -> the input that defined it first
+    for p, a in zip(inputs, metas):
+        for c, r in json.loads(a.get("status_codes", "{}")).items():
+            if union.setdefault(c, r) != r:
+                raise ValueError(f"cannot merge {p} with {owner[c]}: status code {c} means {r!r} in one "
+                                 f"and {union[c]!r} in the other")
+            owner.setdefault(c, p)
+    code_of: dict[str, str] = {}  # reason -> code
+    for c, r in union.items():
+        if r in code_of:
+            raise ValueError(f"cannot merge {owner[c]} with {owner[code_of[r]]}: status {r!r} has code {c} "
+                             f"in one and {code_of[r]} in the other")
+        code_of[r] = c
+    return union
+
+
 def merge(inputs: list, out, overwrite: bool = False) -> dict:
     """Concatenate trajectory files of the same problem and settings into ``out``.
 
-    Refuses (ValueError) files whose problem, settings or status code tables differ (rows keep
-    their codes), and an ``out`` that is not a regular file or a new path in an existing folder
-    (before reading anything).  Requests (lists of initial states) that appear in several inputs
-    are merged into one, so merging two partial runs of the same command keeps each index once;
-    ``index`` and ``requests`` are renumbered.  The output is finished (self-contained, no
-    ``parts``) even when an input is a run in progress.
+    Refuses (ValueError) files whose problem or settings differ or whose status code tables
+    conflict (rows keep their codes: :func:`_union_of_codes`), and an ``out`` that is not a
+    regular file or a new path in an existing folder (before reading anything).  Requests
+    (lists of initial states) that appear in several inputs are merged into one, so merging two
+    partial runs of the same command keeps each index once; ``index`` and ``requests`` are
+    renumbered.  The output is finished (self-contained, no ``parts``) even when an input is a
+    run in progress.
     """
     _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
@@ -826,12 +848,7 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     attrs["software_version"] = software_version()
     attrs["merged_from"] = canonical_json([{"path": p, "created": a.get("created"), "seed": a.get("seed")}
                                            for p, a in zip(inputs, metas)])
-    # rows keep their status codes: the inputs must share one code table
-    tables = [json.loads(a.get("status_codes", "{}")) for a in metas]
-    for p, t in zip(inputs[1:], tables[1:]):
-        if t != tables[0]:
-            raise ValueError(f"cannot merge {p} with {inputs[0]}: different status code tables "
-                             f"({canonical_json(t)} vs {canonical_json(tables[0])})")
+    attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
     attrs["requests"] = "[]"
     w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"))
     try:

@@ -183,12 +183,19 @@ def test_merge_keeps_status_codes_and_refuses_other_code_tables(tmp_path):
     _make(b, 2, seed=1, status=2)
     ds.merge([a, b], c)
     assert ds.read_dataset(c)["status_names"].tolist() == ["not_converged"] * 2 + ["verification"] * 2
-    with h5py.File(b, "a") as f:  # code 1 means another reason in b
-        f.attrs["status_codes"] = ds.canonical_json({"0": "ok", "1": "verification", "2": "not_converged",
-                                                     "3": "error"})
-    with pytest.raises(ValueError, match="different status code tables") as e:
-        ds.merge([a, b], tmp_path / "d.h5")
-    assert "\n" not in str(e.value) and not (tmp_path / "d.h5").exists()
+    with h5py.File(b, "a") as f:  # b met a new reason (the next free code): kept
+        table = json.loads(f.attrs["status_codes"])
+        f.attrs["status_codes"] = ds.canonical_json({**table, "4": "diverged"})
+        f["status"][0] = 4
+    ds.merge([a, b], c, overwrite=True)
+    assert ds.read_dataset(c)["status_names"].tolist() == ["not_converged"] * 2 + ["diverged", "verification"]
+    for changed, match in [({"1": "verification", "2": "not_converged"}, "status code 1 means"),
+                           ({"5": "ok"}, "status 'ok' has code")]:
+        with h5py.File(b, "a") as f:
+            f.attrs["status_codes"] = ds.canonical_json({**table, **changed})
+        with pytest.raises(ValueError, match=match) as e:
+            ds.merge([a, b], tmp_path / "d.h5")
+        assert "\n" not in str(e.value) and not (tmp_path / "d.h5").exists()
 
 
 def test_writer_never_copies_a_parts_attribute_it_was_given(tmp_path):
