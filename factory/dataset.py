@@ -39,6 +39,7 @@ import numpy as np
 from . import commit as _commit
 from .files import check_output, write_text
 from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION, Dims
+from .options import SolverOptions
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -113,13 +114,22 @@ def make_attrs(problem, solver: dict, points: int, seed: int | None) -> dict:
     }
 
 
+#: Solver settings that only add a reported figure (not part of the solution), with the value
+#: meaning "off": a file written before the setting existed (format 1) lacks the key, and compares
+#: as if it had this value, so ``generate`` resumes it.
+REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop}
+
+
 def _norm_setting(key, value):
     value = _py(value)
     if key in ("problem_params", "solver"):
         try:
-            return canonical_json(json.loads(value))
+            decoded = json.loads(value)
         except (TypeError, ValueError):
             return value
+        if key == "solver" and isinstance(decoded, dict):
+            decoded = {**REPORT_ONLY, **decoded}
+        return canonical_json(decoded)
     return value
 
 
@@ -389,10 +399,6 @@ class _Lock:
             self.fd = None
 
 
-#: Test hook: with this environment variable set to a path, :meth:`TrajectoryWriter.maybe_flush`
-#: commits every batch of rows at once, and after each commit of rows the writer writes the
-#: number of committed rows to that path and waits until the path is deleted (a kill test then
-#: kills a run at a known state, without racing the clock).
 # Test hook: commit every batch, then "PATH": write the committed row count to PATH and wait
 # until PATH is removed (a test kills the run there); "signal:INT" / "signal:TERM": send that
 # signal to this process (a test of Ctrl-C / SIGTERM right after a commit).
@@ -580,7 +586,8 @@ class TrajectoryWriter:
         return np.concatenate(arrs, axis=0).astype(dt) if arrs else np.zeros((0,) + tail, dtype=dt)
 
     def _file_attrs(self) -> dict:
-        return {**self.attrs, "format_version": FORMAT_VERSION}
+        """The root attributes this writer commits (``parts`` is the commit's own, never copied)."""
+        return {**{k: v for k, v in self.attrs.items() if k != "parts"}, "format_version": FORMAT_VERSION}
 
     def maybe_flush(self) -> bool:
         """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
@@ -783,13 +790,37 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dict:
+def _union_of_codes(inputs: list, metas: list) -> dict:
+    """The status code table of a merge: rows keep their codes, so the inputs' tables must agree
+    where they overlap (one reason a code, one code a reason; a code only one input added for a
+    new reason is kept).  ValueError naming the conflict otherwise."""
+    union: dict[str, str] = {}
+    owner: dict[str, str] = {}  # code -> the input that defined it first
+    for p, a in zip(inputs, metas):
+        for c, r in json.loads(a.get("status_codes", "{}")).items():
+            if union.setdefault(c, r) != r:
+                raise ValueError(f"cannot merge {p} with {owner[c]}: status code {c} means {r!r} in one "
+                                 f"and {union[c]!r} in the other")
+            owner.setdefault(c, p)
+    code_of: dict[str, str] = {}  # reason -> code
+    for c, r in union.items():
+        if r in code_of:
+            raise ValueError(f"cannot merge {owner[c]} with {owner[code_of[r]]}: status {r!r} has code {c} "
+                             f"in one and {code_of[r]} in the other")
+        code_of[r] = c
+    return union
+
+
+def merge(inputs: list, out, overwrite: bool = False) -> dict:
     """Concatenate trajectory files of the same problem and settings into ``out``.
 
-    Refuses (ValueError) files whose problem or settings differ, and an ``out`` that is not a
-    regular file or a new path in an existing folder (before reading anything).  Requests (lists of initial
-    states) that appear in several inputs are merged into one, so merging two partial runs of
-    the same command keeps each index once; ``index`` and ``requests`` are renumbered.
+    Refuses (ValueError) files whose problem or settings differ or whose status code tables
+    conflict (rows keep their codes: :func:`_union_of_codes`), and an ``out`` that is not a
+    regular file or a new path in an existing folder (before reading anything).  Requests
+    (lists of initial states) that appear in several inputs are merged into one, so merging two
+    partial runs of the same command keeps each index once; ``index`` and ``requests`` are
+    renumbered.  The output is finished (self-contained, no ``parts``) even when an input is a
+    run in progress.
     """
     _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
@@ -810,20 +841,14 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
         if bad:
             raise ValueError(f"cannot merge {p} with {inputs[0]}: different {'; '.join(bad)}")
     K, n, m = int(metas[0]["points"]), int(metas[0]["n"]), int(metas[0]["m"])
-    attrs = dict(metas[0])
+    attrs = {k: v for k, v in metas[0].items() if k != "parts"}  # the output is finished, self-contained
     seeds = sorted({int(a.get("seed", -1)) for a in metas})
     attrs["seed"] = seeds[0] if len(seeds) == 1 else -1
     attrs["created"] = _created()
     attrs["software_version"] = software_version()
     attrs["merged_from"] = canonical_json([{"path": p, "created": a.get("created"), "seed": a.get("seed")}
                                            for p, a in zip(inputs, metas)])
-    # status codes: union (same code table in practice; remap if not)
-    codes: dict[str, int] = {}
-    for a in metas:
-        for c, r in json.loads(a.get("status_codes", "{}")).items():
-            codes.setdefault(r, int(c))
-    status_codes = {str(c): r for r, c in codes.items()}
-    attrs["status_codes"] = canonical_json(status_codes)
+    attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
     attrs["requests"] = "[]"
     w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"))
     try:
@@ -842,7 +867,6 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
                         start = w.add_request(rx[s:s + c], rt[s:s + c], info)
                         seen[seg["sha256"]] = start
                     remap[s:s + c] = start + np.arange(c)
-                own = {int(c): r for c, r in json.loads(a.get("status_codes", "{}")).items()}
                 idx = f["index"][()]
                 valid = (idx >= 0) & (idx < len(remap))
                 new_idx = np.full(len(idx), -1, dtype=np.int64)
@@ -859,8 +883,6 @@ def merge(inputs: list, out, overwrite: bool = False, quiet: bool = True) -> dic
                 if keep.any():
                     rows = {k: f[k][()][keep] for k in ROW_FIELDS if k in f}
                     rows["index"] = new_idx[keep]
-                    rows["status"] = np.array([codes[own.get(int(c), "error")] if own.get(int(c), "error") in codes
-                                               else 3 for c in rows["status"]], dtype=np.int8)
                     w.add_rows(rows)
         w.close()
     except BaseException:
