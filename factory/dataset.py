@@ -109,8 +109,35 @@ def make_attrs(problem, solver: dict, points: int, seed: int | None) -> dict:
         "method_codes": canonical_json({str(k): v for k, v in METHOD_CODES.items()}),
         "software_version": software_version(), "created": _created(),
         "seed": -1 if seed is None else int(seed), "requests": "[]",
+        **problem_attrs(problem),
+    }
+
+
+def _vec_json(v) -> str:
+    return canonical_json(None if v is None else [float(x) for x in np.asarray(v, dtype=float).reshape(-1)])
+
+
+def problem_attrs(problem) -> dict:
+    """Root attributes that describe the problem without this package: names and units of the
+    states and controls, the initial-state box, u_d, the control bounds (JSON; null where
+    unbounded), T, the class as ``module:Class`` and a sha256 of its module's source (so a file
+    made with a user's problem says which code made it)."""
+    import inspect
+
+    cls = type(problem)
+    try:
+        source = inspect.getsource(inspect.getmodule(cls))
+    except (OSError, TypeError):
+        source = ""
+    return {
         "state_names": canonical_json(list(getattr(problem, "state_names", ()))),
         "control_names": canonical_json(list(getattr(problem, "control_names", ()))),
+        "state_units": canonical_json(list(getattr(problem, "state_units", ()))),
+        "control_units": canonical_json(list(getattr(problem, "control_units", ()))),
+        "x0_lb": _vec_json(problem.x0_lb), "x0_ub": _vec_json(problem.x0_ub), "u_d": _vec_json(problem.u_d),
+        "u_lb": _vec_json(problem.u_lb), "u_ub": _vec_json(problem.u_ub), "T": float(problem.T),
+        "problem_class": f"{cls.__module__}:{cls.__qualname__}",
+        "problem_source_sha256": hashlib.sha256(source.encode()).hexdigest() if source else "",
     }
 
 
@@ -752,7 +779,7 @@ def summarize(path) -> dict:
                 "median": float(np.median(v)), "max": float(v.max())}
 
     return {
-        "path": os.fspath(path), "problem": a.get("problem"), "problem_params": a.get("problem_params"),
+        "path": os.fspath(path), "attrs": a, "problem": a.get("problem"), "problem_params": a.get("problem_params"),
         "n": a.get("n"), "m": a.get("m"), "points": a.get("points"), "rows": int(len(status)),
         "unique_indices": int(len(np.unique(idx))), "requested": R, "missing": int(R - len(np.unique(idx))),
         "ok": int(ok.sum()), "failed": int((~ok).sum()), "failed_by_reason": failed,
@@ -775,6 +802,7 @@ def format_summary(s: dict) -> str:
         f"file       {s['path']}",
         f"problem    {s['problem']} {canonical_json(s['problem_params'])}",
         f"dims       n={s['n']} m={s['m']} points K={s['points']}",
+        *_problem_lines(s.get("attrs", {})),
         f"rows       {s['rows']} (requested {s['requested']}, missing {s['missing']}, rounds {s['rounds']})",
         f"ok         {s['ok']}" + (f" ({100.0 * s['ok'] / s['rows']:.2f}%)" if s["rows"] else ""),
         f"failed     {s['failed']}" + (f" {s['failed_by_reason']}" if s["failed"] else ""),
@@ -788,6 +816,26 @@ def format_summary(s: dict) -> str:
         lines.append(f"state      in progress: {s['shards']} shards in {os.path.basename(s['path'])}.parts/ "
                      "(rerun the command to finish it)")
     return "\n".join(lines)
+
+
+def _problem_lines(a: dict) -> list[str]:
+    """``info`` lines for the problem description attributes (files of format 2 on)."""
+    if "x0_lb" not in a:
+        return []
+
+    def j(k):
+        v = a.get(k)
+        return json.loads(v) if isinstance(v, str) and v[:1] in "[{n" else v
+
+    names, units = j("state_names") or [], j("state_units") or []
+    lines = [f"class      {a.get('problem_class', '?')}  source sha256 {str(a.get('problem_source_sha256', ''))[:16]}"]
+    lo, hi = j("x0_lb") or [], j("x0_ub") or []
+    box = ", ".join(f"{names[i] if i < len(names) else i} [{lo[i]:.4g}, {hi[i]:.4g}]"
+                    + (f" {units[i]}" if i < len(units) and units[i] else "") for i in range(len(lo)))
+    lines.append(f"x0 box     {box}")
+    cn = j("control_names") or []
+    lines.append(f"controls   {', '.join(cn) or '-'}; u_d {j('u_d')}; bounds {j('u_lb')} .. {j('u_ub')}")
+    return lines
 
 
 def _union_of_codes(inputs: list, metas: list) -> dict:

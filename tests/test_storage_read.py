@@ -195,3 +195,27 @@ def test_generate_resumes_a_format_1_file_made_before_verify_open_loop(tmp_path)
     # the key missing counts as off, not as anything: asking for the open-loop figure is refused
     with pytest.raises(ValueError, match="verify_open_loop: False vs True"):
         generate("sat", out=out, n=3, points=K, options=SolverOptions(verify_open_loop=True), quiet=True)
+
+
+def test_file_describes_its_problem_without_the_package(tmp_path):
+    """Names, units, the box, u_d, bounds, T, the class and a hash of its source are plain root
+    attributes (JSON where a list), and ``info`` prints them."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from cli import factory_app
+
+    out = tmp_path / "cp.h5"
+    r = CliRunner().invoke(factory_app, ["generate", "-p", "examples.cartpole:CartPole", "--n", "2",
+                                         "--points", "11", "--out", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    with h5py.File(out, "r") as f:
+        a = f.attrs
+        assert json.loads(a["state_names"]) == ["p", "v", "theta", "omega"]
+        assert json.loads(a["state_units"]) == ["m", "m/s", "rad", "rad/s"]
+        assert json.loads(a["x0_lb"]) == [-1.0, -1.0, -0.6, -1.0] and json.loads(a["u_d"]) == [0.0]
+        assert json.loads(a["u_lb"]) == [-15.0] and json.loads(a["u_ub"]) == [15.0] and float(a["T"]) == 5.0
+        assert a["problem_class"] == "examples.cartpole:CartPole" and len(a["problem_source_sha256"]) == 64
+    r = CliRunner().invoke(factory_app, ["info", str(out)])
+    assert "theta [-0.6, 0.6] rad" in r.output and "examples.cartpole:CartPole" in r.output
