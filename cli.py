@@ -159,6 +159,18 @@ def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
 from factory.options import GenerateOptions as _GenOpts, SolverOptions as _SolverOpts  # noqa: E402
 
 _SO, _GO = _SolverOpts(), _GenOpts()  # the defaults of the factory's commands
+# the solver options of `solve` and `generate` (defaults from SolverOptions)
+_SOLVER_OPTS = dict(
+    N=typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
+    degree=typer.Option(_SO.degree, help="collocation degree"),
+    scheme=typer.Option(_SO.scheme, help="legendre|radau"),
+    tol=typer.Option(_SO.tol, help="IPOPT tolerance"),
+    max_iter=typer.Option(_SO.max_iter, "--max-iter", help="IPOPT iterations per NLP"),
+    marching=typer.Option(_SO.marching, help="auto|none|space|time"),
+    restarts=typer.Option(_SO.restarts, help="extra solves from perturbed guesses (best kept)"),
+    defect_tol=typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted (local) verification defect"),
+    refine=typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
+)
 
 
 def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:
@@ -189,15 +201,11 @@ def solve(
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
     T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
     t0: float = typer.Option(0.0, "--t0", help="start time [s]"),
-    N: Optional[int] = typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
-    degree: int = typer.Option(_SO.degree, help="collocation degree"),
-    scheme: str = typer.Option(_SO.scheme, help="legendre|radau"),
-    tol: float = typer.Option(_SO.tol, help="IPOPT tolerance"),
-    max_iter: int = typer.Option(_SO.max_iter, "--max-iter", help="IPOPT iterations per NLP"),
-    marching: str = typer.Option(_SO.marching, help="auto|none|space|time"),
-    restarts: int = typer.Option(_SO.restarts, help="extra solves from perturbed guesses (best kept)"),
-    defect_tol: float = typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted verification defect"),
-    refine: int = typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
+    N: Optional[int] = _SOLVER_OPTS["N"], degree: int = _SOLVER_OPTS["degree"],
+    scheme: str = _SOLVER_OPTS["scheme"], tol: float = _SOLVER_OPTS["tol"],
+    max_iter: int = _SOLVER_OPTS["max_iter"], marching: str = _SOLVER_OPTS["marching"],
+    restarts: int = _SOLVER_OPTS["restarts"], defect_tol: float = _SOLVER_OPTS["defect_tol"],
+    refine: int = _SOLVER_OPTS["refine"],
     open_loop: bool = typer.Option(_SO.verify_open_loop, "--open-loop/--no-open-loop",
                                    help="also report the open-loop re-simulation figure (never a gate)"),
     plot: Optional[str] = typer.Option(None, "--plot", help="write a PNG of states and controls"),
@@ -251,17 +259,13 @@ def generate(
     scheduler: Optional[str] = typer.Option(_GO.scheduler, help="dask scheduler address, e.g. tcp://HOST:8786"),
     dask_timeout: float = typer.Option(_GO.dask_timeout, "--dask-timeout",
                                        help="seconds without any dask worker before the run fails"),
-    N: Optional[int] = typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
-    degree: int = typer.Option(_SO.degree, help="collocation degree"),
-    scheme: str = typer.Option(_SO.scheme, help="legendre|radau"),
-    tol: float = typer.Option(_SO.tol, help="IPOPT tolerance"),
-    max_iter: int = typer.Option(_SO.max_iter, "--max-iter", help="IPOPT iterations per NLP"),
-    marching: str = typer.Option(_SO.marching, help="auto|none|space|time"),
-    restarts: int = typer.Option(_SO.restarts, help="extra solves from perturbed guesses, best kept"),
-    defect_tol: float = typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted verification defect"),
+    N: Optional[int] = _SOLVER_OPTS["N"], degree: int = _SOLVER_OPTS["degree"],
+    scheme: str = _SOLVER_OPTS["scheme"], tol: float = _SOLVER_OPTS["tol"],
+    max_iter: int = _SOLVER_OPTS["max_iter"], marching: str = _SOLVER_OPTS["marching"],
+    restarts: int = _SOLVER_OPTS["restarts"], defect_tol: float = _SOLVER_OPTS["defect_tol"],
+    refine: int = _SOLVER_OPTS["refine"],
     warm: str = typer.Option(_GO.warm, "--warm", help="warm start from the nearest solved neighbour: "
                                                       "fallback (after a failed cold solve) | first | best | off"),
-    refine: int = typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
     chunk_size: Optional[int] = typer.Option(_GO.chunk_size, "--chunk-size",
                                              help="states per worker task (default: guided)"),
     overwrite: bool = typer.Option(_GO.overwrite, "--overwrite", help="replace an existing file made otherwise"),
