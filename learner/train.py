@@ -20,7 +20,7 @@ import torch
 from factory.progress import verbosity
 
 from .callbacks import BestModel, Callback, CSVLog, PeriodicCheckpoint, ProgressReport, StepRecord, learn
-from .checkpoint import Checkpointer, checked_paths, read_resume, side_paths
+from .checkpoint import Checkpointer, checked_paths, read_resume
 from .config import DOConfig, FinetuneConfig, SLConfig
 from .device import resolve_device
 from .guard import DivergenceGuard
@@ -29,7 +29,7 @@ from .rollout import RolloutError, rollout
 
 Log = Callable[[str], None]
 
-__all__ = ["pretrain", "direct", "finetune", "validation_x0", "side_paths"]
+__all__ = ["pretrain", "direct", "finetune", "validation_x0"]
 
 
 def _say(log: Log | None) -> Log:

@@ -12,9 +12,10 @@ import factory
 from cli import learn_app
 from factory.problems import get_problem
 from learner import Policy
+from learner.checkpoint import side_paths
 from learner.config import DOConfig, FinetuneConfig, SLConfig
 from learner.rollout import rollout
-from learner.train import direct, finetune, pretrain, side_paths
+from learner.train import direct, finetune, pretrain
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -477,7 +478,7 @@ def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
 
     monkeypatch.setattr(tr, "direct", interrupted)
     r = runner.invoke(learn_app, ["direct", "-p", "lq", "--out", str(tmp_path / "d.pt")])
-    assert isinstance(r.exception, KeyboardInterrupt) or r.exit_code == 130
+    assert r.exit_code == 130, r.output
     assert r.stderr == "error: interrupted after 2 of 5; rerun with --resume to continue from x.last.pt\n"
 
 
