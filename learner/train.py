@@ -241,6 +241,8 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     if state is not None:
         opt.load_state_dict(state["optimizer"])
         gen.set_state(state["generator"])
+        if "noise_generator" in state:  # absent from checkpoints written before it was saved
+            noise_gen.set_state(state["noise_generator"])
         it0, best0, curve = int(state["iter"]), float(state["best"]), list(state["curve"])
         recent, lr_now, rejects = list(state["recent"]), float(state["lr"]), int(state["rejects"])
         say(f"resuming {kind} at iteration {it0} (best validation cost {best0:.6g}, lr {lr_now:.3g})")
@@ -254,7 +256,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         summary=lambda it: {"iters_done": it, "best_val": best.value, "rejects": guard.rejects, "curve": curve},
         state=lambda it: {"iter": it, "best": best.value, "curve": curve, "recent": list(guard.recent),
                           "lr": lr_now, "rejects": guard.rejects, "optimizer": opt.state_dict(),
-                          "generator": gen.get_state()})
+                          "generator": gen.get_state(), "noise_generator": noise_gen.get_state()})
     best = BestModel(lambda it: ckpt.save("best", it), best0)
 
     def validate() -> float:

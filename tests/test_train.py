@@ -410,8 +410,9 @@ def test_full_disk_keeps_old_files_and_leaves_no_temporaries(lq_data, tmp_path, 
     assert not [f for f in tmp_path.iterdir() if ".tmp" in f.name]
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, sig):
+@pytest.mark.parametrize("sig,noise", [("SIGINT", 0.0), ("SIGTERM", 0.0), ("SIGINT", 0.05)])
+def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, sig, noise):
+    """Also with measurement noise: its generator's state is saved and restored too."""
     import os
     import signal
 
@@ -424,14 +425,15 @@ def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, 
             if rec.done == 3:
                 os.kill(os.getpid(), getattr(signal, sig))
 
-    ref = direct(p, tmp_path / "ref.pt", _tiny_do(), log=None, progress=False)
+    cfg = _tiny_do(noise=noise)
+    ref = direct(p, tmp_path / "ref.pt", cfg, log=None, progress=False)
     old = signal.getsignal(signal.SIGTERM)
     with pytest.raises(TrainingInterrupted, match="--resume") as e:
-        direct(p, tmp_path / "do.pt", _tiny_do(), log=None, progress=False, callbacks=[KillAt()])
+        direct(p, tmp_path / "do.pt", cfg, log=None, progress=False, callbacks=[KillAt()])
     assert isinstance(e.value, KeyboardInterrupt) and "after 3 of 4" in str(e.value)
     assert signal.getsignal(signal.SIGTERM) == old  # the handler is restored
     assert Policy.read_checkpoint(tmp_path / "do.last.pt")["train_state"]["iter"] == 2
-    resumed = direct(p, tmp_path / "do.pt", _tiny_do(), resume=True, log=None, progress=False)
+    resumed = direct(p, tmp_path / "do.pt", cfg, resume=True, log=None, progress=False)
     for a, b in zip(_state(tmp_path / "ref.last.pt").values(), _state(tmp_path / "do.last.pt").values()):
         assert torch.equal(a, b)
     assert all(torch.equal(a, b) for a, b in zip(ref.state_dict().values(), resumed.state_dict().values()))
