@@ -14,12 +14,11 @@ import contextlib
 import csv
 import math
 import os
-import signal
-import threading
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 from factory.files import DiskFull, atomic_write, is_disk_full
+from factory.interrupt import handled
 from factory.progress import Progress
 
 
@@ -53,31 +52,16 @@ class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C / SIGTERM stopped a training run; the message says how to resume."""
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM raises KeyboardInterrupt (like Ctrl-C) while training in the main thread."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def learn(step: Callable[[int], StepRecord], start: int, total: int, callbacks: Sequence[Callback],
-          resume_hint: str) -> int:
+          resume_hint: str | Callable[[], str], finish: Callable[[int], None] | None = None) -> int:
     """Run ``step(i)`` for i = start, ..., total - 1 (a rejected step is retried with the same i)
-    and the callbacks after each; returns the count done.  Ctrl-C / SIGTERM: TrainingInterrupted
-    with ``resume_hint``."""
+    and the callbacks after each, then ``finish(total)`` if every step ran (e.g. a final
+    validation and the last save); returns the count done.  Ctrl-C / SIGTERM anywhere in it
+    (:func:`factory.interrupt.handled`): TrainingInterrupted with ``resume_hint`` (a string, or
+    a callable giving it at that moment)."""
     done = start
     try:
-        with _sigterm_as_interrupt():
+        with handled():
             for cb in callbacks:
                 cb.on_start()
             while done < total:
@@ -88,8 +72,11 @@ def learn(step: Callable[[int], StepRecord], start: int, total: int, callbacks: 
                     cb.on_step(rec)
                 if rec.stop:
                     break
+            if finish is not None and done == total:
+                finish(done)
     except KeyboardInterrupt:
-        raise TrainingInterrupted(f"interrupted after {done} of {total}; {resume_hint}") from None
+        hint = resume_hint() if callable(resume_hint) else resume_hint
+        raise TrainingInterrupted(f"interrupted after {done} of {total}; {hint}") from None
     finally:
         for cb in callbacks:
             cb.on_end()
@@ -172,13 +159,26 @@ class ProgressReport(Callback):
 
 
 class PeriodicCheckpoint(Callback):
-    """``save(done)`` every ``every`` accepted steps and after the last one (the resumable state)."""
+    """``save(done)`` every ``every`` accepted steps and after the last one (the resumable state;
+    ``final=False``: not after the last one, where the run's ``finish`` saves it).  ``saved``:
+    the step count of the newest checkpoint (``start``, that of the one resumed from, until the
+    first save; 0: none yet)."""
 
-    def __init__(self, save: Callable[[int], None], every: int, total: int):
-        self.save, self.every, self.total = save, every, total
+    def __init__(self, save: Callable[[int], None], every: int, total: int, start: int = 0, final: bool = True):
+        self._save, self.every, self.total, self.final = save, every, total, final
+        self.saved = start
+
+    def save(self, done: int) -> None:
+        self._save(done)
+        self.saved = done
 
     def on_step(self, rec: StepRecord) -> None:
-        if rec.accepted and (rec.done % self.every == 0 or rec.done == self.total):
+        if not rec.accepted:
+            return
+        if rec.done == self.total:
+            if self.final:
+                self.save(rec.done)
+        elif rec.done % self.every == 0:
             self.save(rec.done)
 
 

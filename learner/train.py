@@ -50,8 +50,12 @@ def _runtime(cfg) -> tuple[torch.dtype, torch.device]:
     return _dtype(cfg.dtype), device
 
 
-def _hint(paths) -> str:
-    return f"rerun with --resume (Python: resume=True) to continue from {paths.last}"
+def _hint(paths, saved: int, unit: str) -> str:
+    """How to go on after an interruption, ``saved`` the step count of the newest last checkpoint."""
+    if not saved:
+        return "no checkpoint saved yet: rerun to start over"
+    return (f"rerun with --resume (Python: resume=True) to continue from the last checkpoint at {unit} {saved} "
+            f"({paths.last})")
 
 
 # =========================================================================== supervised
@@ -164,9 +168,9 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
 
     with CSVLog(paths.csv, ["epoch", "train_loss", "val_loss", "lr", "seconds"],
                 resume_at=epoch0 + 1 if state is not None else None) as csvw:
-        learn(epoch, epoch0, cfg.epochs,
-              [csvw, PeriodicCheckpoint(lambda e: ckpt.save("last", e), cfg.val_every, cfg.epochs),
-               ProgressReport("pretrain", cfg.epochs, epoch0, progress), *callbacks], _hint(paths))
+        last = PeriodicCheckpoint(lambda e: ckpt.save("last", e), cfg.val_every, cfg.epochs, start=epoch0)
+        learn(epoch, epoch0, cfg.epochs, [csvw, last, ProgressReport("pretrain", cfg.epochs, epoch0, progress),
+                                          *callbacks], lambda: _hint(paths, last.saved, "epoch"))
     say(f"done: best {'validation' if va is not None else 'training'} loss {best.value:.4g}; "
         f"best -> {paths.best}, last -> {paths.last}, curve -> {paths.csv}")
     return Policy.load(paths.best, device=device, dtype=dtype)
@@ -317,15 +321,16 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
 
     with CSVLog(paths.csv, ["iter", "loss", "val_cost", "lr", "grad_norm", "steps", "rejected_steps", "seconds",
                             "event"], resume_at=it0 if state is not None else None) as csvw:
-        it = learn(iteration, it0, cfg.iters,
-                   [csvw, PeriodicCheckpoint(lambda i: ckpt.save("last", i), cfg.val_every, cfg.iters),
-                    ProgressReport(kind, cfg.iters, it0, progress), *callbacks], _hint(paths))
-        if it == cfg.iters:
+        def finish(it: int) -> None:  # after the last iteration: final validation, then the last checkpoint
             vc = validate()
             curve.append([it, None, vc])
             csvw.row([it, None, vc, lr_now, None, None, None, time.perf_counter() - t_start, "final"])
             best.offer(vc, it)
-            ckpt.save("last", it)
+            last.save(it)
+
+        last = PeriodicCheckpoint(lambda i: ckpt.save("last", i), cfg.val_every, cfg.iters, start=it0, final=False)
+        it = learn(iteration, it0, cfg.iters, [csvw, last, ProgressReport(kind, cfg.iters, it0, progress), *callbacks],
+                   lambda: _hint(paths, last.saved, "iteration"), finish=finish)
     say(f"done: {it} iterations, best validation cost {best.value:.6g}, {guard.rejects} rejected steps; "
         f"best -> {paths.best}, last -> {paths.last}, curve -> {paths.csv}")
     return Policy.load(paths.best, device=device, dtype=dtype)

@@ -431,6 +431,7 @@ def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, 
     with pytest.raises(TrainingInterrupted, match="--resume") as e:
         direct(p, tmp_path / "do.pt", cfg, log=None, progress=False, callbacks=[KillAt()])
     assert isinstance(e.value, KeyboardInterrupt) and "after 3 of 4" in str(e.value)
+    assert "from the last checkpoint at iteration 2" in str(e.value)
     assert signal.getsignal(signal.SIGTERM) == old  # the handler is restored
     assert Policy.read_checkpoint(tmp_path / "do.last.pt")["train_state"]["iter"] == 2
     resumed = direct(p, tmp_path / "do.pt", cfg, resume=True, log=None, progress=False)
@@ -441,6 +442,48 @@ def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, 
     rows = [r[:-2] for r in csv.reader(open(tmp_path / "do.csv"))]
     strip = lambda rs: [r[:7] for r in rs]  # noqa: E731 - without seconds and event
     assert strip(rows) == strip(ref_rows)
+
+
+def test_last_checkpoint_saved_once_at_the_end_and_final_validation_is_protected(lq_data, tmp_path, monkeypatch):
+    """The last checkpoint is written once after the final validation (not also before it), and
+    SIGTERM during that validation is a TrainingInterrupted like one during an iteration."""
+    import os
+    import signal
+
+    import learner.checkpoint as ck
+    import learner.train as tr
+    from learner.callbacks import Callback, TrainingInterrupted
+
+    p, _, _ = lq_data
+    saves, real_save = [], ck.Checkpointer.save
+
+    def counted(self, which, done):
+        saves.append((which, done))
+        real_save(self, which, done)
+
+    monkeypatch.setattr(ck.Checkpointer, "save", counted)
+    direct(p, tmp_path / "a.pt", _tiny_do(), log=None, progress=False)
+    assert [s for s in saves if s[0] == "last"] == [("last", 2), ("last", 4)]
+
+    class AfterLast(Callback):
+        done = False
+
+        def on_step(self, rec):
+            AfterLast.done = rec.done == 4
+
+    real_rollout = tr.rollout
+
+    def rollout_then_term(*a, **k):  # the final validation's rollout gets SIGTERM
+        if AfterLast.done:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_rollout(*a, **k)
+
+    monkeypatch.setattr(tr, "rollout", rollout_then_term)
+    saves.clear()
+    with pytest.raises(TrainingInterrupted, match="after 4 of 4; .*at iteration 2"):
+        direct(p, tmp_path / "b.pt", _tiny_do(), log=None, progress=False, callbacks=[AfterLast()])
+    assert [s for s in saves if s[0] == "last"] == [("last", 2)]
+    assert Policy.read_checkpoint(tmp_path / "b.last.pt")["train_state"]["iter"] == 2
 
 
 def test_progress_plain_lines_and_quiet(lq_data, tmp_path, capsys):
