@@ -359,6 +359,7 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     evaluation finishes. Returns :func:`evaluate_controllers`' dict plus "paths" of the files.
     """
     from factory.files import check_output_dir
+    from factory.interrupt import handled
     from factory.problems import from_description, get_problem
 
     from .lqr import LQRController, ZeroController
@@ -412,14 +413,15 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
         echo(f"evaluating {len(controllers)} controllers at {len(cfg.noises)} noise levels on {len(x0)} states of "
              f"{problem.name} ({ref.dropped} unconverged references dropped)")
     try:
-        ev = evaluate_controllers(problem, controllers, x0, t0, J_ref, cfg, defect=ref.defect, echo=echo)
-        sel = np.arange(min(cfg.n_plot, len(x0)))
-        traj = None
-        if len(sel) and np.all(t0[sel] == t0[0]):
-            tt = np.linspace(float(t0[0]), problem.T, 101)
-            curves = {name: simulate(problem, c, x0[sel], float(t0[0]), 0.0, cfg, t_eval=tt).X
-                      for name, c in controllers.items()}
-            traj = {"problem": problem, "t": tt, "curves": curves}
+        with handled():  # Ctrl-C and SIGTERM
+            ev = evaluate_controllers(problem, controllers, x0, t0, J_ref, cfg, defect=ref.defect, echo=echo)
+            sel = np.arange(min(cfg.n_plot, len(x0)))
+            traj = None
+            if len(sel) and np.all(t0[sel] == t0[0]):
+                tt = np.linspace(float(t0[0]), problem.T, 101)
+                curves = {name: simulate(problem, c, x0[sel], float(t0[0]), 0.0, cfg, t_eval=tt).X
+                          for name, c in controllers.items()}
+                traj = {"problem": problem, "t": tt, "curves": curves}
     except KeyboardInterrupt:
         raise KeyboardInterrupt("interrupted; no report written: rerun the same command to evaluate again") from None
     meta = {"problem": problem.name, "problem_params": problem.params(), "data": data or initial_states,

@@ -33,6 +33,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
 from factory.files import atomic_write, check_output
+from factory.interrupt import handled
 from factory.problems import Problem
 from factory.progress import Progress
 
@@ -177,8 +178,8 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
               resume: bool = False, verbosity: int | None = None) -> str:
     """Train SB3 PPO on ``problem`` and save the model to ``out`` (SB3's zip, written atomically).
 
-    ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C
-    (KeyboardInterrupt is re-raised after it); ``resume=True`` continues from it up to
+    ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C or
+    SIGTERM (:func:`factory.interrupt.handled`; the KeyboardInterrupt is re-raised after it); ``resume=True`` continues from it up to
     ``config.total_timesteps`` (refused if it was made with other settings: anything but
     ``total_timesteps``, ``threads`` and ``checkpoint_every``). A resumed run starts fresh
     episodes and rollouts, so it is not bit-identical to an uninterrupted one.
@@ -206,7 +207,7 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
         model = PPO("MlpPolicy", env, device="cpu", verbose=0, **cfg.sb3_kwargs())
         model.ocfactory_meta = meta
     done = int(model.num_timesteps)
-    with Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
+    with handled(), Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
         report = _Report(bar, lambda m: _save(m, last), cfg.checkpoint_every)
         try:
             if done < cfg.total_timesteps:
@@ -215,8 +216,8 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
             _save(model, last)
             bar.message(f"interrupted at {model.num_timesteps} steps; saved {last}; rerun with resume to continue")
             raise
-    _save(model, out)
-    _save(model, last)
+        _save(model, out)
+        _save(model, last)
     return out
 
 

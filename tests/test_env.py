@@ -259,8 +259,13 @@ def test_ppo_resume(tmp_path):
         train_ppo(p, PPOConfig(**TINY), str(tmp_path / "no" / "dir.zip"), verbosity=0)
 
 
-def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch):
-    """Ctrl-C during training: OUT.last.zip is saved, OUT is not written, resume finishes the run."""
+@pytest.mark.parametrize("sig", [None, "SIGTERM"])
+def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch, sig):
+    """Ctrl-C (or SIGTERM) during training: OUT.last.zip is saved, OUT is not written, resume
+    finishes the run."""
+    import os
+    import signal
+
     import learner.ppo as ppo
 
     p = get_problem("lq")
@@ -269,7 +274,9 @@ def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch):
 
     def interrupted(self):
         if self.num_timesteps >= 256:
-            raise KeyboardInterrupt
+            if sig is None:
+                raise KeyboardInterrupt
+            os.kill(os.getpid(), getattr(signal, sig))
         return step(self)
 
     monkeypatch.setattr(ppo._Report, "_on_step", interrupted)

@@ -268,14 +268,21 @@ def test_progress_lines_per_controller_and_noise_level_without_a_terminal(capsys
     assert any(line.startswith("evaluate: 4/4 (100%)") for line in err), err
 
 
-def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(tmp_path, monkeypatch):
+@pytest.mark.parametrize("sig", [None, "SIGTERM"])
+def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(tmp_path, monkeypatch, sig):
+    import os
+    import signal
+
     import learner.evaluation as evaluation
     from cli import learn_app
 
     args, pol = _lq_reference(tmp_path)
 
     def interrupted(*a, **kw):
-        raise KeyboardInterrupt
+        if sig is None:
+            raise KeyboardInterrupt
+        os.kill(os.getpid(), getattr(signal, sig))
+        raise AssertionError(f"{sig} did not stop the evaluation")
 
     monkeypatch.setattr(evaluation, "closed_loop_costs", interrupted)
     r = CliRunner().invoke(learn_app, ["evaluate", *args, "--out", str(tmp_path / "rep")])
