@@ -125,6 +125,7 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
     before round 0.  Ctrl-C / SIGTERM: :class:`learner.callbacks.TrainingInterrupted` saying how to
     resume (the finished stages and the last checkpoints are kept)."""
     from factory.files import check_output_dir
+    from factory.interrupt import handled
 
     from .callbacks import TrainingInterrupted
 
@@ -134,7 +135,8 @@ def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, option
         options.validate()
     check_output_dir(out_dir, "adaptive run folder")
     try:
-        return _run(prob, out_dir, cfg, options, quiet, log or (lambda s: None))
+        with handled():  # also between the stages
+            return _run(prob, out_dir, cfg, options, quiet, log or (lambda s: None))
     except KeyboardInterrupt:
         raise TrainingInterrupted(f"interrupted; rerun the same command (same output folder {out_dir}) to "
                                   "resume: finished stages and the last checkpoints are kept") from None

@@ -45,11 +45,14 @@ def run_pipeline_demo(cfg: DemoConfig | None = None, echo=print) -> dict:
     """generate -> pretrain -> fine-tune -> evaluate on the satellite into ``cfg.out``; returns
     the evaluation summary with the stage times [s] under "times".  Ctrl-C / SIGTERM:
     :class:`learner.callbacks.TrainingInterrupted` (rerunning resumes every stage)."""
+    from factory.interrupt import handled
+
     from .callbacks import TrainingInterrupted
 
     cfg = (cfg or DemoConfig()).validate()
     try:
-        return _run(cfg, echo)
+        with handled():  # also between the stages
+            return _run(cfg, echo)
     except KeyboardInterrupt:
         raise TrainingInterrupted(f"interrupted; rerun the same command (same --out {cfg.out}) to resume") from None
 
