@@ -131,16 +131,14 @@ def lqr_half_width(problem: Problem) -> np.ndarray:
 class ControlSpec:
     """The maps between a problem and its environments (one per (problem, EnvConfig)).
 
-    u_center, u_half: (m,) u = u_center + u_half a for an action a in [-1, 1]^m.
-    u_lb, u_ub: (m,) the problem's control bounds (-inf / inf where unset), for saturation.
+    u_center, u_half: (m,) u = u_center + u_half a for an action a in [-1, 1]^m (inside the
+        problem's control bounds; a controller saturates with :meth:`Problem.saturate`).
     obs_center, obs_half: (n + 1,) obs = ((t, x) - obs_center) / obs_half (0 and 1 when raw).
     times: (N + 1,) the hold grid 0 = t_0 < ... < t_N = T [s].
     """
 
     u_center: np.ndarray
     u_half: np.ndarray
-    u_lb: np.ndarray
-    u_ub: np.ndarray
     obs_center: np.ndarray
     obs_half: np.ndarray
     times: np.ndarray
@@ -201,7 +199,7 @@ def control_spec(problem: Problem, config: EnvConfig) -> ControlSpec:
     N = max(1, int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 * max(1.0, ratio) else math.ceil(ratio))
     times = np.minimum(np.arange(N + 1) * config.dt, T)
     times[-1] = T
-    return ControlSpec(center, half, lb, ub, obs_center, obs_half, times)
+    return ControlSpec(center, half, obs_center, obs_half, times)
 
 
 def hold_step(problem: Problem, x, u, h, substeps: int):

@@ -1,9 +1,12 @@
 """Closed-loop evaluation of feedback controllers against reference optima (cost ratios).
 
 A controller is any callable ``u = c(t, x)`` with t a float [s] and x (B, n) -> u (B, m)
-(numpy). Its output is saturated to the problem's control bounds (when it has them) before it
-is applied. :func:`simulate` integrates the whole batch of closed loops with scipy's DOP853 at
-a tight tolerance (independent of the torch integrators used in training) with the running
+(numpy). Its output is saturated to the problem's control bounds (when it has them,
+:meth:`factory.problems.Problem.saturate`) once before it is applied: by :func:`simulate`, or by
+the controller itself when it says so (``saturates = True`` and its ``problem`` of the same key,
+as the baselines of :mod:`learner.lqr` and :class:`learner.ppo.PPOController`).  :func:`simulate`
+integrates the whole batch of closed loops with scipy's DOP853 at a tight tolerance
+(independent of the torch integrators used in training) with the running
 cost as an extra state, and returns each state's total cost J = int L dt + M(x(T)).
 
 Measurement noise (robustness): the controller sees x(t) + n(t), each component of n uniform
@@ -96,11 +99,11 @@ class EvalConfig:
         return self
 
 
-def saturate(problem, u: np.ndarray) -> np.ndarray:
-    """Controls (B, m) clipped to the problem's bounds ``u_lb`` / ``u_ub`` (unchanged without bounds)."""
-    if problem.u_lb is None and problem.u_ub is None:
-        return u
-    return np.clip(u, problem.u_lb, problem.u_ub)
+def _saturates(controller, problem) -> bool:
+    """Whether ``controller`` applies ``problem``'s control bounds itself: a true ``saturates``
+    attribute and a ``problem`` with the same key (bounds included)."""
+    own = getattr(controller, "problem", None)
+    return bool(getattr(controller, "saturates", False)) and own is not None and own.key() == problem.key()
 
 
 class ClosedLoop(NamedTuple):
@@ -129,6 +132,7 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
     blown = np.zeros(B, bool)
     fL = _batched_dynamics(problem, B)
     reported = [-math.inf]
+    sat = (lambda u: u) if _saturates(controller, problem) else problem.saturate  # the bounds, once per call
 
     def rhs_factory(noise):
         def rhs(t, y):
@@ -140,7 +144,7 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
             bad = ~np.all(np.isfinite(x), axis=1) | (np.abs(x).max(axis=1) > cfg.blowup)
             blown[bad] = True
             xs = np.where(blown[:, None], 0.0, x)
-            u = saturate(problem, np.asarray(controller(t, xs + noise if noise is not None else xs), float))
+            u = sat(np.asarray(controller(t, xs + noise if noise is not None else xs), float))
             out = np.array(fL(xs.T, u.T)).T  # (B, n + 1): f and L
             out[blown] = 0.0
             out[~np.isfinite(out)] = 0.0

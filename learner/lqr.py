@@ -1,5 +1,6 @@
 """Baseline controllers: zero control (u = u_d) and finite-horizon LQR, both saturated to the
-problem's control bounds when it has them (np.clip to u_lb / u_ub).
+problem's control bounds when it has them (:meth:`factory.problems.Problem.saturate`), which
+their ``saturates`` attribute tells :func:`learner.evaluation.simulate`.
 
 The LQR is designed on the linearisation at the target (x = x_target, u = u_d) with the
 problem's own weights (the second-order expansion of L and M there):
@@ -20,20 +21,19 @@ from scipy.integrate import solve_ivp
 
 from factory.compiled import compiled
 
-from .evaluation import saturate
-
 
 class ZeroController:
     """u(t, x) = u_d (no feedback). Batched: t float, x (B, n) -> (B, m)."""
 
     name = "zero"
+    saturates = True
 
     def __init__(self, problem):
         self.problem = problem
         self.u_d = np.asarray(problem.u_d, float)
 
     def __call__(self, t, x):
-        return saturate(self.problem, np.broadcast_to(self.u_d, (np.shape(x)[0], self.u_d.size)).copy())
+        return self.problem.saturate(np.broadcast_to(self.u_d, (np.shape(x)[0], self.u_d.size)).copy())
 
 
 def linearise(problem):
@@ -53,6 +53,7 @@ class LQRController:
     any; the gain ignores them). Batched like ZeroController."""
 
     name = "lqr"
+    saturates = True
 
     def __init__(self, problem, t0: float = 0.0, rtol: float = 1e-10):
         self.problem = problem
@@ -84,4 +85,4 @@ class LQRController:
         return self._Rinv @ (self._B.T @ self.P(t) + self._S.T)
 
     def __call__(self, t, x):
-        return saturate(self.problem, self.u_d - (np.asarray(x, float) - self.x_target) @ self.K(float(t)).T)
+        return self.problem.saturate(self.u_d - (np.asarray(x, float) - self.x_target) @ self.K(float(t)).T)

@@ -247,6 +247,7 @@ class PPOController:
     """
 
     name = "ppo"
+    saturates = True  # learner.evaluation.simulate need not
 
     def __init__(self, path_or_model: "str | os.PathLike | PPO", problem: Problem):
         model = path_or_model if isinstance(path_or_model, PPO) else _load(os.fspath(path_or_model))
@@ -264,5 +265,5 @@ class PPOController:
         X = np.atleast_2d(x)
         obs = self.spec.observe(t, X).astype(np.float32)
         a, _ = self.model.predict(obs, deterministic=True)
-        u = np.clip(self.spec.control(a), self.spec.u_lb, self.spec.u_ub)
+        u = self.problem.saturate(self.spec.control(a))
         return u[0] if single else u

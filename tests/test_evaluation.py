@@ -167,6 +167,39 @@ def test_controls_are_saturated_to_the_bounds():
     np.testing.assert_allclose(closed_loop_costs(p, free, x0, config=cfg), closed_loop_costs(p, lqr, x0, config=cfg))
 
 
+def test_problem_saturate_clips_where_bounds_are_set():
+    inf = np.inf
+    quad = get_problem("quad", u_lb=[0.0, -inf, -inf, -inf], u_ub=[inf, inf, inf, 0.5])
+    u = np.array([[-1.0, -2.0, 3.0, 4.0], [1.0, 2.0, -3.0, 0.1]])
+    np.testing.assert_array_equal(quad.saturate(u), [[0.0, -2.0, 3.0, 0.5], [1.0, 2.0, -3.0, 0.1]])
+    np.testing.assert_array_equal(quad.saturate(u[0]), [0.0, -2.0, 3.0, 0.5])  # (m,)
+    free = get_problem("sat")
+    assert free.saturate(u) is u  # no bounds: unchanged
+
+
+def test_simulate_saturates_once_per_right_hand_side(monkeypatch):
+    p, x0, _, _ = _bounded_references()
+    calls = {"saturate": 0, "controller": 0}
+    real = type(p).saturate
+
+    def counted(self, u):
+        calls["saturate"] += self is p  # the simulated problem's bounds
+        return real(self, u)
+
+    monkeypatch.setattr(type(p), "saturate", counted)
+    lqr, free = LQRController(p), LQRController(get_problem("sat", T=5.0))
+    for c in (lqr, free, lambda t, x: free(t, x)):  # saturating itself / to another problem / plain callable
+        calls.update(saturate=0, controller=0)
+
+        def wrapped(t, x, c=c):
+            calls["controller"] += 1
+            return c(t, x)
+
+        wrapped.saturates, wrapped.problem = getattr(c, "saturates", False), getattr(c, "problem", None)
+        simulate(p, wrapped, x0[:1], config=EvalConfig(rtol=1e-6, atol=1e-6))
+        assert calls["controller"] > 0 and calls["saturate"] == calls["controller"], (c, calls)
+
+
 def test_ratios_below_one_count_as_reference_not_optimal(capsys):
     from learner.evaluation import evaluate_controllers
     from learner.report import markdown_table

@@ -107,6 +107,14 @@ class Problem(ABC):
             raise ValueError("x0 contains NaN or inf")
         return arr
 
+    def saturate(self, u: np.ndarray) -> np.ndarray:
+        """Controls u (B, m) or (m,) (numpy) clipped to the control bounds ``u_lb`` / ``u_ub`` where
+        they are set (``np.clip``; an infinite component leaves that side free); ``u`` itself when
+        the problem has no bounds."""
+        if self.u_lb is None and self.u_ub is None:
+            return u
+        return np.clip(u, self.u_lb, self.u_ub)
+
     @property
     def x_target(self) -> np.ndarray:
         """An equilibrium (x, u_d) with zero cost, the easy end of space-marching (n,)."""
