@@ -56,16 +56,17 @@ def closed_loop_rhs(problem, policy) -> Callable:
 
         ops = get_ops("torch")
 
+    stack: list[bool] = []  # decided on the first call: may the components be stacked as they are?
+
     def rhs(t: float, y: torch.Tensor, nz: torch.Tensor | None) -> torch.Tensor:
         x = y[:, :n]
         u = u_of(t, x if nz is None else x + nz)
         if comp:
             xs, us = list(x.unbind(-1)), list(u.unbind(-1))
             parts = problem._f(xs, us, ops) + [problem._L(xs, us, ops)]
-            try:  # the common case: every component a (B,) tensor (skips the shim's broadcasting)
-                return torch.stack(parts, dim=-1)
-            except (TypeError, RuntimeError):
-                return ops.pack(parts)
+            if not stack:  # the common case: every component a (B,) tensor (skips the shim's broadcasting)
+                stack.append(all(isinstance(p, torch.Tensor) and p.shape == parts[0].shape for p in parts))
+            return torch.stack(parts, dim=-1) if stack[0] else ops.pack(parts)
         return torch.cat([problem.f(x, u), problem.L(x, u).unsqueeze(-1)], dim=-1)
 
     return rhs
@@ -86,8 +87,7 @@ def _compiled_trial(problem, meth: str, policy):
     from .policy import fused_apply
 
     fast = next(policy.parameters()).dtype == torch.float32
-    key = (type(problem).__qualname__, problem.params_json(), meth, policy.activation, policy.depth, policy.bounded,
-           fast)
+    key = (problem.key(), meth, policy.activation, policy.depth, policy.bounded, fast)
     fn = _COMPILED.get(key)
     if fn is not None:
         return fn

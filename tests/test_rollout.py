@@ -144,3 +144,56 @@ def test_rollout_cost_numpy_and_divergence():
     J_ref = rollout(pi.double(), p, torch.as_tensor(x0), method="rk45", rtol=1e-7, atol=1e-7).J.detach().numpy()
     np.testing.assert_allclose(J, J_ref, rtol=1e-6)
     assert np.all(np.isnan(rollout_cost(lambda t, x: x[:, :1] * float("nan"), p, x0)))
+
+
+def test_constant_component_is_packed_without_trying_to_stack_each_call(monkeypatch):
+    """A problem with a constant component (a float, not a (B,) tensor) goes through the ops
+    shim; whether the components stack is decided once, not by an exception per call."""
+    from factory.problems import Problem
+
+    class Drift(Problem):
+        name, n, m, T = "drift", 2, 1, 1.0
+        x0_lb, x0_ub, u_d = -np.ones(2), np.ones(2), np.zeros(1)
+
+        def _f(self, x, u, ops):
+            return [x[1] + u[0], 0.0]
+
+        def _L(self, x, u, ops):
+            return x[0] * x[0] + u[0] * u[0]
+
+        def _M(self, x, ops):
+            return x[1] * x[1]
+
+    real_stack, calls = torch.stack, []
+
+    def stack(parts, *a, **k):
+        calls.append(all(isinstance(q, torch.Tensor) for q in parts))
+        return real_stack(parts, *a, **k)
+
+    monkeypatch.setattr(torch, "stack", stack)
+    x0 = torch.tensor([[0.5, -0.3], [-0.2, 0.4]], dtype=torch.float64)
+    r = rollout(lambda t, x: -x[:, :1], Drift(), x0, method="rk4", n_steps=10)
+    assert all(calls), "torch.stack was tried on a non-tensor component"
+    # x1 is constant, x0' = x1 - x0: x0(1) = x1 + (x0(0) - x1) e^-1
+    expect = x0[:, 1] + (x0[:, 0] - x0[:, 1]) * np.exp(-1.0)
+    torch.testing.assert_close(r.xT[:, 0], expect, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(r.xT[:, 1], x0[:, 1])
+
+
+def test_compiled_graphs_are_cached_by_problem_key(monkeypatch):
+    """Two module:Class problems with one class name and the same parameters get two graphs."""
+    import importlib
+
+    from factory.problems import LinearQuadratic
+
+    ro = importlib.import_module("learner.rollout")  # the module (the package exports the function)
+
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)  # the cache, not the compiler
+    monkeypatch.setattr(ro, "_COMPILED", {})
+    a = type("Twin", (LinearQuadratic,), {"__module__": "models_a"})()
+    b = type("Twin", (LinearQuadratic,), {"__module__": "models_b"})()
+    assert type(a).__qualname__ == type(b).__qualname__ and a.params_json() == b.params_json()
+    pi = Policy.for_problem(get_problem("lq"), seed=0)
+    fa = ro._compiled_trial(a, "rk23", pi)
+    assert ro._compiled_trial(a, "rk23", pi) is fa
+    assert ro._compiled_trial(b, "rk23", pi) is not fa
