@@ -332,6 +332,11 @@ def check_problem(recorded: dict | None, problem) -> None:
 
     from factory.problems import canonical_name, problem_key
 
+    # Descriptions on both sides, without the control bounds that Problem.key() adds: checkpoints
+    # and data files record only describe() ({"problem", "params"}), so a key with bounds could
+    # never match a recorded one.  The built-in problems' bounds are constructor parameters (the
+    # satellite's u_max, the quadrotor's u_lb / u_ub) and so part of params and of this check;
+    # only bounds set by hand on an instance, which no description records, go unchecked.
     want = problem.describe() if hasattr(problem, "describe") else problem
     if recorded is None or problem_key(recorded) == problem_key(want):
         return
