@@ -179,9 +179,9 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
     """Train SB3 PPO on ``problem`` and save the model to ``out`` (SB3's zip, written atomically).
 
     ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C or
-    SIGTERM (:func:`factory.interrupt.handled`; the KeyboardInterrupt is re-raised after it); ``resume=True`` continues from it up to
-    ``config.total_timesteps`` (refused if it was made with other settings: anything but
-    ``total_timesteps``, ``threads`` and ``checkpoint_every``). A resumed run starts fresh
+    SIGTERM (:func:`factory.interrupt.handled`; the KeyboardInterrupt is re-raised after it);
+    ``resume=True`` continues from it up to ``config.total_timesteps`` (refused if it was made
+    with other settings: anything but ``total_timesteps``, ``threads`` and ``checkpoint_every``). A resumed run starts fresh
     episodes and rollouts, so it is not bit-identical to an uninterrupted one.
     Returns ``out``. Raises ValueError on a bad configuration or output path.
     """
