@@ -33,6 +33,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
 from factory.files import atomic_write, check_output
+from factory.interrupt import handled
 from factory.problems import Problem
 from factory.progress import Progress
 
@@ -177,10 +178,10 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
               resume: bool = False, verbosity: int | None = None) -> str:
     """Train SB3 PPO on ``problem`` and save the model to ``out`` (SB3's zip, written atomically).
 
-    ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C
-    (KeyboardInterrupt is re-raised after it); ``resume=True`` continues from it up to
-    ``config.total_timesteps`` (refused if it was made with other settings: anything but
-    ``total_timesteps``, ``threads`` and ``checkpoint_every``). A resumed run starts fresh
+    ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C or
+    SIGTERM (:func:`factory.interrupt.handled`; the KeyboardInterrupt is re-raised after it);
+    ``resume=True`` continues from it up to ``config.total_timesteps`` (refused if it was made
+    with other settings: anything but ``total_timesteps``, ``threads`` and ``checkpoint_every``). A resumed run starts fresh
     episodes and rollouts, so it is not bit-identical to an uninterrupted one.
     Returns ``out``. Raises ValueError on a bad configuration or output path.
     """
@@ -206,7 +207,7 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
         model = PPO("MlpPolicy", env, device="cpu", verbose=0, **cfg.sb3_kwargs())
         model.ocfactory_meta = meta
     done = int(model.num_timesteps)
-    with Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
+    with handled(), Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
         report = _Report(bar, lambda m: _save(m, last), cfg.checkpoint_every)
         try:
             if done < cfg.total_timesteps:
@@ -215,8 +216,8 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
             _save(model, last)
             bar.message(f"interrupted at {model.num_timesteps} steps; saved {last}; rerun with resume to continue")
             raise
-    _save(model, out)
-    _save(model, last)
+        _save(model, out)
+        _save(model, last)
     return out
 
 
@@ -246,6 +247,7 @@ class PPOController:
     """
 
     name = "ppo"
+    saturates = True  # learner.evaluation.simulate need not
 
     def __init__(self, path_or_model: "str | os.PathLike | PPO", problem: Problem):
         model = path_or_model if isinstance(path_or_model, PPO) else _load(os.fspath(path_or_model))
@@ -263,5 +265,5 @@ class PPOController:
         X = np.atleast_2d(x)
         obs = self.spec.observe(t, X).astype(np.float32)
         a, _ = self.model.predict(obs, deterministic=True)
-        u = np.clip(self.spec.control(a), self.spec.u_lb, self.spec.u_ub)
+        u = self.problem.saturate(self.spec.control(a))
         return u[0] if single else u

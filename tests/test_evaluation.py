@@ -167,6 +167,39 @@ def test_controls_are_saturated_to_the_bounds():
     np.testing.assert_allclose(closed_loop_costs(p, free, x0, config=cfg), closed_loop_costs(p, lqr, x0, config=cfg))
 
 
+def test_problem_saturate_clips_where_bounds_are_set():
+    inf = np.inf
+    quad = get_problem("quad", u_lb=[0.0, -inf, -inf, -inf], u_ub=[inf, inf, inf, 0.5])
+    u = np.array([[-1.0, -2.0, 3.0, 4.0], [1.0, 2.0, -3.0, 0.1]])
+    np.testing.assert_array_equal(quad.saturate(u), [[0.0, -2.0, 3.0, 0.5], [1.0, 2.0, -3.0, 0.1]])
+    np.testing.assert_array_equal(quad.saturate(u[0]), [0.0, -2.0, 3.0, 0.5])  # (m,)
+    free = get_problem("sat")
+    assert free.saturate(u) is u  # no bounds: unchanged
+
+
+def test_simulate_saturates_once_per_right_hand_side(monkeypatch):
+    p, x0, _, _ = _bounded_references()
+    calls = {"saturate": 0, "controller": 0}
+    real = type(p).saturate
+
+    def counted(self, u):
+        calls["saturate"] += self is p  # the simulated problem's bounds
+        return real(self, u)
+
+    monkeypatch.setattr(type(p), "saturate", counted)
+    lqr, free = LQRController(p), LQRController(get_problem("sat", T=5.0))
+    for c in (lqr, free, lambda t, x: free(t, x)):  # saturating itself / to another problem / plain callable
+        calls.update(saturate=0, controller=0)
+
+        def wrapped(t, x, c=c):
+            calls["controller"] += 1
+            return c(t, x)
+
+        wrapped.saturates, wrapped.problem = getattr(c, "saturates", False), getattr(c, "problem", None)
+        simulate(p, wrapped, x0[:1], config=EvalConfig(rtol=1e-6, atol=1e-6))
+        assert calls["controller"] > 0 and calls["saturate"] == calls["controller"], (c, calls)
+
+
 def test_ratios_below_one_count_as_reference_not_optimal(capsys):
     from learner.evaluation import evaluate_controllers
     from learner.report import markdown_table
@@ -268,14 +301,21 @@ def test_progress_lines_per_controller_and_noise_level_without_a_terminal(capsys
     assert any(line.startswith("evaluate: 4/4 (100%)") for line in err), err
 
 
-def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(tmp_path, monkeypatch):
+@pytest.mark.parametrize("sig", [None, "SIGTERM"])
+def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(tmp_path, monkeypatch, sig):
+    import os
+    import signal
+
     import learner.evaluation as evaluation
     from cli import learn_app
 
     args, pol = _lq_reference(tmp_path)
 
     def interrupted(*a, **kw):
-        raise KeyboardInterrupt
+        if sig is None:
+            raise KeyboardInterrupt
+        os.kill(os.getpid(), getattr(signal, sig))
+        raise AssertionError(f"{sig} did not stop the evaluation")
 
     monkeypatch.setattr(evaluation, "closed_loop_costs", interrupted)
     r = CliRunner().invoke(learn_app, ["evaluate", *args, "--out", str(tmp_path / "rep")])

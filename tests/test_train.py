@@ -12,9 +12,10 @@ import factory
 from cli import learn_app
 from factory.problems import get_problem
 from learner import Policy
+from learner.checkpoint import side_paths
 from learner.config import DOConfig, FinetuneConfig, SLConfig
 from learner.rollout import rollout
-from learner.train import direct, finetune, pretrain, side_paths
+from learner.train import direct, finetune, pretrain
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -409,8 +410,9 @@ def test_full_disk_keeps_old_files_and_leaves_no_temporaries(lq_data, tmp_path, 
     assert not [f for f in tmp_path.iterdir() if ".tmp" in f.name]
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, sig):
+@pytest.mark.parametrize("sig,noise", [("SIGINT", 0.0), ("SIGTERM", 0.0), ("SIGINT", 0.05)])
+def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, sig, noise):
+    """Also with measurement noise: its generator's state is saved and restored too."""
     import os
     import signal
 
@@ -423,14 +425,16 @@ def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, 
             if rec.done == 3:
                 os.kill(os.getpid(), getattr(signal, sig))
 
-    ref = direct(p, tmp_path / "ref.pt", _tiny_do(), log=None, progress=False)
+    cfg = _tiny_do(noise=noise)
+    ref = direct(p, tmp_path / "ref.pt", cfg, log=None, progress=False)
     old = signal.getsignal(signal.SIGTERM)
     with pytest.raises(TrainingInterrupted, match="--resume") as e:
-        direct(p, tmp_path / "do.pt", _tiny_do(), log=None, progress=False, callbacks=[KillAt()])
+        direct(p, tmp_path / "do.pt", cfg, log=None, progress=False, callbacks=[KillAt()])
     assert isinstance(e.value, KeyboardInterrupt) and "after 3 of 4" in str(e.value)
+    assert "from the last checkpoint at iteration 2" in str(e.value)
     assert signal.getsignal(signal.SIGTERM) == old  # the handler is restored
     assert Policy.read_checkpoint(tmp_path / "do.last.pt")["train_state"]["iter"] == 2
-    resumed = direct(p, tmp_path / "do.pt", _tiny_do(), resume=True, log=None, progress=False)
+    resumed = direct(p, tmp_path / "do.pt", cfg, resume=True, log=None, progress=False)
     for a, b in zip(_state(tmp_path / "ref.last.pt").values(), _state(tmp_path / "do.last.pt").values()):
         assert torch.equal(a, b)
     assert all(torch.equal(a, b) for a, b in zip(ref.state_dict().values(), resumed.state_dict().values()))
@@ -438,6 +442,48 @@ def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, 
     rows = [r[:-2] for r in csv.reader(open(tmp_path / "do.csv"))]
     strip = lambda rs: [r[:7] for r in rs]  # noqa: E731 - without seconds and event
     assert strip(rows) == strip(ref_rows)
+
+
+def test_last_checkpoint_saved_once_at_the_end_and_final_validation_is_protected(lq_data, tmp_path, monkeypatch):
+    """The last checkpoint is written once after the final validation (not also before it), and
+    SIGTERM during that validation is a TrainingInterrupted like one during an iteration."""
+    import os
+    import signal
+
+    import learner.checkpoint as ck
+    import learner.train as tr
+    from learner.callbacks import Callback, TrainingInterrupted
+
+    p, _, _ = lq_data
+    saves, real_save = [], ck.Checkpointer.save
+
+    def counted(self, which, done):
+        saves.append((which, done))
+        real_save(self, which, done)
+
+    monkeypatch.setattr(ck.Checkpointer, "save", counted)
+    direct(p, tmp_path / "a.pt", _tiny_do(), log=None, progress=False)
+    assert [s for s in saves if s[0] == "last"] == [("last", 2), ("last", 4)]
+
+    class AfterLast(Callback):
+        done = False
+
+        def on_step(self, rec):
+            AfterLast.done = rec.done == 4
+
+    real_rollout = tr.rollout
+
+    def rollout_then_term(*a, **k):  # the final validation's rollout gets SIGTERM
+        if AfterLast.done:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_rollout(*a, **k)
+
+    monkeypatch.setattr(tr, "rollout", rollout_then_term)
+    saves.clear()
+    with pytest.raises(TrainingInterrupted, match="after 4 of 4; .*at iteration 2"):
+        direct(p, tmp_path / "b.pt", _tiny_do(), log=None, progress=False, callbacks=[AfterLast()])
+    assert [s for s in saves if s[0] == "last"] == [("last", 2)]
+    assert Policy.read_checkpoint(tmp_path / "b.last.pt")["train_state"]["iter"] == 2
 
 
 def test_progress_plain_lines_and_quiet(lq_data, tmp_path, capsys):
@@ -477,7 +523,7 @@ def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
 
     monkeypatch.setattr(tr, "direct", interrupted)
     r = runner.invoke(learn_app, ["direct", "-p", "lq", "--out", str(tmp_path / "d.pt")])
-    assert isinstance(r.exception, KeyboardInterrupt) or r.exit_code == 130
+    assert r.exit_code == 130, r.output
     assert r.stderr == "error: interrupted after 2 of 5; rerun with --resume to continue from x.last.pt\n"
 
 
