@@ -7,8 +7,10 @@ the quadrotor).  Inputs are scaled to [-1, 1] with t -> 2 t / T - 1 and
 x -> 2 (x - x_lb) / (x_ub - x_lb) - 1, where (x_lb, x_ub) is the training data's range
 (zero-width ranges are widened to 1 so that the scaling never divides by zero).  ``s_u`` is
 half the data's range of u, so the supervised loss ``mean(((u_pred - u) / s_u) ** 2)`` is the
-MSE on u scaled to [-1, 1].  If the problem declares control bounds, ``u`` is squashed into
-them with a tanh.
+MSE on u scaled to [-1, 1].  If the problem declares control bounds (finite on one side or
+both, per component), ``u`` is squashed into them with a tanh on each side of u_d
+(:func:`squash`): a zero output still gives u_d, and the squashing is the identity to first
+order there.
 
 Everything needed to rebuild the policy (sizes, scalings, the problem's description, the
 training history, versions) is stored in the checkpoint; :meth:`Policy.load` refuses a
@@ -16,6 +18,7 @@ checkpoint made for another problem.
 """
 from __future__ import annotations
 
+import math
 import platform
 from typing import Any, Callable, Sequence
 
@@ -25,6 +28,8 @@ from torch import nn
 
 CHECKPOINT_FORMAT = "oclearn-policy"
 CHECKPOINT_VERSION = 1
+SQUASH_MODES = ("ud", "mid")  # output squashing of bounded policies (see squash())
+_WIDTH_CAP = 1e15  # an infinite side of the bounds: w tanh(v / w) = v to float precision
 
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "gelu": nn.GELU,
@@ -92,7 +97,7 @@ class Policy(nn.Module):
                  u_d: Sequence[float] | None = None, u_scale: Sequence[float] | float = 1.0,
                  width: int = 64, depth: int = 3, activation: str = "tanh",
                  u_lb: Sequence[float] | None = None, u_ub: Sequence[float] | None = None,
-                 problem: dict | None = None):
+                 problem: dict | None = None, squash: str = "ud"):
         super().__init__()
         check_net(width, depth, activation)
         if not T > 0:
@@ -107,13 +112,21 @@ class Policy(nn.Module):
         self.register_buffer("x_ub", torch.as_tensor(ub, dtype=torch.float32))
         self.register_buffer("u_d", _vec(np.zeros(m) if u_d is None else u_d, m, "u_d").float())
         self.register_buffer("u_scale", torch.as_tensor(u_scale, dtype=torch.float32))
-        self.bounded = u_lb is not None and u_ub is not None
+        if squash not in SQUASH_MODES:
+            raise ValueError(f"unknown squash {squash!r} (choose {', '.join(SQUASH_MODES)})")
+        self.squash = squash
+        ulb = torch.full((m,), -math.inf) if u_lb is None else _vec(u_lb, m, "u_lb").float()
+        uub = torch.full((m,), math.inf) if u_ub is None else _vec(u_ub, m, "u_ub").float()
+        self.bounded = bool(torch.isfinite(ulb).any() or torch.isfinite(uub).any())
         if self.bounded:
-            ulb, uub = _vec(u_lb, m, "u_lb"), _vec(u_ub, m, "u_ub")
             if not bool(torch.all(uub > ulb)):
                 raise ValueError("control bounds need u_ub > u_lb")
-            self.register_buffer("u_lb", ulb.float())
-            self.register_buffer("u_ub", uub.float())
+            if squash == "mid" and not bool(torch.isfinite(ulb).all() and torch.isfinite(uub).all()):
+                raise ValueError("squash 'mid' needs two finite bounds per control")
+            if squash == "ud" and not bool(torch.all((self.u_d >= ulb) & (self.u_d <= uub))):
+                raise ValueError("u_d lies outside the control bounds")
+            self.register_buffer("u_lb", ulb)
+            self.register_buffer("u_ub", uub)
         else:
             self.u_lb = self.u_ub = None
         layers: list[nn.Module] = []
@@ -146,12 +159,20 @@ class Policy(nn.Module):
         xs = 2.0 * (x - self.x_lb) / (self.x_ub - self.x_lb) - 1.0
         return torch.cat([ts, xs], dim=-1)
 
+    def squash_params(self) -> list[torch.Tensor]:
+        """The parameters of the output squashing (see :func:`squash`): [u_d, w_lo, w_hi] for
+        ``"ud"``, [mid, half] for the legacy ``"mid"``."""
+        if self.squash == "mid":
+            return [0.5 * (self.u_ub + self.u_lb), 0.5 * (self.u_ub - self.u_lb)]
+        w_lo = (self.u_d - self.u_lb).clamp(min=1e-12, max=_WIDTH_CAP)
+        w_hi = (self.u_ub - self.u_d).clamp(min=1e-12, max=_WIDTH_CAP)
+        return [self.u_d, w_lo, w_hi]
+
     def output(self, o: torch.Tensor) -> torch.Tensor:
         """Network output o (B, m) -> control u (B, m)."""
         u = self.u_d + self.u_scale * o
         if self.bounded:
-            mid, half = 0.5 * (self.u_ub + self.u_lb), 0.5 * (self.u_ub - self.u_lb)
-            u = mid + half * torch.tanh((u - mid) / half)
+            u = squash(u, [q.to(u.dtype) for q in self.squash_params()], self.squash)
         return u
 
     def forward(self, t, x):
@@ -195,7 +216,7 @@ class Policy(nn.Module):
         su = self.u_scale.to(dtype)
         out += [(lin[-1].weight * su.unsqueeze(1)).t(), lin[-1].bias * su + self.u_d.to(dtype)]
         if self.bounded:
-            out += [(0.5 * (self.u_ub + self.u_lb)).to(dtype), (0.5 * (self.u_ub - self.u_lb)).to(dtype)]
+            out += [q.to(dtype) for q in self.squash_params()]
         return out
 
     def fused(self) -> Callable[[float, torch.Tensor], torch.Tensor]:
@@ -203,8 +224,8 @@ class Policy(nn.Module):
         ``depth + 1`` matrix products and ``depth`` activations per call (see fused_params)."""
         P = self.fused_params()
         act = self.activation
-        depth, bounded = self.depth, self.bounded
-        return lambda t, x: fused_apply(P, t, x, act, depth, bounded)
+        depth, mode = self.depth, self.squash if self.bounded else None
+        return lambda t, x: fused_apply(P, t, x, act, depth, mode)
 
     # ------------------------------------------------------------------ persistence
     def config(self) -> dict[str, Any]:
@@ -213,7 +234,8 @@ class Policy(nn.Module):
                 "u_d": self.u_d.tolist(), "u_scale": self.u_scale.tolist(), "width": self.width,
                 "depth": self.depth, "activation": self.activation,
                 "u_lb": self.u_lb.tolist() if self.bounded else None,
-                "u_ub": self.u_ub.tolist() if self.bounded else None, "problem": self.problem_desc}
+                "u_ub": self.u_ub.tolist() if self.bounded else None, "problem": self.problem_desc,
+                "squash": self.squash}
 
     def checkpoint(self, extra: dict | None = None) -> dict[str, Any]:
         state = {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
@@ -253,6 +275,7 @@ class Policy(nn.Module):
     @classmethod
     def from_checkpoint(cls, ck: dict, problem=None) -> "Policy":
         cfg = dict(ck["config"])
+        cfg.setdefault("squash", "mid")  # checkpoints from before "ud" squashed around the bounds' middle
         if problem is not None:
             check_problem(cfg.get("problem"), problem)
         pi = cls(**cfg)
@@ -304,10 +327,30 @@ def rational_tanh(x: torch.Tensor) -> torch.Tensor:
     return x * p / q
 
 
+def squash(u: torch.Tensor, S: Sequence[torch.Tensor], mode: str) -> torch.Tensor:
+    """Squash u (B, m) into the control bounds, smoothly and differentiably (a hard clip would
+    zero the gradients).
+
+    ``"ud"`` (S = [u_d, w_lo, w_hi]): each side of u_d its own scaled tanh,
+    u = u_d + w tanh((u - u_d) / w) with w = w_hi above u_d and w_lo below (w = the distance from
+    u_d to that bound; an infinite bound is capped at 1e15, i.e. the identity), so a zero
+    network output gives u_d, the slope at u_d is 1, and one-sided and infinite bounds work (the
+    two sides meet with equal value, slope and curvature). ``"mid"`` (S = [mid, half]): the
+    former form, mid + half tanh((u - mid) / half), kept for checkpoints written before."""
+    if mode == "mid":
+        mid, half = S
+        return mid + half * torch.tanh((u - mid) / half)
+    u_d, w_lo, w_hi = S
+    v = u - u_d
+    w = torch.where(v >= 0, w_hi, w_lo)
+    return u_d + w * torch.tanh(v / w)
+
+
 def fused_apply(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, depth: int,
-                bounded: bool, fast_tanh: bool = False) -> torch.Tensor:
+                bounded: "str | None", fast_tanh: bool = False) -> torch.Tensor:
     """u (B, m) from the folded parameters P of :meth:`Policy.fused_params`; t a float or a 0-d
     tensor shared by the batch, x (B, n).  Pure (no module state), so torch.compile can trace it.
+    bounded: the squash mode (``"ud"`` / ``"mid"``) of a bounded policy, None (or False) otherwise.
     fast_tanh: use :func:`rational_tanh` (float32 compiled rollouts)."""
     if activation == "tanh":
         act = rational_tanh if fast_tanh else torch.tanh
@@ -320,8 +363,7 @@ def fused_apply(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, 
     k = 3 + 2 * (depth - 1)
     u = torch.addmm(P[k + 1], h, P[k])
     if bounded:
-        mid, half = P[k + 2], P[k + 3]
-        u = mid + half * torch.tanh((u - mid) / half)
+        u = squash(u, P[k + 2:], bounded)
     return u
 
 

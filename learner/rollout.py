@@ -87,12 +87,13 @@ def _compiled_trial(problem, meth: str, policy):
     from .policy import fused_apply
 
     fast = next(policy.parameters()).dtype == torch.float32
-    key = (problem.key(), meth, policy.activation, policy.depth, policy.bounded, fast)
+    mode = policy.squash if policy.bounded else None
+    key = (problem.key(), meth, policy.activation, policy.depth, mode, fast)
     fn = _COMPILED.get(key)
     if fn is not None:
         return fn
     tab, n, ops = TABLEAUS[meth], problem.n, get_ops("torch")
-    act, depth, bounded = policy.activation, policy.depth, policy.bounded
+    act, depth, bounded = policy.activation, policy.depth, mode
 
     def rhs(t, y, nz, P):
         x = y[:, :n]

@@ -151,3 +151,34 @@ def test_policy_save_refuses_device_paths():
     import stat
 
     assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+
+
+def test_squash_keeps_u_d_and_takes_one_sided_and_infinite_bounds():
+    """A zero network output gives u_d whatever the bounds (u_d off their middle, one side
+    infinite); outputs stay inside; the slope at u_d is 1; the fused path agrees."""
+    inf = float("inf")
+    pi = Policy(2, 3, 1.0, [-1, -1], [1, 1], u_d=[0.5, 0.0, 1.0], u_scale=1.0,
+                u_lb=[0.0, -inf, -2.0], u_ub=[2.0, 0.3, inf], problem=None)
+    assert pi.squash == "ud" and pi.bounded
+    z = torch.zeros(5, 3)
+    assert torch.allclose(pi.output(z), pi.u_d.expand(5, 3), atol=0)
+    big = pi.output(torch.tensor([[1e3, 1e3, 1e3], [-1e3, -1e3, -1e3]]))
+    assert torch.all(big[0, :2] <= torch.tensor([2.0, 0.3])) and big[0, 2] == pytest.approx(1e3 + 1.0)
+    assert torch.all(big[1, [0, 2]] >= torch.tensor([0.0, -2.0])) and big[1, 1] == pytest.approx(-1e3)
+    o = torch.zeros(1, 3, requires_grad=True)
+    pi.output(o).sum().backward()
+    assert torch.allclose(o.grad, torch.ones(1, 3))
+    x = torch.rand(7, 2) * 2 - 1
+    assert torch.allclose(pi.fused()(0.3, x), pi(torch.full((7,), 0.3), x), atol=1e-6)
+
+
+def test_old_checkpoints_keep_their_squashing(tmp_path):
+    """A checkpoint written before the u_d-centred squashing (no "squash" in its config) loads
+    with the former mid-centred form, so its controls are unchanged."""
+    pi = Policy(2, 1, 1.0, [-1, -1], [1, 1], u_d=[0.5], u_lb=[-0.5], u_ub=[2.0], problem=None, squash="mid")
+    ck = pi.checkpoint()
+    del ck["config"]["squash"]
+    torch.save(ck, tmp_path / "old.pt")
+    old = Policy.load(tmp_path / "old.pt")
+    x = np.random.default_rng(0).uniform(-1, 1, (6, 2))
+    assert old.squash == "mid" and np.allclose(old(np.zeros(6), x), pi(np.zeros(6), x))
