@@ -500,7 +500,7 @@ def export(
 @learn_app.command()
 @cli_errors
 def evaluate(
-    policy: list[str] = typer.Option([], "--policy", help="policy checkpoint (repeat for several)"),
+    policy: list[str] = typer.Option([], "--policy", help="policy checkpoint, or a PPO model .zip (repeat for several)"),
     label: list[str] = typer.Option([], "--label", help="name of each --policy in the report, in order "
                                                         "(default: the file names)"),
     data: Optional[str] = typer.Option(None, "--data", help="ocfactory HDF5 file of validation states with J*"),
@@ -589,6 +589,38 @@ def adaptive(
                          sl=sl, polish=polish, finetune=ft)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
     typer.echo(f"final policy: {meta['final']}")
+
+
+# --------------------------------------------------------------------------- oclearn ppo
+@learn_app.command()
+@cli_errors
+def ppo(
+    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
+    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
+    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
+    out: str = typer.Option("ppo.zip", "--out", help="the SB3 model (.zip); also OUT.last.zip (resumable)"),
+    timesteps: Optional[int] = typer.Option(None, "--timesteps", help="environment steps in all"),
+    envs: Optional[int] = typer.Option(None, "--envs", help="environments stepped at once (batched torch)"),
+    dt: Optional[float] = typer.Option(None, "--dt", help="control hold [s]"),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="networks, action noise and initial states"),
+    resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.zip"),
+):
+    """Reinforcement learning baseline: stable-baselines3 PPO on the problem's batched environment
+    (the paper's appendix settings; needs the rl extra). Evaluate with `oclearn evaluate --policy OUT`."""
+    from dataclasses import replace
+
+    try:
+        from learner.ppo import PPOConfig, train_ppo
+    except ImportError:
+        raise ValueError("PPO needs the rl extra: pip install -e .[rl]") from None
+    cfg = PPOConfig()
+    over = {k: v for k, v in dict(total_timesteps=timesteps, n_envs=envs, learning_rate=lr, seed=seed).items()
+            if v is not None}
+    cfg = replace(cfg, **over, env=replace(cfg.env, dt=dt) if dt is not None else cfg.env).validate()
+    prob = make_problem(problem, domain, T)
+    path = train_ppo(prob, cfg, out, resume=resume)
+    typer.echo(f"PPO model written to {path}")
 
 
 # --------------------------------------------------------------------------- oclearn demo

@@ -316,6 +316,15 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
     return {"results": results, "config": asdict(cfg)}
 
 
+def _ppo_controller(path: str, problem):
+    """The controller of a PPO model file (needs the ``rl`` extra); ValueError for another problem."""
+    try:
+        from .ppo import PPOController
+    except ImportError:
+        raise ValueError(f"{path}: PPO models need the rl extra (pip install -e .[rl])") from None
+    return PPOController(path, problem)
+
+
 def policy_controller(policy):
     """Adapter: a learner Policy (evaluated in float64, no grad) as a numpy controller."""
     import torch
@@ -386,12 +395,13 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     ref = load_reference(data or initial_states, reference_costs)
     import torch
 
-    loaded = [Policy.load(p, dtype=torch.float64) for p in policies]
+    # .zip: a PPO model (learner.ppo), evaluated through its controller; else an oclearn policy
+    loaded = [None if str(p).endswith(".zip") else Policy.load(p, dtype=torch.float64) for p in policies]
     if problem is None:
         if ref.description is not None:
             problem = from_description(ref.description)
-        elif loaded:
-            problem = loaded[0].make_problem()
+        elif any(pi is not None for pi in loaded):
+            problem = next(pi for pi in loaded if pi is not None).make_problem()
         else:
             raise ValueError("cannot tell the problem: give a policy or an ocfactory data file")
     elif isinstance(problem, str):
@@ -406,7 +416,10 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     if np.any(t0 >= problem.T):
         raise ValueError(f"start times must be < T = {problem.T:g}")
     controllers = {}
-    for name, pi in zip(names, loaded):
+    for name, path, pi in zip(names, policies, loaded):
+        if pi is None:
+            controllers[name] = _ppo_controller(path, problem)
+            continue
         check_problem(pi.problem_desc, problem)
         controllers[name] = policy_controller(pi)
     for b in cfg.baselines:

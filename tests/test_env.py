@@ -287,3 +287,26 @@ def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch, sig):
     assert PPOController(last_path(out), p).model.num_timesteps == 256
     train_ppo(p, PPOConfig(**{**TINY, "checkpoint_every": 10_000}), out, resume=True, verbosity=0)
     assert PPOController(out, p).model.num_timesteps == 512
+
+
+def test_cli_ppo_then_evaluate_the_model(tmp_path):
+    """`oclearn ppo` trains and saves a model; `oclearn evaluate --policy MODEL.zip` evaluates it
+    with the same closed-loop evaluator as every controller; bad settings are one line, exit 2."""
+    from typer.testing import CliRunner
+
+    from cli import factory_app, learn_app
+
+    r = CliRunner().invoke(learn_app, ["ppo", "-p", "lq", "--timesteps", "256", "--envs", "8",
+                                       "--out", str(tmp_path / "m.zip")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "m.zip").exists()
+    r = CliRunner().invoke(factory_app, ["generate", "-p", "lq", "--n", "3", "--points", "11",
+                                         "--out", str(tmp_path / "v.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(learn_app, ["evaluate", "--policy", str(tmp_path / "m.zip"), "--label", "ppo",
+                                       "--data", str(tmp_path / "v.h5"), "--rtol", "1e-6",
+                                       "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output
+    assert "| ppo |" in (tmp_path / "rep" / "report.md").read_text()
+    r = CliRunner().invoke(learn_app, ["ppo", "-p", "lq", "--dt", "0", "--out", str(tmp_path / "x.zip")])
+    assert r.exit_code == 2 and "error: dt must be" in r.output and not (tmp_path / "x.zip").exists()
