@@ -34,6 +34,7 @@ import numpy as np
 from . import dataset as ds
 from . import interrupt
 from .collocation import Solution, solve
+from .defaults import CHECK_STATES, warn_if_unconverged
 from .files import check_output
 from .options import CHUNK_DIVISOR, MAX_CHUNK, GenerateOptions, SolverOptions
 from .problems import Problem, from_description, get_problem
@@ -455,6 +456,8 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -
             todo = [i for i in range(len(p.x0s)) if (p.start + i) not in have]
             result = {"out": p.out, "requested": len(p.x0s), "already_done": len(p.x0s) - len(todo), "solved": 0,
                       "ok": 0, "failed": 0, "wall_time": 0.0}
+            if todo and gen.check_convergence:
+                warn_if_unconverged(p.prob, opts, p.x0s[todo[:CHECK_STATES]], p.t0s[todo[:CHECK_STATES]])
             if todo:
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
                                  float(gen.warm_radius), int(gen.warm_max_iter))

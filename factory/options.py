@@ -67,7 +67,8 @@ def _choice(name: str, v, choices) -> None:
 class SolverOptions:
     """Every setting of the open-loop solver (all recorded in dataset files).
 
-    N: collocation intervals (None: T / the problem's step ``h``, at least 10).
+    N: collocation intervals (None: T / the problem's step ``h``, at least 10; a problem that
+        declares no ``h`` gets one derived from its linearisation, :func:`factory.defaults.derived_step`).
     degree: collocation degree d (points per interval).
     scheme: "legendre" or "radau".
     tol: IPOPT convergence tolerance.
@@ -134,10 +135,15 @@ class SolverOptions:
         return self
 
     def intervals(self, problem) -> int:
-        """Collocation intervals for ``problem``: N, or T / h with the problem's default step h."""
+        """Collocation intervals for ``problem``: N, or T / h with the problem's step h (its
+        declared ``defaults("solver")["h"]``, else :func:`factory.defaults.derived_step`)."""
         if self.N is not None:
             return int(self.N)
-        h = problem.defaults("solver").get("h", problem.T / 50)
+        h = problem.defaults("solver").get("h")
+        if h is None:
+            from .defaults import derived_step  # lazy: CasADi only when a step must be derived
+
+            h = derived_step(problem)
         return max(10, int(math.ceil(problem.T / h - 1e-9)))
 
     def to_json(self) -> str:
@@ -159,6 +165,10 @@ class GenerateOptions:
     dask_timeout: seconds a dask run waits for a worker (at start and when all are lost) [s].
     quiet: no progress and no summary line.  overwrite: replace a file made otherwise.
     append: add other initial states to an existing file as a new request.
+    check_convergence: for a problem that declares no step ``h`` and no explicit solver N, solve
+        the first few requested states at N and 2N before the run and warn (one stderr line naming
+        the N to use) if J is not converged (:func:`factory.defaults.convergence_check`); the rows
+        written are the same either way.
     """
 
     points: int = DEFAULT_POINTS
@@ -174,6 +184,7 @@ class GenerateOptions:
     quiet: bool = False
     overwrite: bool = False
     append: bool = False
+    check_convergence: bool = True
 
     def validate(self) -> "GenerateOptions":
         """Raise ValueError (one line naming the option) on a bad setting; return self."""
@@ -187,6 +198,8 @@ class GenerateOptions:
             _int("chunk_size", self.chunk_size, 1)
         _pos("flush_interval", self.flush_interval, allow_zero=True)
         _pos("dask_timeout", self.dask_timeout)
+        if not isinstance(self.check_convergence, bool):
+            raise ValueError(f"check_convergence must be true or false, got {self.check_convergence!r}")
         if self.overwrite and self.append:
             raise ValueError("overwrite and append exclude each other")
         if self.backend == "loky" and self.scheduler is not None:

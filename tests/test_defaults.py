@@ -1,0 +1,105 @@
+"""Derived defaults (factory/defaults.py): h from the linearisation, the convergence check in N."""
+import math
+
+import numpy as np
+import pytest
+
+from examples import VanDerPol
+from factory import SolverOptions
+from factory import defaults as dflt
+from factory.dataset import read_dataset
+from factory.generate import generate
+from factory.problems import Problem, get_problem
+
+
+class Oscillator(Problem):
+    """x1' = x2, x2' = -w^2 x1 + u: A = [[0, 1], [-w^2, 0]], eigenvalues +-i w (rate w)."""
+
+    name = "oscillator"
+    n, m = 2, 1
+    state_names, control_names = ("x1", "x2"), ("u",)
+
+    def __init__(self, T: float = 2.0, w: float = 8.0):
+        self.T, self.w = float(T), float(w)
+        self.x0_lb, self.x0_ub = -np.ones(2), np.ones(2)
+        self.u_d = np.zeros(1)
+
+    def params(self) -> dict:
+        return {"T": self.T, "w": self.w}
+
+    def _f(self, x, u, ops):
+        return [x[1], -self.w ** 2 * x[0] + u[0]]
+
+    def _L(self, x, u, ops):
+        return x[0] * x[0] + x[1] * x[1] + u[0] * u[0]
+
+    def _M(self, x, ops):
+        return x[0] * x[0] + x[1] * x[1]
+
+
+def test_rate_and_step_of_a_known_linearisation():
+    p = Oscillator(T=2.0, w=8.0)
+    assert dflt.linear_rate(p) == pytest.approx(8.0, rel=1e-12)
+    assert dflt.derived_step(p) == pytest.approx(dflt.STEP_FACTOR / 8.0)
+    assert SolverOptions().intervals(p) == math.ceil(2.0 * 8.0 / dflt.STEP_FACTOR - 1e-9) == 64
+    # the LQ toy: A = [[0, 1], [-1, -0.2]], |eigenvalues| = 1
+    lq = get_problem("lq")
+    assert dflt.linear_rate(lq) == pytest.approx(1.0, rel=1e-12)
+    assert SolverOptions().intervals(lq) == 12
+
+
+def test_step_is_clipped_and_has_a_floor_for_no_time_scale():
+    slow, fast, still = Oscillator(T=2.0, w=0.5), Oscillator(T=2.0, w=1e3), Oscillator(T=2.0, w=0.0)
+    assert SolverOptions().intervals(slow) == dflt.MIN_INTERVALS  # h = T / 10
+    assert SolverOptions().intervals(fast) == dflt.MAX_INTERVALS  # h = T / 200
+    assert dflt.linear_rate(still) == pytest.approx(0.0, abs=1e-12)  # a double integrator
+    assert SolverOptions().intervals(still) == dflt.FLAT_INTERVALS
+
+
+def test_declared_steps_and_explicit_N_are_unchanged():
+    assert SolverOptions().intervals(get_problem("sat")) == 40
+    assert SolverOptions().intervals(get_problem("quad")) == 32
+    assert SolverOptions(N=17).intervals(Oscillator()) == 17
+    assert dflt.declares_step(get_problem("sat"), SolverOptions())
+    assert dflt.declares_step(Oscillator(), SolverOptions(N=17))
+    assert not dflt.declares_step(Oscillator(), SolverOptions())
+
+
+def test_convergence_check_measures_the_change_in_J():
+    p = VanDerPol()  # the control bound switches: J converges slowly in N (kinks)
+    x0s = p.sample_x0(2, 0)
+    coarse = dflt.convergence_check(p, SolverOptions(N=10), x0s)
+    assert coarse.N == 10 and coarse.states == 2 and not coarse.converged and coarse.suggested_N == 40
+    assert coarse.change > dflt.CONVERGENCE_RTOL
+    smooth = dflt.convergence_check(get_problem("lq"), SolverOptions(), get_problem("lq").sample_x0(2, 0))
+    assert smooth.converged and smooth.change < 1e-10 and smooth.suggested_N == smooth.N == 12
+
+
+def test_generate_warns_when_J_is_not_converged_and_writes_the_same_rows(tmp_path, capsys):
+    p = VanDerPol()  # declares no h: derived N = 24, J moves ~1e-5 at 2N
+    x0s = p.sample_x0(4, 0)
+    generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: J not converged in N for problem vanderpol (")
+    assert err[0].endswith("between N=24 and N=48); pass --N 96")
+    generate(p, x0s, tmp_path / "b.h5", points=11, quiet=True, check_convergence=False)
+    assert capsys.readouterr().err == ""
+    a, b = read_dataset(tmp_path / "a.h5"), read_dataset(tmp_path / "b.h5")
+    for k in ("x", "u", "J", "V", "lam", "status", "intervals", "x0"):
+        np.testing.assert_array_equal(a[k], b[k])
+    assert np.all(a["intervals"] == 24)
+    # an explicit N skips the check (the user chose N)
+    generate(p, x0s, tmp_path / "c.h5", points=11, quiet=True, options=SolverOptions(N=24))
+    assert capsys.readouterr().err == ""
+
+
+def test_generate_is_silent_when_J_is_converged(tmp_path, capsys, monkeypatch):
+    calls = []
+    real = dflt.convergence_check
+    monkeypatch.setattr(dflt, "convergence_check", lambda *a, **k: calls.append(a) or real(*a, **k))
+    lq = get_problem("lq")
+    generate(lq, lq.sample_x0(5, 1), tmp_path / "lq.h5", points=11, quiet=True)
+    assert capsys.readouterr().err == ""
+    assert len(calls) == 1 and len(calls[0][2]) == dflt.CHECK_STATES  # 3 states, once
+    generate(get_problem("sat"), get_problem("sat").sample_x0(1, 1), tmp_path / "sat.h5", points=11, quiet=True)
+    assert len(calls) == 1  # a declared h: no check
