@@ -2,8 +2,8 @@
 
 ``derived_step(problem)``: the collocation interval length h [s] from the fastest time scale of
 the linearisation at the target, ``rate = max |eig(df/dx)|`` at ``(x_target, u_d)`` [1/s]:
-``h = clip(STEP_FACTOR / rate, T / MAX_INTERVALS, T / MIN_INTERVALS)``, and ``T / FLAT_INTERVALS``
-when ``rate`` is (near) zero.
+``h = clip(STEP_FACTOR / rate, T / MAX_INTERVALS, T / MIN_INTERVALS)`` (``T / MIN_INTERVALS`` when
+``rate`` is (near) zero).
 
 ``convergence_check(problem, opts, states)``: J from a few initial states at N and 2N
 intervals; the largest relative change says whether J is converged in N.
@@ -23,10 +23,12 @@ from .problems import Problem
 #: h = STEP_FACTOR / rate: intervals per unit of the fastest linear time scale (4 intervals per
 #: 1 / rate: J converged to <= 1.3e-7 on the smooth examples, see below).
 STEP_FACTOR = 0.25
-#: Bounds of the derived N = T / h (a cheap floor, a cost cap).
-MIN_INTERVALS, MAX_INTERVALS = 10, 200
-#: N when the linearisation has no time scale (rate * T below RATE_FLOOR).
-FLAT_INTERVALS = 20
+#: Bounds of the derived N = T / h.  The floor resolves the horizon itself, for the control and
+#: costate written on the output grid, not only J: on the LQ toy (T * rate = 3) N = 12 gives
+#: J to 1e-13 but u and lambda only to 6e-6 / 5e-6 (Radau); N = 20: 8e-7 / 7e-7.  The cap
+#: bounds the cost (the check in generate then names a larger N).
+MIN_INTERVALS, MAX_INTERVALS = 20, 200
+#: rate * T below this: no time scale in the linearisation (h = T / MIN_INTERVALS).
 RATE_FLOOR = 1e-6
 #: Largest relative change of J between N and 2N that counts as converged.
 CONVERGENCE_RTOL = 1e-6
@@ -58,7 +60,7 @@ def derived_step(problem: Problem) -> float:
         T = float(problem.T)
         rate = linear_rate(problem)
         if rate * T < RATE_FLOOR:
-            _STEPS[key] = T / FLAT_INTERVALS
+            _STEPS[key] = T / MIN_INTERVALS
         else:
             _STEPS[key] = min(max(STEP_FACTOR / rate, T / MAX_INTERVALS), T / MIN_INTERVALS)
     return _STEPS[key]

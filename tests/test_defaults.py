@@ -45,15 +45,15 @@ def test_rate_and_step_of_a_known_linearisation():
     # the LQ toy: A = [[0, 1], [-1, -0.2]], |eigenvalues| = 1
     lq = get_problem("lq")
     assert dflt.linear_rate(lq) == pytest.approx(1.0, rel=1e-12)
-    assert SolverOptions().intervals(lq) == 12
+    assert SolverOptions().intervals(lq) == dflt.MIN_INTERVALS == 20  # 3 / 0.25 = 12, floored
 
 
 def test_step_is_clipped_and_has_a_floor_for_no_time_scale():
     slow, fast, still = Oscillator(T=2.0, w=0.5), Oscillator(T=2.0, w=1e3), Oscillator(T=2.0, w=0.0)
-    assert SolverOptions().intervals(slow) == dflt.MIN_INTERVALS  # h = T / 10
+    assert SolverOptions().intervals(slow) == dflt.MIN_INTERVALS  # h = T / 20
     assert SolverOptions().intervals(fast) == dflt.MAX_INTERVALS  # h = T / 200
     assert dflt.linear_rate(still) == pytest.approx(0.0, abs=1e-12)  # a double integrator
-    assert SolverOptions().intervals(still) == dflt.FLAT_INTERVALS
+    assert SolverOptions().intervals(still) == dflt.MIN_INTERVALS
 
 
 def test_declared_steps_and_explicit_N_are_unchanged():
@@ -72,7 +72,7 @@ def test_convergence_check_measures_the_change_in_J():
     assert coarse.N == 10 and coarse.states == 2 and not coarse.converged and coarse.suggested_N == 40
     assert coarse.change > dflt.CONVERGENCE_RTOL
     smooth = dflt.convergence_check(get_problem("lq"), SolverOptions(), get_problem("lq").sample_x0(2, 0))
-    assert smooth.converged and smooth.change < 1e-10 and smooth.suggested_N == smooth.N == 12
+    assert smooth.converged and smooth.change < 1e-10 and smooth.suggested_N == smooth.N == 20
 
 
 def test_generate_warns_when_J_is_not_converged_and_writes_the_same_rows(tmp_path, capsys):
