@@ -7,6 +7,9 @@ the linearisation at the target, ``rate = max |eig(df/dx)|`` at ``(x_target, u_d
 
 ``convergence_check(problem, opts, states)``: J from a few initial states at N and 2N
 intervals; the largest relative change says whether J is converged in N.
+``warn_if_unconverged``: that check before a :func:`factory.generate.generate` run (first
+CHECK_STATES pending states; skipped when ``--N`` is given, the problem declares ``h`` or
+``GenerateOptions.check_convergence`` is off), one warning line on stderr, never an error.
 """
 from __future__ import annotations
 
