@@ -271,6 +271,9 @@ def generate(
     overwrite: bool = typer.Option(_GO.overwrite, "--overwrite", help="replace an existing file made otherwise"),
     append: bool = typer.Option(_GO.append, "--append", help="add other initial states to an existing file"),
     quiet: bool = typer.Option(_GO.quiet, "--quiet", "-q", help="no progress bar or summary"),
+    check_convergence: bool = typer.Option(_GO.check_convergence, "--check-convergence/--no-check-convergence",
+                                           help="for a problem that declares no step: warn if J is not "
+                                                "converged in N on the first 3 states"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
     from factory.generate import ClusterLost, generate as _generate
@@ -280,7 +283,8 @@ def generate(
     opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
                        restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
     gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, dask_timeout=dask_timeout, warm=warm,
-                   chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet).validate()
+                   chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet,
+                   check_convergence=check_convergence).validate()
     if n is not None and n <= 0:
         raise ValueError(f"--n must be >= 1, got {n}")
     if initial_states is None and n is None:
