@@ -595,6 +595,39 @@ def adaptive(
     typer.echo(f"final policy: {meta['final']}")
 
 
+# --------------------------------------------------------------------------- oclearn fit
+@learn_app.command()
+@cli_errors
+def fit(
+    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
+    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
+    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
+    out: str = typer.Option(..., "--out", help="directory of the run (resumable)"),
+    n: Optional[int] = typer.Option(None, "--n", help="initial states of the adaptive rounds"),
+    jobs: Optional[int] = typer.Option(None, "--jobs", help="factory worker processes"),
+    seed: Optional[int] = typer.Option(None, "--seed"),
+    grid: Optional[str] = typer.Option(None, "--grid", help="rounds' time grid [0, 5T/8, 7T/8, T]"),
+    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [the problem's]"),
+    later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
+    polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs", help="SL epochs on all the data (0: none)"),
+    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations (0: none)"),
+    finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
+    n_test: Optional[int] = typer.Option(None, "--n-test", help="fresh test states, solved with restarts"),
+    test_seed: Optional[int] = typer.Option(None, "--test-seed"),
+):
+    """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
+    restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
+    from learner.fit import FitConfig, fit as _fit
+
+    cfg = FitConfig(**_given(n=n, jobs=jobs, seed=seed, epochs=epochs, later_epochs=later_epochs,
+                             polish_epochs=polish_epochs, finetune_iters=finetune_iters,
+                             finetune_batch=finetune_batch, n_test=n_test, test_seed=test_seed,
+                             grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
+    prob = make_problem(problem, domain, T)
+    cfg.adaptive_config(prob)  # every stage's settings checked before any work
+    _fit(prob, out, cfg, log=typer.echo)
+
+
 # --------------------------------------------------------------------------- oclearn ppo
 @learn_app.command()
 @cli_errors

@@ -114,3 +114,24 @@ def test_adaptive_output_folder_is_checked(tmp_path):
     assert r.exit_code == 2 and "not a directory" in r.output
     r = CliRunner().invoke(learn_app, ARGS + ["--out", str(tmp_path / "missing" / "run")])
     assert r.exit_code == 2 and "does not exist" in r.output
+
+
+def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
+    """`oclearn fit`: adaptive rounds, polish, fine-tuning, a test set with restarts, evaluation
+    with baselines, fit.json with the compute used; a rerun resumes (nothing solved again)."""
+    import json
+
+    out = tmp_path / "fit"
+    args = ["fit", "-p", "lq", "--out", str(out), "--n", "4", "--jobs", "1", "--epochs", "5",
+            "--later-epochs", "2", "--polish-epochs", "4", "--finetune-iters", "2", "--finetune-batch", "16",
+            "--n-test", "3"]
+    r = CliRunner().invoke(learn_app, args)
+    assert r.exit_code == 0, r.output
+    s = json.loads((out / "fit.json").read_text())
+    assert set(s["results"]) == {"fit", "zero", "lqr"} and s["results"]["lqr"]["mean"] == pytest.approx(1, abs=1e-6)
+    assert s["results"]["fit"]["mean"] >= 1 - 1e-6 and s["cpu_seconds_this_run"] > 0
+    assert (out / "report" / "report.md").exists() and (out / "adaptive" / "final.pt").exists()
+    mtime = (out / "test.h5").stat().st_mtime_ns
+    r = CliRunner().invoke(learn_app, args)
+    assert r.exit_code == 0, r.output
+    assert (out / "test.h5").stat().st_mtime_ns == mtime  # the finished test set is not solved again

@@ -1,0 +1,153 @@
+"""``oclearn fit``: the whole recipe for a problem, from nothing to an evaluated policy.
+
+The recipe behind the README's best results, as one resumable job (``fit``):
+
+1. IVP-enhanced adaptive sampling (:func:`learner.adaptive.adaptive`): ``n`` initial states,
+   rounds on a time grid (default: the paper's quadrotor proportions 0 < 5T/8 < 7T/8 < T),
+   then a polish on all the data and fine-tuning with the log-J loss and a cosine decay.
+2. A fresh test set of ``n_test`` states (seed ``test_seed``) solved with ``test_restarts``
+   restarts, so the reference optima are the best found.
+3. Closed-loop evaluation of the final policy and the zero / LQR baselines against it
+   (:func:`learner.evaluation.evaluate_policies`), written to ``OUT/report``.
+
+``OUT/fit.json`` records the settings, the stage times, the cost-ratio statistics and the CPU
+time of all processes (this one and its finished workers). Every stage resumes: a rerun of the
+same command skips what is done.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+from .config import _int
+
+
+def cpu_seconds() -> float:
+    """CPU time [s] of this process and of its children that have ended (workers included once
+    their pool is shut down)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@dataclass
+class FitConfig:
+    """Every setting of ``oclearn fit`` (None: the problem's own default).
+
+    n: initial states of the adaptive rounds.  grid: the rounds' time grid (None: 0, 5T/8,
+    7T/8, T).  epochs / later_epochs: SL epochs of round 0 / of later rounds (None: the
+    problem's SL default / 30 % of it).  polish_epochs: SL epochs on all the data after the
+    rounds (lr 1e-3 halved every quarter).  finetune_iters, finetune_batch, finetune_lr,
+    finetune_lr_final: fine-tuning (log-J loss, cosine decay from lr to lr_final).  n_test,
+    test_seed, test_restarts: the test set and the restarts of its reference solves.  jobs:
+    factory worker processes.  seed: sampling and training seed.
+    """
+
+    n: int = 500
+    grid: tuple | None = None
+    epochs: int | None = None
+    later_epochs: int | None = None
+    polish_epochs: int = 400
+    finetune_iters: int = 200
+    finetune_batch: int = 2048
+    finetune_lr: float = 1e-4
+    finetune_lr_final: float = 1e-5
+    n_test: int = 300
+    test_seed: int = 12345
+    test_restarts: int = 4
+    jobs: int = 2
+    seed: int = 0
+
+    def validate(self) -> "FitConfig":
+        """ValueError (one line naming the option) on a bad setting; return self."""
+        for name, lo in (("n", 1), ("polish_epochs", 0), ("finetune_iters", 0), ("finetune_batch", 1),
+                         ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1), ("seed", 0)):
+            _int(name, getattr(self, name), lo)
+        for name in ("epochs", "later_epochs"):
+            if getattr(self, name) is not None:
+                _int(name, getattr(self, name), 1)
+        for name in ("finetune_lr", "finetune_lr_final"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        return self
+
+    def adaptive_config(self, problem):
+        """The :class:`~learner.adaptive.AdaptiveConfig` of step 1 for ``problem`` (validated)."""
+        from .adaptive import AdaptiveConfig
+        from .config import FinetuneConfig, SLConfig
+
+        T = float(problem.T)
+        grid = self.grid if self.grid is not None else (0.0, 5 * T / 8, 7 * T / 8, T)
+        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=self.epochs, seed=self.seed)
+        later = self.later_epochs if self.later_epochs is not None else max(1, int(0.3 * sl.epochs))
+        ft = (FinetuneConfig.for_problem(problem, iters=self.finetune_iters, batch=self.finetune_batch,
+                                         lr=self.finetune_lr, lr_final=self.finetune_lr_final, loss="log",
+                                         seed=self.seed) if self.finetune_iters else None)
+        cfg = AdaptiveConfig(n=self.n, grid=tuple(grid), jobs=self.jobs, seed=self.seed, sl=sl,
+                             later_epochs=later, polish=sl.polish(self.polish_epochs) if self.polish_epochs else None,
+                             finetune=ft)
+        return cfg.validate(T)
+
+
+def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[str], None] | None = print,
+        quiet: bool = False) -> dict:
+    """Run (or resume) the recipe into ``out_dir``; returns the summary written to ``fit.json``
+    (stage times [s], CPU [s], the final policy's and the baselines' cost-ratio statistics)."""
+    from factory.files import check_output_dir, write_text
+    from factory.generate import generate
+    from factory.options import SolverOptions
+    from factory.problems import get_problem
+
+    from .adaptive import adaptive
+    from .evaluation import evaluate_policies
+
+    prob = get_problem(problem)
+    cfg = (config or FitConfig()).validate()
+    acfg = cfg.adaptive_config(prob)  # every stage checked before any work
+    check_output_dir(out_dir, "fit folder")
+    os.makedirs(out_dir, exist_ok=True)
+    say = log or (lambda s: None)
+    cpu0, times = cpu_seconds(), {}
+
+    tic = time.perf_counter()
+    say(f"[1/3] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
+    meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
+    times["adaptive"] = time.perf_counter() - tic
+
+    tic = time.perf_counter()
+    test = os.path.join(out_dir, "test.h5")
+    say(f"[2/3] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts")
+    generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test, options=SolverOptions(restarts=cfg.test_restarts),
+             jobs=cfg.jobs, quiet=True)
+    times["test data"] = time.perf_counter() - tic
+
+    tic = time.perf_counter()
+    say("[3/3] closed-loop evaluation")
+    ev = evaluate_policies([meta["final"]], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
+                           command="oclearn fit")
+    times["evaluate"] = time.perf_counter() - tic
+    _shutdown_workers()
+    summary = {"problem": prob.describe(), "config": asdict(cfg), "final": meta["final"], "times": times,
+               "cpu_seconds_this_run": cpu_seconds() - cpu0,
+               "results": {r["controller"]: r["stats"] for r in ev["results"]}}
+    write_text(os.path.join(out_dir, "fit.json"), json.dumps(summary, indent=1, default=str))
+    from .report import markdown_table
+
+    say(markdown_table(ev["results"]))
+    say("time [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items())
+        + f"; CPU of all processes in this run {summary['cpu_seconds_this_run']:.0f} s")
+    return summary
+
+
+def _shutdown_workers() -> None:
+    """End joblib's reusable worker pool, so that its CPU time counts (RUSAGE_CHILDREN)."""
+    try:
+        from joblib.externals.loky import get_reusable_executor
+
+        get_reusable_executor().shutdown(wait=True)
+    except Exception:  # noqa: BLE001 - accounting only
+        pass
