@@ -23,7 +23,7 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Callable
 
-from .config import _int
+from .config import _int, _num
 
 
 def cpu_seconds() -> float:
@@ -69,10 +69,8 @@ class FitConfig:
         for name in ("epochs", "later_epochs"):
             if getattr(self, name) is not None:
                 _int(name, getattr(self, name), 1)
-        for name in ("finetune_lr", "finetune_lr_final"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        _num("finetune_lr", self.finetune_lr)
+        _num("finetune_lr_final", self.finetune_lr_final)
         return self
 
     def adaptive_config(self, problem):
