@@ -6,9 +6,16 @@ The recipe behind the README's best results, as one resumable job (``fit``):
    rounds on a time grid (default: the paper's quadrotor proportions 0 < 5T/8 < 7T/8 < T),
    then a polish on all the data and fine-tuning with the log-J loss and a cosine decay.
 2. A fresh test set of ``n_test`` states (seed ``test_seed``) solved with ``test_restarts``
-   restarts, so the reference optima are the best found.
+   restarts, so the reference optima are the best found, at a number of intervals N where J is
+   converged: N is doubled from the problem's default (at most ``max_doublings`` times) until J
+   changes by at most ``ref_rtol`` (relative) between N and 2N on the first three test states.
+   Training data stays at the default N (its discretisation error is far below the policy's
+   fitting error); the references are the ones the ratios depend on.
 3. Closed-loop evaluation of the final policy and the zero / LQR baselines against it
    (:func:`learner.evaluation.evaluate_policies`), written to ``OUT/report``.
+4. A reference-free sweep: closed loops of the final policy from ``n_sweep`` further fresh
+   states (seed ``sweep_seed``; DOP853 at ``sweep_rtol``); the count of costs above
+   ``sweep_factor`` x their median (or blown up) is the "divergence" figure.
 
 ``OUT/fit.json`` records the settings, the stage times, the cost-ratio statistics and the CPU
 time of all processes (this one and its finished workers). Every stage resumes: a rerun of the
@@ -42,7 +49,9 @@ class FitConfig:
     problem's SL default / 30 % of it).  polish_epochs: SL epochs on all the data after the
     rounds (lr 1e-3 halved every quarter).  finetune_iters, finetune_batch, finetune_lr,
     finetune_lr_final: fine-tuning (log-J loss, cosine decay from lr to lr_final).  n_test,
-    test_seed, test_restarts: the test set and the restarts of its reference solves.  jobs:
+    test_seed, test_restarts: the test set and the restarts of its reference solves.  ref_rtol,
+    max_doublings: the convergence in N asked of the test references.  n_sweep, sweep_seed,
+    sweep_rtol, sweep_factor: the reference-free divergence sweep (0 states: none).  jobs:
     factory worker processes.  seed: sampling and training seed.
     """
 
@@ -58,19 +67,32 @@ class FitConfig:
     n_test: int = 300
     test_seed: int = 12345
     test_restarts: int = 4
+    ref_rtol: float = 1e-5
+    max_doublings: int = 2
+    n_sweep: int = 4096
+    sweep_seed: int = 54321
+    sweep_rtol: float = 1e-7
+    sweep_factor: float = 10.0
     jobs: int = 2
     seed: int = 0
 
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
         for name, lo in (("n", 1), ("polish_epochs", 0), ("finetune_iters", 0), ("finetune_batch", 1),
-                         ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1), ("seed", 0)):
+                         ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1), ("seed", 0),
+                         ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0)):
             _int(name, getattr(self, name), lo)
         for name in ("epochs", "later_epochs"):
             if getattr(self, name) is not None:
                 _int(name, getattr(self, name), 1)
         _num("finetune_lr", self.finetune_lr)
         _num("finetune_lr_final", self.finetune_lr_final)
+        for name in ("ref_rtol", "sweep_rtol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 1e-13 <= v < 1):
+                raise ValueError(f"{name} must be a number in [1e-13, 1), got {v}")
+        if not (isinstance(self.sweep_factor, (int, float)) and self.sweep_factor > 1):
+            raise ValueError(f"sweep_factor must be a number > 1, got {self.sweep_factor}")
         return self
 
     def adaptive_config(self, problem):
@@ -112,33 +134,95 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     cpu0, times = cpu_seconds(), {}
 
     tic = time.perf_counter()
-    say(f"[1/3] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
+    say(f"[1/4] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
     meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
     times["adaptive"] = time.perf_counter() - tic
 
     tic = time.perf_counter()
     test = os.path.join(out_dir, "test.h5")
-    say(f"[2/3] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts")
-    generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test, options=SolverOptions(restarts=cfg.test_restarts),
-             jobs=cfg.jobs, quiet=True)
+    x_test = prob.sample_x0(cfg.n_test, cfg.test_seed)  # the states generate(n=, seed=) draws
+    ref = _reference_intervals(prob, x_test[:3], cfg, os.path.join(out_dir, "reference_N.json"))
+    say(f"[2/4] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts at "
+        f"N = {ref['N']} ({ref['note']})")
+    generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test,
+             options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
     times["test data"] = time.perf_counter() - tic
 
     tic = time.perf_counter()
-    say("[3/3] closed-loop evaluation")
+    say("[3/4] closed-loop evaluation")
     ev = evaluate_policies([meta["final"]], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
                            command="oclearn fit")
     times["evaluate"] = time.perf_counter() - tic
+
+    tic = time.perf_counter()
+    sweep = None
+    if cfg.n_sweep:
+        say(f"[4/4] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
+        sweep = divergence_sweep(prob, meta["final"], cfg)
+        times["sweep"] = time.perf_counter() - tic
     _shutdown_workers()
     summary = {"problem": prob.describe(), "config": asdict(cfg), "final": meta["final"], "times": times,
-               "cpu_seconds_this_run": cpu_seconds() - cpu0,
+               "cpu_seconds_this_run": cpu_seconds() - cpu0, "reference": ref, "sweep": sweep,
                "results": {r["controller"]: r["stats"] for r in ev["results"]}}
     write_text(os.path.join(out_dir, "fit.json"), json.dumps(summary, indent=1, default=str))
     from .report import markdown_table
 
     say(markdown_table(ev["results"]))
+    if sweep is not None:
+        say(f"sweep: {sweep['diverged']} of {sweep['n']} closed loops above {cfg.sweep_factor:g}x the median cost "
+            f"{sweep['median']:.4g} (max/median {sweep['max_over_median']:.3g}, {sweep['blown_up']} blown up)")
     say("time [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items())
         + f"; CPU of all processes in this run {summary['cpu_seconds_this_run']:.0f} s")
     return summary
+
+
+def _reference_intervals(prob, states, cfg: FitConfig, path: str) -> dict:
+    """The N of the test references (see the module doc), cached in ``path`` for reruns."""
+    from dataclasses import replace
+
+    from factory.defaults import convergence_check
+    from factory.files import write_text
+    from factory.options import SolverOptions
+
+    if os.path.isfile(path):
+        with open(path) as fh:
+            return json.load(fh)
+    opts = SolverOptions()
+    N = opts.intervals(prob)
+    checks = []
+    for k in range(cfg.max_doublings + 1):
+        c = convergence_check(prob, replace(opts, N=N), states)
+        checks.append({"N": N, "change_to_2N": c.change, "states": c.states})
+        if c.change <= cfg.ref_rtol or k == cfg.max_doublings:
+            break
+        N *= 2
+    ok = checks[-1]["change_to_2N"] <= cfg.ref_rtol
+    note = (f"J changes by {checks[-1]['change_to_2N']:.1e} to 2N" if ok else
+            f"NOT converged: J changes by {checks[-1]['change_to_2N']:.1e} to 2N > ref_rtol {cfg.ref_rtol:g}")
+    out = {"N": N, "converged": ok, "checks": checks, "note": note}
+    write_text(path, json.dumps(out, indent=1))
+    return out
+
+
+def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
+    """Closed-loop costs of the policy from ``cfg.n_sweep`` fresh states (no references needed):
+    the count above ``cfg.sweep_factor`` x the median cost (blown-up loops included)."""
+    import numpy as np
+    import torch
+
+    from .evaluation import EvalConfig, closed_loop_costs, policy_controller
+    from .policy import Policy
+
+    x0 = prob.sample_x0(cfg.n_sweep, cfg.sweep_seed)
+    ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
+    ecfg = EvalConfig(rtol=cfg.sweep_rtol, atol=cfg.sweep_rtol)
+    J = np.concatenate([closed_loop_costs(prob, ctrl, x0[i:i + 1024], 0.0, config=ecfg)
+                        for i in range(0, len(x0), 1024)])
+    fin = np.isfinite(J)
+    med = float(np.median(J[fin])) if fin.any() else float("inf")
+    return {"n": int(len(J)), "seed": cfg.sweep_seed, "rtol": cfg.sweep_rtol, "median": med,
+            "max_over_median": float(J[fin].max() / med) if fin.any() else float("inf"),
+            "blown_up": int((~fin).sum()), "diverged": int((~fin).sum() + (J[fin] > cfg.sweep_factor * med).sum())}
 
 
 def _shutdown_workers() -> None:

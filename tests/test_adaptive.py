@@ -124,10 +124,12 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     out = tmp_path / "fit"
     args = ["fit", "-p", "lq", "--out", str(out), "--n", "4", "--jobs", "1", "--epochs", "5",
             "--later-epochs", "2", "--polish-epochs", "4", "--finetune-iters", "2", "--finetune-batch", "16",
-            "--n-test", "3"]
+            "--n-test", "3", "--n-sweep", "40"]
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output
     s = json.loads((out / "fit.json").read_text())
+    assert s["reference"]["converged"] and s["reference"]["checks"][0]["change_to_2N"] <= 1e-5
+    assert s["sweep"]["n"] == 40 and 0 <= s["sweep"]["diverged"] <= 40 and s["sweep"]["median"] > 0
     assert set(s["results"]) == {"fit", "zero", "lqr"} and s["results"]["lqr"]["mean"] == pytest.approx(1, abs=1e-6)
     assert s["results"]["fit"]["mean"] >= 1 - 1e-6 and s["cpu_seconds_this_run"] > 0
     assert (out / "report" / "report.md").exists() and (out / "adaptive" / "final.pt").exists()
@@ -135,3 +137,22 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output
     assert (out / "test.h5").stat().st_mtime_ns == mtime  # the finished test set is not solved again
+
+
+def test_fit_reference_intervals_double_until_converged(tmp_path):
+    """The test references' N doubles while J changes by more than ref_rtol between N and 2N,
+    at most max_doublings times, and says so when it never converged."""
+    from examples.vanderpol import VanDerPol
+    from learner.fit import FitConfig, _reference_intervals
+    from factory.options import SolverOptions
+
+    prob = VanDerPol()
+    N0 = SolverOptions().intervals(prob)
+    x = np.array([[2.0, -2.0]])
+    r = _reference_intervals(prob, x, FitConfig(ref_rtol=1e-13, max_doublings=1), str(tmp_path / "a.json"))
+    assert r["N"] == 2 * N0 and not r["converged"] and "NOT converged" in r["note"]
+    assert [c["N"] for c in r["checks"]] == [N0, 2 * N0]
+    loose = _reference_intervals(prob, x, FitConfig(ref_rtol=0.5), str(tmp_path / "b.json"))
+    assert loose["N"] == N0 and loose["converged"]
+    again = _reference_intervals(prob, x, FitConfig(ref_rtol=1e-13), str(tmp_path / "a.json"))
+    assert again == r  # cached for reruns
