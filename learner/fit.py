@@ -59,9 +59,9 @@ class FitConfig:
     grid: tuple | None = None
     epochs: int | None = None
     later_epochs: int | None = None
-    polish_epochs: int = 400
-    finetune_iters: int = 200
-    finetune_batch: int = 2048
+    polish_epochs: int = 200
+    finetune_iters: int = 120
+    finetune_batch: int = 512
     finetune_lr: float = 1e-4
     finetune_lr_final: float = 1e-5
     n_test: int = 300

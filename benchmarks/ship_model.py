@@ -1,0 +1,70 @@
+"""Copy a trained policy into ``models/`` and record it in ``models/manifest.json``.
+
+    python benchmarks/ship_model.py NAME --policy RUN/adaptive/final.pt --fit-json RUN/fit.json \
+        --command "oclearn fit -p examples.cartpole:CartPole --out RUN --jobs 2"
+
+The manifest entry holds the command that made the policy, its sha256, the software versions
+recorded in the checkpoint, the problem it was trained for, and (with ``--fit-json``) the
+test-set figures and seeds of that run. ``tests/test_models.py`` checks every entry.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+MODELS = os.path.join(ROOT, "models")
+MANIFEST = os.path.join(MODELS, "manifest.json")
+
+
+def sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("name", help="file stem under models/ (letters, digits, - and _)")
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--command", required=True, help="the command that made the policy")
+    ap.add_argument("--fit-json", help="fit.json of the run: test-set figures and seeds")
+    ap.add_argument("--note", default="")
+    a = ap.parse_args()
+    if not a.name.replace("-", "").replace("_", "").isalnum():
+        sys.exit(f"error: bad model name {a.name!r}")
+    from learner.policy import Policy
+
+    pi = Policy.load(a.policy)  # a loadable policy, or an error before anything is copied
+    os.makedirs(MODELS, exist_ok=True)
+    dst = os.path.join(MODELS, a.name + ".pt")
+    shutil.copyfile(a.policy, dst)
+    entry = {"file": a.name + ".pt", "sha256": sha256(dst), "command": a.command, "problem": pi.problem_desc,
+             "versions": getattr(pi, "versions", None), "note": a.note}
+    if a.fit_json:
+        with open(a.fit_json) as fh:
+            fit = json.load(fh)
+        cfg = fit.get("config", {})
+        entry.update(seeds={k: cfg.get(k) for k in ("seed", "test_seed", "sweep_seed")},
+                     test={k: fit["results"]["fit"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
+                     sweep=fit.get("sweep"), reference=fit.get("reference", {}).get("note"),
+                     cpu_seconds=fit.get("cpu_seconds_this_run"))
+    manifest = json.load(open(MANIFEST)) if os.path.isfile(MANIFEST) else {}
+    manifest[a.name] = entry
+    tmp = MANIFEST + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(dict(sorted(manifest.items())), fh, indent=1, default=str)
+        fh.write("\n")
+    os.replace(tmp, MANIFEST)
+    print(f"{dst}: sha256 {entry['sha256'][:16]}...; manifest updated")
+
+
+if __name__ == "__main__":
+    main()
