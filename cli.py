@@ -274,6 +274,8 @@ def generate(
     check_convergence: bool = typer.Option(_GO.check_convergence, "--check-convergence/--no-check-convergence",
                                            help="for a problem that declares no step: warn if J is not "
                                                 "converged in N on the first 3 states"),
+    gains: bool = typer.Option(_GO.gains, "--gains", help="also store the feedback gains K = du*/dx at every "
+                                                          "sample (dataset gain (rows, points, m, n))"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
     from factory.generate import ClusterLost, generate as _generate
@@ -284,7 +286,7 @@ def generate(
                        restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
     gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, dask_timeout=dask_timeout, warm=warm,
                    chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet,
-                   check_convergence=check_convergence).validate()
+                   check_convergence=check_convergence, gains=gains).validate()
     if n is not None and n <= 0:
         raise ValueError(f"--n must be >= 1, got {n}")
     if initial_states is None and n is None:

@@ -38,7 +38,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .files import DiskFull, atomic_write, is_disk_full
-from .layout import ALL_FIELDS, COMPRESSION, ROW_FIELDS, Dims, create_layout
+from .layout import COMPRESSION, REQUEST_FIELDS, Dims, create_layout
 
 #: Shards of one level merged into one of the next level.
 FANOUT = 16
@@ -101,7 +101,7 @@ class Part:
     level: int
 
     def count(self, name: str) -> int:
-        return self.rows if name in ROW_FIELDS else self.requested
+        return self.requested if name in REQUEST_FIELDS else self.rows
 
 
 def parts_to_json(parts: list[Part]) -> str:
@@ -136,7 +136,7 @@ def read_blocks(ds, rows_per_block: int | None = None) -> Iterator[np.ndarray]:
 
 def row_bytes(dims: Dims) -> int:
     """Uncompressed bytes of one row of every row dataset."""
-    return sum(int(np.prod(dims.tail(k), dtype=np.int64)) * dims.dtype(k).itemsize for k in ROW_FIELDS)
+    return sum(int(np.prod(dims.tail(k), dtype=np.int64)) * dims.dtype(k).itemsize for k in dims.row_fields)
 
 
 def write_file(path: str, attrs: dict, dims: Dims, fields: Iterable[tuple[str, np.ndarray]],
@@ -241,7 +241,7 @@ def write_master(path: str, attrs: dict, dims: Dims, parts: list[Part]) -> None:
         for k, v in attrs.items():
             f.attrs[k] = v
         f.attrs["parts"] = parts_to_json(parts)
-        for name in ALL_FIELDS:
+        for name in dims.fields:
             _virtual_dataset(f, name, dims, parts)
 
     with atomic_write(path, "trajectory file") as tmp:
@@ -279,7 +279,7 @@ def _verify_master(path: str, dims: Dims, parts: list[Part]) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     with surfaced_errors():
         with h5py.File(path, "r") as f:
-            for name in ALL_FIELDS:
+            for name in dims.fields:
                 total = sum(p.count(name) for p in parts)
                 if f[name].shape != (total,) + dims.tail(name):
                     raise CommitError(f"{path}: dataset {name!r} has shape {f[name].shape} after writing")

@@ -38,8 +38,9 @@ import numpy as np
 
 from . import commit as _commit
 from .files import check_output, write_text
-from .layout import ALL_FIELDS, FORMAT, FORMAT_VERSION, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION, Dims
-from .options import SolverOptions
+from .layout import (ALL_FIELDS, FORMAT, FORMAT_VERSION, OPTIONAL_FIELDS, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION,
+                     Dims, is_row_field)
+from .options import GenerateOptions, SolverOptions
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -144,7 +145,7 @@ def problem_attrs(problem) -> dict:
 #: Solver settings that only add a reported figure (not part of the solution), with the value
 #: meaning "off": a file written before the setting existed (format 1) lacks the key, and compares
 #: as if it had this value, so ``generate`` resumes it.
-REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop}
+REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop, "gains": GenerateOptions.gains}
 
 
 def _norm_setting(key, value):
@@ -277,8 +278,9 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
                  optional: Iterable[str] = ()) -> dict:
     """Read a whole trajectory file into memory, in one open, rows in ``index`` order.
 
-    Returns a dict with every row dataset (or only ``fields``, KeyError if one is missing, plus
-    those of ``optional`` the file has) as numpy arrays, the request datasets, ``"attrs"`` (root
+    Returns a dict with every required row dataset (or only ``fields``, KeyError if one is missing),
+    plus those of ``optional`` the file has (e.g. ``optional=["gain"]``, the feedback gains of a
+    file made with ``generate --gains``; large, so never read unless asked for) as numpy arrays, the request datasets, ``"attrs"`` (root
     attributes, JSON decoded), ``"status_names"`` ((N,) reason strings) and ``"problem"`` (the
     description dict, :func:`problem_description`).  Rows are sorted by ``index`` (stable), so
     the result does not depend on the order in which workers finished.
@@ -298,11 +300,11 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
                 out[k] = f[k][()]
         desc = problem_description(f.attrs)
     if order is not None:
-        out = {k: (v[order] if k in ROW_FIELDS else v) for k, v in out.items()}
+        out = {k: (v[order] if is_row_field(k) else v) for k, v in out.items()}
         status = status[order]
     if ok_only:
         keep = status == 0
-        out = {k: (v[keep] if k in ROW_FIELDS else v) for k, v in out.items()}
+        out = {k: (v[keep] if is_row_field(k) else v) for k, v in out.items()}
         status = status[keep]
     codes = {int(k): v for k, v in attrs.get("status_codes", {}).items()}
     out["status_names"] = np.array([codes.get(int(s), f"code{int(s)}") for s in status], dtype=object)
@@ -360,7 +362,7 @@ def check_file(path) -> FileCheck:
         missing = [k for k in ALL_FIELDS if k not in f]
         if missing:
             raise ValueError(f"{path}: dataset {missing[0]!r} is missing")
-        rows = {k: int(f[k].shape[0]) for k in ROW_FIELDS}
+        rows = {k: int(f[k].shape[0]) for k in [*ROW_FIELDS, *(k for k in OPTIONAL_FIELDS if k in f)]}
         if len(set(rows.values())) != 1:
             k = min(rows, key=lambda k: rows[k])
             raise ValueError(f"{path}: dataset {k!r} has {rows[k]} rows, others {max(rows.values())}")
@@ -456,7 +458,7 @@ class TrajectoryWriter:
     """
 
     def __init__(self, path, attrs: dict | None = None, K: int | None = None, n: int | None = None,
-                 m: int | None = None, min_interval: float = 1.0, lock: bool = True):
+                 m: int | None = None, min_interval: float = 1.0, lock: bool = True, optional: tuple = ()):
         self.path = check_output(path, "output")
         self.min_interval = float(min_interval)
         self._lock = _Lock(self.path).acquire() if lock else None
@@ -473,7 +475,10 @@ class TrajectoryWriter:
             if attrs is not None:
                 self._on_disk = False  # nothing on disk for this file yet
                 self.attrs = dict(attrs)
-                self.dims = Dims(int(K), int(n), int(m))
+                bad = [k for k in optional if k not in OPTIONAL_FIELDS]
+                if bad:
+                    raise ValueError(f"unknown optional dataset {bad[0]!r} (known: {', '.join(OPTIONAL_FIELDS)})")
+                self.dims = Dims(int(K), int(n), int(m), tuple(k for k in OPTIONAL_FIELDS if k in optional))
                 self._rows, self._requested_committed = 0, 0
                 self._indices: set[int] = set()
                 self._parts: list[_commit.Part] = []
@@ -482,7 +487,8 @@ class TrajectoryWriter:
                 self._on_disk = True
                 with open_dataset(self.path) as f:
                     self.attrs = {k: _py(v) for k, v in f.attrs.items() if k != "parts"}
-                    self.dims = Dims(int(f.attrs["points"]), int(f.attrs["n"]), int(f.attrs["m"]))
+                    self.dims = Dims(int(f.attrs["points"]), int(f.attrs["n"]), int(f.attrs["m"]),
+                                     tuple(k for k in OPTIONAL_FIELDS if k in f))
                     self._rows = int(f["index"].shape[0])
                     self._indices = set(int(i) for i in f["index"][()])
                     self._requested_committed = int(f["requested_x0"].shape[0])
@@ -591,7 +597,7 @@ class TrajectoryWriter:
         idx = np.asarray(rows["index"], dtype=np.int64).reshape(-1)
         B = len(idx)
         batch = {}
-        for name in ROW_FIELDS:
+        for name in self.dims.row_fields:
             tail, dt = self.dims.tail(name), self.dims.dtype(name)
             if name in rows:
                 arr = np.asarray(rows[name], dtype=dt).reshape((B,) + tail)
@@ -606,7 +612,7 @@ class TrajectoryWriter:
 
     def _pending_field(self, name: str) -> np.ndarray:
         tail, dt = self.dims.tail(name), self.dims.dtype(name)
-        if name in ROW_FIELDS:
+        if is_row_field(name):
             arrs = [b[name] for b in self._pending]
         else:
             arrs = [r[0] if name == "requested_x0" else r[1] for r in self._new_requests]
@@ -645,7 +651,7 @@ class TrajectoryWriter:
                 parts.append(_commit.Part(base, self._rows, self._requested_committed, _commit.BASE_LEVEL))
             name = self._new_part_name()
             _commit.write_file(self._shard_path(name), {}, self.dims,
-                               ((k, self._pending_field(k)) for k in ALL_FIELDS),
+                               ((k, self._pending_field(k)) for k in self.dims.fields),
                                data_bytes=B * _commit.row_bytes(self.dims) + Q * 8 * (self.n + 1),
                                compression=SHARD_COMPRESSION)
             parts.append(_commit.Part(name, B, Q, 0))
@@ -678,7 +684,7 @@ class TrajectoryWriter:
                 break
             name = self._new_part_name()
             _commit.write_file(self._shard_path(name), {}, self.dims,
-                               ((k, _commit.read_parts(root, tail, k, self.dims)) for k in ALL_FIELDS),
+                               ((k, _commit.read_parts(root, tail, k, self.dims)) for k in self.dims.fields),
                                data_bytes=sum(p.rows for p in tail) * _commit.row_bytes(self.dims),
                                disk_bytes=sum(os.path.getsize(os.path.join(root, p.file)) for p in tail),
                                compression=SHARD_COMPRESSION)
@@ -704,9 +710,9 @@ class TrajectoryWriter:
             order = np.argsort(index, kind="stable")
 
             def fields():
-                for k in ALL_FIELDS:
+                for k in self.dims.fields:
                     a = np.concatenate([_commit.read_parts(root, sources, k, self.dims), self._pending_field(k)])
-                    yield k, (a[order] if k in ROW_FIELDS else a)
+                    yield k, (a[order] if is_row_field(k) else a)
 
             B = sum(len(b["index"]) for b in self._pending)
             _commit.write_file(self.path, self._file_attrs(), self.dims, fields(),
@@ -898,7 +904,9 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
                                            for p, a in zip(inputs, metas)])
     attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
     attrs["requests"] = "[]"
-    w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"))
+    with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
+        optional = tuple(k for k in OPTIONAL_FIELDS if k in f)
+    w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"), optional=optional)
     try:
         seen: dict[str, int] = {}  # request hash -> start in the output
         for p, a in zip(inputs, metas):
@@ -929,7 +937,7 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
                         else:
                             first[int(i)] = r
                 if keep.any():
-                    rows = {k: f[k][()][keep] for k in ROW_FIELDS if k in f}
+                    rows = {k: f[k][()][keep] for k in w.dims.row_fields if k in f}
                     rows["index"] = new_idx[keep]
                     w.add_rows(rows)
         w.close()

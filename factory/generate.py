@@ -102,6 +102,7 @@ class ChunkSpec:
     warm: str
     warm_radius: float
     warm_max_iter: int
+    gains: bool = False
 
 
 def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Solution) -> dict:
@@ -112,6 +113,17 @@ def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Soluti
         res = sol.resample(K)
         row.update(J=sol.J, t=res["t"], x=res["x"], u=res["u"], lam=res["lam"], V=res["V"])
     return row
+
+
+def _add_gain(row: dict, prob: Problem, sol: Solution) -> None:
+    """The feedback gains at the row's sample times (from the solution's node grid; NaN if the
+    Riccati integration fails, the row stays ok)."""
+    from .gains import feedback_gains  # lazy: only runs with gains
+
+    try:
+        row["gain"] = feedback_gains(prob, sol.t, sol.x, sol.u, sol.lam, prob.T, at=row["t"])
+    except (RuntimeError, ValueError):
+        row["gain"] = np.full((len(row["t"]), prob.m, prob.n), np.nan)
 
 
 def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
@@ -140,6 +152,8 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
             sol = solve(prob, x0, t0=float(t0), options=opts, guesses=guesses,
                         guess_mode="fallback" if spec.warm == "off" else spec.warm)
             row = _row(idx, x0, t0, K, prob, sol)
+            if sol.success and spec.gains:
+                _add_gain(row, prob, sol)
             if sol.success:
                 solved.append((z, sol))
                 if len(solved) > 32:
@@ -279,7 +293,7 @@ def solver_settings(prob: Problem, opts: SolverOptions, gen: GenerateOptions) ->
     """Every setting that determines the solutions (the ``solver`` attribute)."""
     s = asdict(opts)
     s.update(intervals=opts.intervals(prob), warm_start=str(gen.warm), warm_radius=float(gen.warm_radius),
-             warm_max_iter=int(gen.warm_max_iter))
+             warm_max_iter=int(gen.warm_max_iter), gains=bool(gen.gains))
     return s
 
 
@@ -378,7 +392,7 @@ def _tasks(p: Plan, todo: list[int], chunk_size: int | None) -> list[list]:
 def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
     if p.mode == "new":
         w = ds.TrajectoryWriter(p.out, attrs=p.attrs, K=int(gen.points), n=p.prob.n, m=p.prob.m,
-                                min_interval=gen.flush_interval)
+                                min_interval=gen.flush_interval, optional=("gain",) if gen.gains else ())
     else:
         w = ds.TrajectoryWriter(p.out, min_interval=gen.flush_interval)
     try:
@@ -460,7 +474,7 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -
                 warn_if_unconverged(p.prob, opts, p.x0s[todo[:CHECK_STATES]], p.t0s[todo[:CHECK_STATES]])
             if todo:
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
-                                 float(gen.warm_radius), int(gen.warm_max_iter))
+                                 float(gen.warm_radius), int(gen.warm_max_iter), bool(gen.gains))
                 t_solve = time.perf_counter()
                 # closing(): on an error or an interrupt the pool / the cluster's futures are
                 # released now, not when the generator is garbage-collected
@@ -508,13 +522,13 @@ def _to_columns(rows: list[dict], writer, round_: int, origins: np.ndarray, star
         status.append(by_reason[reason])
     cols = {"status": np.array(status, dtype=np.int8)}
     for k in ("index", "x0", "t0", "t", "J", "x", "u", "lam", "V", "solve_time", "iterations", "defect",
-              "intervals", "method"):
+              "intervals", "method", *writer.dims.optional):
         vals = [r[k] for r in rows if k in r]
         if len(vals) == len(rows):
             cols[k] = np.array(vals)
         else:  # failed rows lack trajectories: fill
-            fill = ds.ROW_FIELDS[k][2]
-            shape = ds.ROW_FIELDS[k][1](writer.K, writer.n, writer.m)
+            fill = writer.dims.fill(k)
+            shape = writer.dims.tail(k)
             cols[k] = np.array([np.asarray(r[k]) if k in r else np.full(shape, fill) for r in rows])
     cols["round"] = np.full(len(rows), round_, dtype=np.int32)
     cols["origin"] = np.array([origins[int(r["index"]) - start] for r in rows], dtype=np.int64)

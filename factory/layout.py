@@ -42,25 +42,47 @@ REQUEST_FIELDS: dict[str, tuple[str, Callable[[int, int, int], tuple], Any]] = {
     "requested_t0": ("f8", lambda K, n, m: (), np.nan),
 }
 ALL_FIELDS = {**ROW_FIELDS, **REQUEST_FIELDS}
+#: optional row datasets: in a file made with them only (``generate --gains``), then for every row
+#: (fill value on failed rows); files without them stay valid.
+OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[int, int, int], tuple], Any]] = {
+    "gain": ("f8", lambda K, n, m: (K, m, n), np.nan),
+}
+_SPECS = {**ALL_FIELDS, **OPTIONAL_FIELDS}
+
+
+def is_row_field(name: str) -> bool:
+    """True for a row dataset (N rows), required or optional; False for a request dataset."""
+    return name in ROW_FIELDS or name in OPTIONAL_FIELDS
 
 
 @dataclass(frozen=True)
 class Dims:
-    """K samples per trajectory, n states, m controls."""
+    """K samples per trajectory, n states, m controls; ``optional``: the OPTIONAL_FIELDS the file has."""
 
     K: int
     n: int
     m: int
+    optional: tuple = ()
+
+    @property
+    def row_fields(self) -> list[str]:
+        """The row datasets of the file: the required ones, then its optional ones."""
+        return list(ROW_FIELDS) + [k for k in OPTIONAL_FIELDS if k in self.optional]
+
+    @property
+    def fields(self) -> list[str]:
+        """Every dataset of the file (row datasets, then request datasets)."""
+        return self.row_fields + list(REQUEST_FIELDS)
 
     def tail(self, name: str) -> tuple:
         """Trailing shape of one row of dataset ``name``."""
-        return tuple(ALL_FIELDS[name][1](self.K, self.n, self.m))
+        return tuple(_SPECS[name][1](self.K, self.n, self.m))
 
     def dtype(self, name: str) -> np.dtype:
-        return np.dtype(ALL_FIELDS[name][0])
+        return np.dtype(_SPECS[name][0])
 
     def fill(self, name: str):
-        return ALL_FIELDS[name][2]
+        return _SPECS[name][2]
 
 
 #: Compression of a finished file; shards (rewritten when the run finishes) use a faster level.
@@ -74,9 +96,9 @@ def create_layout(f, attrs: dict, dims: Dims, compression: tuple | None = COMPRE
     compression: (filter, level), or None for none."""
     for k, v in attrs.items():
         f.attrs[k] = v
-    for name in ALL_FIELDS:
+    for name in dims.fields:
         tail = dims.tail(name)
-        if name in ROW_FIELDS:
+        if is_row_field(name):
             rows = max(1, min(1024, (1 << 17) // (8 * max(1, int(np.prod(tail))))))  # ~128 KiB chunks
         else:
             rows = 1024

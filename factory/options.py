@@ -169,6 +169,8 @@ class GenerateOptions:
         the first few requested states at N and 2N before the run and warn (one stderr line naming
         the N to use) if J is not converged (:func:`factory.defaults.convergence_check`); the rows
         written are the same either way.
+    gains: also store the neighbouring-optimal feedback gains K = du*/dx at every sample (dataset
+        ``gain`` (N, K, m, n); :func:`factory.gains.feedback_gains`); part of the file's settings.
     """
 
     points: int = DEFAULT_POINTS
@@ -185,6 +187,7 @@ class GenerateOptions:
     overwrite: bool = False
     append: bool = False
     check_convergence: bool = True
+    gains: bool = False
 
     def validate(self) -> "GenerateOptions":
         """Raise ValueError (one line naming the option) on a bad setting; return self."""
@@ -200,6 +203,8 @@ class GenerateOptions:
         _pos("dask_timeout", self.dask_timeout)
         if not isinstance(self.check_convergence, bool):
             raise ValueError(f"check_convergence must be true or false, got {self.check_convergence!r}")
+        if not isinstance(self.gains, bool):
+            raise ValueError(f"gains must be true or false, got {self.gains!r}")
         if self.overwrite and self.append:
             raise ValueError("overwrite and append exclude each other")
         if self.backend == "loky" and self.scheduler is not None:
