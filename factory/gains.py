@@ -16,17 +16,22 @@ K = -R^{-1} B^T P_lq.
 
 Control bounds: a component of u within ``bound_tol`` (relative to the bound width) of a bound
 at a sample is saturated there: it is removed from the free set, its gain row is exactly 0, and
-the Riccati correction term uses only the free components' block of H_uu (the saturated ones are
-fixed controls to first order).  Between two samples with different free sets, the left
-sample's set holds on the left half of the interval and the right one's on the right half.
+the Riccati correction term uses only the free components' block of H_uu (saturated controls are
+fixed to first order).  Between two samples with different free sets the switch is placed where
+the unconstrained minimiser of H (u - H_uu^{-1} H_u), interpolated linearly, crosses the bound,
+and becomes a point of the integration grid.  Right at a junction the gain jumps (to 0 on the
+saturated side); finite differences of re-solved problems are ill-posed there.
 
 Numerics: every derivative (f_x, f_u, H_x, H_xx, H_ux, H_uu, M_xx) is built once per problem
-with CasADi from the problem's own f, L, M.  x, u and lambda are interpolated between the given
-samples by cubic Hermite polynomials whose slopes come from the canonical equations
-(x' = f, lambda' = -H_x, and u' from differentiating H_u = 0 on the free components, 0 on the
-saturated ones), which is O(dt^4) accurate and, unlike a spline, exact on saturated arcs.  The
-Riccati ODE is integrated backward, interval by interval, by CVODES (Adams, rtol 1e-10) inside
-one compiled CasADi ``mapaccum``; the gains at the samples come from one mapped CasADi call.
+with CasADi from the problem's own f, L, M and evaluated on all grid points in one mapped call
+(only the structural nonzeros cross over to numpy).  The Riccati equation is integrated in its
+linear Hamiltonian form, d/dt [X; Y] = Z(t) [X; Y] with P = Y X^{-1}, backward over every grid
+interval by one 4th-order Magnus step, exp of (h/2)(Z1 + Z2) + (sqrt(3) h^2 / 12)[Z2, Z1] with
+Z at the two Gauss points (the derivative matrices there from a cubic spline through the grid
+points): exact for the LQ problem, and stable however fast the closed loop is.  Output times
+that are not samples are added to the grid, their (x, u, lambda) from cubic Hermite polynomials
+with slopes from the canonical equations (x' = f, lambda' = -H_x, u' from d/dt H_u = 0 on the
+free components).
 """
 from __future__ import annotations
 
@@ -53,7 +58,7 @@ class _Functions:
 
     n: int
     m: int
-    point: ca.Function   # (x, u, lam, mask) -> (xdot, lamdot, udot)
+    point: ca.Function   # (x, u, lam, mask) -> (xdot, lamdot, udot, unconstrained argmin_u H)
     coef: ca.Function    # (x, u, lam) -> the structural nonzeros of fx, fu, Hxx, Hux, Huu (one column)
     Mxx: ca.Function     # x -> (n, n)
     layout: tuple        # per matrix: (name, shape, row indices, column indices) of its nonzeros
@@ -83,6 +88,7 @@ def _functions(problem: Problem) -> _Functions:
             "Hux": ca.jacobian(Hu, x), "Huu": ca.jacobian(Hu, u)}
     # d/dt H_u = 0 on the free components: Hux xdot + Huu udot + fu^T lamdot = 0 (udot = 0 where saturated)
     udot = -_masked_solve_sx(mats["Huu"], ca.diag(mask), mats["Hux"] @ f - mats["fu"].T @ Hx)
+    unc = u - ca.solve(mats["Huu"], Hu)  # the unconstrained minimiser of H (exact for H quadratic in u)
     layout, nz = [], []
     for name, e in mats.items():  # only the structural nonzeros cross over to numpy (CasADi -> numpy is slow)
         sp = e.sparsity()
@@ -90,7 +96,7 @@ def _functions(problem: Problem) -> _Functions:
         layout.append((name, e.shape, np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)))
         nz.append(e.nz[:] if e.nnz() else ca.SX(0, 1))
     fns = _Functions(n, m,
-                     point=ca.Function("gain_point", [x, u, lam, mask], [f, -Hx, udot]),
+                     point=ca.Function("gain_point", [x, u, lam, mask], [f, -Hx, udot, unc]),
                      coef=ca.Function("gain_coef", [x, u, lam], [ca.vertcat(*nz)]),
                      Mxx=ca.Function("gain_Mxx", [x], [ca.densify(ca.hessian(problem.M(x), x)[0])]),
                      layout=tuple(layout), maps={})
@@ -195,7 +201,7 @@ def _hermite(t: np.ndarray, z: np.ndarray, dz: np.ndarray, tq: np.ndarray) -> np
 def _slopes(fns: _Functions, z: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(x', u', lambda') from the canonical equations at the points z (K, 2n+m) -> (K, 2n+m)."""
     n, m = fns.n, fns.m
-    xd, ld, ud = _mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T, mask.T)
+    xd, ld, ud, _ = _mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T, mask.T)
     return np.hstack([np.asarray(xd).T, np.asarray(ud).T, np.asarray(ld).T])
 
 
@@ -250,25 +256,33 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
         mask = np.vstack([mask, free_mask(problem, zx[:, n:n + m], bound_tol)])[order]
     G = len(tg)
     nz = _nonzeros(fns, z)  # (G, nnz) the derivative matrices on the grid
-    # one 4th-order Magnus step per interval: the Hamiltonian at its two Gauss points, from a
-    # cubic spline of the derivative matrices; the left point uses the left sample's free set,
-    # the right point the right one's (a switch of the free set falls on the interval's middle)
-    h = np.diff(tg)  # (G-1,)
+    spline = CubicSpline(tg, nz, axis=0)
+    # where the free set changes between two samples, the switch time of each component
+    # (tsw (G-1, m); the middle where nothing changes) becomes a grid point of its own
+    tsw = np.repeat((0.5 * (tg[:-1] + tg[1:]))[:, None], m, axis=1)
+    changed = mask[:-1] != mask[1:]  # (G-1, m)
+    if changed.any():
+        tsw = _switch_times(problem, fns, tg, z, mask, changed, tsw, bound_tol)
+    tf = np.union1d(tg, tsw[changed])  # (F,) the integration grid
+    F = len(tf)
+    # one 4th-order Magnus step per grid interval: the Hamiltonian at its two Gauss points, from a
+    # cubic spline of the derivative matrices, with the free set of the side of the switch it lies on
+    h = np.diff(tf)  # (F-1,)
     c = np.array([0.5 - np.sqrt(3.0) / 6.0, 0.5 + np.sqrt(3.0) / 6.0])
-    tq = (tg[:-1, None] + h[:, None] * c[None, :]).reshape(-1)  # (2 (G-1),)
-    nzq = CubicSpline(tg, nz, axis=0)(tq)
-    mq = np.stack([mask[:-1], mask[1:]], axis=1).reshape(-1, m)
-    Z = _hamiltonian(*_matrices(fns, nzq, mq)).reshape(G - 1, 2, 2 * n, 2 * n)
+    tq = (tf[:-1, None] + h[:, None] * c[None, :]).reshape(-1)  # (2 (F-1),)
+    kq = np.clip(np.searchsorted(tg, tq, side="right") - 1, 0, G - 2)
+    mq = np.where(tq[:, None] < tsw[kq], mask[kq], mask[kq + 1])
+    Z = _hamiltonian(*_matrices(fns, spline(tq), mq)).reshape(F - 1, 2, 2 * n, 2 * n)
     Z1, Z2 = Z[:, 0], Z[:, 1]
     hh = h[:, None, None]
     Omega = 0.5 * hh * (Z1 + Z2) + (np.sqrt(3.0) / 12.0) * hh * hh * (Z2 @ Z1 - Z1 @ Z2)
     Phi = _expm(-Omega)  # backward over each interval: [X; Y](t_k) = Phi_k [X; Y](t_k+1)
     P = np.asarray(fns.Mxx(x[-1]))
-    Ps = np.empty((G, n, n))
+    Ps = np.empty((F, n, n))
     Ps[-1] = P
     P11, P12, P21, P22 = Phi[:, :n, :n], Phi[:, :n, n:], Phi[:, n:, :n], Phi[:, n:, n:]
     with np.errstate(all="ignore"):
-        for k in range(G - 2, -1, -1):
+        for k in range(F - 2, -1, -1):
             X = P11[k] + P12[k] @ P
             Y = P21[k] + P22[k] @ P
             sol = dgesv(X.T, Y.T)  # (LAPACK directly: this loop is a large part of the cost)
@@ -279,8 +293,29 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
             Ps[k] = P
     if not np.all(np.isfinite(Ps)):
         raise RuntimeError("the Riccati integration broke down (non-finite P)")
+    Ps = Ps[np.searchsorted(tf, tg)]  # (G, n, n) at the samples
     fx, fu, Hxx, Hux, W = _matrices(fns, nz, mask)
     Kg = -W @ (Hux + fu.transpose(0, 2, 1) @ Ps)  # (G, m, n)
     Kg = np.where(mask[:, :, None] > 0, Kg, 0.0)  # saturated rows exactly 0
     idx = np.abs(tg[None, :] - at[:, None]).argmin(axis=1)
     return np.ascontiguousarray(Kg[idx])
+
+
+def _switch_times(problem: Problem, fns: _Functions, tg, z, mask, changed, tsw, bound_tol) -> np.ndarray:
+    """Switch times (G-1, m) of the components whose free set changes on an interval: where the
+    unconstrained minimiser of H (u - H_uu^{-1} H_u, exact for H quadratic in u), interpolated
+    linearly between the two samples, crosses the bound the saturated sample sits at (the middle
+    if it does not); strictly inside the interval."""
+    n, m = fns.n, fns.m
+    unc = np.asarray(_mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T, mask.T)[3]).T
+    lb = np.full(m, -np.inf) if problem.u_lb is None else np.asarray(problem.u_lb, float)
+    ub = np.full(m, np.inf) if problem.u_ub is None else np.asarray(problem.u_ub, float)
+    u = z[:, n:n + m]
+    tsw = tsw.copy()
+    for k, i in zip(*np.nonzero(changed)):
+        ks = k if mask[k, i] == 0 else k + 1  # the saturated sample
+        b = lb[i] if abs(u[ks, i] - lb[i]) <= abs(u[ks, i] - ub[i]) else ub[i]
+        gL, gR = unc[k, i] - b, unc[k + 1, i] - b
+        s = gL / (gL - gR) if np.isfinite(gL) and np.isfinite(gR) and gL * gR < 0 else 0.5
+        tsw[k, i] = tg[k] + float(np.clip(s, 0.01, 0.99)) * (tg[k + 1] - tg[k])
+    return tsw

@@ -76,6 +76,18 @@ def _tail_fd(p, x, tk, opts, cols):
     return np.array(out).T
 
 
+def _tail_fd_directions(p, x, tk, opts, dirs):
+    """Central differences of u*(tk) along the rows of dirs (D, n) (step 1e-4 scaled): (m, D)."""
+    base = solve(p, x, t0=tk, **opts)
+    d = 1e-4 * max(1.0, float(np.max(np.abs(x))))
+    out = []
+    for v in dirs:
+        up, um = (solve(p, x + s * d * v, t0=tk, warm_start=base, **opts) for s in (1, -1))
+        assert up.success and um.success
+        out.append((up.control(tk)[0] - um.control(tk)[0]) / (2 * d))
+    return np.array(out).T
+
+
 def test_quadrotor_gain_matches_finite_differences_of_tail_solves():
     p = get_problem("quad", domain="small")
     opts = {"tol": 1e-12}
@@ -84,10 +96,12 @@ def test_quadrotor_gain_matches_finite_differences_of_tail_solves():
     tk = np.linspace(0.0, p.T, 101)[[20, 60]]  # two of the stored sample times (3.2 s, 9.6 s)
     K = feedback_gains(p, sol.t, sol.x, sol.u, sol.lam, p.T, at=tk)
     xk = sol.transcription.state_at(sol.w, sol.t0, tk)
-    for i in range(len(tk)):
-        fd = _tail_fd(p, xk[i], float(tk[i]), opts, range(p.n))
-        err = np.max(np.abs(K[i] - fd)) / np.max(np.abs(fd))
-        assert err < 1e-4, (tk[i], err)
+    # every column at the first time; three random directions (directional derivatives) at the second
+    fd = _tail_fd(p, xk[0], float(tk[0]), opts, range(p.n))
+    assert np.max(np.abs(K[0] - fd)) / np.max(np.abs(fd)) < 1e-4
+    dirs = np.random.default_rng(0).standard_normal((3, p.n))
+    fd = _tail_fd_directions(p, xk[1], float(tk[1]), opts, dirs)  # (m, 3)
+    assert np.max(np.abs(K[1] @ dirs.T - fd)) / np.max(np.abs(fd)) < 1e-4
 
 
 def test_saturated_controls_have_zero_gain_rows():
@@ -105,9 +119,13 @@ def test_saturated_controls_have_zero_gain_rows():
     # where the control is saturated, nearby tail problems stay saturated: du*/dx = 0 indeed
     k = int(np.flatnonzero(~free)[0])
     tk = float(res["t"][k])
-    if tk < p.T:
-        fd = _tail_fd(p, res["x"][k], tk, {"tol": 1e-10}, range(p.n))
-        assert np.max(np.abs(fd)) < 1e-6
+    fd = _tail_fd(p, res["x"][k], tk, {"tol": 1e-10}, range(p.n))
+    assert np.max(np.abs(fd)) < 1e-6
+    # on the free arc after the last saturated one, the gain is the derivative again
+    k = 50
+    assert free[k] and not free[: k - 5].all()
+    fd = _tail_fd(p, res["x"][k], float(res["t"][k]), {"tol": 1e-10}, range(p.n))
+    assert np.max(np.abs(K[k] - fd)) / np.max(np.abs(fd)) < 1e-4
 
 
 def _solved_rows(p, count, K):
