@@ -12,7 +12,7 @@ row datasets (N rows, one per solved initial state, ok or failed; in ``index`` o
     ``x0 (N, n)``, ``t0 (N,)``, ``J (N,)``, ``status (N,)`` int8, ``t (N, K)``, ``x (N, K, n)``,
     ``u (N, K, m)``, ``lam (N, K, n)``, ``V (N, K)``, ``solve_time (N,)``, ``iterations (N,)``,
     ``defect (N,)``, ``round (N,)``, ``origin (N,)``, ``index (N,)``, ``intervals (N,)``,
-    ``method (N,)``.
+    ``method (N,)``; optional (files made with ``generate --gains`` only): ``gain (N, K, m, n)``.
 request datasets (R rows, every initial state ever requested, in order)
     ``requested_x0 (R, n)``, ``requested_t0 (R,)``; row ``i`` solved ``requested_x0[index[i]]``.
 

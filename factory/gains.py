@@ -28,10 +28,13 @@ with CasADi from the problem's own f, L, M and evaluated on all grid points in o
 linear Hamiltonian form, d/dt [X; Y] = Z(t) [X; Y] with P = Y X^{-1}, backward over every grid
 interval by one 4th-order Magnus step, exp of (h/2)(Z1 + Z2) + (sqrt(3) h^2 / 12)[Z2, Z1] with
 Z at the two Gauss points (the derivative matrices there from a cubic spline through the grid
-points): exact for the LQ problem, and stable however fast the closed loop is.  Output times
-that are not samples are added to the grid, their (x, u, lambda) from cubic Hermite polynomials
-with slopes from the canonical equations (x' = f, lambda' = -H_x, u' from d/dt H_u = 0 on the
-free components).
+points): exact for the LQ problem, and stable however fast the closed loop is.  At output
+times between samples, P comes from one more Magnus step from the next grid point, and
+(x, u, lambda) from cubic Hermite polynomials with slopes from the canonical equations
+(x' = f, lambda' = -H_x, u' from d/dt H_u = 0 on the free components).  ``generate --gains``
+passes the solution's node grid (where lambda is the collocation's own costate estimate) and
+asks for the K output times: the stored ``lam`` samples are linearly interpolated between nodes,
+so gains computed from a file's samples are less accurate (up to ~2e-4 relative on the quadrotor).
 """
 from __future__ import annotations
 
@@ -243,43 +246,37 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
     fns = _functions(problem)
     z = np.hstack([x, u, lam])  # (K0, q)
     mask = free_mask(problem, u, bound_tol)
-    # the grid: the samples and the output times (Hermite-interpolated where new)
     near = np.abs(at[:, None] - t[None, :]) <= span  # (A, K0)
-    extra = np.unique(at[~near.any(axis=1)])
-    tg = t
-    if extra.size:
-        zx = _hermite(t, z, _slopes(fns, z, mask), extra)
-        zx[:, n:n + m] = problem.saturate(zx[:, n:n + m])
-        order = np.argsort(np.concatenate([t, extra]), kind="stable")
-        tg = np.concatenate([t, extra])[order]
-        z = np.vstack([z, zx])[order]
-        mask = np.vstack([mask, free_mask(problem, zx[:, n:n + m], bound_tol)])[order]
-    G = len(tg)
-    nz = _nonzeros(fns, z)  # (G, nnz) the derivative matrices on the grid
-    spline = CubicSpline(tg, nz, axis=0)
+    G = K0
+    nz = _nonzeros(fns, z)  # (G, nnz) the derivative matrices at the samples
+    spline = CubicSpline(t, nz, axis=0)
     # where the free set changes between two samples, the switch time of each component
     # (tsw (G-1, m); the middle where nothing changes) becomes a grid point of its own
-    tsw = np.repeat((0.5 * (tg[:-1] + tg[1:]))[:, None], m, axis=1)
+    tsw = np.repeat((0.5 * (t[:-1] + t[1:]))[:, None], m, axis=1)
     changed = mask[:-1] != mask[1:]  # (G-1, m)
     if changed.any():
-        tsw = _switch_times(problem, fns, tg, z, mask, changed, tsw, bound_tol)
-    tf = np.union1d(tg, tsw[changed])  # (F,) the integration grid
+        tsw = _switch_times(problem, fns, t, z, mask, changed, tsw)
+    tf = np.union1d(t, tsw[changed])  # (F,) the integration grid
     F = len(tf)
-    # one 4th-order Magnus step per grid interval: the Hamiltonian at its two Gauss points, from a
-    # cubic spline of the derivative matrices, with the free set of the side of the switch it lies on
-    h = np.diff(tf)  # (F-1,)
-    c = np.array([0.5 - np.sqrt(3.0) / 6.0, 0.5 + np.sqrt(3.0) / 6.0])
-    tq = (tf[:-1, None] + h[:, None] * c[None, :]).reshape(-1)  # (2 (F-1),)
-    kq = np.clip(np.searchsorted(tg, tq, side="right") - 1, 0, G - 2)
-    mq = np.where(tq[:, None] < tsw[kq], mask[kq], mask[kq + 1])
-    Z = _hamiltonian(*_matrices(fns, spline(tq), mq)).reshape(F - 1, 2, 2 * n, 2 * n)
-    Z1, Z2 = Z[:, 0], Z[:, 1]
-    hh = h[:, None, None]
-    Omega = 0.5 * hh * (Z1 + Z2) + (np.sqrt(3.0) / 12.0) * hh * hh * (Z2 @ Z1 - Z1 @ Z2)
-    Phi = _expm(-Omega)  # backward over each interval: [X; Y](t_k) = Phi_k [X; Y](t_k+1)
+
+    def transitions(tl, tr):
+        """Backward transition matrices (B, 2n, 2n) over [tl, tr] (no switch inside): one 4th-order
+        Magnus step, the Hamiltonian at the two Gauss points from the spline of the derivative
+        matrices, with the free set of the side of the switch it lies on."""
+        h = tr - tl
+        c = np.array([0.5 - np.sqrt(3.0) / 6.0, 0.5 + np.sqrt(3.0) / 6.0])
+        tq = (tl[:, None] + h[:, None] * c[None, :]).reshape(-1)
+        kq = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, G - 2)
+        mq = np.where(tq[:, None] < tsw[kq], mask[kq], mask[kq + 1])
+        Z = _hamiltonian(*_matrices(fns, spline(tq), mq)).reshape(len(h), 2, 2 * n, 2 * n)
+        Z1, Z2 = Z[:, 0], Z[:, 1]
+        hh = h[:, None, None]
+        return _expm(-(0.5 * hh * (Z1 + Z2) + (np.sqrt(3.0) / 12.0) * hh * hh * (Z2 @ Z1 - Z1 @ Z2)))
+
+    Phi = transitions(tf[:-1], tf[1:])  # [X; Y](tf_k) = Phi_k [X; Y](tf_k+1)
     P = np.asarray(fns.Mxx(x[-1]))
-    Ps = np.empty((F, n, n))
-    Ps[-1] = P
+    Pf = np.empty((F, n, n))
+    Pf[-1] = P
     P11, P12, P21, P22 = Phi[:, :n, :n], Phi[:, :n, n:], Phi[:, n:, :n], Phi[:, n:, n:]
     with np.errstate(all="ignore"):
         for k in range(F - 2, -1, -1):
@@ -290,18 +287,37 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
                 raise RuntimeError("the Riccati integration broke down (singular X in P = Y X^-1)")
             P = sol[2].T
             P = 0.5 * (P + P.T)
-            Ps[k] = P
-    if not np.all(np.isfinite(Ps)):
+            Pf[k] = P
+    if not np.all(np.isfinite(Pf)):
         raise RuntimeError("the Riccati integration broke down (non-finite P)")
-    Ps = Ps[np.searchsorted(tf, tg)]  # (G, n, n) at the samples
     fx, fu, Hxx, Hux, W = _matrices(fns, nz, mask)
+    Ps = Pf[np.searchsorted(tf, t)]  # (G, n, n) at the samples
     Kg = -W @ (Hux + fu.transpose(0, 2, 1) @ Ps)  # (G, m, n)
     Kg = np.where(mask[:, :, None] > 0, Kg, 0.0)  # saturated rows exactly 0
-    idx = np.abs(tg[None, :] - at[:, None]).argmin(axis=1)
-    return np.ascontiguousarray(Kg[idx])
+    out = np.empty((len(at), m, n))
+    on = near.any(axis=1)
+    out[on] = Kg[near[on].argmax(axis=1)]
+    if not on.all():  # output times between samples: one Magnus step from the next grid point
+        te = at[~on]
+        ze = _hermite(t, z, _slopes(fns, z, mask), te)
+        ze[:, n:n + m] = problem.saturate(ze[:, n:n + m])
+        me = free_mask(problem, ze[:, n:n + m], bound_tol)
+        j = np.clip(np.searchsorted(tf, te, side="right") - 1, 0, F - 2)
+        Fe = transitions(te, tf[j + 1])
+        Pn = Pf[j + 1]
+        X = Fe[:, :n, :n] + Fe[:, :n, n:] @ Pn
+        Y = Fe[:, n:, :n] + Fe[:, n:, n:] @ Pn
+        Pe = np.linalg.solve(X.transpose(0, 2, 1), Y.transpose(0, 2, 1)).transpose(0, 2, 1)
+        Pe = 0.5 * (Pe + Pe.transpose(0, 2, 1))
+        fx, fu, Hxx, Hux, W = _matrices(fns, _nonzeros(fns, ze), me)
+        Ke = -W @ (Hux + fu.transpose(0, 2, 1) @ Pe)
+        out[~on] = np.where(me[:, :, None] > 0, Ke, 0.0)
+    if not np.all(np.isfinite(out)):
+        raise RuntimeError("the Riccati integration broke down (non-finite gains)")
+    return out
 
 
-def _switch_times(problem: Problem, fns: _Functions, tg, z, mask, changed, tsw, bound_tol) -> np.ndarray:
+def _switch_times(problem: Problem, fns: _Functions, tg, z, mask, changed, tsw) -> np.ndarray:
     """Switch times (G-1, m) of the components whose free set changes on an interval: where the
     unconstrained minimiser of H (u - H_uu^{-1} H_u, exact for H quadratic in u), interpolated
     linearly between the two samples, crosses the bound the saturated sample sits at (the middle

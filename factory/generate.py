@@ -94,7 +94,7 @@ def _method_code(method: str) -> int:
 @dataclass(frozen=True)
 class ChunkSpec:
     """What a worker needs (JSON-able, small): the problem description, the solver options,
-    K, and the warm-start settings."""
+    K, the warm-start settings and whether to compute feedback gains."""
 
     problem: str
     options: dict
