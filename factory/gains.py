@@ -29,9 +29,8 @@ linear Hamiltonian form, d/dt [X; Y] = Z(t) [X; Y] with P = Y X^{-1}, backward o
 interval by one 4th-order Magnus step, exp of (h/2)(Z1 + Z2) + (sqrt(3) h^2 / 12)[Z2, Z1] with
 Z at the two Gauss points (the derivative matrices there from a cubic spline through the grid
 points): exact for the LQ problem, and stable however fast the closed loop is.  At output
-times between samples, P comes from one more Magnus step from the next grid point, and
-(x, u, lambda) from cubic Hermite polynomials with slopes from the canonical equations
-(x' = f, lambda' = -H_x, u' from d/dt H_u = 0 on the free components).  ``generate --gains``
+times between samples, P comes from one more Magnus step from the next grid point and the
+derivative matrices from the same spline.  ``generate --gains``
 passes the solution's node grid (where lambda is the collocation's own costate estimate) and
 asks for the K output times: the stored ``lam`` samples are linearly interpolated between nodes,
 so gains computed from a file's samples are less accurate (up to ~2e-4 relative on the quadrotor).
@@ -61,7 +60,7 @@ class _Functions:
 
     n: int
     m: int
-    point: ca.Function   # (x, u, lam, mask) -> (xdot, lamdot, udot, unconstrained argmin_u H)
+    point: ca.Function   # (x, u, lam) -> the unconstrained argmin_u H (one Newton step)
     coef: ca.Function    # (x, u, lam) -> the structural nonzeros of fx, fu, Hxx, Hux, Huu (one column)
     Mxx: ca.Function     # x -> (n, n)
     layout: tuple        # per matrix: (name, shape, row indices, column indices) of its nonzeros
@@ -71,26 +70,17 @@ class _Functions:
 _CACHE: dict[str, _Functions] = {}
 
 
-def _masked_solve_sx(Huu, D, S):
-    """D (D Huu D + I - D)^{-1} D S (CasADi): the free block's H_uu^{-1} applied to S's free rows,
-    zero rows for the saturated components.  D = diag(mask) with mask in {0, 1}."""
-    m = Huu.shape[0]
-    return D @ ca.solve(D @ Huu @ D + ca.DM.eye(m) - D, D @ S)
-
-
 def _functions(problem: Problem) -> _Functions:
     key = problem.key()
     if key in _CACHE:
         return _CACHE[key]
     n, m = int(problem.n), int(problem.m)
-    x, u, lam, mask = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("lam", n), ca.SX.sym("mask", m)
+    x, u, lam = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("lam", n)
     f = problem.f(x, u)
     H = problem.L(x, u) + ca.dot(lam, f)
     Hx, Hu = ca.gradient(H, x), ca.gradient(H, u)
     mats = {"fx": ca.jacobian(f, x), "fu": ca.jacobian(f, u), "Hxx": ca.jacobian(Hx, x),
             "Hux": ca.jacobian(Hu, x), "Huu": ca.jacobian(Hu, u)}
-    # d/dt H_u = 0 on the free components: Hux xdot + Huu udot + fu^T lamdot = 0 (udot = 0 where saturated)
-    udot = -_masked_solve_sx(mats["Huu"], ca.diag(mask), mats["Hux"] @ f - mats["fu"].T @ Hx)
     unc = u - ca.solve(mats["Huu"], Hu)  # the unconstrained minimiser of H (exact for H quadratic in u)
     layout, nz = [], []
     for name, e in mats.items():  # only the structural nonzeros cross over to numpy (CasADi -> numpy is slow)
@@ -99,7 +89,7 @@ def _functions(problem: Problem) -> _Functions:
         layout.append((name, e.shape, np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)))
         nz.append(e.nz[:] if e.nnz() else ca.SX(0, 1))
     fns = _Functions(n, m,
-                     point=ca.Function("gain_point", [x, u, lam, mask], [f, -Hx, udot, unc]),
+                     point=ca.Function("gain_point", [x, u, lam], [unc]),
                      coef=ca.Function("gain_coef", [x, u, lam], [ca.vertcat(*nz)]),
                      Mxx=ca.Function("gain_Mxx", [x], [ca.densify(ca.hessian(problem.M(x), x)[0])]),
                      layout=tuple(layout), maps={})
@@ -190,24 +180,6 @@ def free_mask(problem: Problem, u: np.ndarray, bound_tol: float = DEFAULT_BOUND_
     return (~sat).astype(float)
 
 
-def _hermite(t: np.ndarray, z: np.ndarray, dz: np.ndarray, tq: np.ndarray) -> np.ndarray:
-    """Cubic Hermite interpolation of z (K, q) with slopes dz (K, q) at times tq (Q,) -> (Q, q)."""
-    k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 2)
-    h = t[k + 1] - t[k]
-    s = ((tq - t[k]) / h)[:, None]
-    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-    hh = h[:, None]
-    return h00 * z[k] + h10 * hh * dz[k] + h01 * z[k + 1] + h11 * hh * dz[k + 1]
-
-
-def _slopes(fns: _Functions, z: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """(x', u', lambda') from the canonical equations at the points z (K, 2n+m) -> (K, 2n+m)."""
-    n, m = fns.n, fns.m
-    xd, ld, ud, _ = _mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T, mask.T)
-    return np.hstack([np.asarray(xd).T, np.asarray(ud).T, np.asarray(ld).T])
-
-
 def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
                    bound_tol: float = DEFAULT_BOUND_TOL) -> np.ndarray:
     """The neighbouring-optimal feedback gains K = du*/dx along one optimal trajectory.
@@ -216,9 +188,8 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
     ``t_final`` (the horizon's end T, where P = M_xx).  x: (K, n) states, u: (K, m) controls,
     lam: (K, n) costates dV/dx at t (the convention of the stored ``lam``; e.g. a
     :class:`factory.collocation.Solution`'s node grid ``sol.t, sol.x, sol.u, sol.lam``, or the
-    samples of a trajectory file).  at: (A,) output times in [t[0], t_final] (default: t); the
-    trajectory there is the Hermite interpolant of the samples (slopes from the canonical
-    equations).  bound_tol: see :func:`free_mask`.
+    samples of a trajectory file).  at: (A,) output times in [t[0], t_final] (default: t).
+    bound_tol: see :func:`free_mask`.
     Returns K (A, m, n) [control unit / state unit]: u ~ u*(t) + K(t) (x - x*(t)); rows of
     saturated components are exactly 0.  ValueError on malformed input; RuntimeError when the
     Riccati integration breaks down (non-finite P).
@@ -297,11 +268,10 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
     out = np.empty((len(at), m, n))
     on = near.any(axis=1)
     out[on] = Kg[near[on].argmax(axis=1)]
-    if not on.all():  # output times between samples: one Magnus step from the next grid point
-        te = at[~on]
-        ze = _hermite(t, z, _slopes(fns, z, mask), te)
-        ze[:, n:n + m] = problem.saturate(ze[:, n:n + m])
-        me = free_mask(problem, ze[:, n:n + m], bound_tol)
+    if not on.all():  # output times between samples: one Magnus step from the next grid point; the
+        te = at[~on]  # derivative matrices there from the spline, the free set by the switch rule
+        ke = np.clip(np.searchsorted(t, te, side="right") - 1, 0, G - 2)
+        me = np.where(te[:, None] < tsw[ke], mask[ke], mask[ke + 1])
         j = np.clip(np.searchsorted(tf, te, side="right") - 1, 0, F - 2)
         Fe = transitions(te, tf[j + 1])
         Pn = Pf[j + 1]
@@ -309,7 +279,7 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
         Y = Fe[:, n:, :n] + Fe[:, n:, n:] @ Pn
         Pe = np.linalg.solve(X.transpose(0, 2, 1), Y.transpose(0, 2, 1)).transpose(0, 2, 1)
         Pe = 0.5 * (Pe + Pe.transpose(0, 2, 1))
-        fx, fu, Hxx, Hux, W = _matrices(fns, _nonzeros(fns, ze), me)
+        fx, fu, Hxx, Hux, W = _matrices(fns, spline(te), me)
         Ke = -W @ (Hux + fu.transpose(0, 2, 1) @ Pe)
         out[~on] = np.where(me[:, :, None] > 0, Ke, 0.0)
     if not np.all(np.isfinite(out)):
@@ -323,7 +293,7 @@ def _switch_times(problem: Problem, fns: _Functions, tg, z, mask, changed, tsw) 
     linearly between the two samples, crosses the bound the saturated sample sits at (the middle
     if it does not); strictly inside the interval."""
     n, m = fns.n, fns.m
-    unc = np.asarray(_mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T, mask.T)[3]).T
+    unc = np.asarray(_mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T)).T
     lb = np.full(m, -np.inf) if problem.u_lb is None else np.asarray(problem.u_lb, float)
     ub = np.full(m, np.inf) if problem.u_ub is None else np.asarray(problem.u_ub, float)
     u = z[:, n:n + m]
