@@ -48,6 +48,10 @@ def test_lq_gain_is_the_riccati_gain():
 
 
 def test_bad_input_is_refused():
+    from factory.options import GenerateOptions
+
+    with pytest.raises(ValueError, match="gains"):
+        GenerateOptions(gains="yes").validate()
     p = get_problem("lq")
     t = np.linspace(0, p.T, 5)
     x, u = np.zeros((5, 2)), np.zeros((5, 1))
