@@ -195,3 +195,19 @@ def test_generate_gains_round_trip(tmp_path):
     r = runner.invoke(factory_app, ["generate", "-p", "lq", "--points", "11", "--out", str(plain), "-q", "--n", "3",
                                     "--gains"])
     assert r.exit_code == 2 and "gains" in r.output
+
+
+def test_satellite_gains_are_converged_in_the_collocation_grid():
+    """The gains from N and 2N intervals agree far below the finite-difference reference's own
+    discretisation error (tail solves re-discretise [t_k, T]: ~1e-4 at the default N here); the
+    largest difference is at t0 (4e-6), from t = 2 s on it is below 1e-6."""
+    p = get_problem("sat")
+    x0 = p.sample_x0(1, 5)[0]
+    tk = np.linspace(0.0, p.T, 101)
+    K = []
+    for N in (40, 80):
+        sol = solve(p, x0, N=N, tol=1e-12)
+        assert sol.success
+        K.append(feedback_gains(p, sol.t, sol.x, sol.u, sol.lam, p.T, at=tk))
+    err = np.max(np.abs(K[0] - K[1]), axis=(1, 2)) / np.max(np.abs(K[1]))
+    assert err.max() < 1e-5 and err[tk >= 2.0].max() < 1e-6
