@@ -214,7 +214,16 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
     at = t if at is None else np.asarray(at, float).reshape(-1)
     if at.size == 0 or not np.all(np.isfinite(at)) or at.min() < t[0] - span or at.max() > t[-1] + span:
         raise ValueError(f"output times must lie in [{t[0]:g}, {t[-1]:g}]")
-    fns = _functions(problem)
+    try:
+        return _gains(problem, _functions(problem), t, x, u, lam, at, span, bound_tol)
+    except np.linalg.LinAlgError as e:  # e.g. H_uu singular on the free controls
+        raise RuntimeError(f"the Riccati integration broke down ({e})") from None
+
+
+def _gains(problem: Problem, fns: _Functions, t, x, u, lam, at, span: float, bound_tol: float) -> np.ndarray:
+    """The body of :func:`feedback_gains` (inputs checked)."""
+    n, m = fns.n, fns.m
+    K0 = len(t)
     z = np.hstack([x, u, lam])  # (K0, q)
     mask = free_mask(problem, u, bound_tol)
     near = np.abs(at[:, None] - t[None, :]) <= span  # (A, K0)
