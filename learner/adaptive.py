@@ -52,6 +52,11 @@ class AdaptiveConfig:
         pass brings the fit error down (benchmarks/results/adaptive_vs_uniform_large.md
         compares the policies before and after it).
     finetune: fine-tuning of the final policy (None: no fine-tuning).
+    reach_box: a reached state is solved from only if every component lies within the initial-
+        state box widened by this many half-widths on each side (1: twice the box); the others
+        (closed loops of an early policy that ran away) are dropped and counted.  The same
+        bound freezes a runaway loop during the simulation, so one diverging state cannot
+        shrink the shared step of the whole batch.
     """
 
     n: int = 1000
@@ -63,6 +68,7 @@ class AdaptiveConfig:
     later_epochs: int | None = None
     polish: SLConfig | None = None
     finetune: FinetuneConfig | None = None
+    reach_box: float = 1.0
 
     def validate(self, T: float) -> "AdaptiveConfig":
         """ValueError (one line, naming the option) for any stage's bad setting, so that nothing
@@ -78,6 +84,8 @@ class AdaptiveConfig:
         _int("jobs", self.jobs, 1)
         _int("points", self.points, 2)
         _int("seed", self.seed, 0)
+        if not (isinstance(self.reach_box, (int, float)) and math.isfinite(self.reach_box) and self.reach_box >= 0):
+            raise ValueError(f"reach_box must be a finite number >= 0, got {self.reach_box}")
         if self.later_epochs is not None:
             _int("later_epochs", self.later_epochs, 1)
         self.sl.validate("sl.")
@@ -100,14 +108,24 @@ _POST = ("polish", "finetune")  # stages after the rounds, in order; each works 
 _STAGE_FILE = {"polish": "polished", "finetune": "finetuned"}
 
 
-def reached_states(problem, policy, x0: np.ndarray, t_end: float) -> np.ndarray:
-    """States (B, n) at t_end of the policy's closed loops from x0 at t = 0 (NaN if blown up)."""
+def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: float = 1.0) -> np.ndarray:
+    """States (B, n) at t_end of the policy's closed loops from x0 at t = 0; NaN rows for loops
+    that left the initial-state box widened by ``reach_box`` half-widths per side (blown up or
+    merely run away: see :class:`AdaptiveConfig`)."""
     from .evaluation import EvalConfig, policy_controller, simulate
 
+    lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
+    mid, half = (lb + ub) / 2, np.maximum((ub - lb) / 2, 1e-12)
+    far = (1.0 + reach_box) * half
+    # the simulation freezes a loop once a component exceeds `blowup` in magnitude: at a few times
+    # the widened box, so a runaway loop stops costing steps long before it would reach 1e6
+    blowup = float(np.max(np.abs(mid) + 4 * far))
     sim = problem if t_end >= problem.T else _horizon(problem, t_end)
-    _, X = simulate(sim, policy_controller(policy), x0, 0.0, 0.0, EvalConfig(rtol=1e-8, atol=1e-8),
+    J, X = simulate(sim, policy_controller(policy), x0, 0.0, 0.0, EvalConfig(rtol=1e-8, atol=1e-8, blowup=blowup),
                     t_eval=np.array([t_end]))
-    return X[:, -1, :]
+    x = X[:, -1, :].copy()
+    x[~np.isfinite(J) | np.any(np.abs(x - mid) > far, axis=1)] = np.nan
+    return x
 
 
 def _horizon(problem, t_end: float):
@@ -211,11 +229,12 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
         if k == 0:
             states, origin = x0, np.arange(cfg.n)
         else:
-            reached = reached_states(prob, policy, x0, tk)
+            reached = reached_states(prob, policy, x0, tk, cfg.reach_box)
             keep = np.all(np.isfinite(reached), axis=1)
             states, origin = reached[keep], np.arange(cfg.n)[keep]
             if (~keep).any():
-                log(f"round {k}: {(~keep).sum()} closed loops blew up before t={tk:g}; not continued")
+                log(f"round {k}: {(~keep).sum()} closed loops left the box widened by {cfg.reach_box:g} half-widths "
+                    f"before t={tk:g}; not continued")
         sim_time = time.perf_counter() - tic
         tic = time.perf_counter()
         generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options, seed=cfg.seed,

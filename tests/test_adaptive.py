@@ -156,3 +156,22 @@ def test_fit_reference_intervals_double_until_converged(tmp_path):
     assert loose["N"] == N0 and loose["converged"]
     again = _reference_intervals(prob, x, FitConfig(ref_rtol=1e-13), str(tmp_path / "a.json"))
     assert again == r  # cached for reruns
+
+
+def test_reached_states_drop_runaway_loops():
+    """A policy that lets the cart-pole's pendulum fall: the loops that leave the widened box are
+    NaN (not solved from), the others are the closed loop's state."""
+    import torch
+
+    from examples.cartpole import CartPole
+
+    prob = CartPole()
+    pi = Policy.for_problem(prob, width=8, depth=1, seed=0)
+    with torch.no_grad():
+        for prm in pi.parameters():
+            prm.zero_()  # zero output: u = u_d = 0, the pendulum falls
+    x0 = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.5, 0.0]])  # upright at rest / tilted
+    x = reached_states(prob, pi, x0, 3.0)
+    np.testing.assert_allclose(x[0], 0.0, atol=1e-12)  # the equilibrium stays
+    assert np.all(np.isnan(x[1]))  # fell over: |theta| > 0.6 + 0.6
+    assert np.all(np.isfinite(reached_states(prob, pi, x0, 3.0, reach_box=1e9)[1]))
