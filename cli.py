@@ -265,7 +265,7 @@ def generate(
     restarts: int = _SOLVER_OPTS["restarts"], defect_tol: float = _SOLVER_OPTS["defect_tol"],
     refine: int = _SOLVER_OPTS["refine"],
     warm: str = typer.Option(_GO.warm, "--warm", help="warm start from the nearest solved neighbour: "
-                                                      "fallback (after a failed cold solve) | first | best | off"),
+                                                      "fallback (after a failed cold solve) | first | best | guarded | off"),
     chunk_size: Optional[int] = typer.Option(_GO.chunk_size, "--chunk-size",
                                              help="states per worker task (default: guided)"),
     overwrite: bool = typer.Option(_GO.overwrite, "--overwrite", help="replace an existing file made otherwise"),

@@ -30,7 +30,7 @@ from .options import SolverOptions
 from .problems import Problem, get_problem
 
 __all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transcription", "transcription", "solve",
-           "verify", "open_loop_defect", "STATUS_OK"]
+           "solve_guarded", "predicted_cost", "verify", "open_loop_defect", "STATUS_OK"]
 
 STATUS_OK = "ok"
 #: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
@@ -89,7 +89,8 @@ class Solution:
     ``SolverOptions.verify_open_loop``; :func:`open_loop_defect`).  method: what produced the result: "direct", "warm", "space-march",
     "time-march", "restart<i>", a guess's method (e.g. "warm-neighbour"), "+refined" appended
     after refinement.  intervals: collocation intervals N of the result (refinement doubles
-    them).  attempts: every stage tried, in order.
+    them).  attempts: every stage tried, in order.  rival_J: :func:`solve_guarded` with both a
+    warm and a cold solve: the cost of the one not kept (NaN otherwise).
     """
 
     problem: Problem
@@ -111,6 +112,7 @@ class Solution:
     intervals: int = 0
     attempts: tuple = ()
     grid: tuple = ()  # (N, degree, scheme) of the result's transcription
+    rival_J: float = float("nan")  # solve_guarded: cost of the other solve when both ran (NaN: one ran)
     _nlp: NLPResult | None = field(default=None, repr=False)  # primal-dual NLP vectors, for warm starts
 
     @property
@@ -560,12 +562,14 @@ class _Run:
         r0 = self.nlp(self.x0, ts, self.tr.initial_guess(self.x0, ts))
         return self.marched("time-march", (self.x0, ts, r0) if r0.converged else None, "time", r0.iterations)
 
-    def warm(self, ws: Solution):
-        """Primal-dual warm start from a solution on the same grid; on failure (marching "auto")
-        space-march from its initial state."""
-        r = self.record("warm", self.nlp(self.x0, self.t0, ws.w, kind="warm", lam_x0=ws._nlp.lam_x,
+    def warm(self, ws: Solution, max_iter: int | None = None):
+        """Primal-dual warm start from a solution on the same grid.  On failure: without
+        ``max_iter`` (marching "auto") space-march from its initial state; with ``max_iter`` (a
+        capped attempt) nothing more here: the solver's own stages follow."""
+        opts = None if max_iter is None else replace(self.opts, max_iter=min(self.opts.max_iter, int(max_iter)))
+        r = self.record("warm", self.nlp(self.x0, self.t0, ws.w, opts, kind="warm", lam_x0=ws._nlp.lam_x,
                                          lam_g0=ws._nlp.lam_g))
-        if r is None and self.opts.marching == "auto":
+        if r is None and max_iter is None and self.opts.marching == "auto":
             r = self.marched("space-march", (ws.x0, ws.t0, ws._nlp), "space", 0)
         return r
 
@@ -659,13 +663,16 @@ def _rank(s: Solution) -> tuple:
 
 def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
           warm_start: Solution | None = None, options: SolverOptions | None = None,
-          guesses: Sequence[Guess] = (), guess_mode: str = "fallback", **kw) -> Solution:
+          guesses: Sequence[Guess] = (), guess_mode: str = "fallback", warm_max_iter: int | None = None,
+          **kw) -> Solution:
     """Solve one open-loop optimal control problem from x0 at t0 on [t0, T].
 
     problem: a name (see :func:`factory.problems.get_problem`) or a Problem.
     x0: (n,) initial state.  T: final time (None: the problem's).  t0: start time (< T).
     warm_start: a Solution of the same problem and grid to start from (primal + dual); if it
-    fails (marching "auto"), a space-march from its initial state follows.
+    fails (marching "auto"), a space-march from its initial state follows.  warm_max_iter: cap
+    the warm start's IPOPT iterations; a capped warm start that fails is followed by the
+    solver's own strategy (direct solve, marching from the target), not by a march from it.
     options: SolverOptions; keyword arguments override its fields (e.g. ``N=80``).
     guesses: primal guesses (e.g. a neighbour's :meth:`Solution.shifted`), each tried once;
     guess_mode: where: "fallback" after a failed direct solve (before marching), "first"
@@ -689,18 +696,70 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
         raise ValueError(f"start time t0={t0} must be in [0, T={prob.T:g})")
     if guess_mode not in GUESS_MODES:
         raise ValueError(f"guess_mode must be one of {', '.join(GUESS_MODES)}, got {guess_mode!r}")
+    if warm_max_iter is not None and (isinstance(warm_max_iter, bool) or int(warm_max_iter) != warm_max_iter
+                                      or warm_max_iter < 1):
+        raise ValueError(f"warm_max_iter must be an integer >= 1, got {warm_max_iter!r}")
     with interrupt.handled():
-        return _strategy(_Run(prob, x0, t0, opts), warm_start, list(guesses), guess_mode, tstart)
+        return _strategy(_Run(prob, x0, t0, opts), warm_start, list(guesses), guess_mode, tstart, warm_max_iter)
 
 
-def _strategy(run: _Run, warm_start: Solution | None, guesses: list, mode: str, tstart: float) -> Solution:
+def predicted_cost(neighbour: Solution, sol: Solution) -> float:
+    """The cost at ``sol.x0`` predicted from a solved ``neighbour`` by the trapezoidal rule on
+    the value function along the segment between their initial states (same t0):
+    J_nb + (lam_nb(t0) + lam(t0)) / 2 . (x0 - x0_nb), lam(t0) = dV/dx at t0 (the costates of
+    both solutions, (n,) each).  Exact to second order inside one smooth branch of V; a cost
+    well above it says that ``sol`` left the neighbour's branch (another local minimum)."""
+    dx = np.asarray(sol.x0, float) - np.asarray(neighbour.x0, float)
+    return float(neighbour.J + 0.5 * (np.asarray(neighbour.lam[0]) + np.asarray(sol.lam[0])) @ dx)
+
+
+def solve_guarded(problem: "str | Problem", x0, neighbour: Solution | None, t0: float = 0.0,
+                  options: SolverOptions | None = None, warm_max_iter: int | None = None, guard: float = 0.02,
+                  check: bool = False) -> Solution:
+    """A neighbour warm start with a guard against another local minimum.
+
+    First a primal-dual warm start from ``neighbour`` (a converged Solution on the same grid;
+    at most ``warm_max_iter`` IPOPT iterations; a warm start that fails is followed by the
+    solver's own strategy inside :func:`solve`).  The warm solution is accepted when it is
+    verified and its cost is at most ``(1 + guard)`` x :func:`predicted_cost` (relative
+    tolerance, 0 <= guard), the neighbour has the same t0, and ``check`` is false (a
+    "checkpoint").  Otherwise a cold solve (:func:`solve` without warm start) follows and the
+    better result is kept (a verified one first, then the lower cost; the warm one on a tie to
+    1e-9 relative).  The returned Solution's ``iterations`` and ``attempts`` count both solves.
+    Without a usable neighbour this is :func:`solve`.
+    """
+    if not (np.isfinite(guard) and guard >= 0):
+        raise ValueError(f"guard must be a finite number >= 0, got {guard}")
+    tstart = time.perf_counter()
+    if neighbour is None or not neighbour.converged:
+        return solve(problem, x0, t0=t0, options=options)
+    warm = solve(problem, x0, t0=t0, options=options, warm_start=neighbour, warm_max_iter=warm_max_iter)
+    if not (warm.success and warm.method.startswith("warm")):
+        return warm  # the warm start was not used or failed: the result of the cold strategy
+    pred = predicted_cost(neighbour, warm)
+    if not check and abs(float(neighbour.t0) - float(warm.t0)) <= 1e-12 and \
+            warm.J <= pred + guard * max(abs(pred), 1e-8):
+        return warm
+    cold = solve(problem, x0, t0=t0, options=options)
+    best = cold if _rank(cold) < _rank(warm) and not (
+        cold.success == warm.success and cold.J >= warm.J - 1e-9 * abs(warm.J)) else warm
+    other = warm if best is cold else cold
+    best.rival_J = float(other.J) if other.success else float("inf")
+    best.iterations = warm.iterations + cold.iterations
+    best.attempts = tuple(warm.attempts) + tuple(cold.attempts)
+    best.solve_time = time.perf_counter() - tstart
+    return best
+
+
+def _strategy(run: _Run, warm_start: Solution | None, guesses: list, mode: str, tstart: float,
+              warm_max_iter: int | None = None) -> Solution:
     opts = run.opts
     plain = opts.marching == "auto" and opts.restarts == 0
     tried = [lambda g=g: run.guess(g) for g in guesses]
     stages = []
     if warm_start is not None and warm_start.converged and warm_start.grid == run.tr_grid \
             and warm_start.problem.key() == run.prob.key() and opts.marching != "space":
-        stages.append(lambda: run.warm(warm_start))
+        stages.append(lambda: run.warm(warm_start, warm_max_iter))
     if mode == "first":
         stages += tried
     base = _base_stages(run, opts.marching)

@@ -12,7 +12,9 @@
   builds the collocation NLP once (the transcription cache of :mod:`factory.collocation`)
   and solves its chunk in chain order with :func:`factory.solve`, passing the nearest solved
   state of the chunk (within ``warm_radius``), shifted, as a guess (``warm`` mode: "fallback"
-  after a failed direct solve, "first" before it, "best" both, "off").  Only the small
+  after a failed direct solve, "first" before it, "best" both, "off"), or in mode "guarded" its
+  primal-dual solution as a warm start checked against another local minimum
+  (:func:`factory.collocation.solve_guarded`, checkpoints, back-fill).  Only the small
   problem description and the settings travel to workers, never solver objects;
 * **write**: the main process is the only writer: rows are buffered and committed in atomic
   snapshots (see :mod:`factory.dataset`), so a run killed at any moment leaves a readable file
@@ -33,10 +35,11 @@ import numpy as np
 
 from . import dataset as ds
 from . import interrupt
-from .collocation import Solution, solve
+from .collocation import Solution, solve, solve_guarded
 from .defaults import CHECK_STATES, warn_if_unconverged
 from .files import check_output
-from .options import CHUNK_DIVISOR, MAX_CHUNK, GenerateOptions, SolverOptions
+from .options import (CHUNK_DIVISOR, DEFAULT_WARM_CHECKPOINT, DEFAULT_WARM_GUARD, MAX_CHUNK, GenerateOptions,
+                      SolverOptions)
 from .problems import Problem, from_description, get_problem
 from .progress import Progress, verbosity
 
@@ -103,6 +106,8 @@ class ChunkSpec:
     warm_radius: float
     warm_max_iter: int
     gains: bool = False
+    warm_guard: float = DEFAULT_WARM_GUARD
+    warm_checkpoint: int = DEFAULT_WARM_CHECKPOINT
 
 
 def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Solution) -> dict:
@@ -130,7 +135,12 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     """Worker: solve ``tasks`` = [(index, x0, t0), ...] in order; return one row dict per task.
 
     Each state gets the nearest solved state of this chunk (within ``warm_radius``, scaled
-    domain) as a shifted guess.  Failed solves give rows with NaN trajectories and their status."""
+    domain) as a shifted guess, or in mode "guarded" as a primal-dual warm start with a guard
+    (:func:`factory.collocation.solve_guarded`; every ``warm_checkpoint``-th state also solved
+    cold; a checkpoint whose cold solve is lower by more than 1e-6 relative re-solves cold the
+    states warm-accepted since the previous checkpoint, the better kept).  Only the chunk's own
+    states are used, so the rows do not depend on the worker count.  Failed solves give rows
+    with NaN trajectories and their status."""
     _limit_threads()
     prob = _problem_from(spec.problem)
     opts = SolverOptions(**spec.options)
@@ -138,32 +148,74 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     lb, sc = domain_scale(prob)
     solved: list[tuple[np.ndarray, Solution]] = []
     rows = []
-    for idx, x0, t0 in tasks:
+    accepted: list[tuple[int, int]] = []  # guarded: (row position, solved position) warm-accepted since a checkpoint
+    for pos, (idx, x0, t0) in enumerate(tasks):
         tstart = time.perf_counter()
         x0 = np.asarray(x0, float)
         z = (x0 - lb) / sc
-        guesses = []
+        near = None
         if spec.warm != "off" and solved:
             d = [float(np.linalg.norm(z - zz)) for zz, _ in solved]
             j = int(np.argmin(d))
             if d[j] <= spec.warm_radius:
-                guesses = [solved[j][1].shifted(x0, spec.warm_max_iter)]
+                near = solved[j][1]
         try:
-            sol = solve(prob, x0, t0=float(t0), options=opts, guesses=guesses,
-                        guess_mode="fallback" if spec.warm == "off" else spec.warm)
+            if spec.warm == "guarded":
+                check = pos % int(spec.warm_checkpoint) == 0
+                sol = solve_guarded(prob, x0, near, t0=float(t0), options=opts, warm_max_iter=spec.warm_max_iter,
+                                    guard=float(spec.warm_guard), check=check)
+                if not np.isnan(sol.rival_J):  # warm and cold compared
+                    if _cold_won(sol):
+                        _backfill(prob, opts, K, rows, solved, accepted, spec.gains)
+                    accepted = []
+            else:
+                guesses = [] if near is None else [near.shifted(x0, spec.warm_max_iter)]
+                sol = solve(prob, x0, t0=float(t0), options=opts, guesses=guesses,
+                            guess_mode="fallback" if spec.warm == "off" else spec.warm)
             row = _row(idx, x0, t0, K, prob, sol)
             if sol.success and spec.gains:
                 _add_gain(row, prob, sol)
             if sol.success:
                 solved.append((z, sol))
+                if spec.warm == "guarded" and sol.method.startswith("warm"):
+                    accepted.append((len(rows), len(solved) - 1))
                 if len(solved) > 32:
                     solved.pop(0)
+                    accepted = [(r, q - 1) for r, q in accepted if q > 0]
         except Exception as e:  # noqa: BLE001 - a row is never lost: record the failure
             row = {"index": int(idx), "x0": x0, "t0": float(t0), "t": np.linspace(float(t0), prob.T, K),
                    "status": "error", "error": f"{type(e).__name__}: {e}"}
         row["solve_time"] = time.perf_counter() - tstart
         rows.append(row)
     return rows
+
+
+def _cold_won(sol: Solution) -> bool:
+    """A guarded solve whose cold solve beat the warm one by more than 1e-6 relative (the chain
+    of warm starts may have run into another local minimum)."""
+    return sol.success and not sol.method.startswith("warm") and bool(sol.rival_J > sol.J + 1e-6 * abs(sol.J))
+
+
+def _backfill(prob: Problem, opts: SolverOptions, K: int, rows: list, solved: list, accepted: list,
+              gains: bool = False) -> None:
+    """Re-solve cold the warm-accepted states since the previous checkpoint; keep the better
+    (rows[r] and solved[q] for (r, q) in ``accepted`` are replaced in place)."""
+    for rpos, spos in accepted:
+        z, old = solved[spos]
+        tstart = time.perf_counter()
+        cold = solve(prob, old.x0, t0=float(old.t0), options=opts)
+        if cold.success and cold.J < old.J - 1e-9 * abs(old.J):
+            cold.iterations += old.iterations
+            cold.attempts = tuple(old.attempts) + tuple(cold.attempts)
+            solved[spos] = (z, cold)
+            spent = rows[rpos]["solve_time"] + time.perf_counter() - tstart
+            rows[rpos] = _row(rows[rpos]["index"], old.x0, old.t0, K, prob, cold)
+            if gains:
+                _add_gain(rows[rpos], prob, cold)
+            rows[rpos]["solve_time"] = spent
+        else:
+            rows[rpos]["iterations"] += cold.iterations
+            rows[rpos]["solve_time"] += time.perf_counter() - tstart
 
 
 # ------------------------------------------------------------------------------------------ ordering
@@ -294,6 +346,8 @@ def solver_settings(prob: Problem, opts: SolverOptions, gen: GenerateOptions) ->
     s = asdict(opts)
     s.update(intervals=opts.intervals(prob), warm_start=str(gen.warm), warm_radius=float(gen.warm_radius),
              warm_max_iter=int(gen.warm_max_iter), gains=bool(gen.gains))
+    if gen.warm == "guarded":  # recorded only where used: files of the other modes keep their settings
+        s.update(warm_guard=float(gen.warm_guard), warm_checkpoint=int(gen.warm_checkpoint))
     return s
 
 
@@ -474,7 +528,8 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -
                 warn_if_unconverged(p.prob, opts, p.x0s[todo[:CHECK_STATES]], p.t0s[todo[:CHECK_STATES]])
             if todo:
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
-                                 float(gen.warm_radius), int(gen.warm_max_iter), bool(gen.gains))
+                                 float(gen.warm_radius), int(gen.warm_max_iter), bool(gen.gains),
+                                 float(gen.warm_guard), int(gen.warm_checkpoint))
                 t_solve = time.perf_counter()
                 # closing(): on an error or an interrupt the pool / the cluster's futures are
                 # released now, not when the generator is garbage-collected

@@ -21,6 +21,12 @@ DEFAULT_POINTS = 101
 DEFAULT_WARM_RADIUS = 1.0
 #: IPOPT iterations allowed to a solve from a neighbour's shifted trajectory.
 DEFAULT_WARM_MAX_ITER = 60
+#: Mode "guarded": the largest relative excess of a warm-started cost over its prediction from
+#: the neighbour (:func:`factory.collocation.predicted_cost`) accepted without a cold solve.
+DEFAULT_WARM_GUARD = 0.02
+#: Mode "guarded": every k-th state of a chunk (in chain order, the first included) is also
+#: solved cold (a checkpoint), the better result kept.
+DEFAULT_WARM_CHECKPOINT = 4
 #: Seconds between commits of the dataset writer (at least; longer when the file is large).
 DEFAULT_FLUSH_INTERVAL = 1.0
 #: Largest number of states in one worker task.
@@ -36,8 +42,12 @@ VERIFY_METHODS = ("cvodes", "scipy")
 #: Warm-start modes (the nearest solved neighbour of the chunk, its trajectory shifted):
 #: "fallback" (default) after a failed cold solve; "first" before the cold solve (16-34 % less
 #: CPU, but ~3-4 % of quad-large states then land in another local minimum, better or worse);
-#: "best": both, the lower cost kept; "off".
-WARM_MODES = ("fallback", "first", "best", "off")
+#: "best": both, the lower cost kept; "guarded": a primal-dual warm start from the neighbour's
+#: solution, accepted unless its cost exceeds the neighbour's prediction or the state is a
+#: checkpoint (then also a cold solve, the better kept; :func:`factory.collocation.solve_guarded`;
+#: a checkpoint that finds a lower cost also re-solves cold the chunk's states warm-accepted
+#: since the previous one); "off".
+WARM_MODES = ("fallback", "first", "best", "guarded", "off")
 BACKENDS = ("loky", "dask")
 
 
@@ -160,6 +170,7 @@ class GenerateOptions:
         an address "tcp://HOST:PORT" or a ``distributed.Client``).
     warm: warm-start mode, one of WARM_MODES.  warm_radius: largest distance (domain box scaled
         to [0, 1]^n) of a neighbour used.  warm_max_iter: IPOPT iterations of that attempt.
+        warm_guard, warm_checkpoint: mode "guarded" only (DEFAULT_WARM_GUARD, DEFAULT_WARM_CHECKPOINT).
     chunk_size: states per worker task (None: guided, see CHUNK_DIVISOR).
     flush_interval: seconds between commits at least.
     dask_timeout: seconds a dask run waits for a worker (at start and when all are lost) [s].
@@ -180,6 +191,8 @@ class GenerateOptions:
     warm: str = "fallback"
     warm_radius: float = DEFAULT_WARM_RADIUS
     warm_max_iter: int = DEFAULT_WARM_MAX_ITER
+    warm_guard: float = DEFAULT_WARM_GUARD
+    warm_checkpoint: int = DEFAULT_WARM_CHECKPOINT
     chunk_size: int | None = None
     flush_interval: float = DEFAULT_FLUSH_INTERVAL
     dask_timeout: float = 60.0
@@ -197,6 +210,8 @@ class GenerateOptions:
         _choice("warm", self.warm, WARM_MODES)
         _pos("warm_radius", self.warm_radius, allow_zero=True)
         _int("warm_max_iter", self.warm_max_iter, 1)
+        _pos("warm_guard", self.warm_guard, allow_zero=True)
+        _int("warm_checkpoint", self.warm_checkpoint, 1)
         if self.chunk_size is not None:
             _int("chunk_size", self.chunk_size, 1)
         _pos("flush_interval", self.flush_interval, allow_zero=True)

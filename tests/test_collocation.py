@@ -308,3 +308,58 @@ def test_open_loop_figure_is_optional_and_reported():
     both = solve(SAT, x0, verify_open_loop=True)
     assert np.isnan(plain.open_loop_defect) and 0 <= both.open_loop_defect < 1e-5
     assert both.J == plain.J and both.defect == plain.defect
+
+
+# two chain neighbours of the large quadrotor domain (T = 16) where a primal-dual warm start from
+# the first lands in another local minimum for the second, about 2 % above the cold solve's
+QUAD_NB = [-38.42400910621238, -16.345141341341723, 37.20688208190765, 0.7824616887357672, 0.3663445318525582,
+           0.4957727013230955, -0.4796760936490613, -0.22892450820771326, 2.5084564930891293, 0.0, 0.0, 0.0]
+QUAD_X = [-4.582842463289168, -24.03560251337631, 34.249143871603536, 0.005142759391317142, 0.7377052598641596,
+          0.7932963817748968, -0.2878344000665322, -0.3449723113157017, 2.7591375750877782, 0.0, 0.0, 0.0]
+
+
+def test_guard_rejects_a_warm_start_in_another_local_minimum():
+    from factory.collocation import predicted_cost, solve_guarded
+
+    quad = get_problem("quad", domain="large", T=16.0)
+    nb = solve(quad, QUAD_NB)
+    cold = solve(quad, QUAD_X)
+    warm = solve(quad, QUAD_X, warm_start=nb, warm_max_iter=60)
+    assert nb.success and cold.success and warm.success and warm.method == "warm"
+    assert warm.J > cold.J * 1.01  # the warm start's basin is worse
+    assert warm.J > predicted_cost(nb, warm) * 1.02  # ... and above the neighbour's prediction
+    g = solve_guarded(quad, QUAD_X, nb, warm_max_iter=60, guard=0.02)
+    assert g.success and g.method == "direct" and g.J == pytest.approx(cold.J, rel=1e-9)
+    assert g.rival_J == pytest.approx(warm.J, rel=1e-9)
+    assert g.iterations == warm.iterations + cold.iterations
+    assert [a.method for a in g.attempts] == ["warm", "direct"]
+    # a loose guard trusts the warm start
+    loose = solve_guarded(quad, QUAD_X, nb, warm_max_iter=60, guard=1.0)
+    assert loose.method == "warm" and loose.J == pytest.approx(warm.J, rel=1e-9) and np.isnan(loose.rival_J)
+
+
+def test_guarded_warm_start_accepts_a_close_neighbour_and_checkpoints():
+    from factory.collocation import predicted_cost, solve_guarded
+
+    x0 = SAT.sample_x0(1, 13)[0]
+    nb = solve(SAT, x0)
+    near = x0 + 0.01
+    cold = solve(SAT, near)
+    g = solve_guarded(SAT, near, nb, warm_max_iter=60)
+    assert g.success and g.method == "warm" and g.J == pytest.approx(cold.J, rel=1e-8)
+    assert g.iterations < cold.iterations and np.isnan(g.rival_J)
+    # second-order prediction: close to the cost at 1 % of the box
+    assert predicted_cost(nb, g) == pytest.approx(g.J, rel=1e-3)
+    # a checkpoint solves cold as well; on a tie the warm result is kept
+    c = solve_guarded(SAT, near, nb, warm_max_iter=60, check=True)
+    assert c.method == "warm" and c.rival_J == pytest.approx(cold.J, rel=1e-8)
+    assert c.iterations == g.iterations + cold.iterations
+    # a capped warm start that fails is followed by the cold strategy (no march from the neighbour)
+    f = solve(SAT, near, warm_start=nb, warm_max_iter=1)
+    assert [a.method for a in f.attempts] == ["warm", "direct"] and f.method == "direct"
+    assert f.J == pytest.approx(cold.J, rel=1e-8)
+    assert solve_guarded(SAT, near, None).method == "direct"
+    with pytest.raises(ValueError, match="warm_max_iter"):
+        solve(SAT, near, warm_start=nb, warm_max_iter=0)
+    with pytest.raises(ValueError, match="guard"):
+        solve_guarded(SAT, near, nb, guard=-1.0)

@@ -381,3 +381,56 @@ def test_neighbour_rescues_failed_cold_solves(tmp_path):
         used = [methods[str(c)] for c in f["method"][()]]
         assert (f["status"][()] == 0).all()
         assert used.count("warm-neighbour") == 3 and used.count("space-march") == 1, used
+
+
+def test_guarded_rows_do_not_depend_on_jobs(tmp_path):
+    """warm "guarded": chunks and neighbours come from the chain alone, so 1 and 2 workers give
+    the same cost on every row; every row is ok and verified, and the guard settings are recorded."""
+    from factory.generate import chunks
+
+    order = np.arange(40)
+    assert [len(c) for c in chunks(order)] == [5, 5, 4, 4, 3, 3, 2, 2, 2, 2] + [1] * 8  # remaining / 8
+    J = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"g{jobs}.h5"
+        res = generate("sat", n=10, seed=4, out=out, points=11, jobs=jobs, warm="guarded", quiet=True)
+        assert res["ok"] == 10
+        with h5py.File(out) as f:
+            idx = np.argsort(f["index"][()])
+            J[jobs] = f["J"][()][idx]
+            assert (f["status"][()] == 0).all() and (f["defect"][()] <= 1e-5).all()
+            methods = json.loads(f.attrs["method_codes"])
+            used = {methods[str(c)] for c in f["method"][()]}
+            solver = json.loads(f.attrs["solver"])
+        assert "warm" in used and solver["warm_start"] == "guarded" and solver["warm_checkpoint"] == 4
+    assert np.array_equal(J[1], J[2])
+    from factory.generate import GenerateOptions, solver_settings
+    from factory.problems import get_problem
+
+    off = solver_settings(get_problem("sat"), SolverOptions(), GenerateOptions(warm="off"))
+    assert "warm_checkpoint" not in off and "warm_guard" not in off  # other modes keep their recorded settings
+
+
+def test_guarded_checkpoint_backfills_the_chain(tmp_path):
+    """A checkpoint whose cold solve beats the warm one re-solves cold the states warm-accepted
+    since the previous checkpoint (their rows then count both solves)."""
+    from dataclasses import asdict
+
+    from factory import solve
+    from factory.generate import ChunkSpec, solve_chunk
+    from factory.problems import get_problem
+    from tests.test_collocation import QUAD_NB, QUAD_X
+
+    quad = get_problem("quad", domain="large", T=16.0)
+    a = np.array(QUAD_NB) + 0.05 * np.r_[np.ones(9), np.zeros(3)]
+    spec = ChunkSpec(json.dumps(quad.describe(), sort_keys=True), asdict(SolverOptions()), 11, "guarded", 10.0, 60,
+                     warm_guard=1e9, warm_checkpoint=2)  # guard off: only checkpoints solve cold
+    rows = solve_chunk(spec, [(0, a, 0.0), (1, np.array(QUAD_NB), 0.0), (2, np.array(QUAD_X), 0.0)])
+    assert [r["status"] for r in rows] == ["ok"] * 3
+    sa = solve(quad, a)
+    w1 = solve(quad, QUAD_NB, warm_start=sa, warm_max_iter=60)
+    c1, c2 = solve(quad, QUAD_NB), solve(quad, QUAD_X)
+    assert w1.method == "warm" and rows[0]["iterations"] == sa.iterations
+    assert rows[1]["iterations"] == w1.iterations + c1.iterations  # back-filled
+    assert rows[1]["J"] == pytest.approx(min(w1.J, c1.J), rel=1e-9)
+    assert rows[2]["J"] == pytest.approx(c2.J, rel=1e-9) and rows[2]["method"] == 0  # the checkpoint's cold won
