@@ -409,6 +409,10 @@ def test_guarded_rows_do_not_depend_on_jobs(tmp_path):
 
     off = solver_settings(get_problem("sat"), SolverOptions(), GenerateOptions(warm="off"))
     assert "warm_checkpoint" not in off and "warm_guard" not in off  # other modes keep their recorded settings
+    for bad, name in (({"warm_guard": -0.1}, "warm_guard"), ({"warm_guard": float("nan")}, "warm_guard"),
+                      ({"warm_checkpoint": 0}, "warm_checkpoint"), ({"warm": "guard"}, "warm")):
+        with pytest.raises(ValueError, match=f"^{name} must"):
+            GenerateOptions(**bad).validate()
 
 
 def test_guarded_checkpoint_backfills_the_chain(tmp_path):
