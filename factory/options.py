@@ -170,7 +170,8 @@ class GenerateOptions:
         an address "tcp://HOST:PORT" or a ``distributed.Client``).
     warm: warm-start mode, one of WARM_MODES.  warm_radius: largest distance (domain box scaled
         to [0, 1]^n) of a neighbour used.  warm_max_iter: IPOPT iterations of that attempt.
-        warm_guard, warm_checkpoint: mode "guarded" only (DEFAULT_WARM_GUARD, DEFAULT_WARM_CHECKPOINT).
+        warm_guard, warm_checkpoint: mode "guarded" only (DEFAULT_WARM_GUARD, DEFAULT_WARM_CHECKPOINT;
+        with it a warm_max_iter of about 15 measured best: a warm start that needs more seldom pays).
     chunk_size: states per worker task (None: guided, see CHUNK_DIVISOR).
     flush_interval: seconds between commits at least.
     dask_timeout: seconds a dask run waits for a worker (at start and when all are lost) [s].
