@@ -428,7 +428,7 @@ def test_guarded_checkpoint_backfills_the_chain(tmp_path):
     quad = get_problem("quad", domain="large", T=16.0)
     a = np.array(QUAD_NB) + 0.05 * np.r_[np.ones(9), np.zeros(3)]
     spec = ChunkSpec(json.dumps(quad.describe(), sort_keys=True), asdict(SolverOptions()), 11, "guarded", 10.0, 60,
-                     warm_guard=1e9, warm_checkpoint=2)  # guard off: only checkpoints solve cold
+                     gains=True, warm_guard=1e9, warm_checkpoint=2)  # guard off: only checkpoints solve cold
     rows = solve_chunk(spec, [(0, a, 0.0), (1, np.array(QUAD_NB), 0.0), (2, np.array(QUAD_X), 0.0)])
     assert [r["status"] for r in rows] == ["ok"] * 3
     sa = solve(quad, a)
@@ -438,3 +438,4 @@ def test_guarded_checkpoint_backfills_the_chain(tmp_path):
     assert rows[1]["iterations"] == w1.iterations + c1.iterations  # back-filled
     assert rows[1]["J"] == pytest.approx(min(w1.J, c1.J), rel=1e-9)
     assert rows[2]["J"] == pytest.approx(c2.J, rel=1e-9) and rows[2]["method"] == 0  # the checkpoint's cold won
+    assert all(r["gain"].shape == (11, quad.m, quad.n) for r in rows)  # a back-filled row keeps its gains
