@@ -346,8 +346,12 @@ def merge(
 # Defaults of the learner commands come from the configuration dataclasses (learner.config,
 # learner.adaptive.AdaptiveConfig, learner.pipeline.DemoConfig) and the problem's own settings
 # (Problem.defaults): every option below is None unless given, and the dataclass decides.
-def _net_over(width, depth, activation) -> dict:
-    return {k: v for k, v in {"width": width, "depth": depth, "activation": activation}.items() if v is not None}
+def _net_over(width, depth, activation, head=None) -> dict:
+    return {k: v for k, v in {"width": width, "depth": depth, "activation": activation, "head": head}.items()
+            if v is not None}
+
+
+_HEAD = typer.Option(None, "--head", help="plain | lqr-residual (u = u_d - K_lqr(t)(x - x*) + a residual flat at x*)")
 
 
 def _given(**kw) -> dict:
@@ -374,6 +378,10 @@ def pretrain(
     width: Optional[int] = typer.Option(None, help="hidden units per layer"),
     depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
+    head: Optional[str] = _HEAD,
+    gain_weight: Optional[float] = typer.Option(None, "--gain-weight",
+                                                help="weight of the gain (du/dx) loss; needs data from "
+                                                     "ocfactory generate --gains [0]"),
     dtype: Optional[str] = typer.Option(None, help="float32|float64"),
     device: Optional[str] = typer.Option(None, help="cpu|cuda|cuda:N|mps"),
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
@@ -386,7 +394,7 @@ def pretrain(
 
     cfg = SLConfig.for_problem(read_problem(data), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
                                lr_gamma=lr_gamma, val_every=val_every, seed=seed, dtype=dtype, device=device,
-                               **_net_over(width, depth, activation))
+                               gain_weight=gain_weight, **_net_over(width, depth, activation, head))
     _pretrain(data, out, cfg, val_data=val_data, resume=resume, progress=progress, log=typer.echo)
 
 
@@ -432,6 +440,7 @@ def direct(
     width: Optional[int] = typer.Option(None, help="hidden units per layer"),
     depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
+    head: Optional[str] = _HEAD,
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
     progress: bool = _PROGRESS,
 ):
@@ -444,7 +453,7 @@ def direct(
                                lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
-                               **_net_over(width, depth, activation))
+                               **_net_over(width, depth, activation, head))
     _direct(prob, out, cfg, resume=resume, progress=progress, log=typer.echo)
 
 
@@ -558,6 +567,7 @@ def adaptive(
     width: Optional[int] = typer.Option(None, help="hidden units per layer"),
     depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
+    head: Optional[str] = _HEAD,
     polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs",
                                                 help="after the rounds, SL epochs on all the data at a decaying lr "
                                                      "(none by default; 0: none)"),
@@ -579,7 +589,7 @@ def adaptive(
 
     prob = make_problem(problem, domain, T)
     sl = SLConfig.for_problem(prob, sampling="adaptive", epochs=epochs, lr=lr,
-                              batch=batch, seed=seed, **_net_over(width, depth, activation))
+                              batch=batch, seed=seed, **_net_over(width, depth, activation, head))
     if polish_lr is not None and not polish_epochs:
         raise ValueError("--polish-lr needs --polish-epochs")
     polish = sl.polish(polish_epochs, **_given(lr=polish_lr)) if polish_epochs else None

@@ -289,7 +289,9 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
         for k in names:
             if k not in f:
                 raise KeyError(f"{path}: no dataset {k!r}")
+        optional = tuple(optional)
         names += [k for k in optional if k in f and k not in names]
+        rows = set(ROW_FIELDS) | (set(optional) - set(REQUEST_FIELDS))  # optional row datasets too (e.g. "gain")
         out = {k: f[k][()] for k in names}
         status = out["status"] if "status" in out else f["status"][()]
         order = row_order(f["index"][()] if "index" in f else None)
@@ -298,11 +300,11 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
                 out[k] = f[k][()]
         desc = problem_description(f.attrs)
     if order is not None:
-        out = {k: (v[order] if k in ROW_FIELDS else v) for k, v in out.items()}
+        out = {k: (v[order] if k in rows else v) for k, v in out.items()}
         status = status[order]
     if ok_only:
         keep = status == 0
-        out = {k: (v[keep] if k in ROW_FIELDS else v) for k, v in out.items()}
+        out = {k: (v[keep] if k in rows else v) for k, v in out.items()}
         status = status[keep]
     codes = {int(k): v for k, v in attrs.get("status_codes", {}).items()}
     out["status_names"] = np.array([codes.get(int(s), f"code{int(s)}") for s in status], dtype=object)

@@ -19,7 +19,8 @@ from .policy import Policy
 # settings a resumed run may change: how long it runs and how fast, not what it optimises
 RESUMABLE = {"epochs", "iters", "threads", "compile", "val_every"}
 # what runs recorded before a setting existed did (their config lacks the key)
-_LEGACY = {"loss": "mean", "lr_final": None, "margin": 0.0}
+_LEGACY = {"loss": "mean", "lr_final": None, "margin": 0.0, "gain_weight": 0.0}
+_LEGACY_NET = {"head": "plain"}
 
 
 class RunPaths(NamedTuple):
@@ -57,6 +58,8 @@ def check_resume(policy: Policy, kind: str, cfg, last_path: str) -> None:
         return
     new = json.loads(json.dumps(asdict(cfg)))
     old = {**{k: v for k, v in _LEGACY.items() if k in new}, **old}
+    if isinstance(old.get("net"), dict) and isinstance(new.get("net"), dict):
+        old["net"] = {**{k: v for k, v in _LEGACY_NET.items() if k in new["net"]}, **old["net"]}
     diff = sorted(k for k in old if k in new and k not in RESUMABLE and old[k] != new[k])
     if diff:
         raise SettingsMismatch(f"{last_path} was trained with other settings ({', '.join(diff)}); "

@@ -61,19 +61,26 @@ def _runtime(cfg, prefix: str) -> None:
 
 @dataclass
 class NetConfig:
-    """Network: ``depth`` hidden layers of ``width`` units with ``activation``."""
+    """Network: ``depth`` hidden layers of ``width`` units with ``activation``.
+
+    head: ``"plain"`` (the paper's u = u_d + s_u net) or ``"lqr-residual"`` (beyond the paper:
+    u = u_d - K_lqr(t) (x - x*) + a network residual that vanishes with its state Jacobian at the
+    target x*, so the policy starts as the finite-horizon LQR near the target; see
+    :mod:`learner.policy`)."""
 
     width: int = 64
     depth: int = 3
     activation: str = "tanh"
+    head: str = "plain"
 
     def validate(self, prefix: str = "") -> "NetConfig":
         """ValueError (one line, naming the option) unless this makes a network; returns self."""
-        from .policy import ACTIVATIONS
+        from .policy import ACTIVATIONS, HEADS
 
         _int(prefix + "width", self.width, 1)
         _int(prefix + "depth", self.depth, 1)
         _choice(prefix + "activation", self.activation, tuple(ACTIVATIONS))
+        _choice(prefix + "head", self.head, HEADS)
         return self
 
 
@@ -87,6 +94,11 @@ class SLConfig:
     device / dtype: "cpu" / "cuda", "float32" / "float64".  threads: torch intra-op threads
     (None: torch's default); 1 by default because on a small shared CPU two OpenMP threads made a
     training step 3.5x slower (155 vs 43 ms, batch 4096, measured with another job running).
+    gain_weight: weight of the gain (Sobolev) term, beyond the paper: the loss becomes
+    mean_{b,i} ((u_b,i - u*_b,i) / s_u,i)^2 + gain_weight * mean_{b,i,j} ((du_i/dx_j - K_b,ij) s_x,j / s_u,i)^2,
+    with K = du*/dx the data's ``gain`` (``ocfactory generate --gains``), s_u the output scaling
+    and s_x = (x_ub - x_lb) / 2 the input scaling of the policy: the Jacobian error in the same
+    [-1, 1] units as the u error.  0 (default) is the paper's loss, bit for bit.
     """
 
     epochs: int = 100
@@ -101,6 +113,7 @@ class SLConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int | None = 1
+    gain_weight: float = 0.0
 
     def validate(self, prefix: str = "") -> "SLConfig":
         """ValueError (one line, naming the option) for a value that makes no sense; returns self."""
@@ -112,6 +125,7 @@ class SLConfig:
         _int(prefix + "val_every", self.val_every, 1)
         _num(prefix + "weight_decay", self.weight_decay, lo_open=False)
         _int(prefix + "seed", self.seed, 0)
+        _num(prefix + "gain_weight", self.gain_weight, lo_open=False)
         self.net.validate(prefix)
         _runtime(self, prefix)
         return self

@@ -3,7 +3,8 @@
 Root attributes: ``format="ocfactory-trajectories"``, ``problem``, ``problem_params`` (JSON),
 ``n``, ``m``; datasets ``x0 (N, n)``, ``t0 (N,)``, ``J (N,)``, ``status (N,)`` (int8, 0 = ok),
 ``t (N, K)``, ``x (N, K, n)``, ``u (N, K, m)``, ``lam``, ``V``, ``index (N,)``; failed rows are
-NaN.  Rows are taken in ``index`` order (``datasets/README.md``).
+NaN.  Rows are taken in ``index`` order (``datasets/README.md``).  Optional ``gain (N, K, m, n)``
+(``ocfactory generate --gains``): K = du*/dx at each sample, read into :attr:`Samples.gain`.
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ class Samples:
 
     t: (S,) [s].  x: (S, n).  u: (S, m).  x0: (N_ok, n) initial states.  J: (N_ok,) optimal
     costs.  problem: description dict ``{"problem": name, "params": {...}}``.  path: the file.
+    gain: (S, m, n) the optimal feedback gains du*/dx at the samples (zero rows on controls at a
+    bound), or None when the file has none.
     """
 
     t: np.ndarray
@@ -27,6 +30,7 @@ class Samples:
     J: np.ndarray
     problem: dict
     path: str
+    gain: np.ndarray | None = None
 
     @property
     def n_trajectories(self) -> int:
@@ -44,7 +48,7 @@ def load_samples(path) -> Samples:
 
     path = os.fspath(path)
     try:
-        d = read_dataset(path, ok_only=True, fields=["t", "x", "u", "status"], optional=["x0", "J"])
+        d = read_dataset(path, ok_only=True, fields=["t", "x", "u", "status"], optional=["x0", "J", "gain"])
     except KeyError as e:
         raise ValueError(f"missing dataset: {e}") from None
     t = np.asarray(d["t"], dtype=np.float64)
@@ -58,4 +62,11 @@ def load_samples(path) -> Samples:
     t, x, u = t[fin], x[fin], u[fin]
     if t.size == 0:
         raise ValueError(f"{path}: no ok trajectories with finite samples")
-    return Samples(t=t, x=x, u=u, x0=x0, J=J, problem=d["problem"], path=path)
+    gain = None
+    if "gain" in d:
+        g = np.asarray(d["gain"], dtype=np.float64)
+        if g.shape[:2] != d["u"].shape[:2] or g.shape[2:] != (m, n):
+            raise ValueError(f"{path}: dataset 'gain' has shape {g.shape}, expected (rows, points, {m}, {n})")
+        g = g.reshape(-1, m, n)[fin]
+        gain = g if np.isfinite(g).any() else None  # an all-NaN dataset: written without gains
+    return Samples(t=t, x=x, u=u, x0=x0, J=J, problem=d["problem"], path=path, gain=gain)

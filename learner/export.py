@@ -1,7 +1,8 @@
 """Export a policy for a real-time loop without this package: ONNX or TorchScript.
 
 The exported model takes ``t`` (B,) [s] and ``x`` (B, n) (float32) and returns ``u`` (B, m);
-the input scaling, u_d and the output bounds are baked in.  Metadata (problem, n, m, T) is
+the input scaling, u_d, the output bounds and the head (the LQR-residual head's gain table and
+anchor, computed per row) are baked in.  Metadata (problem, n, m, T) is
 stored in the ONNX model's metadata_props / the TorchScript file's extra files.
 """
 from __future__ import annotations
@@ -16,19 +17,18 @@ from .policy import Policy
 
 
 class ExportWrapper(nn.Module):
-    """u = pi(t, x) with plain tensor ops: t (B,), x (B, n) -> u (B, m)."""
+    """u = pi(t, x) with plain tensor ops (:meth:`Policy.control`): t (B,), x (B, n) -> u (B, m)."""
 
     def __init__(self, policy: Policy):
         super().__init__()
         self.policy = policy.float().eval()
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        p = self.policy
-        return p.output(p.net(p.scale_inputs(t, x)))
+        return self.policy.control(t, x)
 
 
 def metadata(policy: Policy) -> dict[str, str]:
-    return {"problem": json.dumps(policy.problem_desc), "n": str(policy.n), "m": str(policy.m),
+    return {"problem": json.dumps(policy.problem_desc), "n": str(policy.n), "m": str(policy.m), "head": policy.head,
             "T": repr(policy.T), "inputs": "t (B,) float32 [s], x (B, n) float32",
             "outputs": "u (B, m) float32"}
 

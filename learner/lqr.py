@@ -86,3 +86,41 @@ class LQRController:
 
     def __call__(self, t, x):
         return self.problem.saturate(self.u_d - (np.asarray(x, float) - self.x_target) @ self.K(float(t)).T)
+
+
+
+def gain_table(problem, tol: float = 1e-4, start: int = 65, max_points: int = 4097,
+               rtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """The finite-horizon LQR gain of :class:`LQRController` tabulated for linear interpolation.
+
+    Returns ``(t, K)``: increasing knots t (G,) on [0, T] [s] (t[0] = 0, t[-1] = T) and K
+    (G, m, n), with u = u_d - K(t) (x - x_target) the LQR law (the quadratic approximation of L
+    and M at the target, as :func:`linearise`).  The knots start uniform (``start`` of them) and
+    every interval whose midpoint is off the linear interpolation by more than ``tol`` x max |K|
+    is halved, until none is or there are ``max_points`` knots: the gain of a large terminal
+    weight has a boundary layer before T (the cart-pole's is thousands of times shorter than T),
+    where a uniform grid of 3201 points still errs by a third.  Used by
+    :class:`learner.policy.Policy`'s ``"lqr-residual"`` head."""
+    if not (int(start) >= 2 and int(max_points) >= int(start)):
+        raise ValueError(f"gain table needs 2 <= start <= max_points, got {start}, {max_points}")
+    ctrl = LQRController(problem, t0=0.0, rtol=rtol)
+    T = float(problem.T)
+    ts = list(np.linspace(0.0, T, int(start)))
+    Ks = [ctrl.K(float(t)) for t in ts]
+    scale = max(float(np.abs(np.stack(Ks)).max()), 1e-300)
+    while len(ts) < max_points:
+        new_t, new_K, split = [ts[0]], [Ks[0]], False
+        for a, b, Ka, Kb in zip(ts[:-1], ts[1:], Ks[:-1], Ks[1:]):
+            if len(ts) + split < max_points:
+                mid = 0.5 * (a + b)
+                Km = ctrl.K(mid)
+                if mid > a and mid < b and np.abs(Km - 0.5 * (Ka + Kb)).max() > tol * scale:
+                    new_t.append(mid)
+                    new_K.append(Km)
+                    split += 1
+            new_t.append(b)
+            new_K.append(Kb)
+        ts, Ks = new_t, new_K
+        if not split:
+            break
+    return np.asarray(ts), np.stack(Ks)

@@ -12,6 +12,26 @@ both, per component), ``u`` is squashed into them with a tanh on each side of u_
 (:func:`squash`): a zero output still gives u_d, and the squashing is the identity to first
 order there.
 
+Heads (``head``).  ``"plain"`` (the default, the paper's) is the form above.  ``"lqr-residual"``
+(beyond the paper) adds the finite-horizon LQR law of the linearisation at the target and keeps
+the network as a residual that vanishes to first order there:
+
+    u = sat(u_d - K(t) (x - x*) + r(t, x)),  r(t, x) = s_u (o(t, x) - o(t, x*) - J_o(t, x*) (x - x*)),
+
+with x* the problem's ``x_target``, o the network output, J_o = do/dx its Jacobian (exact,
+forward mode through the layers, :func:`_act_grad`) and K(t) the LQR gain of
+:func:`learner.lqr.gain_table` (the quadratic approximation of L and M at (x*, u_d)), tabulated
+on G knots of [0, T], denser in the boundary layer before T (buffers ``lqr_t`` (G,) and
+``lqr_K`` (G, m, n), saved in the state dict; within 1e-4 x max |K| of the Riccati gain) and
+interpolated linearly in t.  So pi(t, x*) = u_d and dpi/dx(t, x*) = -K(t) for
+every t and any weights: at initialisation the policy is the LQR near the target.  With
+control bounds the pre-squash u goes through the same squashing (mode ``"ud"``): slope 1 and
+value u_d at u_d, so both identities stay exact at x* but the law is the LQR only where the
+bounds are inactive.  Cost: the anchor o(t, x*) and J_o(t, x*) are one network evaluation with
+n tangents per distinct t, i.e. negligible in rollouts, where the whole batch shares t (the
+fused closure computes them once per call), and (n + 1) network evaluations per sample in
+supervised training, where every sample has its own t.
+
 Everything needed to rebuild the policy (sizes, scalings, the problem's description, the
 training history, versions) is stored in the checkpoint; :meth:`Policy.load` refuses a
 checkpoint made for another problem.
@@ -29,6 +49,7 @@ from torch import nn
 CHECKPOINT_FORMAT = "oclearn-policy"
 CHECKPOINT_VERSION = 1
 SQUASH_MODES = ("ud", "mid")  # output squashing of bounded policies (see squash())
+HEADS = ("plain", "lqr-residual")  # output heads (module docstring)
 _WIDTH_CAP = 1e15  # an infinite side of the bounds: w tanh(v / w) = v to float precision
 
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
@@ -88,6 +109,10 @@ class Policy(nn.Module):
         width, depth, activation: hidden layers.
         u_lb, u_ub: optional (m,) control bounds: the output is tanh-squashed into them.
         problem: the problem's description ``{"problem": name, "params": {...}}``.
+        head: ``"plain"`` or ``"lqr-residual"`` (module docstring).
+        x_target: (n,) the LQR head's anchor state x* (default: the problem's ``x_target``).
+        lqr_times, lqr_gain: (G,) knots [s] and (G, m, n) gains of the LQR head's table (default:
+            computed from ``problem`` by :func:`learner.lqr.gain_table`, which imports the factory).
 
     Call with numpy or torch: ``t`` (B,) or a scalar, ``x`` (B, n) -> ``u`` (B, m); an
     unbatched ``x`` (n,) gives ``u`` (m,).  numpy in -> numpy out (no gradient).
@@ -97,7 +122,8 @@ class Policy(nn.Module):
                  u_d: Sequence[float] | None = None, u_scale: Sequence[float] | float = 1.0,
                  width: int = 64, depth: int = 3, activation: str = "tanh",
                  u_lb: Sequence[float] | None = None, u_ub: Sequence[float] | None = None,
-                 problem: dict | None = None, squash: str = "ud"):
+                 problem: dict | None = None, squash: str = "ud", head: str = "plain",
+                 x_target: Sequence[float] | None = None, lqr_times=None, lqr_gain=None):
         super().__init__()
         check_net(width, depth, activation)
         if not T > 0:
@@ -137,20 +163,48 @@ class Policy(nn.Module):
         layers.append(nn.Linear(d_in, m))
         self.net = nn.Sequential(*layers)
         self.history: dict[str, Any] = {}
+        if head not in HEADS:
+            raise ValueError(f"unknown head {head!r} (choose {', '.join(HEADS)})")
+        self.head = head
+        if head == "lqr-residual":
+            if self.bounded and squash != "ud":
+                raise ValueError("head 'lqr-residual' needs squash 'ud'")
+            if x_target is None or lqr_gain is None or lqr_times is None:
+                if not problem:
+                    raise ValueError("head 'lqr-residual' needs the problem (or x_target, lqr_times and lqr_gain)")
+                from factory.problems import from_description
+
+                prob = from_description(problem)
+                if x_target is None:
+                    x_target = prob.x_target
+                if lqr_gain is None or lqr_times is None:
+                    from .lqr import gain_table
+
+                    lqr_times, lqr_gain = gain_table(prob)
+            K = torch.as_tensor(np.asarray(lqr_gain, dtype=np.float64))
+            tk = torch.as_tensor(np.asarray(lqr_times, dtype=np.float64)).reshape(-1)
+            if K.dim() != 3 or K.shape[0] < 2 or tuple(K.shape[1:]) != (self.m, self.n):
+                raise ValueError(f"lqr_gain must have shape (G >= 2, {self.m}, {self.n}), got {tuple(K.shape)}")
+            if tk.shape[0] != K.shape[0] or not bool(torch.all(tk[1:] > tk[:-1])):
+                raise ValueError(f"lqr_times must be {K.shape[0]} increasing knots")
+            self.register_buffer("x_target", _vec(x_target, n, "x_target").float())
+            # float64 until the policy is cast, and kept so in checkpoints
+            self.register_buffer("lqr_t", tk)
+            self.register_buffer("lqr_K", K)
 
     # ------------------------------------------------------------------ construction
     @classmethod
     def for_problem(cls, problem, x_lb=None, x_ub=None, u_scale=1.0, width: int = 64, depth: int = 3,
-                    activation: str = "tanh", seed: int | None = None) -> "Policy":
+                    activation: str = "tanh", seed: int | None = None, head: str = "plain") -> "Policy":
         """A fresh policy for a :class:`factory.problems.Problem` (scaling from its x0 box unless
-        given; control bounds from the problem)."""
+        given; control bounds from the problem; ``head`` as the constructor's)."""
         if seed is not None:
             torch.manual_seed(seed)
         return cls(problem.n, problem.m, problem.T,
                    problem.x0_lb if x_lb is None else x_lb, problem.x0_ub if x_ub is None else x_ub,
                    u_d=problem.u_d, u_scale=u_scale, width=width, depth=depth, activation=activation,
                    u_lb=getattr(problem, "u_lb", None), u_ub=getattr(problem, "u_ub", None),
-                   problem=problem.describe())
+                   problem=problem.describe(), **head_kwargs(problem, head))
 
     # ------------------------------------------------------------------ evaluation
     def scale_inputs(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -198,8 +252,73 @@ class Policy(nn.Module):
             t = t.expand(x.shape[0])
         elif t.shape[0] != x.shape[0]:
             raise ValueError(f"t has {t.shape[0]} entries but x has {x.shape[0]} rows")
-        u = self.output(self.net(self.scale_inputs(t, x)))
+        u = self.control(t, x, shared=t.numel() == 1 and x.shape[0] > 1)
         return u[0] if single else u
+
+    def control(self, t: torch.Tensor, x: torch.Tensor, shared: bool = False) -> torch.Tensor:
+        """u (B, m) from t (B,) [s] (or (1,) with ``shared``) and x (B, n), plain tensor ops (also
+        what the export traces).  shared: every row has the same t (the LQR head's anchor is then
+        computed once)."""
+        if shared:
+            t1 = t.reshape(-1)[:1]
+            t = t1.expand(x.shape[0])
+        if self.head == "plain":
+            return self.output(self.net(self.scale_inputs(t, x)))
+        pre = self.u_d + self.u_scale * self.net(self.scale_inputs(t, x))
+        pre = pre - self._lqr_anchor(t1 if shared else t, x)
+        return squash(pre, [q.to(pre.dtype) for q in self.squash_params()], self.squash) if self.bounded else pre
+
+    def _lqr_anchor(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """s_u o(t, x*) + (K(t) + s_u J_o(t, x*)) (x - x*): (B, m) for t (A,) with A = 1 (shared) or B."""
+        xs = self.x_target.to(x.dtype)
+        o_s, J_s = self._net_jet(t, xs.expand(t.shape[0], self.n))
+        su = self.u_scale.to(x.dtype)
+        G = self.lqr_gain(t) + su.unsqueeze(-1) * J_s  # (A, m, n)
+        d = x - xs
+        lin = d @ G[0].t() if G.shape[0] == 1 else torch.einsum("bmn,bn->bm", G, d)
+        return su * o_s + lin
+
+    def lqr_gain(self, t) -> torch.Tensor:
+        """The LQR head's K(t): t (A,) [s] -> (A, m, n), linear interpolation in the table
+        (``lqr_t``, ``lqr_K``), held constant outside [0, T]."""
+        if self.head != "lqr-residual":
+            raise ValueError("lqr_gain needs head 'lqr-residual'")
+        return interp_gain(self.lqr_t, self.lqr_K, t)
+
+    def _net_jet(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Network output o (A, m) and its exact Jacobian do/dx (A, m, n) at t (A,), x (A, n),
+        in forward mode (n tangents through the layers: about n + 1 network evaluations)."""
+        mods = list(self.net)
+        a = 2.0 / (self.x_ub - self.x_lb).to(x.dtype)
+        h, dh = self.scale_inputs(t, x), None
+        for i in range(0, len(mods) - 1, 2):
+            z = mods[i](h)
+            W = mods[i].weight
+            dz = (W[:, 1:] * a).t() if dh is None else dh @ W.t()  # (n, w) then (A, n, w)
+            h = mods[i + 1](z)
+            dh = _act_grad(self.activation, z, h).unsqueeze(-2) * dz
+        o = mods[-1](h)
+        return o, (dh @ mods[-1].weight.t()).transpose(-1, -2)
+
+    def jacobian(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """u = pi(t, x) (B, m) and its exact state Jacobian du/dx (B, m, n) for t (B,) [s], x (B, n)
+        (differentiable in the parameters; forward mode, about n + 1 network evaluations, twice
+        that for the LQR head whose anchor depends on each row's t).  u is bit-identical to
+        ``control(t, x)`` for the plain head."""
+        o, Jo = self._net_jet(t, x)
+        su = self.u_scale.to(x.dtype)
+        pre = self.u_d + su * o
+        Jp = su.unsqueeze(-1) * Jo
+        if self.head == "lqr-residual":
+            xs = self.x_target.to(x.dtype)
+            o_s, J_s = self._net_jet(t, xs.expand_as(x))
+            G = self.lqr_gain(t) + su.unsqueeze(-1) * J_s
+            pre = pre - (su * o_s + torch.einsum("bmn,bn->bm", G, x - xs))
+            Jp = Jp - G
+        if not self.bounded:
+            return pre, Jp
+        S = [q.to(pre.dtype) for q in self.squash_params()]
+        return squash(pre, S, self.squash), squash_slope(pre, S, self.squash).unsqueeze(-1) * Jp
 
     def fused_params(self) -> list[torch.Tensor]:
         """The folded parameters [Wx (n, w), wt (w,), b1 (w,), W2^T, b2, ..., WL^T (w, m), bL (m,)]
@@ -221,11 +340,17 @@ class Policy(nn.Module):
 
     def fused(self) -> Callable[[float, torch.Tensor], torch.Tensor]:
         """A fast closure ``u(t: float, x (B, n))`` for rollouts with one time for the batch:
-        ``depth + 1`` matrix products and ``depth`` activations per call (see fused_params)."""
+        ``depth + 1`` matrix products and ``depth`` activations per call (see fused_params); the
+        LQR head adds its anchor, once per call (:func:`fused_lqr_apply`)."""
         P = self.fused_params()
         act = self.activation
         depth, mode = self.depth, self.squash if self.bounded else None
-        return lambda t, x: fused_apply(P, t, x, act, depth, mode)
+        if self.head == "plain":
+            return lambda t, x: fused_apply(P, t, x, act, depth, mode)
+        dtype = P[0].dtype
+        H = [self.x_target.to(dtype), self.lqr_t.to(dtype), self.lqr_K.to(dtype), self.u_d.to(dtype)]
+        knots = self.lqr_t.tolist()
+        return lambda t, x: fused_lqr_apply(P, H, t, x, act, depth, mode, knots)
 
     # ------------------------------------------------------------------ persistence
     def config(self) -> dict[str, Any]:
@@ -235,10 +360,11 @@ class Policy(nn.Module):
                 "depth": self.depth, "activation": self.activation,
                 "u_lb": self.u_lb.tolist() if self.bounded else None,
                 "u_ub": self.u_ub.tolist() if self.bounded else None, "problem": self.problem_desc,
-                "squash": self.squash}
+                "squash": self.squash, "head": self.head,
+                "x_target": self.x_target.tolist() if self.head != "plain" else None}
 
     def checkpoint(self, extra: dict | None = None) -> dict[str, Any]:
-        state = {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
+        state = {k: v.detach().cpu().float() if v.is_floating_point() and k not in ("lqr_t", "lqr_K") else v.detach().cpu()
                  for k, v in self.state_dict().items()}
         ck = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config(),
               "state_dict": state, "problem": self.problem_desc, "history": self.history,
@@ -278,6 +404,8 @@ class Policy(nn.Module):
         cfg.setdefault("squash", "mid")  # checkpoints from before "ud" squashed around the bounds' middle
         if problem is not None:
             check_problem(cfg.get("problem"), problem)
+        if cfg.get("head", "plain") != "plain":  # the gain table comes with the state dict
+            cfg["lqr_times"], cfg["lqr_gain"] = ck["state_dict"]["lqr_t"], ck["state_dict"]["lqr_K"]
         pi = cls(**cfg)
         pi.load_state_dict(ck["state_dict"])
         pi.history = ck.get("history") or {}
@@ -302,7 +430,59 @@ class Policy(nn.Module):
 
     def extra_repr(self) -> str:
         name = (self.problem_desc or {}).get("problem", "?")
-        return f"problem={name}, n={self.n}, m={self.m}, T={self.T}, bounded={self.bounded}"
+        return f"problem={name}, n={self.n}, m={self.m}, T={self.T}, bounded={self.bounded}, head={self.head}"
+
+
+def head_kwargs(problem, head: str) -> dict[str, Any]:
+    """Constructor arguments of ``head`` for a Problem: {} for "plain", its x_target and LQR gain
+    table (:func:`learner.lqr.gain_table`) for "lqr-residual"."""
+    if head not in HEADS:
+        raise ValueError(f"unknown head {head!r} (choose {', '.join(HEADS)})")
+    if head == "plain":
+        return {}
+    from .lqr import gain_table
+
+    times, gains = gain_table(problem)
+    return {"head": head, "x_target": np.asarray(problem.x_target, float), "lqr_times": times, "lqr_gain": gains}
+
+
+def interp_gain(tk: torch.Tensor, K: torch.Tensor, t, knots: "list[float] | None" = None) -> torch.Tensor:
+    """Linear interpolation of a gain table, knots tk (G,) [s] and K (G, m, n), at t [s]: a
+    float (-> (m, n); ``knots``: tk as a list, for a bisection in Python) or a tensor (A,)
+    (-> (A, m, n); the interval found by counting the inner knots <= t, O(A G) comparisons,
+    which ONNX exports, unlike searchsorted); constant outside [tk[0], tk[-1]]."""
+    G = K.shape[0]
+    if isinstance(t, (int, float)):
+        import bisect
+
+        ks = knots if knots is not None else tk.tolist()
+        i = min(max(bisect.bisect_right(ks, float(t)) - 1, 0), G - 2)
+        w = min(max((float(t) - ks[i]) / (ks[i + 1] - ks[i]), 0.0), 1.0)
+        return K[i] * (1.0 - w) + K[i + 1] * w
+    t = t.reshape(-1).to(tk.dtype)
+    i = (t.unsqueeze(-1) >= tk[1:-1]).sum(-1)
+    t0, t1 = tk[i], tk[i + 1]
+    w = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0).reshape(-1, 1, 1).to(K.dtype)
+    return K[i] * (1.0 - w) + K[i + 1] * w
+
+
+def _act_grad(name: str, z: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """The derivative of activation ``name`` at z (h = act(z)), element-wise, exact for torch's
+    default parameters (ELU alpha 1, exact-erf GELU, Softplus beta 1 / threshold 20)."""
+    if name == "tanh":
+        return 1.0 - h * h
+    if name == "relu":
+        return (z > 0).to(z.dtype)
+    if name == "elu":
+        return torch.where(z > 0, torch.ones_like(z), h + 1.0)
+    if name == "silu":
+        s = torch.sigmoid(z)
+        return s * (1.0 + z * (1.0 - s))
+    if name == "gelu":
+        return 0.5 * (1.0 + torch.erf(z * (1.0 / math.sqrt(2.0)))) + z * torch.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+    if name == "softplus":
+        return torch.where(z > 20.0, torch.ones_like(z), torch.sigmoid(z))
+    raise ValueError(f"unknown activation {name!r}")
 
 
 _TANH_A = (4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
@@ -344,6 +524,51 @@ def squash(u: torch.Tensor, S: Sequence[torch.Tensor], mode: str) -> torch.Tenso
     v = u - u_d
     w = torch.where(v >= 0, w_hi, w_lo)
     return u_d + w * torch.tanh(v / w)
+
+
+def squash_slope(u: torch.Tensor, S: Sequence[torch.Tensor], mode: str) -> torch.Tensor:
+    """d squash(u) / du (B, m), element-wise (the Jacobian of :func:`squash` is diagonal)."""
+    if mode == "mid":
+        mid, half = S
+        return 1.0 - torch.tanh((u - mid) / half) ** 2
+    u_d, w_lo, w_hi = S
+    v = u - u_d
+    w = torch.where(v >= 0, w_hi, w_lo)
+    return 1.0 - torch.tanh(v / w) ** 2
+
+
+def fused_jet(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, depth: int
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pre-squash output u (A, m) of the folded parameters P (:meth:`Policy.fused_params`)
+    and its exact Jacobian du/dx (A, m, n) at t (shared) and x (A, n), in forward mode."""
+    act = ACTIVATIONS[activation]()
+    b1 = torch.add(P[2], P[1], alpha=t) if isinstance(t, (int, float)) else P[2] + t * P[1]
+    z = torch.addmm(b1, x, P[0])
+    h = act(z)
+    dh = _act_grad(activation, z, h).unsqueeze(-2) * P[0]  # (A, n, w)
+    for i in range(depth - 1):
+        z = torch.addmm(P[4 + 2 * i], h, P[3 + 2 * i])
+        h = act(z)
+        dh = _act_grad(activation, z, h).unsqueeze(-2) * (dh @ P[3 + 2 * i])
+    k = 3 + 2 * (depth - 1)
+    return torch.addmm(P[k + 1], h, P[k]), (dh @ P[k]).transpose(-1, -2)
+
+
+def fused_lqr_apply(P: Sequence[torch.Tensor], H: Sequence[torch.Tensor], t, x: torch.Tensor,
+                    activation: str, depth: int, bounded: "str | None",
+                    knots: "list[float] | None" = None) -> torch.Tensor:
+    """u (B, m) of the LQR-residual head from the folded parameters P and H = [x_target (n,),
+    lqr_t (G,), lqr_K (G, m, n), u_d (m,)], t shared by the batch (a float or a 0-d tensor),
+    x (B, n) (``knots``: lqr_t as a list, see :func:`interp_gain`):
+    u = sat(N(x) - N(x*) + u_d - (K(t) + J_N(x*)) (x - x*)) with N = u_d + s_u o the plain
+    pre-squash output.  The anchor N(x*), J_N(x*) is one row with n tangents, once per call."""
+    xs, tk, K, u_d = H
+    k = 3 + 2 * (depth - 1)
+    N = fused_apply(P[:k + 2], t, x, activation, depth, None)
+    N_s, J_s = fused_jet(P, t, xs.unsqueeze(0), activation, depth)
+    G = interp_gain(tk, K, t if isinstance(t, (int, float)) else t.reshape(1), knots).reshape(K.shape[1:]) + J_s[0]
+    pre = N - (N_s - u_d) - (x - xs) @ G.t()
+    return squash(pre, P[k + 2:], bounded) if bounded else pre
 
 
 def fused_apply(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, depth: int,

@@ -219,7 +219,7 @@ def integrate_adaptive(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: floa
 def _stepper(tab: Tableau, meth: str, rhs: Rhs, policy, problem, x0: torch.Tensor, compile: bool) -> Stepper:
     """The RK step of a rollout: the tableau-driven :func:`learner.rk.rk_step` on ``rhs``, or its
     torch.compile-d twin on the policy's folded parameters."""
-    if not compile:
+    if not compile or getattr(policy, "head", "plain") != "plain":  # the LQR-residual head: eager steps
         return lambda t, y, k1, h, nz: rk_step(tab, rhs, t, y, k1, h, nz)
     if not hasattr(policy, "fused_params"):
         raise ValueError("compile=True needs a learner.Policy")

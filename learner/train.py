@@ -24,12 +24,12 @@ from .checkpoint import Checkpointer, checked_paths, read_resume
 from .config import DOConfig, FinetuneConfig, SLConfig
 from .device import resolve_device
 from .guard import DivergenceGuard
-from .policy import Policy, check_problem
+from .policy import Policy, check_problem, head_kwargs
 from .rollout import RolloutError, rollout
 
 Log = Callable[[str], None]
 
-__all__ = ["pretrain", "direct", "finetune", "validation_x0"]
+__all__ = ["pretrain", "direct", "finetune", "validation_x0", "sobolev_terms"]
 
 
 def _say(log: Log | None) -> Log:
@@ -59,6 +59,22 @@ def _hint(paths, saved: int, unit: str) -> str:
 
 
 # =========================================================================== supervised
+def sobolev_terms(policy: Policy, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
+                  K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two terms of the gain-augmented (Sobolev) SL loss of a batch, both in the policy's
+    scaled units: ``mean(((pi(t, x) - u) / s_u) ** 2)`` and ``mean(((dpi/dx - K) s_x / s_u) ** 2)``.
+
+    t (B,) [s], x (B, n), u (B, m) the optimal controls, K (B, m, n) their gains du*/dx; s_u
+    (m,) the output scaling, s_x = (x_ub - x_lb) / 2 (n,) the input scaling (so the Jacobian is
+    compared as d(u / s_u) / d(x / s_x), like the u error on [-1, 1]).  dpi/dx is the exact
+    forward-mode Jacobian of :meth:`Policy.jacobian`; both terms are differentiable in the
+    parameters.  The first equals the plain SL loss bit for bit."""
+    sc = policy.u_scale.to(x.dtype)
+    gsc = (0.5 * (policy.x_ub - policy.x_lb)).to(x.dtype).unsqueeze(0) / sc.unsqueeze(1)  # (m, n)
+    up, J = policy.jacobian(t, x)
+    return (((up - u) / sc) ** 2).mean(), (((J - K) * gsc) ** 2).mean()
+
+
 def _sl_start(tr, problem, cfg: SLConfig, paths, resume: bool, init) -> tuple[Policy, dict | None]:
     """The policy a pre-training run starts from and its saved state (None unless resumed):
     the last checkpoint (``resume``), a copy of ``init``, or a fresh network scaled to the data."""
@@ -75,7 +91,8 @@ def _sl_start(tr, problem, cfg: SLConfig, paths, resume: bool, init) -> tuple[Po
     u_scale = np.where(u_scale > 1e-9, u_scale, 1.0)
     return Policy(problem.n, problem.m, problem.T, tr.x.min(0), tr.x.max(0), u_d=problem.u_d, u_scale=u_scale,
                   width=cfg.net.width, depth=cfg.net.depth, activation=cfg.net.activation,
-                  u_lb=problem.u_lb, u_ub=problem.u_ub, problem=problem.describe()), None
+                  u_lb=problem.u_lb, u_ub=problem.u_ub, problem=problem.describe(),
+                  **head_kwargs(problem, cfg.net.head)), None
 
 
 def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: bool = False,
@@ -83,7 +100,10 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
              callbacks: Sequence[Callback] = ()) -> Policy:
     """Supervised pre-training on the (t, x, u) samples of ``data`` (an HDF5 path).
 
-    Loss: MSE on u scaled by the data's range.  Adam with StepLR(lr_step, lr_gamma); the
+    Loss: MSE on u scaled by the data's range, plus ``gain_weight`` x the MSE of the state
+    Jacobian du/dx against the data's gains in the same scaled units (:class:`SLConfig`; the
+    file must have a ``gain`` dataset; the validation loss has the gain term too when the
+    validation file has gains).  Adam with StepLR(lr_step, lr_gamma); the
     validation loss on ``val_data`` (another HDF5 file; default: the training loss) every
     ``val_every`` epochs picks the best checkpoint.  ``resume``: continue from ``out.last.pt``.
     ``init``: warm start from this policy (its weights and input/output scaling; same problem),
@@ -103,6 +123,14 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
     va = load_samples(val_data) if val_data is not None else None
     if va is not None:
         check_problem(tr.problem, va.problem)
+    gw = float(cfg.gain_weight)
+    if gw > 0:
+        if tr.gain is None:
+            raise ValueError(f"{os.fspath(data)} has no gain dataset (needed by gain_weight > 0): "
+                             "generate it with `ocfactory generate --gains`")
+        for smp in (tr, va):
+            if smp is not None and smp.gain is not None and not np.isfinite(smp.gain).all():
+                raise ValueError(f"{smp.path}: dataset 'gain' is not finite at some samples")
     dtype, device = _runtime(cfg)
 
     policy, state = _sl_start(tr, problem, cfg, paths, resume, init)
@@ -112,6 +140,7 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
         return torch.as_tensor(a, dtype=dtype, device=device)
 
     T_, X_, U_ = tens(tr.t), tens(tr.x), tens(tr.u)
+    K_ = tens(tr.gain) if gw > 0 else None
     sc = policy.u_scale.to(dtype)
     S = T_.shape[0]
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -128,9 +157,21 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
     def mse(t, x, u):
         return (((policy(t, x) - u) / sc) ** 2).mean()
 
+    def sobolev(t, x, u, K):
+        return sobolev_terms(policy, t, x, u, K)
+
+    val_gains = gw > 0 and va is not None and va.gain is not None
+
     def val_loss():
         with torch.no_grad():
             tv, xv, uv = tens(va.t), tens(va.x), tens(va.u)
+            if val_gains:
+                gv = tens(va.gain)
+                tot = 0.0
+                for i in range(0, len(tv), 8192):
+                    lu, lg = sobolev(tv[i:i + 8192], xv[i:i + 8192], uv[i:i + 8192], gv[i:i + 8192])
+                    tot += float(lu + gw * lg) * len(tv[i:i + 8192])
+                return tot / len(tv)
             return float(sum(mse(tv[i:i + 65536], xv[i:i + 65536], uv[i:i + 65536]) * len(tv[i:i + 65536])
                              for i in range(0, len(tv), 65536)) / len(tv))
 
@@ -148,10 +189,15 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
 
     def epoch(i: int) -> StepRecord:
         perm = torch.randperm(S, generator=gen).to(device)
-        tot = 0.0
+        tot = gtot = 0.0
         for j in range(0, S, cfg.batch):
             idx = perm[j:j + cfg.batch]
-            loss = mse(T_[idx], X_[idx], U_[idx])
+            if gw > 0:
+                lu, lg = sobolev(T_[idx], X_[idx], U_[idx], K_[idx])
+                loss = lu + gw * lg
+                gtot += float(lg.detach()) * len(idx)
+            else:
+                loss = mse(T_[idx], X_[idx], U_[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -163,10 +209,10 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
         vl = val_loss() if va is not None and (e % cfg.val_every == 0 or e == cfg.epochs) else None
         curve.append([e, train_loss, vl])
         best.offer(vl if va is not None else train_loss, e)
-        return StepRecord(e, [e, train_loss, vl, lr_now, time.perf_counter() - t_start],
-                          {"loss": train_loss, "val": vl})
+        row = [e, train_loss, vl, lr_now, time.perf_counter() - t_start] + ([gtot / S] if gw > 0 else [])
+        return StepRecord(e, row, {"loss": train_loss, "val": vl})
 
-    with CSVLog(paths.csv, ["epoch", "train_loss", "val_loss", "lr", "seconds"],
+    with CSVLog(paths.csv, ["epoch", "train_loss", "val_loss", "lr", "seconds"] + (["gain_loss"] if gw > 0 else []),
                 resume_at=epoch0 + 1 if state is not None else None) as csvw:
         last = PeriodicCheckpoint(lambda e: ckpt.save("last", e), cfg.val_every, cfg.epochs, start=epoch0)
         learn(epoch, epoch0, cfg.epochs, [csvw, last, ProgressReport("pretrain", cfg.epochs, epoch0, progress),
@@ -200,7 +246,7 @@ def _do_start(problem, cfg: DOConfig, paths, resume: bool, policy: Policy | None
         return read_resume(paths.last, kind, problem, cfg)
     if policy is None:
         return Policy.for_problem(problem, width=cfg.net.width, depth=cfg.net.depth, activation=cfg.net.activation,
-                                  seed=cfg.seed), None
+                                  seed=cfg.seed, head=cfg.net.head), None
     check_problem(policy.problem_desc, problem)
     return copy.deepcopy(policy), None
 
