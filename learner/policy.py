@@ -252,31 +252,39 @@ class Policy(nn.Module):
             t = t.expand(x.shape[0])
         elif t.shape[0] != x.shape[0]:
             raise ValueError(f"t has {t.shape[0]} entries but x has {x.shape[0]} rows")
-        u = self.control(t, x, shared=t.numel() == 1 and x.shape[0] > 1)
+        u = self.control(t, x, shared=t.numel() == 1 and x.shape[0] > 1, dedupe=True)
         return u[0] if single else u
 
-    def control(self, t: torch.Tensor, x: torch.Tensor, shared: bool = False) -> torch.Tensor:
+    def control(self, t: torch.Tensor, x: torch.Tensor, shared: bool = False, dedupe: bool = False) -> torch.Tensor:
         """u (B, m) from t (B,) [s] (or (1,) with ``shared``) and x (B, n), plain tensor ops (also
         what the export traces).  shared: every row has the same t (the LQR head's anchor is then
-        computed once)."""
+        computed once).  dedupe: compute the LQR head's anchor once per distinct t
+        (``torch.unique``; eager use only, e.g. supervised batches on a common time grid)."""
         if shared:
             t1 = t.reshape(-1)[:1]
             t = t1.expand(x.shape[0])
         if self.head == "plain":
             return self.output(self.net(self.scale_inputs(t, x)))
         pre = self.u_d + self.u_scale * self.net(self.scale_inputs(t, x))
-        pre = pre - self._lqr_anchor(t1 if shared else t, x)
+        N_s, G = self._lqr_terms(t1 if shared else t, x.dtype, dedupe=dedupe and not shared)
+        d = x - self.x_target.to(x.dtype)
+        pre = pre - N_s - (d @ G[0].t() if G.shape[0] == 1 else torch.einsum("bmn,bn->bm", G, d))
         return squash(pre, [q.to(pre.dtype) for q in self.squash_params()], self.squash) if self.bounded else pre
 
-    def _lqr_anchor(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """s_u o(t, x*) + (K(t) + s_u J_o(t, x*)) (x - x*): (B, m) for t (A,) with A = 1 (shared) or B."""
-        xs = self.x_target.to(x.dtype)
-        o_s, J_s = self._net_jet(t, xs.expand(t.shape[0], self.n))
-        su = self.u_scale.to(x.dtype)
-        G = self.lqr_gain(t) + su.unsqueeze(-1) * J_s  # (A, m, n)
-        d = x - xs
-        lin = d @ G[0].t() if G.shape[0] == 1 else torch.einsum("bmn,bn->bm", G, d)
-        return su * o_s + lin
+    def _lqr_terms(self, t: torch.Tensor, dtype: torch.dtype, dedupe: bool = False,
+                   mode: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+        """The LQR head's anchor at t (A,): s_u o(t, x*) (A, m) and G = K(t) + s_u J_o(t, x*)
+        (A, m, n), so that pre-squash u = u_d + s_u o(t, x) - s_u o(t, x*) - G (x - x*).
+        dedupe: evaluate once per distinct t and gather (eager only)."""
+        if dedupe and t.shape[0] > 1 and not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
+            tu, inv = torch.unique(t, return_inverse=True)
+            if 2 * tu.shape[0] <= t.shape[0]:
+                N_s, G = self._lqr_terms(tu, dtype, mode=mode)
+                return N_s[inv], G[inv]
+        xs = self.x_target.to(dtype)
+        o_s, J_s = self._net_jet(t, xs.expand(t.shape[0], self.n), mode)
+        su = self.u_scale.to(dtype)
+        return su * o_s, self.lqr_gain(t) + su.unsqueeze(-1) * J_s
 
     def lqr_gain(self, t) -> torch.Tensor:
         """The LQR head's K(t): t (A,) [s] -> (A, m, n), linear interpolation in the table
@@ -285,9 +293,17 @@ class Policy(nn.Module):
             raise ValueError("lqr_gain needs head 'lqr-residual'")
         return interp_gain(self.lqr_t, self.lqr_K, t)
 
-    def _net_jet(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Network output o (A, m) and its exact Jacobian do/dx (A, m, n) at t (A,), x (A, n),
-        in forward mode (n tangents through the layers: about n + 1 network evaluations)."""
+    def _net_jet(self, t: torch.Tensor, x: torch.Tensor, mode: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+        """Network output o (A, m) and its exact Jacobian do/dx (A, m, n) at t (A,), x (A, n).
+
+        mode ``"forward"``: n tangents pushed through the layers with the activations (about
+        n + 1 network evaluations); ``"reverse"``: m cotangents pulled back after the forward
+        pass (about m + 1); ``"auto"``: reverse when m <= n.  Both are plain tensor ops,
+        differentiable in the parameters."""
+        if mode == "auto":
+            mode = "reverse" if self.m <= self.n else "forward"
+        if mode == "reverse":
+            return self._net_jac_reverse(t, x)
         mods = list(self.net)
         a = 2.0 / (self.x_ub - self.x_lb).to(x.dtype)
         h, dh = self.scale_inputs(t, x), None
@@ -300,20 +316,35 @@ class Policy(nn.Module):
         o = mods[-1](h)
         return o, (dh @ mods[-1].weight.t()).transpose(-1, -2)
 
-    def jacobian(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _net_jac_reverse(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_net_jet` in reverse mode: the forward pass, then the m output rows pulled back."""
+        mods = list(self.net)
+        h, zs, hs = self.scale_inputs(t, x), [], []
+        for i in range(0, len(mods) - 1, 2):
+            z = mods[i](h)
+            h = mods[i + 1](z)
+            zs.append(z)
+            hs.append(h)
+        o = mods[-1](h)
+        g = mods[-1].weight  # (m, w), then (A, m, w)
+        for j in range(len(zs) - 1, -1, -1):
+            g = g * _act_grad(self.activation, zs[j], hs[j]).unsqueeze(-2)
+            W = mods[2 * j].weight
+            g = g @ (W[:, 1:] * (2.0 / (self.x_ub - self.x_lb)).to(x.dtype) if j == 0 else W)
+        return o, g
+
+    def jacobian(self, t: torch.Tensor, x: torch.Tensor, mode: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
         """u = pi(t, x) (B, m) and its exact state Jacobian du/dx (B, m, n) for t (B,) [s], x (B, n)
-        (differentiable in the parameters; forward mode, about n + 1 network evaluations, twice
-        that for the LQR head whose anchor depends on each row's t).  u is bit-identical to
-        ``control(t, x)`` for the plain head."""
-        o, Jo = self._net_jet(t, x)
+        (differentiable in the parameters; ``mode`` as :meth:`_net_jet`: about min(m, n) + 1
+        network evaluations, twice that for the LQR head whose anchor depends on each row's t).
+        u is bit-identical to ``control(t, x)`` for the plain head."""
+        o, Jo = self._net_jet(t, x, mode)
         su = self.u_scale.to(x.dtype)
         pre = self.u_d + su * o
         Jp = su.unsqueeze(-1) * Jo
         if self.head == "lqr-residual":
-            xs = self.x_target.to(x.dtype)
-            o_s, J_s = self._net_jet(t, xs.expand_as(x))
-            G = self.lqr_gain(t) + su.unsqueeze(-1) * J_s
-            pre = pre - (su * o_s + torch.einsum("bmn,bn->bm", G, x - xs))
+            N_s, G = self._lqr_terms(t, x.dtype, dedupe=True, mode=mode)
+            pre = pre - N_s - torch.einsum("bmn,bn->bm", G, x - self.x_target.to(x.dtype))
             Jp = Jp - G
         if not self.bounded:
             return pre, Jp

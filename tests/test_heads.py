@@ -131,15 +131,17 @@ def test_lqr_head_with_zero_residual_is_optimal_on_lq():
                                       (lambda: get_problem("lq"), "elu"), (lambda: get_problem("lq"), "silu"),
                                       (lambda: get_problem("lq"), "gelu"), (lambda: get_problem("lq"), "softplus"),
                                       (lambda: get_problem("lq"), "relu")])
-def test_forward_mode_jacobian_matches_torch_func(make, act, head):
+def test_exact_jacobians_match_torch_func(make, act, head):
     p = make()
     pi = scramble(Policy.for_problem(p, seed=0, width=8, depth=2, activation=act, head=head).double(), 5)
     x = torch.as_tensor(p.sample_x0(6, 1), dtype=torch.float64)
-    t = torch.linspace(0.0, p.T, 6, dtype=torch.float64)
-    u, J = pi.jacobian(t, x)
+    t = torch.linspace(0.0, p.T, 3, dtype=torch.float64).repeat(2)  # repeated times: the deduplicated anchor
+    assert torch.allclose(pi(t, x), pi.control(t, x), atol=1e-14)
     ref = torch.func.vmap(torch.func.jacrev(lambda ti, xi: pi(ti, xi), argnums=1))(t, x)
-    assert torch.allclose(J, ref, atol=1e-12, rtol=1e-10)
-    assert torch.equal(u, pi(t, x)) if head == "plain" else torch.allclose(u, pi(t, x), atol=1e-13)
+    for mode in ("forward", "reverse"):
+        u, J = pi.jacobian(t, x, mode)
+        assert torch.allclose(J, ref, atol=1e-12, rtol=1e-10), mode
+        assert torch.equal(u, pi(t, x)) if head == "plain" else torch.allclose(u, pi(t, x), atol=1e-13)
 
 
 # --------------------------------------------------------------------------- persistence and export
