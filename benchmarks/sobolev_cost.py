@@ -14,12 +14,13 @@ with the paper's 3 x 64 tanh network in float32:
 
 Medians of interleaved rounds (the order rotates every round).  Writes a Markdown table.
 
-    python benchmarks/sobolev_cost.py --problem quad --samples 65536 --batch 4096 --rounds 5 \\
-        --out benchmarks/results/sobolev_cost.md
+    python benchmarks/sobolev_cost.py --problem quad --domain small --samples 16384 --batch 4096 \\
+        --rollout-batch 512 --steps 200 --calls 20 --rounds 3 --out benchmarks/results/sobolev_cost.md
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime
 import os
 import platform
@@ -77,6 +78,7 @@ def epoch_fn(policy: Policy, data, batch: int, mode: str, gen: torch.Generator):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problem", default="quad")
+    ap.add_argument("--domain", default=None, help="the quadrotor's domain (large | small)")
     ap.add_argument("--samples", type=int, default=65536)
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--points", type=int, default=101, help="time points per trajectory")
@@ -88,7 +90,7 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    p = get_problem(a.problem)
+    p = get_problem(a.problem, domain=a.domain) if a.domain else get_problem(a.problem)
     rng = np.random.default_rng(0)
     S, n, m = a.samples, p.n, p.m
     # t on a common grid of --points per trajectory, as in the factory's files
@@ -99,9 +101,9 @@ def main() -> None:
     pols = {h: Policy.for_problem(p, seed=0, head=h).float() for h in ("plain", "lqr-residual")}
     gen = torch.Generator().manual_seed(0)
     cases = {}
-    for h, pi in pols.items():
+    for h, pi in pols.items():  # each case trains its own copy; the rollouts use the fresh policies
         for mode in ("plain", "gain-exact", "gain-vmap-jacrev"):
-            cases[f"SL epoch, head {h}, loss {mode}"] = epoch_fn(pi, data, a.batch, mode, gen)
+            cases[f"SL epoch, head {h}, loss {mode}"] = epoch_fn(copy.deepcopy(pi), data, a.batch, mode, gen)
     xr = torch.as_tensor(p.sample_x0(a.rollout_batch, 2), dtype=torch.float32)
     for h, pi in pols.items():
         def call(pi=pi):
@@ -117,6 +119,9 @@ def main() -> None:
             r = rollout(pi, p, xr, method="rk4", step_size=p.T / a.steps)
             torch.log(r.J).mean().backward()
         cases[f"rollout RK4 {a.steps} steps (B={a.rollout_batch}, fwd+bwd), head {h}"] = ro
+    for h, pi in pols.items():  # the fresh policies' closed loops must stay finite at this step
+        with torch.no_grad():
+            rollout(pi, p, xr, method="rk4", step_size=p.T / a.steps)
     names = list(cases)
     times = {k: [] for k in names}
     load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
@@ -131,11 +136,12 @@ def main() -> None:
     base_sl = names[0]
     lines = [f"# Cost of the gain (Sobolev) SL loss and of the LQR-residual head",
              "",
-             f"Command: `python benchmarks/sobolev_cost.py --problem {a.problem} --samples {a.samples} --batch {a.batch} "
-             f"--points {a.points} --rollout-batch {a.rollout_batch} --calls {a.calls} --steps {a.steps} "
+             f"Command: `python benchmarks/sobolev_cost.py --problem {a.problem}"
+             f"{' --domain ' + a.domain if a.domain else ''} --samples {a.samples} "
+             f"--batch {a.batch} --points {a.points} --rollout-batch {a.rollout_batch} --calls {a.calls} --steps {a.steps} "
              f"--rounds {a.rounds} --threads {a.threads}`",
              f"Date: {datetime.date.today().isoformat()}; machine: the shared 2-core machine ({platform.machine()}, "
-             f"torch {torch.__version__}, {a.threads} thread(s)); problem {p.name} (n = {n}, m = {m}), "
+             f"torch {torch.__version__}, {a.threads} thread(s)); problem {p.name} {p.params_json()} (n = {n}, m = {m}), "
              f"3 x 64 tanh, float32, {S} samples, batch {a.batch}.",
              f"Median of {a.rounds} interleaved rounds.",
              "",

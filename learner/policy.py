@@ -18,19 +18,23 @@ the network as a residual that vanishes to first order there:
 
     u = sat(u_d - K(t) (x - x*) + r(t, x)),  r(t, x) = s_u (o(t, x) - o(t, x*) - J_o(t, x*) (x - x*)),
 
-with x* the problem's ``x_target``, o the network output, J_o = do/dx its Jacobian (exact,
-forward mode through the layers, :func:`_act_grad`) and K(t) the LQR gain of
+with x* the problem's ``x_target``, o the network output, J_o = do/dx its Jacobian (exact, by
+hand through the layers: :meth:`Policy.jacobian`) and K(t) the LQR gain of
 :func:`learner.lqr.gain_table` (the quadratic approximation of L and M at (x*, u_d)), tabulated
 on G knots of [0, T], denser in the boundary layer before T (buffers ``lqr_t`` (G,) and
 ``lqr_K`` (G, m, n), saved in the state dict; within 1e-4 x max |K| of the Riccati gain) and
 interpolated linearly in t.  So pi(t, x*) = u_d and dpi/dx(t, x*) = -K(t) for
-every t and any weights: at initialisation the policy is the LQR near the target.  With
+every t and any weights.  A fresh policy's last layer is zero, so it starts as the LQR
+everywhere (the residual is learnt from there).  With
 control bounds the pre-squash u goes through the same squashing (mode ``"ud"``): slope 1 and
 value u_d at u_d, so both identities stay exact at x* but the law is the LQR only where the
-bounds are inactive.  Cost: the anchor o(t, x*) and J_o(t, x*) are one network evaluation with
-n tangents per distinct t, i.e. negligible in rollouts, where the whole batch shares t (the
-fused closure computes them once per call), and (n + 1) network evaluations per sample in
-supervised training, where every sample has its own t.
+bounds are inactive.  Cost: the anchor o(t, x*), J_o(t, x*) is one network row with min(m, n)
+tangents per distinct t: in rollouts, where the whole batch shares t, once per call (the fused
+closure; about +20 % per policy call at batch 2048, benchmarks/results/sobolev_cost.md); in
+supervised training once per distinct sample time (``torch.unique``: the factory's samples lie
+on a common time grid), plus an (m, n) matrix-vector product and a gather per sample.  The
+rollouts' ``compile=True`` path (folded parameters in one compiled RK step) covers the plain
+head only; with this head the rollout falls back to eager steps.
 
 Everything needed to rebuild the policy (sizes, scalings, the problem's description, the
 training history, versions) is stored in the checkpoint; :meth:`Policy.load` refuses a
@@ -191,6 +195,8 @@ class Policy(nn.Module):
             # float64 until the policy is cast, and kept so in checkpoints
             self.register_buffer("lqr_t", tk)
             self.register_buffer("lqr_K", K)
+            with torch.no_grad():  # a fresh residual is zero: the policy starts as the (saturated) LQR
+                self.net[-1].weight.zero_()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -395,7 +401,8 @@ class Policy(nn.Module):
                 "x_target": self.x_target.tolist() if self.head != "plain" else None}
 
     def checkpoint(self, extra: dict | None = None) -> dict[str, Any]:
-        state = {k: v.detach().cpu().float() if v.is_floating_point() and k not in ("lqr_t", "lqr_K") else v.detach().cpu()
+        keep = ("lqr_t", "lqr_K")  # the LQR head's table keeps its precision
+        state = {k: v.detach().cpu().float() if v.is_floating_point() and k not in keep else v.detach().cpu()
                  for k, v in self.state_dict().items()}
         ck = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config(),
               "state_dict": state, "problem": self.problem_desc, "history": self.history,
@@ -510,7 +517,8 @@ def _act_grad(name: str, z: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         s = torch.sigmoid(z)
         return s * (1.0 + z * (1.0 - s))
     if name == "gelu":
-        return 0.5 * (1.0 + torch.erf(z * (1.0 / math.sqrt(2.0)))) + z * torch.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+        return (0.5 * (1.0 + torch.erf(z * (1.0 / math.sqrt(2.0))))
+                + z * torch.exp(-0.5 * z * z) * (1.0 / math.sqrt(2.0 * math.pi)))
     if name == "softplus":
         return torch.where(z > 20.0, torch.ones_like(z), torch.sigmoid(z))
     raise ValueError(f"unknown activation {name!r}")

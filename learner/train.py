@@ -67,7 +67,8 @@ def sobolev_terms(policy: Policy, t: torch.Tensor, x: torch.Tensor, u: torch.Ten
     t (B,) [s], x (B, n), u (B, m) the optimal controls, K (B, m, n) their gains du*/dx; s_u
     (m,) the output scaling, s_x = (x_ub - x_lb) / 2 (n,) the input scaling (so the Jacobian is
     compared as d(u / s_u) / d(x / s_x), like the u error on [-1, 1]).  dpi/dx is the exact
-    forward-mode Jacobian of :meth:`Policy.jacobian`; both terms are differentiable in the
+    Jacobian of :meth:`Policy.jacobian` (by hand through the layers, reverse mode when m <= n:
+    about m + 1 network evaluations per sample); both terms are differentiable in the
     parameters.  The first equals the plain SL loss bit for bit."""
     sc = policy.u_scale.to(x.dtype)
     gsc = (0.5 * (policy.x_ub - policy.x_lb)).to(x.dtype).unsqueeze(0) / sc.unsqueeze(1)  # (m, n)
