@@ -30,7 +30,9 @@ control bounds the pre-squash u goes through the same squashing (mode ``"ud"``):
 value u_d at u_d, so both identities stay exact at x* but the law is the LQR only where the
 bounds are inactive.  Cost: the anchor o(t, x*), J_o(t, x*) is one network row with min(m, n)
 tangents per distinct t: in rollouts, where the whole batch shares t, once per call (the fused
-closure; about +20 % per policy call at batch 2048, benchmarks/results/sobolev_cost.md); in
+closure: a fixed number of small ops, 1.85x a plain policy call and 1.5x a fixed-step RK4
+rollout, forward + backward, on the small quadrotor at batch 512 on a loaded 2-core machine,
+benchmarks/results/sobolev_cost.md; a cost per call, not per state); in
 supervised training once per distinct sample time (``torch.unique``: the factory's samples lie
 on a common time grid), plus an (m, n) matrix-vector product and a gather per sample.  The
 rollouts' ``compile=True`` path (folded parameters in one compiled RK step) covers the plain
