@@ -30,8 +30,9 @@ control bounds the pre-squash u goes through the same squashing (mode ``"ud"``):
 value u_d at u_d, so both identities stay exact at x* but the law is the LQR only where the
 bounds are inactive.  Cost: the anchor o(t, x*), J_o(t, x*) is one network row with min(m, n)
 tangents per distinct t: in rollouts, where the whole batch shares t, once per call (the fused
-closure: a fixed number of small ops, 1.85x a plain policy call and 1.5x a fixed-step RK4
-rollout, forward + backward, on the small quadrotor at batch 512 on a loaded 2-core machine,
+closure: x* rides along as an extra row, plus a fixed number of small ops for its tangents;
+1.56x a plain policy call and 1.23x a fixed-step RK4 rollout, forward + backward, on the small
+quadrotor at batch 512 on a loaded 2-core machine,
 benchmarks/results/sobolev_cost.md; a cost per call, not per state); in
 supervised training once per distinct sample time (``torch.unique``: the factory's samples lie
 on a common time grid), plus an (m, n) matrix-vector product and a gather per sample.  The
@@ -578,23 +579,6 @@ def squash_slope(u: torch.Tensor, S: Sequence[torch.Tensor], mode: str) -> torch
     return 1.0 - torch.tanh(v / w) ** 2
 
 
-def fused_jet(P: Sequence[torch.Tensor], t, x: torch.Tensor, activation: str, depth: int
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The pre-squash output u (A, m) of the folded parameters P (:meth:`Policy.fused_params`)
-    and its exact Jacobian du/dx (A, m, n) at t (shared) and x (A, n), in forward mode."""
-    act = ACTIVATIONS[activation]()
-    b1 = torch.add(P[2], P[1], alpha=t) if isinstance(t, (int, float)) else P[2] + t * P[1]
-    z = torch.addmm(b1, x, P[0])
-    h = act(z)
-    dh = _act_grad(activation, z, h).unsqueeze(-2) * P[0]  # (A, n, w)
-    for i in range(depth - 1):
-        z = torch.addmm(P[4 + 2 * i], h, P[3 + 2 * i])
-        h = act(z)
-        dh = _act_grad(activation, z, h).unsqueeze(-2) * (dh @ P[3 + 2 * i])
-    k = 3 + 2 * (depth - 1)
-    return torch.addmm(P[k + 1], h, P[k]), (dh @ P[k]).transpose(-1, -2)
-
-
 def fused_lqr_apply(P: Sequence[torch.Tensor], H: Sequence[torch.Tensor], t, x: torch.Tensor,
                     activation: str, depth: int, bounded: "str | None",
                     knots: "list[float] | None" = None) -> torch.Tensor:
@@ -602,13 +586,24 @@ def fused_lqr_apply(P: Sequence[torch.Tensor], H: Sequence[torch.Tensor], t, x: 
     lqr_t (G,), lqr_K (G, m, n), u_d (m,)], t shared by the batch (a float or a 0-d tensor),
     x (B, n) (``knots``: lqr_t as a list, see :func:`interp_gain`):
     u = sat(N(x) - N(x*) + u_d - (K(t) + J_N(x*)) (x - x*)) with N = u_d + s_u o the plain
-    pre-squash output.  The anchor N(x*), J_N(x*) is one row with n tangents, once per call."""
+    pre-squash output.  The anchor x* rides along as an extra first row of the batch's forward
+    pass, and its n tangents are pushed through the layers beside it, once per call."""
     xs, tk, K, u_d = H
+    act = torch.tanh if activation == "tanh" else ACTIVATIONS[activation]()
+    X = torch.cat([xs.unsqueeze(0), x])  # (B + 1, n)
+    b1 = torch.add(P[2], P[1], alpha=t) if isinstance(t, (int, float)) else P[2] + t * P[1]
+    z = torch.addmm(b1, X, P[0])
+    h = act(z)
+    dh = _act_grad(activation, z[:1], h[:1]) * P[0]  # (n, w): the tangents of row x*
+    for i in range(depth - 1):
+        z = torch.addmm(P[4 + 2 * i], h, P[3 + 2 * i])
+        h = act(z)
+        dh = _act_grad(activation, z[:1], h[:1]) * (dh @ P[3 + 2 * i])
     k = 3 + 2 * (depth - 1)
-    N = fused_apply(P[:k + 2], t, x, activation, depth, None)
-    N_s, J_s = fused_jet(P, t, xs.unsqueeze(0), activation, depth)
-    G = interp_gain(tk, K, t if isinstance(t, (int, float)) else t.reshape(1), knots).reshape(K.shape[1:]) + J_s[0]
-    pre = N - (N_s - u_d) - (x - xs) @ G.t()
+    N = torch.addmm(P[k + 1], h, P[k])  # (B + 1, m), row 0 at x*
+    G = interp_gain(tk, K, t if isinstance(t, (int, float)) else t.reshape(1), knots).reshape(K.shape[1:])
+    G = G + (dh @ P[k]).t()  # K(t) + J_N(t, x*)
+    pre = N[1:] - (N[:1] - u_d) - (x - xs) @ G.t()
     return squash(pre, P[k + 2:], bounded) if bounded else pre
 
 

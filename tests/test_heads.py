@@ -11,7 +11,7 @@ from factory.problems import get_problem
 from learner import Policy
 from learner.config import DOConfig, FinetuneConfig, NetConfig, SLConfig
 from learner.lqr import LQRController
-from learner.policy import interp_gain
+from learner.policy import interp_gain, squash
 from learner.rollout import rollout
 from learner.train import direct, pretrain, sobolev_terms
 
@@ -79,10 +79,17 @@ def lq_files(tmp_path_factory):
                          ids=["lq", "satellite", "vanderpol-bounded"])
 def test_lqr_head_is_the_lqr_at_the_target_for_any_weights(make):
     p = make()
-    pi = scramble(Policy.for_problem(p, seed=0, head="lqr-residual").double(), 1)
+    fresh = Policy.for_problem(p, seed=0, head="lqr-residual").double()
+    ctrl = LQRController(p)
+    xr = p.sample_x0(5, 9)
+    # a fresh residual is zero: the policy is the LQR everywhere (through the squashing if bounded)
+    lqr = torch.as_tensor(p.u_d - (xr - p.x_target) @ ctrl.K(0.4 * p.T).T)
+    if fresh.bounded:
+        lqr = squash(lqr, fresh.squash_params(), fresh.squash)
+    assert np.abs(fresh(0.4 * p.T, xr) - lqr.numpy()).max() < 1e-3 * max(1.0, float(lqr.abs().max()))
+    pi = scramble(fresh, 1)
     xs = torch.as_tensor(p.x_target, dtype=torch.float64)
     ud = torch.as_tensor(p.u_d, dtype=torch.float64)
-    ctrl = LQRController(p)
     # the table holds the LQR gain at its knots (the analytic Riccati gain for the LQ toy)
     G = pi.lqr_K.shape[0]
     assert pi.lqr_t[0] == 0 and pi.lqr_t[-1] == p.T
@@ -102,8 +109,11 @@ def test_lqr_head_is_the_lqr_at_the_target_for_any_weights(make):
         assert (J + K).abs().max() < 1e-6
         Jf = torch.func.jacrev(lambda x: fused(t, x.unsqueeze(0))[0])(xs)  # the rollouts' closure
         assert (Jf + K).abs().max() < 1e-6 and torch.allclose(fused(t, xs.unsqueeze(0))[0], ud, atol=1e-12)
-    # away from the target the residual does act (the weights are not zero)
+    # away from the target the residual does act (the weights are not zero); the rollouts'
+    # fused closure is the same function
     x = torch.as_tensor(p.sample_x0(4, 3), dtype=torch.float64)
+    assert torch.allclose(fused(0.3, x), pi(0.3, x), atol=1e-12)
+    assert torch.allclose(fused(torch.tensor(0.3, dtype=torch.float64), x), pi(0.3, x), atol=1e-12)
     lqr = torch.as_tensor(ctrl(0.3, x.numpy()))
     assert (pi(0.3, x) - lqr).abs().max() > 1e-3
 
