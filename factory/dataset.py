@@ -291,6 +291,7 @@ def read_dataset(path, ok_only: bool = False, fields: Iterable[str] | None = Non
         for k in names:
             if k not in f:
                 raise KeyError(f"{path}: no dataset {k!r}")
+        optional = tuple(optional)
         names += [k for k in optional if k in f and k not in names]
         out = {k: f[k][()] for k in names}
         status = out["status"] if "status" in out else f["status"][()]
