@@ -131,12 +131,14 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     check_output_dir(out_dir, "fit folder")
     os.makedirs(out_dir, exist_ok=True)
     say = log or (lambda s: None)
-    cpu0, times = cpu_seconds(), {}
+    cpu0, times, cpu = cpu_seconds(), {}, {}
 
     tic = time.perf_counter()
     say(f"[1/4] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
     meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
     times["adaptive"] = time.perf_counter() - tic
+    _shutdown_workers()  # so that the workers' CPU counts for this stage
+    cpu["adaptive"] = cpu_seconds() - cpu0
 
     tic = time.perf_counter()
     test = os.path.join(out_dir, "test.h5")
@@ -147,12 +149,15 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test,
              options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
     times["test data"] = time.perf_counter() - tic
+    _shutdown_workers()
+    cpu["test data"] = cpu_seconds() - cpu0 - sum(cpu.values())
 
     tic = time.perf_counter()
     say("[3/4] closed-loop evaluation")
     ev = evaluate_policies([meta["final"]], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
                            command="oclearn fit")
     times["evaluate"] = time.perf_counter() - tic
+    cpu["evaluate"] = cpu_seconds() - cpu0 - sum(cpu.values())
 
     tic = time.perf_counter()
     sweep = None
@@ -160,9 +165,9 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
         say(f"[4/4] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
         sweep = divergence_sweep(prob, meta["final"], cfg)
         times["sweep"] = time.perf_counter() - tic
-    _shutdown_workers()
+        cpu["sweep"] = cpu_seconds() - cpu0 - sum(cpu.values())
     summary = {"problem": prob.describe(), "config": asdict(cfg), "final": meta["final"], "times": times,
-               "cpu_seconds_this_run": cpu_seconds() - cpu0, "reference": ref, "sweep": sweep,
+               "cpu_seconds_this_run": cpu_seconds() - cpu0, "cpu_seconds_by_stage": cpu, "reference": ref, "sweep": sweep,
                "results": {r["controller"]: r["stats"] for r in ev["results"]}}
     write_text(os.path.join(out_dir, "fit.json"), json.dumps(summary, indent=1, default=str))
     from .report import markdown_table
@@ -171,8 +176,9 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     if sweep is not None:
         say(f"sweep: {sweep['diverged']} of {sweep['n']} closed loops above {cfg.sweep_factor:g}x the median cost "
             f"{sweep['median']:.4g} (max/median {sweep['max_over_median']:.3g}, {sweep['blown_up']} blown up)")
-    say("time [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items())
-        + f"; CPU of all processes in this run {summary['cpu_seconds_this_run']:.0f} s")
+    say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
+    say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
+        + f"; total this run {summary['cpu_seconds_this_run']:.0f} s")
     return summary
 
 
