@@ -53,8 +53,10 @@ class AdaptiveConfig:
         compares the policies before and after it).
     finetune: fine-tuning of the final policy (None: no fine-tuning).
     reach_box: a reached state is solved from only if every component lies within the initial-
-        state box widened by this many half-widths on each side (1: twice the box); the others
-        (closed loops of an early policy that ran away) are dropped and counted.  The same
+        state box widened by this many half-widths on each side (10: 11 times the box, wide
+        enough for velocities that swing well beyond their initial range, as on the spring
+        chain); the others (closed loops of an early policy that ran away) are dropped and
+        counted.  The same
         bound freezes a runaway loop during the simulation, so one diverging state cannot
         shrink the shared step of the whole batch.
     """
@@ -68,7 +70,7 @@ class AdaptiveConfig:
     later_epochs: int | None = None
     polish: SLConfig | None = None
     finetune: FinetuneConfig | None = None
-    reach_box: float = 1.0
+    reach_box: float = 10.0
 
     def validate(self, T: float) -> "AdaptiveConfig":
         """ValueError (one line, naming the option) for any stage's bad setting, so that nothing
@@ -108,7 +110,7 @@ _POST = ("polish", "finetune")  # stages after the rounds, in order; each works 
 _STAGE_FILE = {"polish": "polished", "finetune": "finetuned"}
 
 
-def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: float = 1.0) -> np.ndarray:
+def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: float = 10.0) -> np.ndarray:
     """States (B, n) at t_end of the policy's closed loops from x0 at t = 0; NaN rows for loops
     that left the initial-state box widened by ``reach_box`` half-widths per side (blown up or
     merely run away: see :class:`AdaptiveConfig`)."""

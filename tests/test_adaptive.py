@@ -171,7 +171,7 @@ def test_reached_states_drop_runaway_loops():
         for prm in pi.parameters():
             prm.zero_()  # zero output: u = u_d = 0, the pendulum falls
     x0 = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.5, 0.0]])  # upright at rest / tilted
-    x = reached_states(prob, pi, x0, 3.0)
+    x = reached_states(prob, pi, x0, 3.0, reach_box=1.0)
     np.testing.assert_allclose(x[0], 0.0, atol=1e-12)  # the equilibrium stays
     assert np.all(np.isnan(x[1]))  # fell over: |theta| > 0.6 + 0.6
     assert np.all(np.isfinite(reached_states(prob, pi, x0, 3.0, reach_box=1e9)[1]))
