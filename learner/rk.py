@@ -15,7 +15,7 @@ import torch
 
 # rhs(t [s], y (B, d), nz (B, n) or None) -> y' (B, d)
 Rhs = Callable[[float, torch.Tensor, "torch.Tensor | None"], torch.Tensor]
-# step(t, y, k1, h, nz) -> (y_new, [k_1, ..., k_s])
+# step(t, y, k1, h, nz) -> (y_new, [k_1, ..., k_s]) (learner.rollout.Trial adds the error ratio)
 Stepper = Callable[[float, torch.Tensor, torch.Tensor, float, "torch.Tensor | None"],
                    "tuple[torch.Tensor, list[torch.Tensor]]"]
 
@@ -97,27 +97,45 @@ def rk_step(tab: Tableau, rhs: Rhs, t, y: torch.Tensor, k1: torch.Tensor, h, nz:
     return y_new, ks
 
 
-def error_norm(err: torch.Tensor, scale: torch.Tensor, norm: str) -> float:
-    """Scaled norm of an error (B, d): "rms" over the whole batch (torchdiffeq, torch-ACA) or
-    "max", the worst sample's RMS norm."""
+def error_norm_tensor(err: torch.Tensor, scale: torch.Tensor, norm: str) -> torch.Tensor:
+    """Scaled norm of an error (B, d) as a 0-d tensor (no host sync; usable inside a
+    torch.compile-d step): "rms" over the whole batch (torchdiffeq, torch-ACA) or "max", the
+    worst sample's RMS norm."""
     r = err / scale
     if norm == "rms":
-        return float(r.pow(2).mean().sqrt())
+        return r.pow(2).mean().sqrt()
     if norm == "max":
-        return float(r.pow(2).mean(dim=1).max().sqrt())
+        return r.pow(2).mean(dim=1).max().sqrt()
     raise ValueError(f"unknown norm {norm!r} (choose {', '.join(NORMS)})")
+
+
+def error_norm(err: torch.Tensor, scale: torch.Tensor, norm: str) -> float:
+    """:func:`error_norm_tensor` as a float."""
+    return float(error_norm_tensor(err, scale, norm))
+
+
+def error_ratio_tensor(tab: Tableau, ks: list[torch.Tensor], h, y: torch.Tensor, y_new: torch.Tensor,
+                       rtol: float, atol: float, norm: str) -> torch.Tensor:
+    """Embedded error estimate of a step over its tolerance (<= 1: accept) as a 0-d tensor, on
+    detached stages (no gradient).  h [s]: a float, or a 0-d tensor (the compiled step)."""
+    err = None
+    for ej, kj in zip(tab.e, ks):
+        if ej != 0.0:
+            kd = kj.detach()
+            if isinstance(h, torch.Tensor):
+                term = kd * (h.detach() * ej)
+                err = term if err is None else err + term
+            else:
+                err = kd * (h * ej) if err is None else torch.add(err, kd, alpha=h * ej)
+    sc = atol + rtol * torch.maximum(y.detach().abs(), y_new.detach().abs())
+    return error_norm_tensor(err, sc, norm)
 
 
 def error_ratio(tab: Tableau, ks: list[torch.Tensor], h: float, y: torch.Tensor, y_new: torch.Tensor,
                 rtol: float, atol: float, norm: str) -> float:
     """Embedded error estimate of a step over its tolerance (<= 1: accept); no gradient."""
     with torch.no_grad():
-        err = None
-        for ej, kj in zip(tab.e, ks):
-            if ej != 0.0:
-                err = kj * (h * ej) if err is None else torch.add(err, kj, alpha=h * ej)
-        sc = atol + rtol * torch.maximum(y.detach().abs(), y_new.detach().abs())
-        return error_norm(err, sc, norm)
+        return float(error_ratio_tensor(tab, ks, h, y, y_new, rtol, atol, norm))
 
 
 def initial_step(tab: Tableau, rhs: Rhs, t0: float, T: float, y: torch.Tensor, k1: torch.Tensor,

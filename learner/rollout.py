@@ -14,13 +14,22 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
+import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from .rk import TABLEAUS, Rhs, StepControl, Stepper, Tableau, error_ratio, initial_step, method_name, rk_step
+from .rk import (NORMS, TABLEAUS, Rhs, StepControl, Tableau, error_ratio_tensor, initial_step, method_name,
+                 rk_step)
+
+# step(t [s], y (B, d), k1 (B, d), h [s], nz (B, n) or None) -> (y_new (B, d), k_s (B, d), ratio):
+# one RK trial; ratio (a float or a 0-d tensor, None in fixed-step mode) is its error over the tolerance
+Trial = Callable[[float, torch.Tensor, torch.Tensor, float, "torch.Tensor | None"],
+                 "tuple[torch.Tensor, torch.Tensor, torch.Tensor | float | None]"]
 
 
 class RolloutError(RuntimeError):
@@ -72,40 +81,167 @@ def closed_loop_rhs(problem, policy) -> Callable:
     return rhs
 
 
+# torch.compile-d steps and right-hand sides by (kind, problem key, method, network shape, ...)
 _COMPILED: dict = {}
+# the batch size from which rollout(compile=None) compiles (float32 CPU training rollouts of a
+# Policy): at batch 2048 the compiled step is ~2x faster per fine-tuning iteration, so its
+# one-off compilation (a minute or two on a 2-core CPU) pays for itself within ~100 iterations;
+# see benchmarks/results/rollout_speed.md
+AUTO_COMPILE_MIN_BATCH = 512
+_WARNED: list[str] = []
+# torch.compile's backend for the compiled steps ("aot_eager" traces and differentiates the same
+# single graph without generating code: the tests use it to keep their compilation short)
+COMPILE_BACKEND = "inductor"
 
 
 def _axpy_tensor(y: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     return y + c * k
 
 
-def _compiled_trial(problem, meth: str, policy):
-    """torch.compile-d RK trial ``(t, h, y, k1, nz, P) -> (y_new, [k1, ..., k_s])`` with t, h
-    0-d tensors and P the policy's folded parameters (cached per problem and network shape)."""
+def _warn_once(msg: str) -> None:
+    if msg not in _WARNED:
+        _WARNED.append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+
+
+class _Compiled:
+    """A torch.compile-d function with its eager twin: the first call that compiles is timed
+    (``seconds``; printed once at verbosity 2), and if compilation fails (no C++ compiler, an
+    unsupported Python, an inductor error) a warning is given once and the eager twin runs from
+    then on (a genuine error of the computation is raised by the twin as well)."""
+
+    def __init__(self, fn: Callable, eager: Callable, label: str):
+        self.eager, self.label, self.seconds, self.calls = eager, label, None, 0
+        try:
+            self.fn = torch.compile(fn, dynamic=False, backend=COMPILE_BACKEND)
+        except Exception as e:  # e.g. "Dynamo is not supported on this Python"
+            self.fn = None
+            self._failed(e)
+
+    def _failed(self, e: Exception) -> None:
+        line = (str(e).strip().splitlines() or [""])[0][:200]
+        _warn_once(f"torch.compile is unavailable ({type(e).__name__}: {line}); rollouts run eagerly")
+        self.fn = None
+
+    def __call__(self, *args):
+        if self.fn is None:
+            return self.eager(*args)
+        first = self.calls == 0
+        t0 = time.perf_counter()
+        try:
+            out = self.fn(*args)
+        except Exception as e:
+            self._failed(e)
+            return self.eager(*args)
+        self.calls += 1
+        if first:
+            self.seconds = time.perf_counter() - t0
+            from factory.progress import verbosity
+
+            if verbosity() >= 2:
+                print(f"rollout: compiled the {self.label} in {self.seconds:.1f} s", file=sys.stderr, flush=True)
+        return out
+
+
+def compile_seconds() -> float:
+    """Seconds spent on the first (compiling) calls of every compiled step and right-hand side
+    of this process so far (0 if none)."""
+    return sum(c.seconds or 0.0 for c in _COMPILED.values() if isinstance(c, _Compiled))
+
+
+def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: float = 0.0,
+              norm: str = "rms") -> "_Compiled":
+    """The cached compiled ``kind`` for a problem, method and network shape, on the policy's
+    folded parameters P (:meth:`Policy.fused_params`), t and h 0-d tensors:
+
+    * ``"step"``: ``(t, h, y, k1, nz, P, fL) -> (y_new, k_s, ratio)``, one whole RK trial (every
+      stage: policy, dynamics, running cost, the stage combinations) and, for an adaptive
+      tableau, its embedded error estimate over the tolerance (a 0-d tensor; no gradient);
+    * ``"fixed"``: the same without the error estimate (ratio None);
+    * ``"rhs"``: ``(t, y, nz, P, fL) -> y'`` (a fresh k1 after a noise draw or for a non-FSAL
+      tableau);
+
+    fL: the problem's (f, L) as a traced graph (:func:`_traced_dynamics`).
+
+    float32 graphs use :func:`learner.policy.rational_tanh` (fuses with its neighbours)."""
     from factory.problems.ops import get_ops
 
     from .policy import fused_apply
 
     fast = next(policy.parameters()).dtype == torch.float32
     mode = policy.squash if policy.bounded else None
-    key = (problem.key(), meth, policy.activation, policy.depth, mode, fast)
+    act, depth = policy.activation, policy.depth
+    key = (kind, problem.key(), meth, act, depth, mode, fast) + ((rtol, atol, norm) if kind == "step" else ())
     fn = _COMPILED.get(key)
     if fn is not None:
         return fn
-    tab, n, ops = TABLEAUS[meth], problem.n, get_ops("torch")
-    act, depth, bounded = policy.activation, policy.depth, mode
+    tab, n = TABLEAUS[meth], problem.n
 
-    def rhs(t, y, nz, P):
-        x = y[:, :n]
-        u = fused_apply(P, t, x if nz is None else x + nz, act, depth, bounded, fast_tanh=fast)
-        xs, us = list(x.unbind(-1)), list(u.unbind(-1))
-        return ops.pack(problem._f(xs, us, ops) + [problem._L(xs, us, ops)])
+    def make(fast_tanh: bool):
+        def rhs(t, y, nz, P, fL):
+            x = y[:, :n]
+            u = fused_apply(P, t, x if nz is None else x + nz, act, depth, mode, fast_tanh=fast_tanh)
+            return fL(x, u)
 
-    def trial(t, h, y, k1, nz, P):
-        return rk_step(tab, lambda ti, yi, nzi: rhs(ti, yi, nzi, P), t, y, k1, h, nz, axpy=_axpy_tensor)
+        if kind == "rhs":
+            return rhs
 
-    fn = _COMPILED[key] = torch.compile(trial, dynamic=False)
+        def step(t, h, y, k1, nz, P, fL):
+            y_new, ks = rk_step(tab, lambda ti, yi, nzi: rhs(ti, yi, nzi, P, fL), t, y, k1, h, nz,
+                                axpy=_axpy_tensor)
+            ratio = error_ratio_tensor(tab, ks, h, y, y_new, rtol, atol, norm) if kind == "step" else None
+            return y_new, ks[-1], ratio
+
+        return step
+
+    label = {"step": f"{meth} step", "fixed": f"{meth} fixed step", "rhs": "right-hand side"}[kind]
+    fn = _COMPILED[key] = _Compiled(make(fast), make(False), label)
     return fn
+
+
+_TRACED: dict = {}
+
+
+def _traced_dynamics(problem, B: int, dtype: torch.dtype, device: torch.device):
+    """``fL(x (B, n), u (B, m)) -> (f, L) (B, n + 1)`` of the problem's component functions as
+    an FX graph of torch operators (``make_fx``, cached per problem key, batch size, dtype and
+    device).  Tracing runs the problem's Python once, so its numpy constants and Python control
+    flow (``float(self.u_d[i])``, ``A.tolist()``, ``if W[i][j] != 0``) become constants of the
+    graph instead of breaking the compiled step into pieces."""
+    key = (problem.key(), B, dtype, device)
+    gm = _TRACED.get(key)
+    if gm is None:
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        from factory.problems.ops import get_ops
+
+        ops = get_ops("torch")
+
+        def fL(x, u):
+            xs, us = list(x.unbind(-1)), list(u.unbind(-1))
+            return ops.pack(problem._f(xs, us, ops) + [problem._L(xs, us, ops)])
+
+        with torch.no_grad():
+            gm = make_fx(fL)(torch.zeros(B, problem.n, dtype=dtype, device=device),
+                             torch.zeros(B, problem.m, dtype=dtype, device=device))
+        gm = _TRACED[key] = gm
+    return gm
+
+
+def compiled_available(policy, problem) -> bool:
+    """Whether :func:`rollout` can compile for this policy and problem (a Policy and a problem
+    with component functions _f and _L)."""
+    return hasattr(policy, "fused_params") and hasattr(problem, "_f") and hasattr(problem, "_L")
+
+
+def auto_compile(policy, problem, x0: torch.Tensor) -> bool:
+    """``rollout(compile=None)``: compile the steps of a float32 CPU training rollout (gradients
+    on, a Policy with trainable parameters) of batch >= :data:`AUTO_COMPILE_MIN_BATCH`."""
+    if not compiled_available(policy, problem) or x0.dtype != torch.float32 or x0.device.type != "cpu":
+        return False
+    if not torch.is_grad_enabled() or x0.shape[0] < AUTO_COMPILE_MIN_BATCH:
+        return False
+    return any(p.requires_grad for p in policy.parameters()) and next(policy.parameters()).dtype == torch.float32
 
 
 class _Noise:
@@ -141,7 +277,7 @@ class _Path:
     x: list[torch.Tensor] | None
 
 
-def integrate_fixed(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: float, y: torch.Tensor,
+def integrate_fixed(step: Trial, rhs: Rhs, tab: Tableau, t0: float, T: float, y: torch.Tensor,
                     noise: _Noise, n_steps: int, n: int, keep: bool) -> _Path:
     """``n_steps`` equal steps over [t0, T] from y (B, n + 1); noise drawn once per step."""
     nz = noise.draw()
@@ -149,8 +285,8 @@ def integrate_fixed(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: float, 
     nfe, h, t = 1, (T - t0) / int(n_steps), t0
     ts, xs = [t0], [y[:, :n]] if keep else None
     for s in range(int(n_steps)):
-        y, ks = step(t, y, k1, h, nz)
-        nfe += len(ks) - 1
+        y, k_last, _ = step(t, y, k1, h, nz)
+        nfe += len(tab.c) - 1
         t = t0 + (s + 1) * h
         if keep:
             ts.append(t)
@@ -158,7 +294,7 @@ def integrate_fixed(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: float, 
         if s + 1 < n_steps:
             nz_new = noise.draw()
             if tab.fsal and nz_new is None:
-                k1 = ks[-1]
+                k1 = k_last
             else:
                 nz = nz_new
                 k1 = rhs(t, y, nz)
@@ -166,17 +302,20 @@ def integrate_fixed(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: float, 
     return _Path(y, int(n_steps), 0, nfe, ts, xs)
 
 
-def integrate_adaptive(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: float, y: torch.Tensor,
+def integrate_adaptive(step: Trial, rhs: Rhs, tab: Tableau, t0: float, T: float, y: torch.Tensor,
                        noise: _Noise, n: int, keep: bool, rtol: float, atol: float, norm: str,
-                       h0: float | None, max_steps: int, control: StepControl) -> _Path:
+                       h0: float | None, max_steps: int, control: StepControl,
+                       first_rhs: Rhs | None = None) -> _Path:
     """Adaptive steps over [t0, T] from y (B, n + 1), one step size for the batch.  The step
-    search runs under ``no_grad``; only accepted steps stay in the autograd graph."""
+    search runs under ``no_grad`` (one host sync per trial: its error ratio); only accepted
+    steps stay in the autograd graph.  ``first_rhs`` (default ``rhs``): the right-hand side of
+    the first-step estimate."""
     nz = noise.draw()
     k1 = rhs(t0, y, nz)
     nfe, t, steps, rejected = 1, t0, 0, 0
     ts, xs = [t0], [y[:, :n]] if keep else None
     if h0 is None:
-        h = initial_step(tab, rhs, t0, T, y, k1, nz, rtol, atol, norm)
+        h = initial_step(tab, first_rhs or rhs, t0, T, y, k1, nz, rtol, atol, norm)
         nfe += 1
     else:
         h = float(h0)
@@ -189,9 +328,9 @@ def integrate_adaptive(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: floa
         last = t + h >= T - 1e-10 * span or t + 1.01 * h >= T
         if last:
             h = T - t
-        y_new, ks = step(t, y, k1, h, nz)
-        nfe += len(ks) - 1
-        ratio = error_ratio(tab, ks, h, y, y_new, rtol, atol, norm)
+        y_new, k_last, r = step(t, y, k1, h, nz)
+        nfe += len(tab.c) - 1
+        ratio = float(r)
         accepted = math.isfinite(ratio) and ratio <= 1.0
         if accepted:
             t = T if last else t + h
@@ -202,30 +341,51 @@ def integrate_adaptive(step: Stepper, rhs: Rhs, tab: Tableau, t0: float, T: floa
                 xs.append(y[:, :n])
             nz_new = noise.draw()
             if tab.fsal and nz_new is None:
-                k1 = ks[-1]
+                k1 = k_last
             elif t < T:
                 nz = nz_new
                 k1 = rhs(t, y, nz)
                 nfe += 1
         else:
             rejected += 1
-        del ks, y_new
+        del k_last, y_new, r
         h = h * control.factor(ratio, tab.order, accepted)
         if not h >= 1e-12 * span:
             raise RolloutError(f"step size underflow at t = {t:.6g} (state not finite or too stiff)")
     return _Path(y, steps, rejected, nfe, ts, xs)
 
 
-def _stepper(tab: Tableau, meth: str, rhs: Rhs, policy, problem, x0: torch.Tensor, compile: bool) -> Stepper:
-    """The RK step of a rollout: the tableau-driven :func:`learner.rk.rk_step` on ``rhs``, or its
-    torch.compile-d twin on the policy's folded parameters."""
-    if not compile or getattr(policy, "head", "plain") != "plain":  # the LQR-residual head: eager steps
-        return lambda t, y, k1, h, nz: rk_step(tab, rhs, t, y, k1, h, nz)
-    if not hasattr(policy, "fused_params"):
-        raise ValueError("compile=True needs a learner.Policy")
+def _eager_trial(tab: Tableau, rhs: Rhs, adaptive: bool, rtol: float, atol: float, norm: str) -> Trial:
+    """The RK trial of :func:`learner.rk.rk_step` on ``rhs`` (and its error ratio if adaptive)."""
+
+    def trial(t, y, k1, h, nz):
+        y_new, ks = rk_step(tab, rhs, t, y, k1, h, nz)
+        if not adaptive:
+            return y_new, ks[-1], None
+        with torch.no_grad():
+            return y_new, ks[-1], error_ratio_tensor(tab, ks, h, y, y_new, rtol, atol, norm)
+
+    return trial
+
+
+def _compiled_trial(tab: Tableau, meth: str, policy, problem, x0: torch.Tensor, adaptive: bool, rtol: float,
+                    atol: float, norm: str) -> tuple[Trial, Rhs]:
+    """The compiled whole RK trial and right-hand side on the policy's folded parameters (taken
+    once per rollout, differentiably), with t and h passed as 0-d tensors so that the step
+    size never causes a recompilation."""
     P = tuple(policy.fused_params())
-    ctrial = _compiled_trial(problem, meth, policy)
-    return lambda t, y, k1, h, nz: ctrial(x0.new_tensor(t), x0.new_tensor(h), y, k1, nz, P)
+    fL = _traced_dynamics(problem, x0.shape[0], x0.dtype, x0.device)
+    cstep = _compiled(problem, meth, policy, "step" if adaptive else "fixed", rtol, atol, norm)
+    crhs = _compiled(problem, meth, policy, "rhs")
+    dt, dev = x0.dtype, x0.device
+
+    def trial(t, y, k1, h, nz):
+        return cstep(torch.tensor(t, dtype=dt, device=dev), torch.tensor(h, dtype=dt, device=dev), y, k1, nz, P, fL)
+
+    def rhs(t, y, nz):
+        return crhs(torch.tensor(t, dtype=dt, device=dev), y, nz, P, fL)
+
+    return trial, rhs
 
 
 def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None = None,
@@ -233,7 +393,7 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
             n_steps: int | None = None, h0: float | None = None, noise: float | Sequence[float] = 0.0,
             generator: torch.Generator | None = None, norm: str = "rms", max_steps: int = 100_000,
             safety: float = 0.9, ifactor: float = 10.0, dfactor: float = 0.2,
-            return_traj: bool = False, compile: bool = False) -> RolloutResult:
+            return_traj: bool = False, compile: bool | None = None) -> RolloutResult:
     """Integrate the closed loop of ``policy`` on ``problem`` from ``x0`` over [t0, T].
 
     Args:
@@ -252,10 +412,15 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
         max_steps: accepted + rejected step limit (RolloutError beyond).
         safety, ifactor, dfactor: the step-size controller (:class:`learner.rk.StepControl`).
         return_traj: keep the accepted times and states.
-        compile: run each RK trial (all stages: policy, dynamics, running cost) as one
-            ``torch.compile``-d graph (needs a Policy; compiles once per problem / method /
-            network shape / batch size, ~1 min on a laptop CPU; see
-            benchmarks/results/rollout_speed.md).
+        compile: run each whole RK trial (every stage: policy, dynamics, running cost, the
+            stage combinations, and the error estimate) as one ``torch.compile``-d graph, the
+            step-size control staying in Python (needs a Policy and a problem with component
+            functions; compiles once per problem / method / tolerance / network shape / batch
+            size, about a minute on a 2-core CPU, printed at verbosity 2).  None (default):
+            on for float32 CPU training rollouts (gradients on) of batch >=
+            :data:`AUTO_COMPILE_MIN_BATCH`, off otherwise.  Without a working compiler (no C++
+            compiler, an unsupported Python) a warning is given once and the rollout runs
+            eagerly.  See benchmarks/results/rollout_speed.md.
 
     Returns:
         :class:`RolloutResult` with J = running + M(x(T)) differentiable w.r.t. the policy's
@@ -279,15 +444,26 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
     B, n = x0.shape
     rhs = closed_loop_rhs(problem, policy)
     noise_src = _Noise(noise, generator, x0)
-    step = _stepper(tab, meth, rhs, policy, problem, x0, compile)
+    if norm not in NORMS:
+        raise ValueError(f"unknown norm {norm!r} (choose {', '.join(NORMS)})")
+    if compile is None:
+        compile = auto_compile(policy, problem, x0)
+    elif compile and not compiled_available(policy, problem):
+        raise ValueError("compile=True needs a learner.Policy and a problem with component functions _f, _L")
+    if compile:
+        step, step_rhs = _compiled_trial(tab, meth, policy, problem, x0, not fixed, rtol, atol, norm)
+    else:
+        step, step_rhs = _eager_trial(tab, rhs, not fixed, rtol, atol, norm), rhs
     y = torch.cat([x0, x0.new_zeros(B, 1)], dim=1)
+    if compile and torch.is_grad_enabled() and not y.requires_grad:
+        y.requires_grad_(True)  # as every later step's y: one compiled graph, not a second for the first step
     if fixed:
         if n_steps is None:
             n_steps = max(1, math.ceil((T - t0) / float(step_size) - 1e-9))
-        path = integrate_fixed(step, rhs, tab, t0, T, y, noise_src, int(n_steps), n, return_traj)
+        path = integrate_fixed(step, step_rhs, tab, t0, T, y, noise_src, int(n_steps), n, return_traj)
     else:
-        path = integrate_adaptive(step, rhs, tab, t0, T, y, noise_src, n, return_traj, rtol, atol, norm, h0,
-                                  max_steps, StepControl(safety, ifactor, dfactor))
+        path = integrate_adaptive(step, step_rhs, tab, t0, T, y, noise_src, n, return_traj, rtol, atol, norm, h0,
+                                  max_steps, StepControl(safety, ifactor, dfactor), first_rhs=rhs)
     xT = path.y[:, :n]
     running = path.y[:, n]
     terminal = problem.M(xT)

@@ -194,6 +194,94 @@ def test_compiled_graphs_are_cached_by_problem_key(monkeypatch):
     b = type("Twin", (LinearQuadratic,), {"__module__": "models_b"})()
     assert type(a).__qualname__ == type(b).__qualname__ and a.params_json() == b.params_json()
     pi = Policy.for_problem(get_problem("lq"), seed=0)
-    fa = ro._compiled_trial(a, "rk23", pi)
-    assert ro._compiled_trial(a, "rk23", pi) is fa
-    assert ro._compiled_trial(b, "rk23", pi) is not fa
+    fa = ro._compiled(a, "rk23", pi, "step", 1e-5, 1e-5, "rms")
+    assert ro._compiled(a, "rk23", pi, "step", 1e-5, 1e-5, "rms") is fa
+    assert ro._compiled(b, "rk23", pi, "step", 1e-5, 1e-5, "rms") is not fa
+    assert ro._compiled(a, "rk23", pi, "step", 1e-6, 1e-6, "rms") is not fa  # tolerances are in the graph
+
+
+def _ro():
+    import importlib
+
+    return importlib.import_module("learner.rollout")
+
+
+def test_auto_compile_decision():
+    """compile=None compiles float32 CPU training rollouts of a large batch only."""
+    ro = _ro()
+    p = get_problem("lq")
+    pi = Policy.for_problem(p, seed=0)
+    big = torch.zeros(ro.AUTO_COMPILE_MIN_BATCH, p.n)
+    assert ro.auto_compile(pi, p, big)
+    assert not ro.auto_compile(pi, p, big[:-1])
+    assert not ro.auto_compile(pi, p, big.double())
+    with torch.no_grad():
+        assert not ro.auto_compile(pi, p, big)
+    assert not ro.auto_compile(lambda t, x: x[:, :1], p, big)
+    with pytest.raises(ValueError, match="compile=True needs"):
+        rollout(lambda t, x: x[:, :1], p, big[:2], compile=True)
+
+
+def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch):
+    """Without a working compiler (here: a compile that raises on its first call) the rollout
+    warns once and runs eagerly, with the eager result."""
+    ro = _ro()
+
+    def broken(fn, **kw):
+        def call(*a):
+            raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    monkeypatch.setattr(ro, "_COMPILED", {})
+    monkeypatch.setattr(ro, "_WARNED", [])
+    p = get_problem("lq", T=1.0)
+    pi = Policy.for_problem(p, seed=0).double()
+    x0 = torch.as_tensor(p.sample_x0(3, 0))
+    J = rollout(pi, p, x0, method="rk23").J
+    with pytest.warns(RuntimeWarning, match="torch.compile is unavailable"):
+        Jc = rollout(pi, p, x0, method="rk23", compile=True).J
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Jc2 = rollout(pi, p, x0, method="rk23", compile=True).J  # no second warning
+    torch.testing.assert_close(Jc, J, rtol=1e-12, atol=0)
+    torch.testing.assert_close(Jc2, J, rtol=1e-12, atol=0)
+
+
+def test_compiled_step_matches_eager_and_finite_differences(monkeypatch):
+    """The compiled whole RK23 step (stages + error estimate in one graph; tiny network, n = 2)
+    gives the eager rollout's steps, costs and gradients to round-off, in float64 (exact tanh)
+    and float32 (rational tanh), and its gradient matches finite differences.  The graph is
+    captured and differentiated as in production (dynamo + AOT autograd); the "aot_eager"
+    backend skips inductor's code generation, which takes minutes on a small loaded CPU."""
+    ro = _ro()
+    monkeypatch.setattr(ro, "COMPILE_BACKEND", "aot_eager")
+    monkeypatch.setattr(ro, "_COMPILED", {})
+    p = get_problem("lq", T=1.0)
+    pi = Policy.for_problem(p, seed=3, width=8, depth=2).double()
+    x0 = torch.as_tensor(p.sample_x0(4, 2))
+    kw = dict(method="rk23", rtol=1e-7, atol=1e-7)
+
+    def run(compile, pol=pi, x=x0):
+        pol.zero_grad()
+        r = rollout(pol, p, x, compile=compile, **kw)
+        r.J.mean().backward()
+        return r, pol.net[0].weight.grad.clone()
+
+    re, ge = run(False)
+    rc, gc = run(True)
+    assert (rc.steps, rc.rejected, rc.nfe) == (re.steps, re.rejected, re.nfe) and re.steps > 10
+    torch.testing.assert_close(rc.J, re.J, rtol=1e-12, atol=0)
+    torch.testing.assert_close(gc, ge, rtol=1e-10, atol=1e-12)
+    idx = [(0, 0), (7, 1)]
+    fd = _param_fd(pi, p, x0, dict(kw, compile=True), idx)
+    np.testing.assert_allclose([float(gc[i, j]) for i, j in idx], fd, rtol=1e-4, atol=1e-4 * np.abs(fd).max())
+    # float32: the rational tanh inside the compiled graph, the library tanh eagerly
+    pi32, x32 = pi.float(), x0.float()
+    re32, ge32 = run(False, pi32, x32)
+    rc32, gc32 = run(True, pi32, x32)
+    assert rc32.steps == re32.steps
+    torch.testing.assert_close(rc32.J, re32.J, rtol=1e-5, atol=0)
+    torch.testing.assert_close(gc32, ge32, rtol=1e-4, atol=1e-5 * float(ge32.abs().max()))
