@@ -162,9 +162,8 @@ class DOConfig:
     ones (or a NaN loss / gradient) is a divergence: the step is rejected, the last good state
     restored and lr x lr_backoff.
     max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
-    compile: torch.compile the RK trial of the training rollouts (6% faster per iteration on
-    a 2-core CPU after a one-off compilation of about a minute; benchmarks/results/
-    rollout_speed.md).
+    compile: torch.compile the whole RK trial of the training rollouts (None: the rollout's
+    default, on for float32 CPU batches of 512 or more; benchmarks/results/rollout_speed.md).
     threads: torch intra-op threads (None: torch default; 1 by default, see SLConfig).
     loss: "mean" (the paper: batch mean of J) or "log" (batch mean of log J).  Since
     log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the
@@ -192,7 +191,7 @@ class DOConfig:
     max_rejects: int = 20
     max_steps: int = 20_000
     seed: int = 0
-    compile: bool = False
+    compile: bool | None = None
     net: NetConfig = field(default_factory=NetConfig)
     device: str = "cpu"
     dtype: str = "float32"
@@ -232,7 +231,7 @@ class DOConfig:
         _int(prefix + "max_steps", self.max_steps, 1)
         _int(prefix + "seed", self.seed, 0)
         _choice(prefix + "loss", self.loss, LOSSES)
-        if not isinstance(self.compile, bool):
+        if self.compile is not None and not isinstance(self.compile, bool):
             _fail(prefix + "compile", "must be True or False", self.compile)
         self.net.validate(prefix)
         _runtime(self, prefix)
