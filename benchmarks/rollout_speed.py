@@ -1,17 +1,23 @@
-"""Seconds per fine-tuning iteration (closed-loop rollout forward + backward).
+"""Seconds per fine-tuning iteration (closed-loop rollout forward + backward), side by side.
 
-Quadrotor, large domain, T = 16, batch 2048, RK23 (Bogacki-Shampine), rtol = atol = 1e-5,
-float32, on the same policy and batch of x0, for
-  * ours:        learner.rollout.rollout (step search under no_grad, accepted steps in the graph)
-  * torchdiffeq: odeint(method="bosh3") on the closed-loop right-hand side (plain policy call)
-  * torchode:    AutoDiffAdjoint with a Bosh3 tableau and per-sample step sizes
-interleaved (one iteration of each per round) so that the load of a shared machine hits all
-of them alike; the median over rounds is reported with the number of steps each took.
+Quadrotor large, T = 16, batch 2048, RK23 (Bogacki-Shampine), rtol = atol = 1e-5, float32, on
+the same policy and batch of x0, for
+  * torchdiffeq:   odeint(method="bosh3") on the closed-loop right-hand side (plain policy call)
+  * ours:          learner.rollout.rollout, eager (step search under no_grad, accepted steps in
+                   the graph)
+  * ours-compiled: the same with compile=True (one torch.compile-d graph per whole RK trial)
+  (optional: torchdiffeq-fused-rhs, torchdiffeq on our fused right-hand side; torchode)
+at each thread count in a fresh process (one fresh inductor cache for the run: the first
+compilation is cold),
+interleaved (one iteration of each per round, the order rotating) so that the load of a shared
+machine hits all of them alike; the median over rounds is reported with the steps each took,
+the one-off compilation time and the dynamo frame counts (no recompilation while timing).
 
-    .venv/bin/python benchmarks/rollout_speed.py [--batch 2048] [--rounds 3] [--policy P.pt]
-        [--impls ours,torchdiffeq,torchode] [--threads 2] [--out benchmarks/results/rollout_speed.md]
+    .venv/bin/python benchmarks/rollout_speed.py [--batch 2048] [--rounds 5] [--threads 1,2]
+        [--policy P.pt] [--impls torchdiffeq,ours,ours-compiled] [--warm-cache]
+        [--out benchmarks/results/rollout_speed.md]
 
-Needs the optional packages torchdiffeq and torchode (+ torchtyping) for the baselines.
+Needs the optional package torchdiffeq (the bench extra; torchode + torchtyping for torchode).
 The default policy is a fresh 3 x 64 tanh network (seed 0) whose output layer is scaled by
 0.1 (a near-hover controller: a random network at full scale spins the quadrotor up and makes
 every integrator take many more steps than a trained policy); pass --policy for a trained one.
@@ -19,9 +25,12 @@ every integrator take many more steps than a trained policy); pass --policy for 
 from __future__ import annotations
 
 import argparse
+import datetime
 import gc
-import warnings
+import json
 import os
+import tempfile
+import warnings
 import platform
 import statistics
 import subprocess
@@ -32,7 +41,7 @@ import torch
 
 from factory.problems import get_problem
 from learner import Policy
-from learner.rollout import closed_loop_rhs, rollout
+from learner.rollout import closed_loop_rhs, compile_seconds, rollout
 
 
 def make_policy(problem, path: str | None):
@@ -124,59 +133,40 @@ def run_torchode(problem, pi, x0, rtol, atol):
                                   if acc is not None else "?", "nfe": int(st.get("n_f_evals", torch.tensor(-1)).max())}
 
 
-NOTES = """## What was profiled and tried
+NOTES = """## What the compiled path is, and what was profiled
 
-Profile first (cProfile and per-call timings, quadrotor large T=16, 1 thread):
+- Eager, the 3 x 64 tanh MLP is about 2/3 of each right-hand-side evaluation (forward +
+  backward; the library tanh costs more than the matrix products), the quadrotor dynamics and
+  running cost (about 100 small element-wise ops) the other third; the integrator's own work is
+  a few percent.  Every implementation takes about the same number of evaluations (nfe), so
+  eager gains are bounded; the compiled path fuses the element-wise work.
+- `compile=True` (and `compile=None`, the default, for float32 CPU training rollouts of batch
+  >= `learner.rollout.AUTO_COMPILE_MIN_BATCH`): one `torch.compile`-d graph (inductor, C++ on
+  CPU, `dynamic=False`) per whole RK trial: every stage (the fused policy with a rational tanh
+  that fuses with its neighbours, dynamics, running cost), the stage combinations and the
+  embedded error estimate over the tolerance (a 0-d tensor on detached stages: no gradient).
+  The step-size control stays in Python: one host sync per trial (the accept / reject
+  decision).  t and h enter as 0-d tensors and the first step's y requires grad like every
+  later one, so one forward and one backward graph serve the whole rollout (the dynamo frame
+  counts above are checked after the warm-up and after the timed rounds).
+- Why the former `compile=True` gained only ~6 %: the quadrotor's running cost reads a numpy
+  constant (`float(self.u_d[i])`), which dynamo traced as a data-dependent `.item()` and so
+  broke every trial into 6 graphs (5 graph breaks) with eager glue in between.  The compiled
+  call now runs with dynamo's `capture_scalar_outputs`, which keeps such constants inside the
+  one graph.
+- Without a working compiler (no C++ compiler, an unsupported Python) the rollout warns once
+  and runs eagerly.
+- Agreement: compiled and eager give the same steps and agree to round-off (float64: 1e-12 in
+  J; float32, rational vs library tanh: ~1e-7 relative in J and the gradient here), tested in
+  tests/test_rollout.py with finite differences.
+- Memory: the accepted steps' graphs are kept (no checkpoint recomputation); fine at batch 2048
+  and a few hundred steps.
 
-- Per right-hand-side evaluation at batch 2048 (forward + backward): the 3 x 64 tanh MLP is about
-  2/3 of the time (about 2.8 ms forward + 2.8 ms backward: 4 addmm + 3 tanh), the quadrotor
-  dynamics and running cost (about 100 small element-wise ops through the problem shim) the
-  other third.  The integrator's own work (stage combinations, error norm) is a few percent.
-  So at the same number of evaluations no integrator can be much more than ~1.6x faster than
-  another in eager mode; the gains have to come from fewer ops per evaluation, from not
-  back-propagating through what does not need it, and from fusing the small ops.
-- torch.profiler, one eager iteration at batch 2048 (self CPU): aten::tanh 23 %, mm (backward)
-  22 %, addmm 12 %, mul 9 %, copy_ + _to_copy 8 % (about 8 per evaluation: the problems'
-  numpy float64 constants such as `self.u_d[i]` become float64 0-d tensors that are cast to
-  float32 on every use; plain Python floats in factory/problems would remove them), the
-  autograd engine's small nodes most of the rest.  The library tanh (Sleef, ~5.6 ns per float32
-  element on this AVX2 CPU) costs more than the matrix products.
-- At batch 256 the shim's `ops.pack` (torch.broadcast_shapes from torch._refs, pure Python)
-  was ~20 % of the forward: the closed-loop right-hand side now stacks the (B,) components
-  directly (one torch.stack for f and L together) and falls back to the shim only for constants.
-
-Kept:
-
-- Fused policy evaluation: the input scaling, the time input and the output scaling / u_d are
-  folded into the first and last layer once per rollout (differentiably), so each evaluation is
-  4 addmm + 3 tanh with no cat / scaling ops (`Policy.fused_params`).
-- Step-size search under no_grad: the error estimate and the step-size controller are constants
-  to autograd and a rejected trial's graph is dropped at once, so the backward pass only visits
-  the accepted steps.  torchdiffeq keeps the step-size computation in the graph (its backward
-  also runs through the error estimates, rejected trials included).
-- Stage combinations with `torch.add(..., alpha=h * a_ij)` (one op per term), FSAL reuse.
-- `compile=True` (CLI `--compile`): the whole RK trial (3 stages of policy + dynamics + running
-  cost) as one `torch.compile`-d graph (inductor, C++ on CPU): about 1.35x faster than eager
-  per iteration but 30-125 s of one-off compilation for this graph on this loaded 2-core
-  machine (190 s for the 7-stage RK45 with noise; again for every new batch size; inductor's
-  cache makes reruns cheaper), so it is off by default and pays off for long runs (fine-tuning 100+
-  iterations, DO).  Inside the compiled graph tanh is a rational approximation (Eigen's 13/6,
-  3.6e-7 max abs error, float32 only) made of + and * so that it fuses with its neighbours
-  (its gain within the compiled graph was within the noise: ~2.0 -> 1.94 s).  Compiled and
-  eager agree to 1.5e-6 in J and 1.3e-5 in the gradient (satellite, float32).
-- Memory: the accepted steps' graphs are kept (no torch-ACA-style checkpoint recomputation,
-  which would cost one more forward per step); fine at batch 2048 and a few hundred steps.
-- Tried and dropped for the eager path: tanh as 2 sigmoid(2x) - 1 (0.56 vs 0.82 ms per
-  2048 x 64 layer, ~7 % per iteration, but changes the activation's rounding; not worth it).
-
-Observed, not a code change: with 2 cores shared with other jobs, 2 intra-op threads made these
-small-op workloads 5-10x slower and very noisy (OpenMP contention); the table uses 1 thread.
-
-Not tried (no time / no GPU here): CUDA graphs, a hand-written fused MLP backward, PI step
-control, per-sample step sizes in our loop (torchode's approach: more total work on CPU here).
+Observed: with 2 cores shared with other jobs, 2 intra-op threads help little or hurt these
+small-op workloads (OpenMP contention); compare the two tables.
 """
 
-IMPLS = {"ours": run_ours, "ours-compiled": lambda *a: run_ours(*a, compile=True), "torchdiffeq": run_torchdiffeq,
+IMPLS = {"torchdiffeq": run_torchdiffeq, "ours": run_ours, "ours-compiled": lambda *a: run_ours(*a, compile=True),
          "torchdiffeq-fused-rhs": lambda *a: run_torchdiffeq(*a, fused=True), "torchode": run_torchode}
 
 
@@ -187,90 +177,149 @@ def load() -> str:
         return "?"
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch", type=int, default=2048)
-    ap.add_argument("--T", type=float, default=16.0)
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--rtol", type=float, default=1e-5)
-    ap.add_argument("--atol", type=float, default=1e-5)
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--policy", default=None)
-    ap.add_argument("--impls", default="ours,torchdiffeq,torchode")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "rollout_speed.md"))
-    a = ap.parse_args(argv)
-    warnings.filterwarnings("ignore")
-    if a.threads:
-        torch.set_num_threads(a.threads)
+def graphs() -> int:
+    """Frames dynamo has compiled in this process so far (first compilations and recompilations)."""
+    from torch._dynamo.utils import counters
+
+    return int(counters["stats"]["unique_graphs"])
+
+
+def measure(a) -> dict:
+    """One thread count, in this process: warm-up (the compiled path's first full iteration
+    compiles its forward and backward graphs), then ``a.rounds`` interleaved rounds."""
+    torch.set_num_threads(a.threads)
     problem = get_problem("quad", domain="large", T=a.T)
     pi = make_policy(problem, a.policy)
     x0 = torch.as_tensor(problem.sample_x0(a.batch, 0), dtype=torch.float32)
     impls = [s.strip() for s in a.impls.split(",") if s.strip()]
-    times = {k: [] for k in impls}
-    info, losses = {}, {}
-    # warm-up (first-call costs: lazy imports, allocator, autograd engine) on a small batch
-    for k in list(impls):
+    out = {"threads": torch.get_num_threads(), "times": {}, "info": {}, "loss": {}, "skipped": {}}
+    for k in list(impls):  # warm-up: lazy imports, allocator, autograd engine, compilation
         try:
+            pi.zero_grad(set_to_none=True)
             t0 = time.perf_counter()
             IMPLS[k](problem, pi, x0 if k == "ours-compiled" else x0[:8], a.rtol, a.atol)
             if k == "ours-compiled":
-                print(f"{k}: warm-up with compilation {time.perf_counter() - t0:.1f} s", flush=True)
+                out["first_compiled"] = time.perf_counter() - t0
+                out["compile_forward"] = compile_seconds()
+                out["graphs_after_warmup"] = graphs()
+                print(f"{a.threads} threads, {k}: first iteration (with compilation) {out['first_compiled']:.1f} s",
+                      flush=True)
         except ImportError as e:
-            print(f"{k}: skipped ({e})", flush=True)
+            out["skipped"][k] = str(e)
             impls.remove(k)
-    times = {k: [] for k in impls}
-    load_before = load()
-    print(f"load before: {load_before}", flush=True)
+    out["times"] = {k: [] for k in impls}
+    out["load_before"] = load()
     for rnd in range(a.rounds):
         order = impls[rnd % len(impls):] + impls[:rnd % len(impls)]  # rotate: no position bias
         for k in order:
             pi.zero_grad(set_to_none=True)
             gc.collect()
             t0 = time.perf_counter()
-            try:
-                loss, st = IMPLS[k](problem, pi, x0, a.rtol, a.atol)
-            except ImportError as e:
-                print(f"{k}: skipped ({e})", flush=True)
-                times[k] = None
-                impls = [i for i in impls if i != k]
-                continue
+            loss, st = IMPLS[k](problem, pi, x0, a.rtol, a.atol)
             dt = time.perf_counter() - t0
-            times[k].append(dt)
-            info[k], losses[k] = st, loss
-            print(f"round {rnd} {k}: {dt:.2f} s  loss {loss:.6g}  {st}", flush=True)
-    load_after = load()
-    print(f"load after: {load_after}", flush=True)
-    med = {k: statistics.median(v) for k, v in times.items() if v}
-    ref = med.get("ours")
-    lines = ["# Rollout speed: seconds per fine-tuning iteration (forward + backward)", "",
-             f"Quadrotor large, T = {a.T:g}, batch {a.batch}, RK23 / bosh3, rtol = {a.rtol:g}, atol = {a.atol:g}, "
-             f"float32, CPU ({platform.processor() or platform.machine()}, torch {torch.__version__}, "
-             f"{torch.get_num_threads()} threads), policy: {a.policy or 'fresh 3x64 tanh, output layer x0.1'}.",
-             f"Median of {a.rounds} interleaved rounds (the order rotates every round).", "",
-             f"- load before: `{load_before}`", f"- load after: `{load_after}`", "",
-             "| implementation | s / iteration (median) | all rounds [s] | vs ours | loss | steps | nfe |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-    for k, m in med.items():
-        ratio = f"{m / ref:.2f}x" if ref else "-"
-        lines.append(f"| {k} | {m:.2f} | {', '.join(f'{v:.2f}' for v in times[k])} | {ratio} | {losses[k]:.6g} | "
-                     f"{info[k].get('steps')} | {info[k].get('nfe')} |")
-    tdq = med.get("torchdiffeq")
-    for k in ("ours", "ours-compiled"):
-        if tdq and k in med:
-            sp = tdq / med[k]
-            lines.append(f"\n**{k} vs torchdiffeq: {sp:.2f}x faster** (target 2x: {'met' if sp >= 2 else 'not met'}).")
-    lines += ["", "Ratios > 1 mean slower than ours.  torchdiffeq: plain closed-loop function with the policy "
-              "module; torchdiffeq-fused-rhs: the same integrator on our fused right-hand side (isolates the "
-              "integrator); torchode: per-sample step sizes (steps per sample), Bosh3 tableau added here.", "",
-              NOTES]
-    text = "\n".join(lines)
+            out["times"][k].append(dt)
+            out["info"][k], out["loss"][k] = st, loss
+            print(f"{a.threads} threads, round {rnd} {k}: {dt:.2f} s  loss {loss:.6g}  {st}", flush=True)
+    out["load_after"] = load()
+    if "first_compiled" in out:
+        out["graphs_after_rounds"] = graphs()
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=2048)
+    ap.add_argument("--T", type=float, default=16.0)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--rtol", type=float, default=1e-5)
+    ap.add_argument("--atol", type=float, default=1e-5)
+    ap.add_argument("--threads", default="1,2", help="comma-separated thread counts, each in a fresh process")
+    ap.add_argument("--policy", default=None)
+    ap.add_argument("--impls", default="torchdiffeq,ours,ours-compiled")
+    ap.add_argument("--warm-cache", action="store_true",
+                    help="keep inductor's on-disk cache (default: a fresh one per process, a cold compilation)")
+    ap.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the child process's result
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "rollout_speed.md"))
+    a = ap.parse_args(argv)
+    warnings.filterwarnings("ignore")
+    if a.json:  # child: one thread count
+        a.threads = int(a.threads)
+        with open(a.json, "w") as fh:
+            json.dump(measure(a), fh)
+        return 0
+    runs = []
+    cache = tempfile.TemporaryDirectory()  # one fresh inductor cache for the whole run
+    for th in [int(s) for s in a.threads.split(",") if s.strip()]:
+        with tempfile.TemporaryDirectory() as tmp:
+            env = dict(os.environ)
+            if not a.warm_cache:
+                env["TORCHINDUCTOR_CACHE_DIR"] = cache.name
+            cmd = [sys.executable, os.path.abspath(__file__), "--threads", str(th), "--json", os.path.join(tmp, "r.json"),
+                   "--batch", str(a.batch), "--T", str(a.T), "--rounds", str(a.rounds), "--rtol", str(a.rtol),
+                   "--atol", str(a.atol), "--impls", a.impls] + (["--policy", a.policy] if a.policy else [])
+            subprocess.run(cmd, env=env, check=True)
+            with open(os.path.join(tmp, "r.json")) as fh:
+                runs.append(json.load(fh))
+    text = report(a, runs)
     print(text)
     if a.out:
         os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
         with open(a.out, "w") as fh:
             fh.write(text)
-    return med
+    return 0
+
+
+def report(a, runs: list[dict]) -> str:
+    cmd = "python benchmarks/rollout_speed.py" + "".join(
+        f" --{k} {v}" for k, v in [("batch", a.batch), ("rounds", a.rounds), ("threads", a.threads)])
+    lines = ["# Rollout speed: seconds per fine-tuning iteration (forward + backward)", "",
+             f"Command: `{cmd}` ({datetime.date.today().isoformat()}), on the shared 2-core machine, under load "
+             "from other processes.", "",
+             f"Quadrotor large, T = {a.T:g}, batch {a.batch}, RK23 / bosh3, rtol = {a.rtol:g}, atol = {a.atol:g}, "
+             f"float32, CPU ({platform.processor() or platform.machine()}, torch {torch.__version__}), "
+             f"policy: {a.policy or 'fresh 3x64 tanh, output layer x0.1'}.  Each thread count runs in a fresh "
+             f"process; there, after a warm-up, {a.rounds} interleaved rounds (one iteration of each "
+             "implementation per round, the order rotating every round); the median is reported.", ""]
+    for r in runs:
+        times = r["times"]
+        med = {k: statistics.median(v) for k, v in times.items() if v}
+        tdq = med.get("torchdiffeq")
+        lines += [f"## {r['threads']} thread{'s' if r['threads'] > 1 else ''}", "",
+                  f"- load before: `{r['load_before']}`", f"- load after: `{r['load_after']}`", "",
+                  "| implementation | s / iteration (median) | all rounds [s] | speed-up vs torchdiffeq | loss | steps | nfe |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for k, m in med.items():
+            sp = f"{tdq / m:.2f}x" if tdq else "-"
+            lines.append(f"| {k} | {m:.2f} | {', '.join(f'{v:.2f}' for v in times[k])} | {sp} | "
+                         f"{r['loss'][k]:.6g} | {r['info'][k].get('steps')} | {r['info'][k].get('nfe')} |")
+        if "first_compiled" in r and "ours-compiled" in med:
+            fc = r["first_compiled"]
+            cold = "the kept inductor cache" if a.warm_cache else (
+                "a cold inductor cache" if r is runs[0] else "the inductor cache of the run's first process")
+            lines += ["", f"Compilation ({cold}): the "
+                      f"first compiled iteration took {fc:.1f} s, i.e. about {fc - med['ours-compiled']:.0f} s of "
+                      f"one-off compilation (forward graph {r['compile_forward']:.1f} s, the rest the backward graph); "
+                      f"dynamo frames compiled: {r['graphs_after_warmup']} after the warm-up, "
+                      f"{r['graphs_after_rounds']} after the timed rounds (no recompilation while timing)."
+                      if r["graphs_after_rounds"] == r["graphs_after_warmup"] else
+                      f"; RECOMPILED during the timed rounds ({r['graphs_after_warmup']} -> {r['graphs_after_rounds']} frames)."]
+            if "ours" in med:
+                gain = med["ours"] - med["ours-compiled"]
+                if gain > 0:
+                    lines.append(f"It pays for itself after about {(fc - med['ours-compiled']) / gain:.0f} iterations "
+                                 f"(saving {gain:.2f} s per iteration against eager).")
+        for k in ("ours", "ours-compiled"):
+            if tdq and k in med:
+                sp = tdq / med[k]
+                lines.append(f"\n**{k} vs torchdiffeq: {sp:.2f}x faster** (target 2x: {'met' if sp >= 2 else 'not met'}).")
+        if r["skipped"]:
+            lines.append("\nSkipped: " + "; ".join(f"{k} ({v})" for k, v in r["skipped"].items()))
+        lines.append("")
+    lines += ["torchdiffeq: `odeint(method=\"bosh3\")` on a plain closed-loop function with the policy module "
+              "(what a user would write); ours: `learner.rollout.rollout` eagerly; ours-compiled: the same with "
+              "`compile=True` (one torch.compile-d graph per whole RK trial).", "", NOTES]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main() else 1)
+    sys.exit(main())

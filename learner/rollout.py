@@ -105,8 +105,8 @@ def _warn_once(msg: str) -> None:
 
 
 class _Compiled:
-    """A torch.compile-d function with its eager twin: the first call that compiles is timed
-    (``seconds``; printed once at verbosity 2), and if compilation fails (no C++ compiler, an
+    """A torch.compile-d function with its eager twin: the first call, which compiles the
+    forward graph, is timed (``seconds``; printed once at verbosity 2), and if compilation fails (no C++ compiler, an
     unsupported Python, an inductor error) a warning is given once and the eager twin runs from
     then on (a genuine error of the computation is raised by the twin as well)."""
 
@@ -139,7 +139,8 @@ class _Compiled:
             from factory.progress import verbosity
 
             if verbosity() >= 2:
-                print(f"rollout: compiled the {self.label} in {self.seconds:.1f} s", file=sys.stderr, flush=True)
+                print(f"rollout: compiled the {self.label} in {self.seconds:.1f} s (its backward compiles on the "
+                      "first backward pass)", file=sys.stderr, flush=True)
         return out
 
 
@@ -164,8 +165,6 @@ def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: fl
     fL: the problem's (f, L) as a traced graph (:func:`_traced_dynamics`).
 
     float32 graphs use :func:`learner.policy.rational_tanh` (fuses with its neighbours)."""
-    from factory.problems.ops import get_ops
-
     from .policy import fused_apply
 
     fast = next(policy.parameters()).dtype == torch.float32
@@ -207,7 +206,8 @@ def _traced_dynamics(problem, B: int, dtype: torch.dtype, device: torch.device):
     an FX graph of torch operators (``make_fx``, cached per problem key, batch size, dtype and
     device).  Tracing runs the problem's Python once, so its numpy constants and Python control
     flow (``float(self.u_d[i])``, ``A.tolist()``, ``if W[i][j] != 0``) become constants of the
-    graph instead of breaking the compiled step into pieces."""
+    graph instead of breaking the compiled step into pieces (the component functions also
+    build CasADi expressions, so they cannot branch on the values of their inputs)."""
     key = (problem.key(), B, dtype, device)
     gm = _TRACED.get(key)
     if gm is None:
@@ -221,10 +221,14 @@ def _traced_dynamics(problem, B: int, dtype: torch.dtype, device: torch.device):
             xs, us = list(x.unbind(-1)), list(u.unbind(-1))
             return ops.pack(problem._f(xs, us, ops) + [problem._L(xs, us, ops)])
 
-        with torch.no_grad():
-            gm = make_fx(fL)(torch.zeros(B, problem.n, dtype=dtype, device=device),
-                             torch.zeros(B, problem.m, dtype=dtype, device=device))
-        gm = _TRACED[key] = gm
+        try:
+            with torch.no_grad():
+                gm = make_fx(fL)(torch.zeros(B, problem.n, dtype=dtype, device=device),
+                                 torch.zeros(B, problem.m, dtype=dtype, device=device))
+        except Exception as e:  # not traceable: dynamo traces the Python function itself (maybe in pieces)
+            _warn_once(f"{problem.name}: f, L not traceable by make_fx ({type(e).__name__}); compiling them as they are")
+            gm = fL
+        _TRACED[key] = gm
     return gm
 
 
