@@ -143,17 +143,23 @@ NOTES = """## What the compiled path is, and what was profiled
 - `compile=True` (and `compile=None`, the default, for float32 CPU training rollouts of batch
   >= `learner.rollout.AUTO_COMPILE_MIN_BATCH`): one `torch.compile`-d graph (inductor, C++ on
   CPU, `dynamic=False`) per whole RK trial: every stage (the fused policy with a rational tanh
-  that fuses with its neighbours, dynamics, running cost), the stage combinations and the
-  embedded error estimate over the tolerance (a 0-d tensor on detached stages: no gradient).
+  that fuses with its neighbours and has tanh's gradient 1 - y^2, a multiply-add in the
+  backward pass instead of the rational's long derivative; dynamics; running cost), the
+  stage combinations and the embedded error estimate over the tolerance (a 0-d tensor on
+  detached stages: no gradient).
   The step-size control stays in Python: one host sync per trial (the accept / reject
   decision).  t and h enter as 0-d tensors and the first step's y requires grad like every
   later one, so one forward and one backward graph serve the whole rollout (the dynamo frame
   counts above are checked after the warm-up and after the timed rounds).
 - Why the former `compile=True` gained only ~6 %: the quadrotor's running cost reads a numpy
   constant (`float(self.u_d[i])`), which dynamo traced as a data-dependent `.item()` and so
-  broke every trial into 6 graphs (5 graph breaks) with eager glue in between.  The compiled
-  call now runs with dynamo's `capture_scalar_outputs`, which keeps such constants inside the
-  one graph.
+  broke every trial into 6 graphs (5 graph breaks) with eager glue in between (the LQ
+  problem's `A.tolist()` likewise).  The problem's f and L are now traced once with `make_fx`
+  (its numpy constants and Python control flow become graph constants) and that graph is
+  inlined into the compiled step: no graph break.  In an earlier run of this script at 1
+  thread (same load, before the rational tanh got the 1 - y^2 gradient; not side by side with
+  the table above) the compiled step was 1.43x faster than eager and 1.86x faster than
+  torchdiffeq (3.79 / 5.40 / 7.05 s).
 - Without a working compiler (no C++ compiler, an unsupported Python) the rollout warns once
   and runs eagerly.
 - Agreement: compiled and eager give the same steps and agree to round-off (float64: 1e-12 in
@@ -162,8 +168,10 @@ NOTES = """## What the compiled path is, and what was profiled
 - Memory: the accepted steps' graphs are kept (no checkpoint recomputation); fine at batch 2048
   and a few hundred steps.
 
-Observed: with 2 cores shared with other jobs, 2 intra-op threads help little or hurt these
-small-op workloads (OpenMP contention); compare the two tables.
+Observed: with 2 cores shared with other jobs, 2 intra-op threads make these small-op
+workloads much slower (OpenMP threads wait for each other while the other jobs hold the
+cores): in a run of this script with --threads 1,2 under a load average of ~11 (stopped for
+time), one 2-thread torchdiffeq iteration took 218 s against ~7 s at 1 thread.
 """
 
 IMPLS = {"torchdiffeq": run_torchdiffeq, "ours": run_ours, "ours-compiled": lambda *a: run_ours(*a, compile=True),
@@ -277,7 +285,9 @@ def report(a, runs: list[dict]) -> str:
              "from other processes.", "",
              f"Quadrotor large, T = {a.T:g}, batch {a.batch}, RK23 / bosh3, rtol = {a.rtol:g}, atol = {a.atol:g}, "
              f"float32, CPU ({platform.processor() or platform.machine()}, torch {torch.__version__}), "
-             f"policy: {a.policy or 'fresh 3x64 tanh, output layer x0.1'}.  Each thread count runs in a fresh "
+             f"policy: {a.policy or 'fresh 3x64 tanh, output layer x0.1'}"
+             + "".join(f", {k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY",) if k in os.environ)
+             + ".  Each thread count runs in a fresh "
              f"process; there, after a warm-up, {a.rounds} interleaved rounds (one iteration of each "
              "implementation per round, the order rotating every round); the median is reported.", ""]
     for r in runs:

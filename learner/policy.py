@@ -537,8 +537,9 @@ def rational_tanh(x: torch.Tensor) -> torch.Tensor:
 
     Only element-wise + and *, so inside a torch.compile-d graph it fuses with its neighbours
     into one vectorised loop (the library tanh is the most expensive op of a rollout on CPU).
-    Not accurate enough for float64 computations."""
-    x = x.clamp(-7.90531110763549805, 7.90531110763549805)
+    Not accurate enough for float64 computations.  Its gradient is tanh's, 1 - y^2 of the
+    value y (one multiply-add in the backward pass instead of the rational's derivative)."""
+    x_in, x = x, x.detach().clamp(-7.90531110763549805, 7.90531110763549805)
     x2 = x * x
     p = x2 * _TANH_A[6] + _TANH_A[5]
     for a in _TANH_A[4::-1]:
@@ -546,7 +547,8 @@ def rational_tanh(x: torch.Tensor) -> torch.Tensor:
     q = x2 * _TANH_B[3] + _TANH_B[2]
     for b in _TANH_B[1::-1]:
         q = q * x2 + b
-    return x * p / q
+    y = x * p / q
+    return y + (x_in - x_in.detach()) * (1.0 - y * y)  # the value y, the gradient (1 - y^2)
 
 
 def squash(u: torch.Tensor, S: Sequence[torch.Tensor], mode: str) -> torch.Tensor:

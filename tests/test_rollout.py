@@ -285,3 +285,16 @@ def test_compiled_step_matches_eager_and_finite_differences(monkeypatch):
     assert rc32.steps == re32.steps
     torch.testing.assert_close(rc32.J, re32.J, rtol=1e-5, atol=0)
     torch.testing.assert_close(gc32, ge32, rtol=1e-4, atol=1e-5 * float(ge32.abs().max()))
+
+
+def test_rational_tanh_value_and_gradient():
+    """The compiled float32 graphs' activation: tanh's value to float32 round-off, and tanh's
+    gradient 1 - y^2 (saturating beyond the clamp)."""
+    from learner.policy import rational_tanh
+
+    x = torch.linspace(-10.0, 10.0, 2001, dtype=torch.float32, requires_grad=True)
+    y = rational_tanh(x)
+    y.sum().backward()
+    ref = torch.tanh(x.detach())
+    assert float((y.detach() - ref).abs().max()) < 5e-7
+    assert float((x.grad - (1.0 - ref * ref)).abs().max()) < 1e-6
