@@ -278,7 +278,8 @@ def main(argv=None):
 
 
 def report(a, runs: list[dict]) -> str:
-    cmd = "python benchmarks/rollout_speed.py" + "".join(
+    env = "".join(f"{k}={os.environ[k]} " for k in ("OMP_WAIT_POLICY",) if k in os.environ)
+    cmd = env + "python benchmarks/rollout_speed.py" + "".join(
         f" --{k} {v}" for k, v in [("batch", a.batch), ("rounds", a.rounds), ("threads", a.threads)])
     lines = ["# Rollout speed: seconds per fine-tuning iteration (forward + backward)", "",
              f"Command: `{cmd}` ({datetime.date.today().isoformat()}), on the shared 2-core machine, under load "
