@@ -233,9 +233,10 @@ def _traced_dynamics(problem, B: int, dtype: torch.dtype, device: torch.device):
 
 
 def compiled_available(policy, problem) -> bool:
-    """Whether :func:`rollout` can compile for this policy and problem (a Policy and a problem
-    with component functions _f and _L)."""
-    return hasattr(policy, "fused_params") and hasattr(problem, "_f") and hasattr(problem, "_L")
+    """Whether :func:`rollout` can compile for this policy and problem (a Policy with the plain
+    head, whose folded parameters describe it, and a problem with component functions _f, _L)."""
+    return (hasattr(policy, "fused_params") and getattr(policy, "head", "plain") == "plain"
+            and hasattr(problem, "_f") and hasattr(problem, "_L"))
 
 
 def auto_compile(policy, problem, x0: torch.Tensor) -> bool:
@@ -453,7 +454,10 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
     if compile is None:
         compile = auto_compile(policy, problem, x0)
     elif compile and not compiled_available(policy, problem):
-        raise ValueError("compile=True needs a learner.Policy and a problem with component functions _f, _L")
+        if getattr(policy, "head", "plain") != "plain":
+            compile = False  # the LQR-residual head: eager steps
+        else:
+            raise ValueError("compile=True needs a learner.Policy and a problem with component functions _f, _L")
     if compile:
         step, step_rhs = _compiled_trial(tab, meth, policy, problem, x0, not fixed, rtol, atol, norm)
     else:
