@@ -59,6 +59,11 @@ def _runtime(cfg, prefix: str) -> None:
         _int(prefix + "threads", cfg.threads, 1)
 
 
+#: Smallest iters x batch of a DO / fine-tuning run that compiles its rollouts by default
+#: (compile=None): 100 iterations at batch 2048.
+COMPILE_MIN_WORK = 100 * 2048
+
+
 @dataclass
 class NetConfig:
     """Network: ``depth`` hidden layers of ``width`` units with ``activation``.
@@ -162,8 +167,10 @@ class DOConfig:
     ones (or a NaN loss / gradient) is a divergence: the step is rejected, the last good state
     restored and lr x lr_backoff.
     max_rejects: give up after that many consecutive rejections.  seed: sampling seed.
-    compile: torch.compile the whole RK trial of the training rollouts (None: the rollout's
-    default, on for float32 CPU batches of 512 or more; benchmarks/results/rollout_speed.md).
+    compile: torch.compile the whole RK trial of the training rollouts (None: on when it pays,
+    i.e. when iters x batch >= COMPILE_MIN_WORK (the one-off compilation, about a minute, costs
+    what roughly 70 iterations at batch 2048 save) and the rollout's own rule allows it (float32
+    CPU batches of 512 or more, plain head); benchmarks/results/rollout_speed.md).
     threads: torch intra-op threads (None: torch default; 1 by default, see SLConfig).
     loss: "mean" (the paper: batch mean of J) or "log" (batch mean of log J).  Since
     log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the
@@ -197,6 +204,13 @@ class DOConfig:
     dtype: str = "float32"
     threads: int | None = 1
     loss: str = "mean"
+
+    def use_compile(self) -> bool | None:
+        """The ``compile`` argument of the training rollouts: False when ``compile`` is None and
+        the run is too short for the compilation to pay (see ``compile``), else ``compile``."""
+        if self.compile is None and self.iters * self.batch < COMPILE_MIN_WORK:
+            return False
+        return self.compile
 
     def validate(self, prefix: str = "") -> "DOConfig":
         """ValueError (one line, naming the option) for a value that makes no sense, an unknown

@@ -337,7 +337,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         x0 = (lb + (ub - lb) * torch.rand(cfg.batch, problem.n, generator=gen, dtype=dtype)).to(device)
         event, gn, loss_v, res = "", None, math.nan, None
         try:
-            res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.compile, **ro)
+            res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.use_compile(), **ro)
             loss = batch_loss(res.J)
             loss_v = float(loss.detach())
             event = guard.loss_event(loss_v)

@@ -534,3 +534,13 @@ def test_demo_options_are_checked_first(tmp_path):
         DemoConfig(out=str(tmp_path / "d"), finetune_iters=0).validate()
     r = runner.invoke(learn_app, ["demo", "--out", str(tmp_path / "d"), "--epochs", "0"])
     assert r.exit_code == 2 and "epochs must be" in r.output and not (tmp_path / "d").exists()
+
+
+def test_training_rollouts_compile_only_when_it_pays():
+    """compile=None compiles only runs long enough to repay the one-off compilation."""
+    from learner.config import COMPILE_MIN_WORK, DOConfig
+
+    assert DOConfig(iters=10, batch=2048).use_compile() is False
+    assert DOConfig(iters=COMPILE_MIN_WORK // 1024, batch=1024).use_compile() is None  # the rollout decides
+    assert DOConfig(iters=10, batch=2048, compile=True).use_compile() is True
+    assert DOConfig(iters=10 ** 4, batch=2048, compile=False).use_compile() is False
