@@ -564,6 +564,8 @@ def adaptive(
     points: Optional[int] = typer.Option(None, "--points", help="samples per trajectory"),
     epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [the problem's]"),
     later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
+    reach_box: Optional[float] = typer.Option(None, "--reach-box", help="drop reached states outside the x0 box "
+                                              "widened by this many half-widths per side [10]"),
     lr: Optional[float] = typer.Option(None, help="SL learning rate"),
     batch: Optional[int] = typer.Option(None, help="SL batch"),
     width: Optional[int] = typer.Option(None, help="hidden units per layer"),
@@ -601,7 +603,8 @@ def adaptive(
         raise ValueError(f"--finetune-{next(iter(ft_opts)).replace('_', '-')} needs --finetune-iters")
     ft = FinetuneConfig.for_problem(prob, iters=finetune_iters, seed=seed, **ft_opts) if finetune_iters else None
     cfg = AdaptiveConfig(**_given(n=n, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None,
-                                  jobs=jobs, seed=seed, points=points, later_epochs=later_epochs),
+                                  jobs=jobs, seed=seed, points=points, later_epochs=later_epochs,
+                                  reach_box=reach_box),
                          sl=sl, polish=polish, finetune=ft)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
     typer.echo(f"final policy: {meta['final']}")

@@ -53,7 +53,8 @@ class AdaptiveConfig:
         compares the policies before and after it).
     finetune: fine-tuning of the final policy (None: no fine-tuning).
     reach_box: a reached state is solved from only if every component lies within the initial-
-        state box widened by this many half-widths on each side (10: 11 times the box, wide
+        state box widened by this many half-widths on each side (a zero-width component, such as
+        the quadrotor's angular rates, counts as width 1) (10: 11 times the box, wide
         enough for velocities that swing well beyond their initial range, as on the spring
         chain); the others (closed loops of an early policy that ran away) are dropped and
         counted.  The same
@@ -117,7 +118,7 @@ def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: flo
     from .evaluation import EvalConfig, policy_controller, simulate
 
     lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
-    mid, half = (lb + ub) / 2, np.maximum((ub - lb) / 2, 1e-12)
+    mid, half = (lb + ub) / 2, np.where(ub - lb > 1e-12, (ub - lb) / 2, 0.5)  # a zero width counts as 1
     far = (1.0 + reach_box) * half
     # the simulation freezes a loop once a component exceeds `blowup` in magnitude: at a few times
     # the widened box, so a runaway loop stops costing steps long before it would reach 1e6
@@ -238,11 +239,19 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
                 log(f"round {k}: {(~keep).sum()} closed loops left the box widened by {cfg.reach_box:g} half-widths "
                     f"before t={tk:g}; not continued")
         sim_time = time.perf_counter() - tic
+        if len(states) == 0:  # every loop ran away: nothing to solve from; keep the last policy
+            _copy(os.path.join(out_dir, f"policy_round{k - 1}.pt"), pol_k)
+            meta["timings"][f"round{k}"] = {"t_k": tk, "states": 0, "ok": 0, "simulate_s": sim_time,
+                                            "generate_s": 0.0, "train_s": 0.0, "trained": True, "skipped": True}
+            save_meta()
+            log(f"round {k}: no closed loop left to continue from; round skipped (round {k - 1}'s policy kept)")
+            continue
         tic = time.perf_counter()
         generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options, seed=cfg.seed,
                  quiet=quiet, round=k, origin=origin)
         gen_time = time.perf_counter() - tic
-        parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)]
+        parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)
+                 if not meta["timings"].get(f"round{j}", {}).get("skipped")]
         if k == 0:
             _copy(data_k, train_k)
         else:

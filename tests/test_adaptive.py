@@ -13,7 +13,7 @@ from learner.adaptive import AdaptiveConfig, reached_states
 
 ARGS = ["adaptive", "--problem", "quad", "--domain", "small", "--T", "4", "--n", "5", "--grid", "0,2,3,4",
         "--jobs", "1", "--epochs", "15", "--later-epochs", "5", "--N", "10", "--points", "11", "--width", "16",
-        "--depth", "2", "--quiet"]
+        "--depth", "2", "--reach-box", "1e3", "--quiet"]  # the barely trained policy lets the quadrotor fall
 
 
 def test_tiny_adaptive_run(tmp_path):
@@ -175,3 +175,16 @@ def test_reached_states_drop_runaway_loops():
     np.testing.assert_allclose(x[0], 0.0, atol=1e-12)  # the equilibrium stays
     assert np.all(np.isnan(x[1]))  # fell over: |theta| > 0.6 + 0.6
     assert np.all(np.isfinite(reached_states(prob, pi, x0, 3.0, reach_box=1e9)[1]))
+
+
+def test_round_with_no_state_left_is_skipped(tmp_path):
+    """Every closed loop runs away: the round is skipped (no solve), the last policy kept, and the
+    run still ends with a final policy."""
+    args = [a for a in ARGS if a != "--quiet"]
+    args[args.index("--reach-box") + 1] = "0"
+    r = CliRunner().invoke(learn_app, args + ["--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "run" / "adaptive.json").read_text())
+    skipped = [k for k in (1, 2) if meta["timings"][f"round{k}"].get("skipped")]
+    assert skipped and all(not (tmp_path / "run" / f"data_round{k}.h5").exists() for k in skipped)
+    assert (tmp_path / "run" / "final.pt").exists()
