@@ -32,7 +32,7 @@ def test_tiny_adaptive_run(tmp_path):
                 np.testing.assert_allclose(f["x0"][:], x0[f["origin"][:]])
             else:  # the states reached by round k-1's policy at t_k
                 pol = Policy.load(out / f"policy_round{k - 1}.pt")
-                reached = reached_states(p, pol, x0, tk)
+                reached = reached_states(p, pol, x0, tk, reach_box=1e3)
                 np.testing.assert_allclose(f["x0"][:], reached[f["origin"][:]], rtol=1e-6, atol=1e-8)
     with h5py.File(out / "train_round2.h5", "r") as f:
         assert len(f["x0"]) == 15 and sorted(set(f["round"][:])) == [0, 1, 2]
