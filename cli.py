@@ -302,6 +302,9 @@ def generate(
         _interrupted(e, f"the rows solved so far are kept in {out}; rerun the same command to resume")
     except ClusterLost as e:
         fail(str(e), 1)
+    from learner.fit import _shutdown_workers  # so that the workers' CPU counts in this process's rusage
+
+    _shutdown_workers()
     if res["file_rows"] and res["file_ok"] == 0:
         raise typer.Exit(1)
 
@@ -592,6 +595,9 @@ def adaptive(
                                   jobs=jobs, seed=seed, points=points, later_epochs=later_epochs),
                          sl=sl, polish=polish, finetune=ft)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
+    from learner.fit import _shutdown_workers  # the workers' CPU then counts in this process's rusage
+
+    _shutdown_workers()
     typer.echo(f"final policy: {meta['final']}")
 
 

@@ -1,0 +1,87 @@
+"""benchmarks/reproduce.py: a tiny satellite table end to end, its report, and a resumed rerun."""
+from __future__ import annotations
+
+import glob
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+SCRIPT = os.path.join(ROOT, "benchmarks", "reproduce.py")
+
+
+def _load_module():
+    spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    return subprocess.run([sys.executable, SCRIPT, *args], cwd=ROOT, env=env, capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_satellite(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    r = _run("--table", "satellite", "--tiny", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def test_report_has_every_row_and_the_papers_numbers(tiny_satellite):
+    mod = _load_module()
+    md = (tiny_satellite / "paper_satellite.md").read_text()
+    sub = mod.make_subs("satellite", mod.ReproConfig(tiny=True))[0]
+    for row, label in sub.rows:
+        assert f"| {label} [{row}]" in md, row
+    paper = mod.PAPER["satellite"]
+    for row in ("sl", "do", "ppo"):
+        assert f"{paper[row]['mean']:.4g}" in md and f"{paper[row]['max']:.4g}" in md, row
+    assert "| 118 |" in md and "| 1.03 |" in md  # zero control and LQR, mean
+    # the commands that ran, as typed, and the shared test set: 3 states, seed 12345
+    assert "ocfactory generate -p sat --T 2.5 --n 3 --seed 12345 --restarts 0" in md
+    assert "oclearn pretrain --data" in md and "oclearn evaluate --data" in md
+
+
+def test_rows_are_evaluated_on_the_same_test_states(tiny_satellite):
+    res = {os.path.basename(os.path.dirname(p)): json.load(open(p))
+           for p in glob.glob(str(tiny_satellite / "satellite" / "*" / "result.json"))}
+    assert {"sl", "sl_ft", "do", "ours", "zero", "lqr"} <= set(res)
+    n = {len(r) for v in res.values() for r in v["ratios"].values()}
+    assert n == {3}
+    assert len(res["sl"]["stats"]) == 3  # three seeds
+    # ratios are J / J* against converged references: never below 1 by more than the tolerance
+    for v in res.values():
+        for rs in v["ratios"].values():
+            assert all(x >= 1 - 1e-5 for x in rs)
+    # the zero control is the same controller for everyone: its ratio mean matches its stats
+    z = res["zero"]
+    assert z["stats"]["zero"]["mean"] == pytest.approx(sum(z["ratios"]["zero"]) / 3, rel=1e-12)
+    inf = res["sl"]["inference"]["uniform SL, seed 0"]
+    assert inf["torch_b1_us"] > 0 and inf["torch_b1024_ms"] > 0
+
+
+def test_rerun_skips_finished_rows(tiny_satellite):
+    results = sorted(glob.glob(str(tiny_satellite / "satellite" / "*" / "result.json")))
+    policies = sorted(glob.glob(str(tiny_satellite / "satellite" / "**" / "*.pt"), recursive=True))
+    data = sorted(glob.glob(str(tiny_satellite / "satellite" / "*.h5")))
+    before = {p: os.path.getmtime(p) for p in results + policies + data}
+    r = _run("--table", "satellite", "--tiny", "--out", str(tiny_satellite))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "$ " not in r.stdout  # no command ran again
+    assert {p: os.path.getmtime(p) for p in before} == before
+    assert (tiny_satellite / "paper_satellite.md").exists()
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    r = _run("--table", "satellite", "--rows", "nope", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error: --rows")
+    assert not (tmp_path / "x").exists()
+    r = _run("--table", "cartpole")
+    assert r.returncode == 2 and r.stderr.startswith("error: --table")
