@@ -679,7 +679,8 @@ def header(cfg: ReproConfig) -> list[str]:
             f"{os.getloadavg()[0]:.1f})" + (" -- a --tiny smoke run: miniature sizes, the numbers mean nothing" if cfg.tiny
                                              else "") + ".", "",
             "Cost ratio J(closed loop) / J*(open-loop optimum with restarts) on the table's test set; evaluation by "
-            "`oclearn evaluate` (scipy DOP853, rtol = atol = 1e-10; controls saturated to the problem's bounds). "
+            f"`oclearn evaluate` (scipy DOP853, rtol = atol = {'1e-6 (tiny)' if cfg.tiny else '1e-10'}; controls "
+            "saturated to the problem's bounds). "
             "CPU: seconds of all processes (rusage of each command's process and its waited-for workers, "
             "os.wait4); a stage shared by rows (e.g. the SL policy a fine-tuning starts from) runs once and "
             "counts in each row that needs it. Subprocesses run with OMP_NUM_THREADS="
@@ -733,7 +734,8 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
     notes.append("Fine-tuning rows: the paper's settings (lr 1e-4, batch 2048, loss = mean J via --loss mean); "
                  "the 1000-iteration rows continue the 100-iteration policy for 900 more on fresh batches (seed 1). "
                  "Uniform SL + fine-tuning starts from seed 0's SL policy.")
-    notes.append("ours: `oclearn fit` at the project's defaults (500 initial states, adaptive rounds on 0 < 5T/8 < "
+    notes.append("ours: `oclearn fit` at the project's defaults" + (" (tiny: miniature sizes)" if cfg.tiny else "")
+                 + " (500 initial states, adaptive rounds on 0 < 5T/8 < "
                  "7T/8 < T, polish, log-J fine-tuning with a cosine decay), its own test set reduced to a few states "
                  "(--n-test) and no sweep, evaluated here on the table's test set.")
     if any(r == "ppo" for r, _ in sub.rows):

@@ -17,6 +17,7 @@ SCRIPT = os.path.join(ROOT, "benchmarks", "reproduce.py")
 def _load_module():
     spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce"] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 
