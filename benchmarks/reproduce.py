@@ -318,9 +318,9 @@ def make_subs(table: str, cfg: ReproConfig) -> list[Sub]:
         rows = base[:2] + [("sl_ft1000", "uniform SL + fine-tuning (1000 it.)"), ("ada", "adaptive SL"),
                            ("ada_ft", "adaptive SL + fine-tuning (100 it.)"),
                            ("ada_ft1000", "adaptive SL + fine-tuning (1000 it.)"), base[2]] + tail
-        return [Sub("quad-large", "Quadrotor, large domain, T = 16" + note.format(hor(16)),
-                    ["-p", "quad", "--domain", "large", "--T", f"{hor(16):g}"], hor(16), 6 if tiny else 1000, out,
-                    rows)]
+        # the full horizon even in tiny: landing from 40 m in T/8 = 2 s is a hard open-loop problem
+        return [Sub("quad-large", "Quadrotor, large domain, T = 16", ["-p", "quad", "--domain", "large", "--T", "16"],
+                    16.0, 6 if tiny else 1000, out, rows)]
     raise ValueError(f"no sub-tables for {table}")
 
 
