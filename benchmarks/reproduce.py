@@ -647,6 +647,7 @@ def cdf_figure(entry: dict, path: str) -> str | None:
                 if fin.size:
                     ax.step(np.maximum(fin, 1.0), np.arange(1, fin.size + 1) / r.size, where="post", label=lab)
         ax.set_xscale("log")
+        ax.tick_params(axis="x", which="both", labelsize=6)  # minor labels (2x10^0, ...) without overlap
         ax.set_title(f"sigma = {s:g}")
         ax.set_xlabel("cost ratio J / J*")
         ax.grid(alpha=0.3, which="both")
