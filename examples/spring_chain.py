@@ -12,7 +12,7 @@ class SpringChain(Problem):
     Unit masses in a row, the first tied to a wall: spring i joins mass i-1 (the wall for i = 1)
     and mass i with force k d + k3 d^3 for an extension d; damping c on every velocity.
 
-        q_i' = v_i,   v_i' = s_i - s_{i+1} - c v_i + (F1 if i = 1) + (F4 if i = 4)
+        q_i' = v_i,   v_i' = s_{i+1} - s_i - c v_i + (F1 if i = 1) + (F4 if i = 4)
 
     with s_i the force of spring i (s_5 = 0). k = 10, k3 = 5, c = 0.1: periods of about 1-4 s,
     T = 3 s. L = |q|^2 + 0.1 |v|^2 + 0.1 |u|^2;  M = 10 (|q|^2 + |v|^2). Initial states in [-1, 1]^8.
@@ -37,7 +37,7 @@ class SpringChain(Problem):
         q, v = x[:4], x[4:]
         ext = [q[0]] + [q[i] - q[i - 1] for i in range(1, 4)]
         s = [self.k * d + self.k3 * d * d * d for d in ext] + [0.0]
-        acc = [s[i] - s[i + 1] - self.c * v[i] for i in range(4)]
+        acc = [s[i + 1] - s[i] - self.c * v[i] for i in range(4)]
         acc[0] = acc[0] + u[0]
         acc[3] = acc[3] + u[1]
         return list(v) + acc
