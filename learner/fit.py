@@ -122,6 +122,8 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     from factory.options import SolverOptions
     from factory.problems import get_problem
 
+    import numpy as np
+
     from .adaptive import adaptive
     from .evaluation import evaluate_policies
 
@@ -164,6 +166,11 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     if cfg.n_sweep:
         say(f"[4/4] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
         sweep = divergence_sweep(prob, meta["final"], cfg)
+        if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
+            sweep["check"] = _check_flagged(prob, meta["final"], np.asarray(sweep.pop("flagged_x0")), ref["N"], cfg,
+                                            os.path.join(out_dir, "sweep_check.h5"))
+        else:
+            sweep.pop("flagged_x0")
         times["sweep"] = time.perf_counter() - tic
         cpu["sweep"] = cpu_seconds() - cpu0 - sum(cpu.values())
     summary = {"problem": prob.describe(), "config": asdict(cfg), "final": meta["final"], "times": times,
@@ -176,6 +183,10 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     if sweep is not None:
         say(f"sweep: {sweep['diverged']} of {sweep['n']} closed loops above {cfg.sweep_factor:g}x the median cost "
             f"{sweep['median']:.4g} (max/median {sweep['max_over_median']:.3g}, {sweep['blown_up']} blown up)")
+        if "check" in sweep:
+            c = sweep["check"]
+            say(f"  of these, {c['solved']} solved (with {cfg.test_restarts} restarts): cost ratio mean {c['mean']:.4g}, "
+                f"max {c['max']:.4g}; {c['above_1_1']} above 1.1")
     say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
         + f"; total this run {summary['cpu_seconds_this_run']:.0f} s")
@@ -226,9 +237,39 @@ def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
                         for i in range(0, len(x0), 1024)])
     fin = np.isfinite(J)
     med = float(np.median(J[fin])) if fin.any() else float("inf")
+    flag = ~fin | (J > cfg.sweep_factor * med)
+    worst = np.argsort(-np.where(fin, J, np.inf))[:int(flag.sum())][:MAX_CHECKED]  # the most expensive first
     return {"n": int(len(J)), "seed": cfg.sweep_seed, "rtol": cfg.sweep_rtol, "median": med,
             "max_over_median": float(J[fin].max() / med) if fin.any() else float("inf"),
-            "blown_up": int((~fin).sum()), "diverged": int((~fin).sum() + (J[fin] > cfg.sweep_factor * med).sum())}
+            "blown_up": int((~fin).sum()), "diverged": int(flag.sum()), "flagged": int(flag.sum()),
+            "flagged_x0": x0[worst].tolist(), "flagged_J": J[worst].tolist()}
+
+
+#: Flagged sweep states whose optima ``fit`` solves to tell an expensive state from a diverging loop.
+MAX_CHECKED = 64
+
+
+def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str) -> dict:
+    """Solve the flagged sweep states (the most expensive first, at most MAX_CHECKED) like the
+    test set and return the policy's cost-ratio statistics on them: a loop that merely starts
+    in an expensive corner has a ratio near 1, a diverging one does not."""
+    import numpy as np
+    import torch
+
+    from factory.dataset import read_dataset
+    from factory.generate import generate
+    from factory.options import SolverOptions
+
+    from .evaluation import EvalConfig, closed_loop_costs, policy_controller
+    from .policy import Policy
+
+    generate(prob, x0, path, options=SolverOptions(restarts=cfg.test_restarts, N=N), jobs=cfg.jobs, quiet=True)
+    d = read_dataset(path, ok_only=True, fields=["x0", "J"])
+    ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
+    J = closed_loop_costs(prob, ctrl, d["x0"], 0.0, config=EvalConfig())
+    r = J / d["J"]
+    return {"solved": int(len(r)), "of": int(len(x0)), "mean": float(np.mean(r)) if len(r) else float("nan"),
+            "max": float(np.max(r)) if len(r) else float("nan"), "above_1_1": int(np.sum(r > 1.1))}
 
 
 def _shutdown_workers() -> None:

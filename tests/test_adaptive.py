@@ -130,6 +130,13 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     s = json.loads((out / "fit.json").read_text())
     assert s["reference"]["converged"] and s["reference"]["checks"][0]["change_to_2N"] <= 1e-5
     assert s["sweep"]["n"] == 40 and 0 <= s["sweep"]["diverged"] <= 40 and s["sweep"]["median"] > 0
+    # flagged sweep states are solved and scored against their optima
+    from learner.fit import FitConfig, _check_flagged
+
+    prob = get_problem("lq")
+    c = _check_flagged(prob, s["final"], prob.sample_x0(2, 7), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
+                       str(tmp_path / "check.h5"))
+    assert c["solved"] == 2 and 1 - 1e-6 <= c["mean"] <= c["max"]
     assert set(s["results"]) == {"fit", "zero", "lqr"} and s["results"]["lqr"]["mean"] == pytest.approx(1, abs=1e-6)
     assert s["results"]["fit"]["mean"] >= 1 - 1e-6 and s["cpu_seconds_this_run"] > 0
     assert (out / "report" / "report.md").exists() and (out / "adaptive" / "final.pt").exists()
