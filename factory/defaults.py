@@ -39,8 +39,9 @@ CONVERGENCE_RTOL = 1e-6
 CHECK_STATES = 3
 #: The measured accuracy (5 random states each, J at N vs at 4N, degree-4 Legendre), STEP_FACTOR
 #: 1 / 0.5 / 0.25 / 0.125: LQ toy 1e-12 / 1e-12 / 1e-13 / 6e-13; cart-pole 2e-3 / 8e-5 / 1.3e-7 /
-#: 1.1e-6; spring chain 6e-4 / 3e-6 / 4e-8 / 3e-10; Van der Pol (bound active, kinks) 6e-4 /
-#: 3e-4 / 4e-5 / 1.3e-6.
+#: 1.1e-6; spring chain (before its spring-sign fix) 6e-4 / 3e-6 / 4e-8 / 3e-10; Van der Pol
+#: (bound active, kinks) 6e-4 / 3e-4 / 4e-5 / 1.3e-6.  After the fix, the spring chain at 0.5 /
+#: 0.25: 4.0e-8 / 3.7e-10 (benchmarks/results/derived_step.md).
 
 _STEPS: dict[str, float] = {}  # problem.key() -> derived h
 
