@@ -1,0 +1,298 @@
+"""Ablation of the beyond-the-paper training options at equal data and at equal CPU.
+
+For each problem: training sets with feedback gains (``ocfactory generate --gains``) at each
+``--n``, the same states once more without gains (the gains' CPU is the difference), and one
+test set of ``--n-test`` fresh states (seed 12345) solved with ``--restarts``; then, per
+training set, the variants
+
+- ``plain``: the paper's SL loss and head;
+- ``gain W``: the gain (Sobolev) loss, ``--gain-weight W``;
+- ``lqr-residual``: the LQR-residual head, plain loss;
+- ``lqr-residual + gain 1``: both;
+- ``plain, equal CPU``: the plain SL with ``--equal-cpu-factor`` x the epochs (the gain loss
+  costs ~3.6x per epoch, benchmarks/results/sobolev_cost.md);
+
+each pre-trained with ``oclearn pretrain`` and evaluated with ``oclearn evaluate`` (DOP853 at
+1e-10) on the test set, plus a reference-free divergence count on ``--n-sweep`` fresh states
+(seed 54321; :func:`learner.evaluation.closed_loop_costs` at rtol = atol = 1e-7: costs above
+10x the median, or infinite). Optionally fine-tuning (``oclearn finetune``, log J) of some
+variants. Every step is a subprocess CLI call whose CPU time (resource.getrusage of the
+children) is recorded; a finished step is skipped when the script is rerun (state in
+``RUN/state.json``, files under ``RUN/``). Writes a Markdown report.
+
+    python benchmarks/beyond_paper.py --problem sat --n 100 300 --restarts 2 \\
+        --out benchmarks/results/beyond_paper.md
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import shlex
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+PROBLEMS = {  # tag -> (CLI problem arguments, label)
+    "sat": (["--problem", "sat"], "satellite"),
+    "vdp": (["--problem", "examples.vanderpol:VanDerPol"], "Van der Pol (|u| <= 1)"),
+    "quad-small-16": (["--problem", "quad", "--domain", "small", "--T", "16"], "quadrotor, small domain, T = 16"),
+}
+VARIANTS = {  # name -> (extra pretrain arguments, epochs factor)
+    "plain": ([], 1.0),
+    "gain 1": (["--gain-weight", "1"], 1.0),
+    "gain 0.1": (["--gain-weight", "0.1"], 1.0),
+    "gain 0.01": (["--gain-weight", "0.01"], 1.0),
+    "lqr-residual": (["--head", "lqr-residual"], 1.0),
+    "lqr-residual + gain 1": (["--head", "lqr-residual", "--gain-weight", "1"], 1.0),
+    "plain, equal CPU": ([], None),  # epochs x --equal-cpu-factor
+}
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _self_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+class Runner:
+    """Runs and records steps; a step already in the state file is skipped."""
+
+    def __init__(self, run_dir: str):
+        self.dir = run_dir
+        os.makedirs(run_dir, exist_ok=True)
+        self.path = os.path.join(run_dir, "state.json")
+        self.state = json.load(open(self.path)) if os.path.isfile(self.path) else {}
+
+    def save(self) -> None:
+        tmp = self.path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(self.state, f, indent=1)
+        os.replace(tmp, self.path)
+
+    def cli(self, key: str, argv: list[str]) -> dict:
+        """Run the command ``argv`` (program name first) once; {cmd, cpu, wall}."""
+        if key in self.state:
+            return self.state[key]
+        exe = os.path.join(os.path.dirname(sys.executable), argv[0])
+        prog = exe if os.path.exists(exe) else argv[0]
+        env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        c0, w0 = _children_cpu(), time.perf_counter()
+        print("+", shlex.join(argv), flush=True)
+        r = subprocess.run([prog, *argv[1:]], cwd=ROOT, env=env, capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.stderr.write(r.stdout[-3000:] + r.stderr[-3000:])
+            raise SystemExit(f"step {key} failed (exit {r.returncode})")
+        rec = {"cmd": shlex.join(argv), "cpu": _children_cpu() - c0, "wall": time.perf_counter() - w0}
+        print(f"  {rec['cpu']:.1f} CPU-s, {rec['wall']:.1f} s wall", flush=True)
+        self.state[key] = rec
+        self.save()
+        return rec
+
+    def py(self, key: str, fn) -> dict:
+        """Run ``fn()`` -> dict in this process once; adds its CPU seconds."""
+        if key in self.state:
+            return self.state[key]
+        c0, w0 = _self_cpu(), time.perf_counter()
+        rec = fn()
+        rec.update(cpu=_self_cpu() - c0, wall=time.perf_counter() - w0)
+        print(f"  {key}: {rec}", flush=True)
+        self.state[key] = rec
+        self.save()
+        return rec
+
+
+def _stats(report_json: str, name: str) -> dict:
+    with open(report_json) as f:
+        rep = json.load(f)
+    for r in rep["results"]:
+        if r["controller"] == name and r["sigma"] == 0:
+            return r["stats"]
+    raise KeyError(name)
+
+
+def divergence(policy_path: str, problem_desc: dict, count: int, seed: int) -> dict:
+    """Reference-free sweep: closed-loop costs (DOP853, rtol = atol = 1e-7) from ``count`` fresh
+    states; how many are above 10x the median or infinite, and the largest / median ratio."""
+    import torch
+
+    from factory.problems import from_description
+    from learner.evaluation import EvalConfig, closed_loop_costs, policy_controller
+    from learner.policy import Policy
+
+    torch.set_num_threads(1)
+    p = from_description(problem_desc)
+    pi = Policy.load(policy_path, dtype=torch.float64)
+    x0 = p.sample_x0(count, seed)
+    J = closed_loop_costs(p, policy_controller(pi), x0, 0.0, 0.0, EvalConfig(rtol=1e-7, atol=1e-7))
+    med = float(np.median(J[np.isfinite(J)])) if np.isfinite(J).any() else float("inf")
+    bad = int(np.sum(~np.isfinite(J) | (J > 10 * med)))
+    fin = J[np.isfinite(J)]
+    return {"diverged": bad, "inf": int(np.sum(~np.isfinite(J))), "median_J": med,
+            "max_over_median": float(fin.max() / med) if fin.size else float("inf")}
+
+
+def _fmt(v, digits=4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and not np.isfinite(v):
+        return "inf"
+    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problem", default="sat", choices=sorted(PROBLEMS))
+    ap.add_argument("--n", type=int, nargs="+", default=[100, 300], help="training trajectories")
+    ap.add_argument("--n-test", type=int, default=300)
+    ap.add_argument("--restarts", type=int, default=4, help="restarts of the test set's solves")
+    ap.add_argument("--epochs", type=int, default=None, help="SL epochs [the problem's]")
+    ap.add_argument("--equal-cpu-factor", type=float, default=3.6)
+    ap.add_argument("--variants", nargs="+", default=[v for v in VARIANTS if v != "gain 0.01"],
+                    choices=list(VARIANTS))
+    ap.add_argument("--n-sweep", type=int, default=4096, help="states of the divergence sweep (0: none)")
+    ap.add_argument("--finetune", nargs="*", default=[], help="variants to fine-tune (at every n)")
+    ap.add_argument("--ft-iters", type=int, default=100)
+    ap.add_argument("--ft-batch", type=int, default=512)
+    ap.add_argument("--baselines", default="lqr", help="baselines evaluated once ('' for none)")
+    ap.add_argument("--run-dir", default=os.path.join("benchmarks", "runs", "beyond"))
+    ap.add_argument("--out", default=None, help="Markdown report (appended to if --append)")
+    ap.add_argument("--append", action="store_true", help="append this problem's section to --out")
+    a = ap.parse_args()
+    pargs, plabel = PROBLEMS[a.problem]
+    R = Runner(os.path.join(ROOT, a.run_dir, a.problem))
+    rel = lambda *p: os.path.relpath(os.path.join(R.dir, *p), ROOT)  # noqa: E731
+    os.makedirs(os.path.join(R.dir, "pol"), exist_ok=True)
+    load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    cpu_start = _children_cpu() + _self_cpu()
+
+    # ---- data
+    test = rel("test.h5")
+    R.cli("data test", ["ocfactory", "-q", "generate", *pargs, "--n", str(a.n_test), "--seed", "12345",
+                        "--restarts", str(a.restarts), "--jobs", "1", "--out", test])
+    for n in a.n:
+        R.cli(f"data n{n} gains", ["ocfactory", "-q", "generate", *pargs, "--n", str(n), "--seed", "0", "--gains",
+                                   "--jobs", "1", "--out", rel(f"train_n{n}_gains.h5")])
+        R.cli(f"data n{n} plain", ["ocfactory", "-q", "generate", *pargs, "--n", str(n), "--seed", "0",
+                                   "--jobs", "1", "--out", rel(f"train_n{n}_plain.h5")])
+    from factory.dataset import read_dataset, read_problem
+    from learner.config import SLConfig
+
+    prob = read_problem(os.path.join(ROOT, test))
+    d = read_dataset(os.path.join(ROOT, test), fields=["status"])["problem"]
+    desc = {"problem": str(d["problem"]), "params": d["params"] or {}}
+    epochs = a.epochs or SLConfig.for_problem(prob).epochs
+
+    # ---- baselines, once
+    base_rows = []
+    if a.baselines:
+        rep = rel("eval_baselines")
+        R.cli("eval baselines", ["oclearn", "-q", "evaluate", "--data", test, "--baselines", a.baselines,
+                                 "--out", rep])
+        for b in a.baselines.split(","):
+            base_rows.append((b, _stats(os.path.join(ROOT, rep, "report.json"), b), R.state["eval baselines"]["cpu"]))
+
+    # ---- variants
+    rows = []
+    for n in a.n:
+        data = rel(f"train_n{n}_gains.h5")
+        gain_cpu = R.state[f"data n{n} gains"]["cpu"] - R.state[f"data n{n} plain"]["cpu"]
+        for v in a.variants:
+            extra, fac = VARIANTS[v]
+            ep = int(round(epochs * (a.equal_cpu_factor if fac is None else fac)))
+            tag = f"n{n}_" + v.replace(" ", "").replace(",", "_").replace("+", "_")
+            pol = rel("pol", tag + ".pt")
+            tr = R.cli(f"pretrain {tag}", ["oclearn", "-q", "pretrain", "--data", data, "--epochs", str(ep),
+                                          *extra, "--no-progress", "--out", pol])
+            stages = [("SL", pol, tr["cpu"], ep)]
+            if v in a.finetune:
+                ft = rel("pol", tag + "_ft.pt")
+                fr = R.cli(f"finetune {tag}", ["oclearn", "-q", "finetune", "--policy", pol, "--iters",
+                                              str(a.ft_iters), "--batch", str(a.ft_batch), "--loss", "log",
+                                              "--no-progress", "--out", ft])
+                stages.append((f"SL + FT {a.ft_iters}", ft, tr["cpu"] + fr["cpu"], ep))
+            for stage, path, cpu, ep_ in stages:
+                key = os.path.splitext(os.path.basename(path))[0]
+                rep = rel("eval_" + key)
+                ev = R.cli(f"eval {key}", ["oclearn", "-q", "evaluate", "--policy", path, "--label", "policy",
+                                          "--data", test, "--baselines", "", "--out", rep])
+                st = _stats(os.path.join(ROOT, rep, "report.json"), "policy")
+                sw = (R.py(f"sweep {key}", lambda path=path: divergence(os.path.join(ROOT, path), desc, a.n_sweep,
+                                                                        54321))
+                      if a.n_sweep else None)
+                uses_gain = "gain" in v
+                rows.append({"n": n, "variant": v, "stage": stage, "epochs": ep_, "cpu": cpu,
+                             "gain_cpu": gain_cpu if uses_gain else 0.0, "stats": st, "sweep": sw,
+                             "eval_cpu": ev["cpu"], "cmd": R.state[f"pretrain {tag}"]["cmd"]})
+
+    # ---- report
+    cpu_total = sum(r["cpu"] for r in R.state.values())
+    load1 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    argv = " ".join(shlex.quote(x) for x in sys.argv[1:])
+    L = [f"## {plabel} (`{' '.join(pargs)}`)", "",
+         f"Command: `python benchmarks/beyond_paper.py {argv}`",
+         f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC; machine: the shared 2-core machine "
+         f"under load ({platform.machine()}; every step one process, one thread).",
+         f"- load before: `{load0}`", f"- load after: `{load1}`", "",
+         f"Test set: {a.n_test} fresh states (seed 12345) solved with `--restarts {a.restarts}`, shared by all rows. "
+         f"Training sets: seed 0, n = {', '.join(map(str, a.n))} trajectories, with `--gains`; every variant "
+         f"trains on the same file (the plain loss ignores the gains). SL epochs: {epochs} (the problem's default) "
+         f"or x{a.equal_cpu_factor:g} for the equal-CPU row. "
+         f"Cost ratios: `oclearn evaluate` (DOP853, rtol = atol = 1e-10). "
+         + (f"Divergence: {a.n_sweep} further fresh states (seed 54321), closed loops at rtol = atol = 1e-7, "
+            f"count of costs > 10x the median or inf (no reference needed)." if a.n_sweep else
+            "No divergence sweep for this problem."), "",
+         "Data CPU [s] (`ocfactory generate --jobs 1`, whole command incl. start-up and the NLP build): "
+         + "; ".join(f"n = {n}: {R.state[f'data n{n} gains']['cpu']:.1f} with gains, "
+                     f"{R.state[f'data n{n} plain']['cpu']:.1f} without (gains: "
+                     f"{R.state[f'data n{n} gains']['cpu'] - R.state[f'data n{n} plain']['cpu']:.1f})"
+                     for n in a.n)
+         + f"; test set: {R.state['data test']['cpu']:.1f}.", "",
+         "CPU [s]: the training command (`oclearn pretrain`, plus `oclearn finetune` where fine-tuned), "
+         "start-up included; \"+ gains\" adds the gains' share of the data generation for the rows that use them.",
+         "",
+         "| n | variant | stage | epochs | train CPU [s] | + gains CPU [s] | mean | max | median | blown up | "
+         "ref. not optimal | diverged (sweep) | sweep max / median |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        st, sw = r["stats"], r["sweep"]
+        L.append(f"| {r['n']} | {r['variant']} | {r['stage']} | {r['epochs']} | {r['cpu']:.1f} | "
+                 f"{r['cpu'] + r['gain_cpu']:.1f} | {_fmt(st['mean'])} | {_fmt(st['max'])} | {_fmt(st['median'])} | "
+                 f"{st['n_inf']} | {st['n_ref_not_optimal']} | "
+                 f"{'-' if sw is None else str(sw['diverged']) + ' / ' + str(a.n_sweep)} | "
+                 f"{'-' if sw is None else _fmt(sw['max_over_median'], 3)} |")
+    for b, st, cpu in base_rows:
+        L.append(f"| - | baseline {b} | - | - | - | - | {_fmt(st['mean'])} | {_fmt(st['max'])} | "
+                 f"{_fmt(st['median'])} | {st['n_inf']} | {st['n_ref_not_optimal']} | - | - |")
+    L += ["", f"CPU of all steps of this section (data, training, evaluation, sweeps): {cpu_total:.0f} s "
+              f"({cpu_total / 60:.1f} CPU-minutes); this invocation: "
+              f"{_children_cpu() + _self_cpu() - cpu_start:.0f} s.", ""]
+    text = "\n".join(L) + "\n"
+    print(text)
+    with open(os.path.join(R.dir, "section.md"), "w") as f:
+        f.write(text)
+    if a.out:
+        head = "" if a.append else (
+            "# Beyond the paper: gain (Sobolev) SL loss and LQR-residual head, an ablation\n\n"
+            "Made by `benchmarks/beyond_paper.py` (one section per problem, each with its command). Every row "
+            "trains on the same training file and is judged on the same test set; \"equal CPU\" gives the plain "
+            "loss the epochs the gain loss's CPU would buy (x3.6 per epoch, benchmarks/results/sobolev_cost.md).\n\n")
+        with open(a.out, "a" if a.append else "w") as f:
+            f.write(head + text)
+
+
+if __name__ == "__main__":
+    main()
