@@ -70,14 +70,18 @@ def _self_cpu() -> float:
 class Runner:
     """Runs and records steps; a step already in the state file is skipped."""
 
-    def __init__(self, run_dir: str):
+    def __init__(self, run_dir: str, report_only: bool = False):
         self.dir = run_dir
+        self.report_only = report_only  # run nothing: report the finished steps
         os.makedirs(run_dir, exist_ok=True)
         self.path = os.path.join(run_dir, "state.json")
         self.state = json.load(open(self.path)) if os.path.isfile(self.path) else {}
 
     def save(self) -> None:
-        tmp = self.path + ".tmp"
+        """Write the state, keeping the steps another invocation recorded meanwhile."""
+        if os.path.isfile(self.path):
+            self.state = {**json.load(open(self.path)), **self.state}
+        tmp = self.path + f".{os.getpid()}.tmp"
         with open(tmp, "w") as f:
             json.dump(self.state, f, indent=1)
         os.replace(tmp, self.path)
@@ -86,6 +90,8 @@ class Runner:
         """Run the command ``argv`` (program name first) once; {cmd, cpu, wall}."""
         if key in self.state:
             return self.state[key]
+        if self.report_only:
+            return None
         exe = os.path.join(os.path.dirname(sys.executable), argv[0])
         prog = exe if os.path.exists(exe) else argv[0]
         env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
@@ -106,6 +112,8 @@ class Runner:
         """Run ``fn()`` -> dict in this process once; adds its CPU seconds."""
         if key in self.state:
             return self.state[key]
+        if self.report_only:
+            return None
         c0, w0 = _self_cpu(), time.perf_counter()
         rec = fn()
         rec.update(cpu=_self_cpu() - c0, wall=time.perf_counter() - w0)
@@ -150,7 +158,9 @@ def _fmt(v, digits=4) -> str:
         return "-"
     if isinstance(v, float) and not np.isfinite(v):
         return "inf"
-    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+    if isinstance(v, float):
+        return f"{v:.4f}" if digits == 4 and abs(v) < 100 else f"{v:.{digits}g}"
+    return str(v)
 
 
 def main() -> None:
@@ -171,9 +181,12 @@ def main() -> None:
     ap.add_argument("--run-dir", default=os.path.join("benchmarks", "runs", "beyond"))
     ap.add_argument("--out", default=None, help="Markdown report (appended to if --append)")
     ap.add_argument("--append", action="store_true", help="append this problem's section to --out")
+    ap.add_argument("--report-only", action="store_true", help="run nothing; report the finished rows "
+                                                               "(the unfinished ones are listed)")
     a = ap.parse_args()
     pargs, plabel = PROBLEMS[a.problem]
-    R = Runner(os.path.join(ROOT, a.run_dir, a.problem))
+    R = Runner(os.path.join(ROOT, a.run_dir, a.problem), a.report_only)
+    missing = []
     rel = lambda *p: os.path.relpath(os.path.join(R.dir, *p), ROOT)  # noqa: E731
     os.makedirs(os.path.join(R.dir, "pol"), exist_ok=True)
     load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
@@ -215,10 +228,13 @@ def main() -> None:
             ep = int(round(epochs * (a.equal_cpu_factor if fac is None else fac)))
             tag = f"n{n}_" + v.replace(" ", "").replace(",", "_").replace("+", "_")
             pol = rel("pol", tag + ".pt")
+            if a.report_only and f"pretrain {tag}" not in R.state:
+                missing.append(f"n = {n} {v}")
+                continue
             tr = R.cli(f"pretrain {tag}", ["oclearn", "-q", "pretrain", "--data", data, "--epochs", str(ep),
                                           *extra, "--no-progress", "--out", pol])
             stages = [("SL", pol, tr["cpu"], ep)]
-            if v in a.finetune:
+            if v in a.finetune and not (a.report_only and f"finetune {tag}" not in R.state):
                 ft = rel("pol", tag + "_ft.pt")
                 fr = R.cli(f"finetune {tag}", ["oclearn", "-q", "finetune", "--policy", pol, "--iters",
                                               str(a.ft_iters), "--batch", str(a.ft_batch), "--loss", "log",
@@ -227,6 +243,9 @@ def main() -> None:
             for stage, path, cpu, ep_ in stages:
                 key = os.path.splitext(os.path.basename(path))[0]
                 rep = rel("eval_" + key)
+                if a.report_only and (f"eval {key}" not in R.state or (a.n_sweep and f"sweep {key}" not in R.state)):
+                    missing.append(f"n = {n} {v} {stage}")
+                    continue
                 ev = R.cli(f"eval {key}", ["oclearn", "-q", "evaluate", "--policy", path, "--label", "policy",
                                           "--data", test, "--baselines", "", "--out", rep])
                 st = _stats(os.path.join(ROOT, rep, "report.json"), "policy")
@@ -241,9 +260,18 @@ def main() -> None:
     # ---- report
     cpu_total = sum(r["cpu"] for r in R.state.values())
     load1 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    argv = " ".join(shlex.quote(x) for x in sys.argv[1:])
+    shown, skip = [], False
+    for x in sys.argv[1:]:  # the command that runs the steps (not how this report was rendered)
+        if skip:
+            skip = False
+        elif x in ("--out", "--append", "--report-only"):
+            skip = x == "--out"
+        else:
+            shown.append(x)
+    argv = " ".join(shlex.quote(x) for x in shown)
     L = [f"## {plabel} (`{' '.join(pargs)}`)", "",
-         f"Command: `python benchmarks/beyond_paper.py {argv}`",
+         f"Command: `python benchmarks/beyond_paper.py {argv}`"
+         + (" (this table rendered from its finished steps with `--report-only`)" if a.report_only else ""),
          f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC; machine: the shared 2-core machine "
          f"under load ({platform.machine()}; every step one process, one thread).",
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
@@ -277,6 +305,8 @@ def main() -> None:
     for b, st, cpu in base_rows:
         L.append(f"| - | baseline {b} | - | - | - | - | {_fmt(st['mean'])} | {_fmt(st['max'])} | "
                  f"{_fmt(st['median'])} | {st['n_inf']} | {st['n_ref_not_optimal']} | - | - |")
+    if missing:
+        L += ["", f"Not finished within the time of this run: {'; '.join(missing)}."]
     L += ["", f"CPU of all steps of this section (data, training, evaluation, sweeps): {cpu_total:.0f} s "
               f"({cpu_total / 60:.1f} CPU-minutes); this invocation: "
               f"{_children_cpu() + _self_cpu() - cpu_start:.0f} s.", ""]
