@@ -234,7 +234,9 @@ def main() -> None:
             tr = R.cli(f"pretrain {tag}", ["oclearn", "-q", "pretrain", "--data", data, "--epochs", str(ep),
                                           *extra, "--no-progress", "--out", pol])
             stages = [("SL", pol, tr["cpu"], ep)]
-            if v in a.finetune and not (a.report_only and f"finetune {tag}" not in R.state):
+            if v in a.finetune and a.report_only and f"finetune {tag}" not in R.state:
+                missing.append(f"n = {n} {v} SL + FT {a.ft_iters}")
+            elif v in a.finetune:
                 ft = rel("pol", tag + "_ft.pt")
                 fr = R.cli(f"finetune {tag}", ["oclearn", "-q", "finetune", "--policy", pol, "--iters",
                                               str(a.ft_iters), "--batch", str(a.ft_batch), "--loss", "log",
