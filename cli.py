@@ -637,6 +637,7 @@ def fit(
     test_seed: Optional[int] = typer.Option(None, "--test-seed"),
     test_restarts: Optional[int] = typer.Option(None, "--test-restarts", help="restarts of each test reference solve"),
     n_sweep: Optional[int] = typer.Option(None, "--n-sweep", help="fresh states of the reference-free sweep (0: none)"),
+    head: Optional[str] = _HEAD,
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
@@ -645,7 +646,7 @@ def fit(
     cfg = FitConfig(**_given(n=n, jobs=jobs, seed=seed, epochs=epochs, later_epochs=later_epochs,
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
                              finetune_batch=finetune_batch, n_test=n_test, test_seed=test_seed,
-                             test_restarts=test_restarts, n_sweep=n_sweep,
+                             test_restarts=test_restarts, n_sweep=n_sweep, head=head,
                              grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
     prob = make_problem(problem, domain, T)
     cfg.adaptive_config(prob)  # every stage's settings checked before any work

@@ -52,7 +52,8 @@ class FitConfig:
     test_seed, test_restarts: the test set and the restarts of its reference solves.  ref_rtol,
     max_doublings: the convergence in N asked of the test references.  n_sweep, sweep_seed,
     sweep_rtol, sweep_factor: the reference-free divergence sweep (0 states: none).  jobs:
-    factory worker processes.  seed: sampling and training seed.
+    factory worker processes.  seed: sampling and training seed.  head: the policy head
+    ("plain" or "lqr-residual"; None: the SL default, plain).
     """
 
     n: int = 500
@@ -75,6 +76,7 @@ class FitConfig:
     sweep_factor: float = 10.0
     jobs: int = 2
     seed: int = 0
+    head: str | None = None
 
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
@@ -102,7 +104,7 @@ class FitConfig:
 
         T = float(problem.T)
         grid = self.grid if self.grid is not None else (0.0, 5 * T / 8, 7 * T / 8, T)
-        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=self.epochs, seed=self.seed)
+        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=self.epochs, seed=self.seed, head=self.head)
         later = self.later_epochs if self.later_epochs is not None else max(1, int(0.3 * sl.epochs))
         ft = (FinetuneConfig.for_problem(problem, iters=self.finetune_iters, batch=self.finetune_batch,
                                          lr=self.finetune_lr, lr_final=self.finetune_lr_final, loss="log",

@@ -225,6 +225,7 @@ CASES = [
     ("oclearn", "adaptive -p lq --n 2 --grid 0,1,3 --jobs 1 --out {fx}/text.h5", 2),
     ("oclearn", "fit -p lq --out fitrun --n 0", 2),
     ("oclearn", "fit -p lq --out fitrun --finetune-iters -1", 2),
+    ("oclearn", "fit -p lq --out fitrun --head bogus", 2),
     ("oclearn", "fit -p lq --out fitrun --grid 0,nan,3", 2),
     ("oclearn", "fit -p lq --out fitrun --n-test 0", 2),
     ("oclearn", "fit -p nosuch --out fitrun", 2),
