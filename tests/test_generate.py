@@ -423,7 +423,7 @@ def test_guarded_checkpoint_backfills_the_chain(tmp_path):
     from factory import solve
     from factory.generate import ChunkSpec, solve_chunk
     from factory.problems import get_problem
-    from tests.test_collocation import QUAD_NB, QUAD_X
+    from test_collocation import QUAD_NB, QUAD_X  # tests/ is on sys.path (no package)
 
     quad = get_problem("quad", domain="large", T=16.0)
     a = np.array(QUAD_NB) + 0.05 * np.r_[np.ones(9), np.zeros(3)]
