@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .config import FinetuneConfig, SLConfig, _int, to_dict
+from .config import FinetuneConfig, SLConfig, _int, _num, to_dict
 
 
 @dataclass
@@ -87,8 +87,7 @@ class AdaptiveConfig:
         _int("jobs", self.jobs, 1)
         _int("points", self.points, 2)
         _int("seed", self.seed, 0)
-        if not (isinstance(self.reach_box, (int, float)) and math.isfinite(self.reach_box) and self.reach_box >= 0):
-            raise ValueError(f"reach_box must be a finite number >= 0, got {self.reach_box}")
+        _num("reach_box", self.reach_box, lo=0.0, lo_open=False)
         if self.later_epochs is not None:
             _int("later_epochs", self.later_epochs, 1)
         self.sl.validate("sl.")

@@ -90,11 +90,8 @@ class FitConfig:
         _num("finetune_lr", self.finetune_lr)
         _num("finetune_lr_final", self.finetune_lr_final)
         for name in ("ref_rtol", "sweep_rtol"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 1e-13 <= v < 1):
-                raise ValueError(f"{name} must be a number in [1e-13, 1), got {v}")
-        if not (isinstance(self.sweep_factor, (int, float)) and self.sweep_factor > 1):
-            raise ValueError(f"sweep_factor must be a number > 1, got {self.sweep_factor}")
+            _num(name, getattr(self, name), lo=1e-13, hi=1.0, lo_open=False, hi_open=True)
+        _num("sweep_factor", self.sweep_factor, lo=1.0)
         return self
 
     def adaptive_config(self, problem):

@@ -226,6 +226,7 @@ CASES = [
     ("oclearn", "fit -p lq --out fitrun --n 0", 2),
     ("oclearn", "fit -p lq --out fitrun --finetune-iters -1", 2),
     ("oclearn", "fit -p lq --out fitrun --head bogus", 2),
+    ("oclearn", "adaptive -p lq --grid 0,1,2,3 --out adarun --reach-box -1", 2),
     ("oclearn", "fit -p lq --out fitrun --grid 0,nan,3", 2),
     ("oclearn", "fit -p lq --out fitrun --n-test 0", 2),
     ("oclearn", "fit -p nosuch --out fitrun", 2),
