@@ -120,8 +120,22 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
     """Closed loops from x0 (B, n) on [t0, T] [s] with measurement noise level sigma.
 
     All states of the batch share t0 (a scalar); use :func:`closed_loop_costs` for mixed t0.
-    ``on_time(t)`` is called as the integration advances (for progress reports).
+    ``on_time(t)`` is called as the integration advances (for progress reports).  Torch runs on
+    one intra-op thread meanwhile (restored after): the controller's batches are small, and on a
+    loaded 2-core machine two threads made ``oclearn evaluate`` 5x slower (178 s against 36 s
+    for the spring chain's 300 test states).
     """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time) -> ClosedLoop:
     from scipy.integrate import solve_ivp
 
     cfg = config or EvalConfig()
@@ -175,12 +189,24 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
             Xs.append(y.reshape(B, n + 1)[:, :n].copy())
         Xs = [np.stack(Xs, axis=0)] if Xs else Xs
     else:
-        r = solve_ivp(rhs_factory(None), (t0, T), y, method="DOP853", rtol=cfg.rtol, atol=cfg.atol, t_eval=t_eval)
-        if not r.success:  # should not happen with frozen blow-ups
-            blown[:] = True
-        elif Xs is not None:
-            Xs.append(r.y.T.reshape(len(t_eval), B, n + 1)[:, :, :n])
-        y = r.y[:, -1]
+        # one integration per piece between the controller's breakpoints (times where u(t, x) has
+        # a kink in t, e.g. the LQR head's gain knots): a high-order step across a kink would be
+        # rejected down to the tolerance, a restart at it costs a few function calls
+        edges = _pieces(t0, T, getattr(controller, "breakpoints", None))
+        rhs = rhs_factory(None)
+        for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            last = j == len(edges) - 2
+            te = None if t_eval is None else t_eval[(t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))]
+            dense = te is not None and len(te) > 0
+            r = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=cfg.rtol, atol=cfg.atol, dense_output=dense)
+            if not r.success:  # should not happen with frozen blow-ups
+                blown[:] = True
+                break
+            if dense:  # the DOP853 interpolant, as solve_ivp's own t_eval
+                Xs.append(r.sol(te).T.reshape(len(te), B, n + 1)[:, :, :n])
+            y = r.y[:, -1]
+        if Xs is not None and sum(len(a) for a in Xs) < len(t_eval):
+            Xs = []  # a failed integration: no states (J is inf)
     Y = y.reshape(B, n + 1)
     J = Y[:, n] + problem.M(Y[:, :n])
     J = np.where(blown | ~np.isfinite(J), np.inf, J)
@@ -188,6 +214,14 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
     if Xs is not None:
         X = np.concatenate(Xs, axis=0).transpose(1, 0, 2) if Xs else np.zeros((B, 0, n))
     return ClosedLoop(J, X)
+
+
+def _pieces(t0: float, T: float, breakpoints) -> list[float]:
+    """[t0, the breakpoints strictly inside (t0, T) in order, T]."""
+    if breakpoints is None:
+        return [t0, T]
+    inner = np.unique(np.asarray(breakpoints, float).reshape(-1))
+    return [t0] + [float(b) for b in inner if t0 < b < T] + [T]
 
 
 _FL_CACHE: dict = {}
@@ -330,12 +364,14 @@ def policy_controller(policy):
     import torch
 
     pi = policy.to(torch.float64).eval()
+    with torch.no_grad():
+        u = pi.fused()  # the folded network (same u to round-off; 1.3-1.6x faster per call)
 
     def c(t, x):
         with torch.no_grad():
-            return pi(torch.full((len(x),), float(t), dtype=torch.float64),
-                      torch.as_tensor(x, dtype=torch.float64)).numpy()
+            return u(float(t), torch.as_tensor(x, dtype=torch.float64)).numpy()
 
+    c.breakpoints = pi.breakpoints()  # (K,) times [s] of kinks in t, or None (see simulate)
     return c
 
 

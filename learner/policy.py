@@ -295,6 +295,11 @@ class Policy(nn.Module):
         su = self.u_scale.to(dtype)
         return su * o_s, self.lqr_gain(t) + su.unsqueeze(-1) * J_s
 
+    def breakpoints(self) -> np.ndarray | None:
+        """Times [s] (K,) where u(t, x) has a kink in t (the LQR head's gain knots: its gain is
+        interpolated linearly), for integrators that restart there; None for the plain head."""
+        return None if self.head == "plain" else self.lqr_t.detach().cpu().double().numpy()
+
     def lqr_gain(self, t) -> torch.Tensor:
         """The LQR head's K(t): t (A,) [s] -> (A, m, n), linear interpolation in the table
         (``lqr_t``, ``lqr_K``), held constant outside [0, T]."""

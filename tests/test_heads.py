@@ -136,6 +136,37 @@ def test_lqr_head_with_zero_residual_is_optimal_on_lq():
         assert (rollout(plain, p, x0, method="rk45").J.numpy() > 1.05 * J_opt).any()
 
 
+def test_closed_loops_restart_at_the_heads_gain_knots():
+    """The evaluator integrates piecewise between the head's knots (its gain is piecewise linear
+    in t): the same costs as one integration across them, in fewer right-hand-side calls."""
+    from learner.evaluation import EvalConfig, policy_controller, simulate
+
+    p = vanderpol()
+    pi = scramble(Policy.for_problem(p, seed=0, head="lqr-residual").double(), 5, std=0.3)
+    assert pi.breakpoints() is not None and Policy.for_problem(p, seed=0).breakpoints() is None
+    c = policy_controller(pi)
+    assert np.array_equal(c.breakpoints, pi.lqr_t.numpy())
+    calls = {"pieces": 0, "across": 0}
+
+    def counted(key, with_breakpoints):
+        def f(t, x):
+            calls[key] += 1
+            return c(t, x)
+        if with_breakpoints:
+            f.breakpoints = c.breakpoints
+        return f
+
+    x0, cfg, te = p.sample_x0(6, 2), EvalConfig(rtol=1e-10, atol=1e-10), np.array([0.3 * p.T, p.T])
+    a = simulate(p, counted("pieces", True), x0, config=cfg, t_eval=te)
+    b = simulate(p, counted("across", False), x0, config=cfg, t_eval=te)
+    np.testing.assert_allclose(a.J, b.J, rtol=1e-6)  # the one across the kinks is the less accurate
+    np.testing.assert_allclose(a.X, b.X, rtol=1e-6, atol=1e-8)
+    assert a.X.shape == (6, 2, p.n) and calls["pieces"] < calls["across"]
+    # J at t_eval's end is the cost of the whole horizon, also when t_eval stops earlier
+    short = simulate(p, c, x0, config=cfg, t_eval=np.array([0.5 * p.T]))
+    np.testing.assert_allclose(short.J, a.J, rtol=1e-8)
+
+
 @pytest.mark.parametrize("head", ["plain", "lqr-residual"])
 @pytest.mark.parametrize("make,act", [(lambda: get_problem("sat"), "tanh"), (vanderpol, "tanh"),
                                       (lambda: get_problem("lq"), "elu"), (lambda: get_problem("lq"), "silu"),
