@@ -633,11 +633,14 @@ def fit(
     polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs", help="SL epochs on all the data (0: none)"),
     finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations (0: none)"),
     finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
+    finetune_lr: Optional[float] = typer.Option(None, "--finetune-lr", help="fine-tuning lr, cosine down to 1e-5 [3e-4]"),
     n_test: Optional[int] = typer.Option(None, "--n-test", help="fresh test states, solved with restarts"),
     test_seed: Optional[int] = typer.Option(None, "--test-seed"),
     test_restarts: Optional[int] = typer.Option(None, "--test-restarts", help="restarts of each test reference solve"),
     n_sweep: Optional[int] = typer.Option(None, "--n-sweep", help="fresh states of the reference-free sweep (0: none)"),
     head: Optional[str] = _HEAD,
+    gain_weight: Optional[float] = typer.Option(None, "--gain-weight", help="SL gain-loss weight; the data then "
+                                                "store feedback gains [1 without control bounds, 0 with]"),
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
@@ -645,8 +648,8 @@ def fit(
 
     cfg = FitConfig(**_given(n=n, jobs=jobs, seed=seed, epochs=epochs, later_epochs=later_epochs,
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
-                             finetune_batch=finetune_batch, n_test=n_test, test_seed=test_seed,
-                             test_restarts=test_restarts, n_sweep=n_sweep, head=head,
+                             finetune_batch=finetune_batch, finetune_lr=finetune_lr, n_test=n_test, test_seed=test_seed,
+                             test_restarts=test_restarts, n_sweep=n_sweep, head=head, gain_weight=gain_weight,
                              grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
     prob = make_problem(problem, domain, T)
     cfg.adaptive_config(prob)  # every stage's settings checked before any work

@@ -45,6 +45,8 @@ PROBLEMS = {  # tag -> (CLI problem arguments, label)
     "sat": (["--problem", "sat"], "satellite"),
     "vdp": (["--problem", "examples.vanderpol:VanDerPol"], "Van der Pol (|u| <= 1)"),
     "quad-small-16": (["--problem", "quad", "--domain", "small", "--T", "16"], "quadrotor, small domain, T = 16"),
+    "quad-large-16": (["--problem", "quad", "--domain", "large", "--T", "16"], "quadrotor, large domain, T = 16"),
+    "spring": (["--problem", "examples.spring_chain:SpringChain"], "spring chain (n = 8, no control bounds)"),
 }
 VARIANTS = {  # name -> (extra pretrain arguments, epochs factor)
     "plain": ([], 1.0),

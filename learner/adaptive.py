@@ -46,6 +46,8 @@ class AdaptiveConfig:
     jobs: factory worker processes.  points: samples per trajectory in the data files.
     sl: supervised training of every round (round k > 0 starts from round k-1's policy).
     later_epochs: epochs of rounds k > 0 (None: sl.epochs).
+    Feedback gains are stored in the rounds' data when an SL stage uses the gain loss
+    (``sl.gain_weight`` or ``polish.gain_weight`` > 0; :meth:`gains`).
     polish: supervised training of the last round's policy on all the data after the rounds,
         typically at a small, decaying learning rate (None: none).  The rounds keep their
         learning rate high (each one starts from the previous policy on more data); this last
@@ -72,6 +74,11 @@ class AdaptiveConfig:
     polish: SLConfig | None = None
     finetune: FinetuneConfig | None = None
     reach_box: float = 10.0
+
+    def gains(self) -> bool:
+        """Whether the rounds' data store feedback gains (``ocfactory generate --gains``): when
+        the rounds' or the polish's SL uses the gain loss."""
+        return self.sl.gain_weight > 0 or (self.polish is not None and self.polish.gain_weight > 0)
 
     def validate(self, T: float) -> "AdaptiveConfig":
         """ValueError (one line, naming the option) for any stage's bad setting, so that nothing
@@ -247,7 +254,7 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
             continue
         tic = time.perf_counter()
         generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options, seed=cfg.seed,
-                 quiet=quiet, round=k, origin=origin)
+                 quiet=quiet, round=k, origin=origin, gains=cfg.gains())
         gen_time = time.perf_counter() - tic
         parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)
                  if not meta["timings"].get(f"round{j}", {}).get("skipped")]

@@ -53,7 +53,10 @@ class FitConfig:
     max_doublings: the convergence in N asked of the test references.  n_sweep, sweep_seed,
     sweep_rtol, sweep_factor: the reference-free divergence sweep (0 states: none).  jobs:
     factory worker processes.  seed: sampling and training seed.  head: the policy head
-    ("plain" or "lqr-residual"; None: the SL default, plain).
+    ("plain" or "lqr-residual"; None: "lqr-residual" for a problem without control bounds,
+    "plain" with them, see :func:`unbounded`).  gain_weight: the SL gain (Sobolev) loss weight of
+    every SL stage; the rounds' data then store feedback gains (None: 1 without control bounds,
+    0 with them).
     """
 
     n: int = 500
@@ -63,7 +66,7 @@ class FitConfig:
     polish_epochs: int = 200
     finetune_iters: int = 120
     finetune_batch: int = 512
-    finetune_lr: float = 1e-4
+    finetune_lr: float = 3e-4
     finetune_lr_final: float = 1e-5
     n_test: int = 300
     test_seed: int = 12345
@@ -77,6 +80,21 @@ class FitConfig:
     jobs: int = 2
     seed: int = 0
     head: str | None = None
+    gain_weight: float | None = None
+
+    def gain_weight_for(self, problem) -> float:
+        """The SL gain-loss weight for ``problem``: ``gain_weight`` if set, else 1 without control
+        bounds and 0 with them (:func:`unbounded`)."""
+        if self.gain_weight is not None:
+            return float(self.gain_weight)
+        return 1.0 if unbounded(problem) else 0.0
+
+    def head_for(self, problem) -> str:
+        """The policy head for ``problem``: ``head`` if set, else "lqr-residual" without control
+        bounds and "plain" with them (:func:`unbounded`)."""
+        if self.head is not None:
+            return self.head
+        return "lqr-residual" if unbounded(problem) else "plain"
 
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
@@ -92,6 +110,8 @@ class FitConfig:
         for name in ("ref_rtol", "sweep_rtol"):
             _num(name, getattr(self, name), lo=1e-13, hi=1.0, lo_open=False, hi_open=True)
         _num("sweep_factor", self.sweep_factor, lo=1.0)
+        if self.gain_weight is not None:
+            _num("gain_weight", self.gain_weight, lo=0.0, lo_open=False)
         return self
 
     def adaptive_config(self, problem):
@@ -101,7 +121,8 @@ class FitConfig:
 
         T = float(problem.T)
         grid = self.grid if self.grid is not None else (0.0, 5 * T / 8, 7 * T / 8, T)
-        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=self.epochs, seed=self.seed, head=self.head)
+        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=self.epochs, seed=self.seed,
+                                  head=self.head_for(problem), gain_weight=self.gain_weight_for(problem))
         later = self.later_epochs if self.later_epochs is not None else max(1, int(0.3 * sl.epochs))
         ft = (FinetuneConfig.for_problem(problem, iters=self.finetune_iters, batch=self.finetune_batch,
                                          lr=self.finetune_lr, lr_final=self.finetune_lr_final, loss="log",
@@ -110,6 +131,28 @@ class FitConfig:
                              later_epochs=later, polish=sl.polish(self.polish_epochs) if self.polish_epochs else None,
                              finetune=ft)
         return cfg.validate(T)
+
+
+def unbounded(problem) -> bool:
+    """Whether ``problem`` has no finite control bound: fit's defaults then use the LQR-residual
+    head and the gain (Sobolev) SL loss on data with feedback gains; with bounds, the plain head
+    and loss.
+
+    Why: both methods are exact only where no bound is active.  The head is the LQR of the
+    linearisation plus a residual; the gains are the neighbouring-extremal ones
+    (:mod:`factory.gains`), exact du*/dx while the set of saturated controls does not change and
+    blind to how the switching times move with x.  Without bounds they pay off (spring chain,
+    benchmarks/results/fit_spring_chain.md: 1.008 / 1.23 mean / max against 1.065 / 2.29 with
+    the plain head and loss; satellite SL, benchmarks/results/beyond_paper.md: 1.0001 / 1.0011
+    against 1.0038 / 1.0164); with bounds active on much of the paths the gain loss misleads the
+    fit (Van der Pol: 1.115 / 1.88 against 1.002 / 1.015) and the head did harm: on the
+    cart-pole its policy lets the pole fall from some states (the 42 flagged states of fit's
+    sweep score 230.8 mean against the plain head's 1.013; fit_cartpole.md), on Van der Pol it
+    gained nothing at 12.6 against 9.5 CPU-minutes (fit_vanderpol.md)."""
+    import numpy as np
+
+    bounds = (getattr(problem, "u_lb", None), getattr(problem, "u_ub", None))
+    return not any(b is not None and np.isfinite(np.asarray(b, float)).any() for b in bounds)
 
 
 def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[str], None] | None = print,
@@ -262,13 +305,30 @@ def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str
     from .evaluation import EvalConfig, closed_loop_costs, policy_controller
     from .policy import Policy
 
-    generate(prob, x0, path, options=SolverOptions(restarts=cfg.test_restarts, N=N), jobs=cfg.jobs, quiet=True)
+    # a rerun after other polish / fine-tuning flags other states: those replace the file's
+    stale = os.path.isfile(path) and not _holds_states(path, x0)
+    generate(prob, x0, path, options=SolverOptions(restarts=cfg.test_restarts, N=N), jobs=cfg.jobs, quiet=True,
+             overwrite=stale)
     d = read_dataset(path, ok_only=True, fields=["x0", "J"])
     ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
     J = closed_loop_costs(prob, ctrl, d["x0"], 0.0, config=EvalConfig())
     r = J / d["J"]
     return {"solved": int(len(r)), "of": int(len(x0)), "mean": float(np.mean(r)) if len(r) else float("nan"),
             "max": float(np.max(r)) if len(r) else float("nan"), "above_1_1": int(np.sum(r > 1.1))}
+
+
+def _holds_states(path: str, x0) -> bool:
+    """Whether the dataset ``path`` was requested for exactly the initial states x0 (B, n)."""
+    import numpy as np
+
+    from factory.dataset import read_dataset
+
+    try:
+        req = read_dataset(path, fields=["requested_x0"])["requested_x0"]
+    except Exception:  # noqa: BLE001 - unreadable: let generate say what is wrong
+        return True
+    x0 = np.asarray(x0, float)
+    return req.shape == x0.shape and bool(np.array_equal(req, x0))
 
 
 def _shutdown_workers() -> None:

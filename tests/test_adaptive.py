@@ -137,13 +137,45 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     c = _check_flagged(prob, s["final"], prob.sample_x0(2, 7), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
                        str(tmp_path / "check.h5"))
     assert c["solved"] == 2 and 1 - 1e-6 <= c["mean"] <= c["max"]
+    # a rerun after new fine-tuning flags other states: they replace the file's (not refused)
+    c = _check_flagged(prob, s["final"], prob.sample_x0(3, 8), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
+                       str(tmp_path / "check.h5"))
+    assert c["solved"] == 3 and c["of"] == 3
     assert set(s["results"]) == {"fit", "zero", "lqr"} and s["results"]["lqr"]["mean"] == pytest.approx(1, abs=1e-6)
     assert s["results"]["fit"]["mean"] >= 1 - 1e-6 and s["cpu_seconds_this_run"] > 0
     assert (out / "report" / "report.md").exists() and (out / "adaptive" / "final.pt").exists()
+    # the LQ toy has no control bounds: every round's SL uses the gain loss on stored gains
+    meta = json.loads((out / "adaptive" / "adaptive.json").read_text())
+    assert meta["settings"]["sl"]["gain_weight"] == 1.0 and meta["settings"]["polish"]["gain_weight"] == 1.0
+    with h5py.File(out / "adaptive" / "data_round1.h5") as f:
+        assert f["gain"].shape == (f["u"].shape[0], f["u"].shape[1], 1, 2) and np.isfinite(f["gain"][()]).all()
     mtime = (out / "test.h5").stat().st_mtime_ns
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output
     assert (out / "test.h5").stat().st_mtime_ns == mtime  # the finished test set is not solved again
+
+
+def test_fit_head_and_gain_weight_follow_the_control_bounds():
+    """fit's default head and gain loss: LQR-residual and on without control bounds, plain and
+    off with them (see unbounded);
+    an explicit weight wins; the rounds store gains exactly when an SL stage uses them."""
+    from examples.cartpole import CartPole
+    from examples.spring_chain import SpringChain
+    from examples.vanderpol import VanDerPol
+    from learner.fit import FitConfig, unbounded
+
+    assert [unbounded(p) for p in (SpringChain(), get_problem("sat"), VanDerPol(), CartPole())] == [1, 1, 0, 0]
+    assert not unbounded(get_problem("quad", u_lb=[0, -1, -1, -1]))  # one finite bound is enough
+    a = FitConfig().adaptive_config(SpringChain())
+    assert a.sl.gain_weight == 1 and a.polish.gain_weight == 1 and a.gains()
+    assert a.sl.net.head == "lqr-residual" and a.polish.net.head == "lqr-residual"
+    b = FitConfig().adaptive_config(VanDerPol())
+    assert not b.gains() and b.sl.net.head == "plain"
+    assert FitConfig(head="plain").adaptive_config(SpringChain()).sl.net.head == "plain"
+    assert not FitConfig(gain_weight=0).adaptive_config(SpringChain()).gains()
+    assert FitConfig(gain_weight=0.1).adaptive_config(VanDerPol()).sl.gain_weight == 0.1
+    with pytest.raises(ValueError, match="gain_weight"):
+        FitConfig(gain_weight=-1).validate()
 
 
 def test_fit_reference_intervals_double_until_converged(tmp_path):
