@@ -125,6 +125,13 @@ class Runner:
         return rec
 
 
+def _gain_cpu(state: dict, n: int) -> float | None:
+    """CPU [s] of the gains of the n-trajectory set: with-gains minus plain generation; None when
+    negative (the with-gains run's worker CPU was not collected)."""
+    d = state[f"data n{n} gains"]["cpu"] - state[f"data n{n} plain"]["cpu"]
+    return d if d >= 0 else None
+
+
 def _stats(report_json: str, name: str) -> dict:
     with open(report_json) as f:
         rep = json.load(f)
@@ -224,7 +231,7 @@ def main() -> None:
     rows = []
     for n in a.n:
         data = rel(f"train_n{n}_gains.h5")
-        gain_cpu = R.state[f"data n{n} gains"]["cpu"] - R.state[f"data n{n} plain"]["cpu"]
+        gain_cpu = _gain_cpu(R.state, n)
         for v in a.variants:
             extra, fac = VARIANTS[v]
             ep = int(round(epochs * (a.equal_cpu_factor if fac is None else fac)))
@@ -281,7 +288,8 @@ def main() -> None:
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
          f"Test set: {a.n_test} fresh states (seed 12345) solved with `--restarts {a.restarts}`, shared by all rows. "
          f"Training sets: seed 0, n = {', '.join(map(str, a.n))} trajectories, with `--gains`; every variant "
-         f"trains on the same file (the plain loss ignores the gains). SL epochs: {epochs} (the problem's default) "
+         f"trains on the same file (the plain loss ignores the gains). SL epochs: {epochs} "
+         f"({'--epochs' if a.epochs else 'the problem' + chr(39) + 's default'}) "
          f"or x{a.equal_cpu_factor:g} for the equal-CPU row. "
          f"Cost ratios: `oclearn evaluate` (DOP853, rtol = atol = 1e-10). "
          + (f"Divergence: {a.n_sweep} further fresh states (seed 54321), closed loops at rtol = atol = 1e-7, "
@@ -290,7 +298,9 @@ def main() -> None:
          "Data CPU [s] (`ocfactory generate --jobs 1`, whole command incl. start-up and the NLP build): "
          + "; ".join(f"n = {n}: {R.state[f'data n{n} gains']['cpu']:.1f} with gains, "
                      f"{R.state[f'data n{n} plain']['cpu']:.1f} without (gains: "
-                     f"{R.state[f'data n{n} gains']['cpu'] - R.state[f'data n{n} plain']['cpu']:.1f})"
+                     + (f"{_gain_cpu(R.state, n):.1f})" if _gain_cpu(R.state, n) is not None else
+                        "not captured: the with-gains run counted less CPU than the plain one, i.e. its "
+                        "workers' CPU was lost; benchmarks/results/gains.md has the gains' cost)")
                      for n in a.n)
          + f"; test set: {R.state['data test']['cpu']:.1f}.", "",
          "CPU [s]: the training command (`oclearn pretrain`, plus `oclearn finetune` where fine-tuned), "
@@ -301,8 +311,9 @@ def main() -> None:
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         st, sw = r["stats"], r["sweep"]
+        with_gains = f"{r['cpu'] + r['gain_cpu']:.1f}" if r["gain_cpu"] is not None else "n/a"
         L.append(f"| {r['n']} | {r['variant']} | {r['stage']} | {r['epochs']} | {r['cpu']:.1f} | "
-                 f"{r['cpu'] + r['gain_cpu']:.1f} | {_fmt(st['mean'])} | {_fmt(st['max'])} | {_fmt(st['median'])} | "
+                 f"{with_gains} | {_fmt(st['mean'])} | {_fmt(st['max'])} | {_fmt(st['median'])} | "
                  f"{st['n_inf']} | {st['n_ref_not_optimal']} | "
                  f"{'-' if sw is None else str(sw['diverged']) + ' / ' + str(a.n_sweep)} | "
                  f"{'-' if sw is None else _fmt(sw['max_over_median'], 3)} |")
