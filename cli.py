@@ -304,9 +304,9 @@ def generate(
         _interrupted(e, f"the rows solved so far are kept in {out}; rerun the same command to resume")
     except ClusterLost as e:
         fail(str(e), 1)
-    from learner.fit import _shutdown_workers  # so that the workers' CPU counts in this process's rusage
+    from factory.generate import shutdown_workers  # so that the workers' CPU counts in this process's rusage
 
-    _shutdown_workers()
+    shutdown_workers()
     if res["file_rows"] and res["file_ok"] == 0:
         raise typer.Exit(1)
 
@@ -610,9 +610,9 @@ def adaptive(
                                   reach_box=reach_box),
                          sl=sl, polish=polish, finetune=ft)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
-    from learner.fit import _shutdown_workers  # the workers' CPU then counts in this process's rusage
+    from factory.generate import shutdown_workers  # the workers' CPU then counts in this process's rusage
 
-    _shutdown_workers()
+    shutdown_workers()
     typer.echo(f"final policy: {meta['final']}")
 
 

@@ -49,7 +49,7 @@ def load() -> str:
 def run_one(name: str, n: int, jobs: int, warm: str, seed: int) -> dict:
     import h5py
 
-    from factory.generate import generate
+    from factory.generate import generate, shutdown_workers
     from factory.problems import get_problem
 
     s = SETTINGS[name]
@@ -63,9 +63,7 @@ def run_one(name: str, n: int, jobs: int, warm: str, seed: int) -> dict:
         generate(prob, n=n, seed=seed, out=out, jobs=jobs, warm=mode, quiet=True, **kw)
         wall = time.perf_counter() - t
         if jobs > 1:  # stop the loky workers so that their CPU time is accounted (RUSAGE_CHILDREN)
-            from joblib.externals.loky import get_reusable_executor
-
-            get_reusable_executor().shutdown(wait=True)
+            shutdown_workers()
         c1 = os.times()
         cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user - c0.children_user) + \
             (c1.children_system - c0.children_system)
@@ -106,7 +104,7 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
     import h5py
 
     from factory import SolverOptions
-    from factory.generate import generate
+    from factory.generate import generate, shutdown_workers
     from factory.problems import get_problem
 
     s = SETTINGS[name]
@@ -119,9 +117,7 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
                  options=SolverOptions(restarts=restarts), **kw)
         wall = time.perf_counter() - t
         if jobs > 1:  # stop the loky workers so that their CPU time is accounted (RUSAGE_CHILDREN)
-            from joblib.externals.loky import get_reusable_executor
-
-            get_reusable_executor().shutdown(wait=True)
+            shutdown_workers()
         cpu = _cpu_since(c0)
         with h5py.File(out) as f:
             import json

@@ -21,7 +21,8 @@ def main() -> None:
     import numpy as np
 
     from factory.problems import from_description
-    from learner.fit import FitConfig, _check_flagged, _shutdown_workers, cpu_seconds, divergence_sweep
+    from factory.generate import shutdown_workers
+    from learner.fit import FitConfig, _check_flagged, cpu_seconds, divergence_sweep
 
     run = sys.argv[1]
     fit = json.load(open(os.path.join(run, "fit.json")))
@@ -32,7 +33,7 @@ def main() -> None:
     x0 = np.asarray(sweep.pop("flagged_x0"))
     check = _check_flagged(prob, fit["final"], x0, fit["reference"]["N"], cfg, os.path.join(run, "sweep_check.h5")) \
         if len(x0) else None
-    _shutdown_workers()
+    shutdown_workers()
     out = {"sweep": sweep, "check": check, "cpu_seconds": cpu_seconds() - c0}
     with open(os.path.join(run, "sweep_check.json"), "w") as fh:
         json.dump(out, fh, indent=1)

@@ -279,6 +279,17 @@ def _check_states(prob: Problem, x0s) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ main API
+def shutdown_workers() -> None:
+    """End joblib's reusable worker pool, so that its workers' CPU time is accounted to this
+    process (RUSAGE_CHILDREN: a child's time counts once it has ended and been waited for)."""
+    try:
+        from joblib.externals.loky import get_reusable_executor
+
+        get_reusable_executor().shutdown(wait=True)
+    except Exception:  # noqa: BLE001 - accounting only
+        pass
+
+
 def _connect(scheduler):
     try:
         from distributed import Client

@@ -160,7 +160,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     """Run (or resume) the recipe into ``out_dir``; returns the summary written to ``fit.json``
     (stage times [s], CPU [s], the final policy's and the baselines' cost-ratio statistics)."""
     from factory.files import check_output_dir, write_text
-    from factory.generate import generate
+    from factory.generate import generate, shutdown_workers
     from factory.options import SolverOptions
     from factory.problems import get_problem
 
@@ -181,7 +181,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     say(f"[1/4] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
     meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
     times["adaptive"] = time.perf_counter() - tic
-    _shutdown_workers()  # so that the workers' CPU counts for this stage
+    shutdown_workers()  # so that the workers' CPU counts for this stage
     cpu["adaptive"] = cpu_seconds() - cpu0
 
     tic = time.perf_counter()
@@ -193,7 +193,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test,
              options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
     times["test data"] = time.perf_counter() - tic
-    _shutdown_workers()
+    shutdown_workers()
     cpu["test data"] = cpu_seconds() - cpu0 - sum(cpu.values())
 
     tic = time.perf_counter()
@@ -329,13 +329,3 @@ def _holds_states(path: str, x0) -> bool:
         return True
     x0 = np.asarray(x0, float)
     return req.shape == x0.shape and bool(np.array_equal(req, x0))
-
-
-def _shutdown_workers() -> None:
-    """End joblib's reusable worker pool, so that its CPU time counts (RUSAGE_CHILDREN)."""
-    try:
-        from joblib.externals.loky import get_reusable_executor
-
-        get_reusable_executor().shutdown(wait=True)
-    except Exception:  # noqa: BLE001 - accounting only
-        pass
