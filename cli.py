@@ -641,6 +641,8 @@ def fit(
     head: Optional[str] = _HEAD,
     gain_weight: Optional[float] = typer.Option(None, "--gain-weight", help="SL gain-loss weight; the data then "
                                                 "store feedback gains [1 without control bounds, 0 with]"),
+    restarts: Optional[int] = typer.Option(None, "--restarts", help="extra solves of each round's problem from "
+                                           "perturbed guesses, the lowest cost kept [2]"),
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
@@ -650,7 +652,7 @@ def fit(
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
                              finetune_batch=finetune_batch, finetune_lr=finetune_lr, n_test=n_test, test_seed=test_seed,
                              test_restarts=test_restarts, n_sweep=n_sweep, head=head, gain_weight=gain_weight,
-                             grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
+                             restarts=restarts, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
     prob = make_problem(problem, domain, T)
     cfg.adaptive_config(prob)  # every stage's settings checked before any work
     _fit(prob, out, cfg, log=typer.echo)

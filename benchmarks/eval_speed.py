@@ -1,7 +1,8 @@
-"""Closed-loop evaluation cost of a policy: the module call against the folded network, and one
-integration across the LQR head's gain knots against one per piece between them.
+"""Closed-loop evaluation cost of a policy: the module call against the folded network, one
+integration across the LQR head's gain knots against one per piece between them, and the
+head's gain table in cubic Hermite form (the default) against the linear one of older checkpoints.
 
-For each head (plain, LQR-residual) a policy of the problem with seeded random residual weights
+For each head (plain, LQR-residual with each table) a policy of the problem with seeded random residual weights
 (``--scale`` x a standard normal on every layer: a smooth, non-trivial feedback, no training
 needed) is evaluated by :func:`learner.evaluation.simulate` (DOP853, ``--rtol``) from ``--n``
 states of the box, three ways:
@@ -40,7 +41,14 @@ from learner.policy import Policy  # noqa: E402
 
 
 def _policy(prob, head: str, scale: float, seed: int) -> Policy:
-    pi = Policy.for_problem(prob, seed=seed, head=head).double()
+    if head == "lqr-residual, linear table":
+        from learner.lqr import gain_table
+
+        t, K, _ = gain_table(prob, start=65, slopes=False)  # the table of checkpoints before the slopes
+        pi = Policy.for_problem(prob, seed=seed, head="lqr-residual").double()
+        pi = Policy(**{**pi.config(), "lqr_times": t, "lqr_gain": K}).double()
+    else:
+        pi = Policy.for_problem(prob, seed=seed, head=head).double()
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in pi.net.parameters():
@@ -77,11 +85,15 @@ def main() -> None:
     cfg = EvalConfig(rtol=a.rtol, atol=a.rtol)
     load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     rows = []
-    for head in ("plain", "lqr-residual"):
+    J_ref = {}
+    for head in ("plain", "lqr-residual", "lqr-residual, linear table"):
         pi = _policy(prob, head, a.scale, a.seed)
         ctrls = _variants(pi)
         if head == "plain":
             ctrls.pop("fused + breakpoints")  # no knots: the same as "fused"
+        if head == "lqr-residual, linear table":
+            ctrls.pop("module")  # 9x the others' CPU (see the cubic table's row)
+            ctrls.pop("fused")
         res = {k: {"cpu": [], "calls": 0, "J": None} for k in ctrls}
         for r in range(a.rounds):
             for name in list(ctrls)[r % len(ctrls):] + list(ctrls)[:r % len(ctrls)]:  # rotate the order
@@ -97,7 +109,8 @@ def main() -> None:
                 J = simulate(prob, counted, x0, config=cfg).J
                 res[name]["cpu"].append(time.process_time() - tic)
                 res[name]["calls"], res[name]["J"] = count[0], J
-        J0 = res["module"]["J"]
+        J0 = res["module"]["J"] if "module" in res else J_ref["lqr-residual"]
+        J_ref[head] = J0
         for name, v in res.items():
             rows.append((head, name, v["calls"], statistics.median(v["cpu"]),
                          float(np.max(np.abs(v["J"] / J0 - 1.0))),
@@ -109,7 +122,8 @@ def main() -> None:
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
          f"Problem `{a.problem}`, {a.n} states (seed {a.seed}), DOP853 at rtol = atol = {a.rtol:g}, policies with "
          f"seeded random weights (std {a.scale:g}); CPU: median of {a.rounds} interleaved rounds.", "",
-         "| head | controller | gain knots | right-hand-side calls | CPU [s] | max rel. change of J |",
+         "| head | controller | gain knots | right-hand-side calls | CPU [s] | max rel. change of J "
+         "(against the module row; the linear table: against the cubic's) |",
          "|---|---|---|---|---|---|"]
     for head, name, calls, cpu, dJ, knots in rows:
         L.append(f"| {head} | {name} | {knots} | {calls} | {cpu:.2f} | {dJ:.1e} |")

@@ -165,9 +165,23 @@ def settings_of(attrs) -> dict:
     return {k: _norm_setting(k, attrs.get(k)) for k in SETTINGS_KEYS}
 
 
-def settings_mismatch(a, b) -> list[str]:
-    """Names (with both values) of the settings that differ between two attribute mappings."""
+#: Solver settings that steer the search for the optimum, not the problem, its discretisation or
+#: the tolerances: files that differ only in these merge (:func:`merge`; each input's solver
+#: settings are kept in the output's ``merged_from``).
+SEARCH_SETTINGS = ("restarts", "seed")
+
+
+def settings_mismatch(a, b, ignore_solver: tuple = ()) -> list[str]:
+    """Names (with both values) of the settings that differ between two attribute mappings
+    (``ignore_solver``: solver settings left out of the comparison)."""
     sa, sb = settings_of(a), settings_of(b)
+    if ignore_solver:
+        for sx in (sa, sb):
+            try:
+                d = json.loads(sx["solver"])
+                sx["solver"] = canonical_json({k: v for k, v in d.items() if k not in ignore_solver})
+            except (TypeError, ValueError, AttributeError):
+                pass
     out = []
     for k in SETTINGS_KEYS:
         if sa[k] != sb[k]:
@@ -892,7 +906,7 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
         with open_dataset(p) as f:
             metas.append({k: _py(v) for k, v in f.attrs.items()})
     for p, a in zip(inputs[1:], metas[1:]):
-        bad = settings_mismatch(metas[0], a)
+        bad = settings_mismatch(metas[0], a, ignore_solver=SEARCH_SETTINGS)
         if bad:
             raise ValueError(f"cannot merge {p} with {inputs[0]}: different {'; '.join(bad)}")
     K, n, m = int(metas[0]["points"]), int(metas[0]["n"]), int(metas[0]["m"])
@@ -901,7 +915,8 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     attrs["seed"] = seeds[0] if len(seeds) == 1 else -1
     attrs["created"] = _created()
     attrs["software_version"] = software_version()
-    attrs["merged_from"] = canonical_json([{"path": p, "created": a.get("created"), "seed": a.get("seed")}
+    attrs["merged_from"] = canonical_json([{"path": p, "created": a.get("created"), "seed": a.get("seed"),
+                                            "solver": _norm_setting("solver", a.get("solver"))}
                                            for p, a in zip(inputs, metas)])
     attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
     attrs["requests"] = "[]"

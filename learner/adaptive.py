@@ -54,6 +54,14 @@ class AdaptiveConfig:
         pass brings the fit error down (benchmarks/results/adaptive_vs_uniform_large.md
         compares the policies before and after it).
     finetune: fine-tuning of the final policy (None: no fine-tuning).
+    restarts: extra solves of round 0's problems from perturbed guesses, the lowest cost kept
+        (the solver's ``restarts``; None: the ``options`` passed to :func:`adaptive`, 0 by
+        default).  Later rounds solve without them.  A solve that lands in a local minimum
+        teaches the policy the wrong control around its state, and supervised learning cannot
+        tell: on the spring chain 17 of 500 round-0 solves were local minima 1-34 % above the
+        best of 4 restarts, and 2 restarts found 14 of them; in rounds 1 and 2 (tails from the
+        closed loops' states) restarts changed no cost by more than 1e-4
+        (benchmarks/results/fit_spring_chain.md).
     reach_box: a reached state is solved from only if every component lies within the initial-
         state box widened by this many half-widths on each side (a zero-width component, such as
         the quadrotor's angular rates, counts as width 1) (10: 11 times the box, wide
@@ -74,6 +82,7 @@ class AdaptiveConfig:
     polish: SLConfig | None = None
     finetune: FinetuneConfig | None = None
     reach_box: float = 10.0
+    restarts: int | None = None
 
     def gains(self) -> bool:
         """Whether the rounds' data store feedback gains (``ocfactory generate --gains``): when
@@ -95,6 +104,8 @@ class AdaptiveConfig:
         _int("points", self.points, 2)
         _int("seed", self.seed, 0)
         _num("reach_box", self.reach_box, lo=0.0, lo_open=False)
+        if self.restarts is not None:
+            _int("restarts", self.restarts, 0)
         if self.later_epochs is not None:
             _int("later_epochs", self.later_epochs, 1)
         self.sl.validate("sl.")
@@ -110,7 +121,8 @@ def _settings(problem, cfg: AdaptiveConfig) -> dict:
     return {"problem": problem.describe(), "n": cfg.n, "grid": list(cfg.grid), "seed": cfg.seed,
             "points": cfg.points, "sl": to_dict(cfg.sl), "later_epochs": cfg.later_epochs,
             "polish": to_dict(cfg.polish) if cfg.polish else None,
-            "finetune": to_dict(cfg.finetune) if cfg.finetune else None}
+            "finetune": to_dict(cfg.finetune) if cfg.finetune else None,
+            **({"restarts": cfg.restarts} if cfg.restarts is not None else {})}
 
 
 _POST = ("polish", "finetune")  # stages after the rounds, in order; each works on the one before
@@ -192,6 +204,11 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
     from .train import finetune, pretrain
 
     os.makedirs(out_dir, exist_ok=True)
+    options0 = options  # round 0's solver settings
+    if cfg.restarts is not None:
+        from factory.options import SolverOptions
+
+        options0 = replace(options or SolverOptions(), restarts=cfg.restarts)
     meta_path = os.path.join(out_dir, "adaptive.json")
     settings = _settings(prob, cfg)
     if os.path.exists(meta_path):
@@ -253,7 +270,8 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
             log(f"round {k}: no closed loop left to continue from; round skipped (round {k - 1}'s policy kept)")
             continue
         tic = time.perf_counter()
-        generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options, seed=cfg.seed,
+        generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options0 if k == 0 else options,
+                 seed=cfg.seed,
                  quiet=quiet, round=k, origin=origin, gains=cfg.gains())
         gen_time = time.perf_counter() - tic
         parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)

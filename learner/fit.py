@@ -56,7 +56,9 @@ class FitConfig:
     ("plain" or "lqr-residual"; None: "lqr-residual" for a problem without control bounds,
     "plain" with them, see :func:`unbounded`).  gain_weight: the SL gain (Sobolev) loss weight of
     every SL stage; the rounds' data then store feedback gains (None: 1 without control bounds,
-    0 with them).
+    0 with them).  restarts: extra solves of every round's problems from perturbed guesses,
+    the lowest cost kept (:class:`~learner.adaptive.AdaptiveConfig`; local minima in the data
+    mislead the fit).
     """
 
     n: int = 500
@@ -81,6 +83,7 @@ class FitConfig:
     seed: int = 0
     head: str | None = None
     gain_weight: float | None = None
+    restarts: int = 2
 
     def gain_weight_for(self, problem) -> float:
         """The SL gain-loss weight for ``problem``: ``gain_weight`` if set, else 1 without control
@@ -99,7 +102,7 @@ class FitConfig:
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
         for name, lo in (("n", 1), ("polish_epochs", 0), ("finetune_iters", 0), ("finetune_batch", 1),
-                         ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1), ("seed", 0),
+                         ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1), ("seed", 0), ("restarts", 0),
                          ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0)):
             _int(name, getattr(self, name), lo)
         for name in ("epochs", "later_epochs"):
@@ -129,7 +132,7 @@ class FitConfig:
                                          seed=self.seed) if self.finetune_iters else None)
         cfg = AdaptiveConfig(n=self.n, grid=tuple(grid), jobs=self.jobs, seed=self.seed, sl=sl,
                              later_epochs=later, polish=sl.polish(self.polish_epochs) if self.polish_epochs else None,
-                             finetune=ft)
+                             finetune=ft, restarts=self.restarts)
         return cfg.validate(T)
 
 

@@ -21,9 +21,10 @@ the network as a residual that vanishes to first order there:
 with x* the problem's ``x_target``, o the network output, J_o = do/dx its Jacobian (exact, by
 hand through the layers: :meth:`Policy.jacobian`) and K(t) the LQR gain of
 :func:`learner.lqr.gain_table` (the quadratic approximation of L and M at (x*, u_d)), tabulated
-on G knots of [0, T], denser in the boundary layer before T (buffers ``lqr_t`` (G,) and
-``lqr_K`` (G, m, n), saved in the state dict; within 1e-4 x max |K| of the Riccati gain) and
-interpolated linearly in t.  So pi(t, x*) = u_d and dpi/dx(t, x*) = -K(t) for
+on G knots of [0, T], denser in the boundary layer before T (buffers ``lqr_t`` (G,),
+``lqr_K`` (G, m, n) and its slopes ``lqr_dK`` (G, m, n), saved in the state dict; within 1e-4 x
+max |K| of the Riccati gain) and interpolated by cubic Hermite polynomials in t (C1; checkpoints
+written before the slopes were stored interpolate linearly).  So pi(t, x*) = u_d and dpi/dx(t, x*) = -K(t) for
 every t and any weights.  A fresh policy's last layer is zero, so it starts as the LQR
 everywhere (the residual is learnt from there).  With
 control bounds the pre-squash u goes through the same squashing (mode ``"ud"``): slope 1 and
@@ -36,8 +37,8 @@ quadrotor at batch 512 on a loaded 2-core machine,
 benchmarks/results/sobolev_cost.md; a cost per call, not per state); in
 supervised training once per distinct sample time (``torch.unique``: the factory's samples lie
 on a common time grid), plus an (m, n) matrix-vector product and a gather per sample.  The
-rollouts' ``compile=True`` path (folded parameters in one compiled RK step) covers the plain
-head only; with this head the rollout falls back to eager steps.
+rollouts' ``compile=True`` path (folded parameters and the head's constants in one compiled RK
+step) covers both heads.
 
 Everything needed to rebuild the policy (sizes, scalings, the problem's description, the
 training history, versions) is stored in the checkpoint; :meth:`Policy.load` refuses a
@@ -130,7 +131,7 @@ class Policy(nn.Module):
                  width: int = 64, depth: int = 3, activation: str = "tanh",
                  u_lb: Sequence[float] | None = None, u_ub: Sequence[float] | None = None,
                  problem: dict | None = None, squash: str = "ud", head: str = "plain",
-                 x_target: Sequence[float] | None = None, lqr_times=None, lqr_gain=None):
+                 x_target: Sequence[float] | None = None, lqr_times=None, lqr_gain=None, lqr_dgain=None):
         super().__init__()
         check_net(width, depth, activation)
         if not T > 0:
@@ -187,7 +188,7 @@ class Policy(nn.Module):
                 if lqr_gain is None or lqr_times is None:
                     from .lqr import gain_table
 
-                    lqr_times, lqr_gain = gain_table(prob)
+                    lqr_times, lqr_gain, lqr_dgain = gain_table(prob)
             K = torch.as_tensor(np.asarray(lqr_gain, dtype=np.float64))
             tk = torch.as_tensor(np.asarray(lqr_times, dtype=np.float64)).reshape(-1)
             if K.dim() != 3 or K.shape[0] < 2 or tuple(K.shape[1:]) != (self.m, self.n):
@@ -198,6 +199,13 @@ class Policy(nn.Module):
             # float64 until the policy is cast, and kept so in checkpoints
             self.register_buffer("lqr_t", tk)
             self.register_buffer("lqr_K", K)
+            if lqr_dgain is not None:  # slopes: cubic Hermite in t; without (older checkpoints): linear
+                dK = torch.as_tensor(np.asarray(lqr_dgain, dtype=np.float64))
+                if tuple(dK.shape) != tuple(K.shape):
+                    raise ValueError(f"lqr_dgain must have the shape of lqr_gain {tuple(K.shape)}, got {tuple(dK.shape)}")
+                self.register_buffer("lqr_dK", dK)
+            else:
+                self.lqr_dK = None
             with torch.no_grad():  # a fresh residual is zero: the policy starts as the (saturated) LQR
                 self.net[-1].weight.zero_()
 
@@ -296,16 +304,18 @@ class Policy(nn.Module):
         return su * o_s, self.lqr_gain(t) + su.unsqueeze(-1) * J_s
 
     def breakpoints(self) -> np.ndarray | None:
-        """Times [s] (K,) where u(t, x) has a kink in t (the LQR head's gain knots: its gain is
-        interpolated linearly), for integrators that restart there; None for the plain head."""
+        """Times [s] (K,) where u(t, x) is not smooth in t (the LQR head's gain knots: its gain is
+        a piecewise cubic, C1 at the knots, or piecewise linear in checkpoints written before),
+        for integrators that restart there; None for the plain head."""
         return None if self.head == "plain" else self.lqr_t.detach().cpu().double().numpy()
 
     def lqr_gain(self, t) -> torch.Tensor:
-        """The LQR head's K(t): t (A,) [s] -> (A, m, n), linear interpolation in the table
-        (``lqr_t``, ``lqr_K``), held constant outside [0, T]."""
+        """The LQR head's K(t): t (A,) [s] -> (A, m, n), cubic Hermite interpolation in the table
+        (``lqr_t``, ``lqr_K``, slopes ``lqr_dK``; linear without slopes), held constant outside
+        [0, T]."""
         if self.head != "lqr-residual":
             raise ValueError("lqr_gain needs head 'lqr-residual'")
-        return interp_gain(self.lqr_t, self.lqr_K, t)
+        return interp_gain(self.lqr_t, self.lqr_K, t, dK=self.lqr_dK)
 
     def _net_jet(self, t: torch.Tensor, x: torch.Tensor, mode: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
         """Network output o (A, m) and its exact Jacobian do/dx (A, m, n) at t (A,), x (A, n).
@@ -393,7 +403,8 @@ class Policy(nn.Module):
         if self.head == "plain":
             return lambda t, x: fused_apply(P, t, x, act, depth, mode)
         dtype = P[0].dtype
-        H = [self.x_target.to(dtype), self.lqr_t.to(dtype), self.lqr_K.to(dtype), self.u_d.to(dtype)]
+        H = [self.x_target.to(dtype), self.lqr_t.to(dtype), self.lqr_K.to(dtype), self.u_d.to(dtype),
+             None if self.lqr_dK is None else self.lqr_dK.to(dtype)]
         knots = self.lqr_t.tolist()
         return lambda t, x: fused_lqr_apply(P, H, t, x, act, depth, mode, knots)
 
@@ -409,7 +420,7 @@ class Policy(nn.Module):
                 "x_target": self.x_target.tolist() if self.head != "plain" else None}
 
     def checkpoint(self, extra: dict | None = None) -> dict[str, Any]:
-        keep = ("lqr_t", "lqr_K")  # the LQR head's table keeps its precision
+        keep = ("lqr_t", "lqr_K", "lqr_dK")  # the LQR head's table keeps its precision
         state = {k: v.detach().cpu().float() if v.is_floating_point() and k not in keep else v.detach().cpu()
                  for k, v in self.state_dict().items()}
         ck = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config(),
@@ -452,6 +463,7 @@ class Policy(nn.Module):
             check_problem(cfg.get("problem"), problem)
         if cfg.get("head", "plain") != "plain":  # the gain table comes with the state dict
             cfg["lqr_times"], cfg["lqr_gain"] = ck["state_dict"]["lqr_t"], ck["state_dict"]["lqr_K"]
+            cfg["lqr_dgain"] = ck["state_dict"].get("lqr_dK")  # None: a linear table (older checkpoints)
         pi = cls(**cfg)
         pi.load_state_dict(ck["state_dict"])
         pi.history = ck.get("history") or {}
@@ -488,28 +500,42 @@ def head_kwargs(problem, head: str) -> dict[str, Any]:
         return {}
     from .lqr import gain_table
 
-    times, gains = gain_table(problem)
-    return {"head": head, "x_target": np.asarray(problem.x_target, float), "lqr_times": times, "lqr_gain": gains}
+    times, gains, slopes = gain_table(problem)
+    return {"head": head, "x_target": np.asarray(problem.x_target, float), "lqr_times": times, "lqr_gain": gains,
+            "lqr_dgain": slopes}
 
 
-def interp_gain(tk: torch.Tensor, K: torch.Tensor, t, knots: "list[float] | None" = None) -> torch.Tensor:
-    """Linear interpolation of a gain table, knots tk (G,) [s] and K (G, m, n), at t [s]: a
-    float (-> (m, n); ``knots``: tk as a list, for a bisection in Python) or a tensor (A,)
-    (-> (A, m, n); the interval found by counting the inner knots <= t, O(A G) comparisons,
-    which ONNX exports, unlike searchsorted); constant outside [tk[0], tk[-1]]."""
+def interp_gain(tk: torch.Tensor, K: torch.Tensor, t, knots: "list[float] | None" = None,
+                dK: "torch.Tensor | None" = None) -> torch.Tensor:
+    """Interpolation of a gain table, knots tk (G,) [s], K (G, m, n) and slopes dK (G, m, n)
+    [1/s] (cubic Hermite: C1 in t; None: linear), at t [s]: a float (-> (m, n); ``knots``: tk
+    as a list, for a bisection in Python) or a tensor (A,) (-> (A, m, n); the interval found by
+    counting the inner knots <= t, O(A G) comparisons, which ONNX exports, unlike
+    searchsorted); constant outside [tk[0], tk[-1]]."""
     G = K.shape[0]
     if isinstance(t, (int, float)):
         import bisect
 
         ks = knots if knots is not None else tk.tolist()
         i = min(max(bisect.bisect_right(ks, float(t)) - 1, 0), G - 2)
-        w = min(max((float(t) - ks[i]) / (ks[i + 1] - ks[i]), 0.0), 1.0)
-        return K[i] * (1.0 - w) + K[i + 1] * w
+        h = ks[i + 1] - ks[i]
+        s = min(max((float(t) - ks[i]) / h, 0.0), 1.0)
+        if dK is None:
+            return K[i] * (1.0 - s) + K[i + 1] * s
+        s2, s3 = s * s, s * s * s
+        return ((2 * s3 - 3 * s2 + 1) * K[i] + (s3 - 2 * s2 + s) * h * dK[i] + (3 * s2 - 2 * s3) * K[i + 1]
+                + (s3 - s2) * h * dK[i + 1])
     t = t.reshape(-1).to(tk.dtype)
     i = (t.unsqueeze(-1) >= tk[1:-1]).sum(-1)
     t0, t1 = tk[i], tk[i + 1]
-    w = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0).reshape(-1, 1, 1).to(K.dtype)
-    return K[i] * (1.0 - w) + K[i + 1] * w
+    s = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0).reshape(-1, 1, 1).to(K.dtype)
+    if dK is None:
+        return K[i] * (1.0 - s) + K[i + 1] * s
+    h = (t1 - t0).reshape(-1, 1, 1).to(K.dtype)
+    s2 = s * s
+    s3 = s2 * s
+    return ((2 * s3 - 3 * s2 + 1) * K[i] + (s3 - 2 * s2 + s) * h * dK[i] + (3 * s2 - 2 * s3) * K[i + 1]
+            + (s3 - s2) * h * dK[i + 1])
 
 
 def _act_grad(name: str, z: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -590,12 +616,13 @@ def fused_lqr_apply(P: Sequence[torch.Tensor], H: Sequence[torch.Tensor], t, x: 
                     activation: str, depth: int, bounded: "str | None",
                     knots: "list[float] | None" = None) -> torch.Tensor:
     """u (B, m) of the LQR-residual head from the folded parameters P and H = [x_target (n,),
-    lqr_t (G,), lqr_K (G, m, n), u_d (m,)], t shared by the batch (a float or a 0-d tensor),
+    lqr_t (G,), lqr_K (G, m, n), u_d (m,), lqr_dK (G, m, n) or None], t shared by the batch (a float or a 0-d tensor),
     x (B, n) (``knots``: lqr_t as a list, see :func:`interp_gain`):
     u = sat(N(x) - N(x*) + u_d - (K(t) + J_N(x*)) (x - x*)) with N = u_d + s_u o the plain
     pre-squash output.  The anchor x* rides along as an extra first row of the batch's forward
     pass, and its n tangents are pushed through the layers beside it, once per call."""
-    xs, tk, K, u_d = H
+    xs, tk, K, u_d = H[:4]
+    dK = H[4] if len(H) > 4 else None
     act = torch.tanh if activation == "tanh" else ACTIVATIONS[activation]()
     X = torch.cat([xs.unsqueeze(0), x])  # (B + 1, n)
     b1 = torch.add(P[2], P[1], alpha=t) if isinstance(t, (int, float)) else P[2] + t * P[1]
@@ -608,7 +635,7 @@ def fused_lqr_apply(P: Sequence[torch.Tensor], H: Sequence[torch.Tensor], t, x: 
         dh = _act_grad(activation, z[:1], h[:1]) * (dh @ P[3 + 2 * i])
     k = 3 + 2 * (depth - 1)
     N = torch.addmm(P[k + 1], h, P[k])  # (B + 1, m), row 0 at x*
-    G = interp_gain(tk, K, t if isinstance(t, (int, float)) else t.reshape(1), knots).reshape(K.shape[1:])
+    G = interp_gain(tk, K, t if isinstance(t, (int, float)) else t.reshape(1), knots, dK).reshape(K.shape[1:])
     G = G + (dh @ P[k]).t()  # K(t) + J_N(t, x*)
     pre = N[1:] - (N[:1] - u_d) - (x - xs) @ G.t()
     return squash(pre, P[k + 2:], bounded) if bounded else pre

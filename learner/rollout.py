@@ -164,13 +164,19 @@ def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: fl
 
     fL: the problem's (f, L) as a traced graph (:func:`_traced_dynamics`).
 
-    float32 graphs use :func:`learner.policy.rational_tanh` (fuses with its neighbours)."""
-    from .policy import fused_apply
+    float32 graphs use :func:`learner.policy.rational_tanh` (fuses with its neighbours).  For the
+    LQR-residual head P ends with the head's constants (:func:`_head_constants`) and the policy is
+    :func:`learner.policy.fused_lqr_apply` (library tanh: its anchor's tangents use tanh's slope)."""
+    from .policy import fused_apply, fused_lqr_apply
 
     fast = next(policy.parameters()).dtype == torch.float32
     mode = policy.squash if policy.bounded else None
     act, depth = policy.activation, policy.depth
-    key = (kind, problem.key(), meth, act, depth, mode, fast) + ((rtol, atol, norm) if kind == "step" else ())
+    head = getattr(policy, "head", "plain")
+    nH = len(_head_constants(policy))
+    nP = len(policy.fused_params())
+    key = ((kind, problem.key(), meth, act, depth, mode, fast, head, nH)
+           + ((rtol, atol, norm) if kind == "step" else ()))
     fn = _COMPILED.get(key)
     if fn is not None:
         return fn
@@ -179,7 +185,11 @@ def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: fl
     def make(fast_tanh: bool):
         def rhs(t, y, nz, P, fL):
             x = y[:, :n]
-            u = fused_apply(P, t, x if nz is None else x + nz, act, depth, mode, fast_tanh=fast_tanh)
+            xm = x if nz is None else x + nz
+            if head == "plain":
+                u = fused_apply(P, t, xm, act, depth, mode, fast_tanh=fast_tanh)
+            else:
+                u = fused_lqr_apply(P[:nP], P[nP:], t, xm, act, depth, mode)
             return fL(x, u)
 
         if kind == "rhs":
@@ -232,10 +242,20 @@ def _traced_dynamics(problem, B: int, dtype: torch.dtype, device: torch.device):
     return gm
 
 
+def _head_constants(policy) -> tuple:
+    """The LQR-residual head's constant tensors [x_target, lqr_t, lqr_K, u_d(, lqr_dK)] in the
+    policy's dtype (the ``H`` of :func:`learner.policy.fused_lqr_apply`); () for the plain head."""
+    if getattr(policy, "head", "plain") == "plain":
+        return ()
+    dt = next(policy.parameters()).dtype
+    H = [policy.x_target, policy.lqr_t, policy.lqr_K, policy.u_d] + ([policy.lqr_dK] if policy.lqr_dK is not None else [])
+    return tuple(h.to(dt) for h in H)
+
+
 def compiled_available(policy, problem) -> bool:
-    """Whether :func:`rollout` can compile for this policy and problem (a Policy with the plain
-    head, whose folded parameters describe it, and a problem with component functions _f, _L)."""
-    return (hasattr(policy, "fused_params") and getattr(policy, "head", "plain") == "plain"
+    """Whether :func:`rollout` can compile for this policy and problem (a Policy, whose folded
+    parameters and head constants describe it, and a problem with component functions _f, _L)."""
+    return (hasattr(policy, "fused_params") and getattr(policy, "head", "plain") in ("plain", "lqr-residual")
             and hasattr(problem, "_f") and hasattr(problem, "_L"))
 
 
@@ -378,7 +398,7 @@ def _compiled_trial(tab: Tableau, meth: str, policy, problem, x0: torch.Tensor, 
     """The compiled whole RK trial and right-hand side on the policy's folded parameters (taken
     once per rollout, differentiably), with t and h passed as 0-d tensors so that the step
     size never causes a recompilation."""
-    P = tuple(policy.fused_params())
+    P = tuple(policy.fused_params()) + _head_constants(policy)
     fL = _traced_dynamics(problem, x0.shape[0], x0.dtype, x0.device)
     cstep = _compiled(problem, meth, policy, "step" if adaptive else "fixed", rtol, atol, norm)
     crhs = _compiled(problem, meth, policy, "rhs")

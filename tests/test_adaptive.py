@@ -149,6 +149,11 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     assert meta["settings"]["sl"]["gain_weight"] == 1.0 and meta["settings"]["polish"]["gain_weight"] == 1.0
     with h5py.File(out / "adaptive" / "data_round1.h5") as f:
         assert f["gain"].shape == (f["u"].shape[0], f["u"].shape[1], 1, 2) and np.isfinite(f["gain"][()]).all()
+        assert json.loads(f.attrs["solver"])["restarts"] == 0  # later rounds: no restarts
+    with h5py.File(out / "adaptive" / "data_round0.h5") as f:
+        assert json.loads(f.attrs["solver"])["restarts"] == 2  # round 0's solves: fit's 2 restarts
+    with h5py.File(out / "adaptive" / "train_round1.h5") as f:  # and the rounds still merge
+        assert len(f["x0"]) == 8
     mtime = (out / "test.h5").stat().st_mtime_ns
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output

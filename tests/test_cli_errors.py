@@ -229,6 +229,7 @@ CASES = [
     ("oclearn", "fit -p lq --out fitrun --gain-weight -1", 2),
     ("oclearn", "fit -p lq --out fitrun --gain-weight nan", 2),
     ("oclearn", "fit -p lq --out fitrun --finetune-lr 0", 2),
+    ("oclearn", "fit -p lq --out fitrun --restarts -1", 2),
     ("oclearn", "adaptive -p lq --grid 0,1,2,3 --out adarun --reach-box -1", 2),
     ("oclearn", "fit -p lq --out fitrun --grid 0,nan,3", 2),
     ("oclearn", "fit -p lq --out fitrun --n-test 0", 2),

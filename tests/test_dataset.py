@@ -31,8 +31,8 @@ def _rows(idx, n=6, m=3, status=0):
     return rows
 
 
-def _make(path, n_rows=4, seed=0, T=20.0, status=0):
-    attrs, prob = _attrs(seed, T)
+def _make(path, n_rows=4, seed=0, T=20.0, status=0, solver=None):
+    attrs, prob = _attrs(seed, T, solver)
     w = ds.TrajectoryWriter(path, attrs=attrs, K=K, n=6, m=3)
     x0s = np.arange(n_rows * 6, dtype=float).reshape(n_rows, 6) + 100 * seed
     start = w.add_request(x0s, np.zeros(n_rows), {"seed": seed, "round": 0})
@@ -145,6 +145,17 @@ def test_merge_refuses_other_settings(tmp_path):
     with pytest.raises(ValueError, match="problem_params"):
         ds.merge([a, b], tmp_path / "c.h5")
     assert not (tmp_path / "c.h5").exists()
+    # the solver's search settings (restarts, their seed) may differ: each input's are kept
+    r, tol = tmp_path / "r.h5", tmp_path / "tol.h5"
+    _make(r, 2, seed=1, solver={"N": 40, "tol": 1e-9, "restarts": 2, "seed": 5})
+    s = ds.merge([a, r], tmp_path / "ar.h5")
+    assert s["rows"] == 4
+    with h5py.File(tmp_path / "ar.h5", "r") as f:
+        inputs = json.loads(f.attrs["merged_from"])
+    assert json.loads(inputs[1]["solver"])["restarts"] == 2 and "restarts" not in json.loads(inputs[0]["solver"])
+    _make(tol, 2, seed=2, solver={"N": 40, "tol": 1e-6})
+    with pytest.raises(ValueError, match="tol"):  # but not the discretisation or the tolerances
+        ds.merge([a, tol], tmp_path / "atol.h5")
 
 
 def test_not_a_trajectory_file(tmp_path):

@@ -102,8 +102,8 @@ def test_lqr_head_is_the_lqr_at_the_target_for_any_weights(make):
     scale = np.abs(pi.lqr_K.numpy()).max()
     for t in (0.0, 0.123 * p.T, 0.5 * p.T, 0.977 * p.T, 0.9999 * p.T, p.T):
         K = pi.lqr_gain(torch.tensor([t], dtype=torch.float64))[0]
-        assert np.abs(K.numpy() - ctrl.K(t)).max() < 2e-4 * scale  # linear interpolation between knots
-        assert torch.allclose(K, interp_gain(pi.lqr_t, pi.lqr_K, t), atol=1e-14)  # the float path
+        assert np.abs(K.numpy() - ctrl.K(t)).max() < 2e-4 * scale  # cubic Hermite between knots
+        assert torch.allclose(K, interp_gain(pi.lqr_t, pi.lqr_K, t, dK=pi.lqr_dK), atol=1e-14)  # the float path
         assert torch.allclose(pi(t, xs), ud, atol=1e-12)
         J = torch.func.jacrev(lambda x: pi(t, x))(xs)  # reverse mode through the forward pass
         assert (J + K).abs().max() < 1e-6
@@ -118,7 +118,13 @@ def test_lqr_head_is_the_lqr_at_the_target_for_any_weights(make):
     assert (pi(0.3, x) - lqr).abs().max() > 1e-3
 
 
-def test_lqr_head_with_zero_residual_is_optimal_on_lq():
+def test_lqr_head_with_zero_residual_is_optimal_on_lq(monkeypatch):
+    import importlib
+
+    ro = importlib.import_module("learner.rollout")
+
+    monkeypatch.setattr(ro, "COMPILE_BACKEND", "aot_eager")  # the production graph, no code generation
+    monkeypatch.setattr(ro, "_COMPILED", {})
     p = get_problem("lq")
     pi = scramble(Policy.for_problem(p, seed=0, head="lqr-residual").double(), 2)
     with torch.no_grad():
@@ -126,14 +132,58 @@ def test_lqr_head_with_zero_residual_is_optimal_on_lq():
     x0 = torch.as_tensor(p.sample_x0(6, 4), dtype=torch.float64)
     with torch.no_grad():
         r = rollout(pi, p, x0, method="rk45", rtol=1e-10, atol=1e-10)
-        rc = rollout(pi, p, x0, method="rk45", rtol=1e-10, atol=1e-10, compile=True)
     J_opt = np.array([p.optimal_cost(x) for x in x0.numpy()])
     np.testing.assert_allclose(r.J.numpy(), J_opt, rtol=1e-6)
-    assert torch.equal(rc.J, r.J)  # compile=True falls back to eager steps for this head
+    # the compiled whole RK step (this head's constants ride along with the folded parameters):
+    # the eager loop's steps, costs and gradients (a residual that acts)
+    pr = scramble(Policy.for_problem(p, seed=1, head="lqr-residual").double(), 1)
+    out = []
+    for comp in (False, True):
+        pr.zero_grad()
+        rr = rollout(pr, p, x0, method="rk23", rtol=1e-7, atol=1e-7, compile=comp)
+        rr.J.mean().backward()
+        out.append((rr, torch.cat([q.grad.reshape(-1) for q in pr.parameters()])))
+    (re, ge), (rc, gc) = out
+    assert (rc.steps, rc.nfe) == (re.steps, re.nfe) and ge.abs().max() > 1e-6
+    torch.testing.assert_close(rc.J, re.J, rtol=1e-12, atol=0)
+    torch.testing.assert_close(gc, ge, rtol=0, atol=1e-9 * float(ge.abs().max()))
     # a plain policy with random weights is far from it
     plain = scramble(Policy.for_problem(p, seed=0).double(), 2)
     with torch.no_grad():
         assert (rollout(plain, p, x0, method="rk45").J.numpy() > 1.05 * J_opt).any()
+
+
+@pytest.mark.parametrize("make", [lambda: get_problem("sat"), lambda: get_problem("quad"), vanderpol],
+                         ids=["satellite", "quadrotor", "vanderpol"])
+def test_gain_table_is_a_c1_cubic_within_its_tolerance(make):
+    """The head's gain table: cubic Hermite through the Riccati gain and its exact slope, within
+    tol x max |K| everywhere on [0, T] (checked on a grid 16x finer than the knots), C1 at the
+    knots, and with far fewer knots than linear interpolation needs at the same tolerance."""
+    from learner.lqr import gain_table
+
+    p = make()
+    ctrl = LQRController(p)
+    tk, K, dK = gain_table(p, tol=1e-4)
+    scale = np.abs(K).max()
+    for i in (0, len(tk) // 2, len(tk) - 1):  # the slopes are dK/dt (central differences)
+        t0 = min(max(float(tk[i]), 1e-5), p.T - 1e-5)
+        fd = (ctrl.K(t0 + 1e-6) - ctrl.K(t0 - 1e-6)) / 2e-6
+        np.testing.assert_allclose(ctrl.dK(t0), fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+    tkt, Kt, dKt = (torch.as_tensor(a) for a in (tk, K, dK))
+    fine = np.unique(np.concatenate([np.linspace(a, b, 17) for a, b in zip(tk[:-1], tk[1:])]))
+    err = max(np.abs(interp_gain(tkt, Kt, float(s), dK=dKt).numpy() - ctrl.K(float(s))).max() for s in fine)
+    assert err <= 1.5e-4 * scale
+    # batched and float paths agree; the interpolant's slope is continuous across an inner knot
+    Kb = interp_gain(tkt, Kt, torch.as_tensor(fine), dK=dKt).numpy()
+    np.testing.assert_allclose(Kb, np.stack([interp_gain(tkt, Kt, float(s), dK=dKt).numpy() for s in fine]),
+                               atol=1e-12 * scale)
+    j, e = len(tk) // 2, 1e-7 * float(tk[-1] - tk[0])
+    left = (interp_gain(tkt, Kt, float(tk[j]), dK=dKt) - interp_gain(tkt, Kt, float(tk[j]) - e, dK=dKt)) / e
+    right = (interp_gain(tkt, Kt, float(tk[j]) + e, dK=dKt) - interp_gain(tkt, Kt, float(tk[j]), dK=dKt)) / e
+    assert (left - right).abs().max() < 1e-3 * max(1.0, float(np.abs(dK).max()))
+    # the slopes are what buys the accuracy: linear interpolation on the same knots errs 10x more
+    err_lin = max(np.abs(interp_gain(tkt, Kt, float(s)).numpy() - ctrl.K(float(s))).max() for s in fine)
+    assert err_lin > 10 * err and len(tk) < 100
 
 
 def test_closed_loops_restart_at_the_heads_gain_knots():
@@ -203,6 +253,18 @@ def test_checkpoint_round_trip_and_old_checkpoints_load_as_plain(tmp_path):
     torch.save(ck, tmp_path / "old.pt")
     old = Policy.load(tmp_path / "old.pt")
     assert old.head == "plain" and "lqr_K" not in old.state_dict() and torch.equal(old(0.5, x), plain(0.5, x))
+    assert torch.equal(back.lqr_dK, pi.lqr_dK)
+    # a checkpoint written before the table stored slopes: linear interpolation between its knots
+    ck = pi.checkpoint()
+    del ck["state_dict"]["lqr_dK"]
+    torch.save(ck, tmp_path / "linear.pt")
+    lin = Policy.load(tmp_path / "linear.pt", problem=p)
+    assert lin.lqr_dK is None and "lqr_dK" not in lin.state_dict()
+    tk, K = lin.lqr_t, lin.lqr_K
+    tm = 0.5 * float(tk[3] + tk[4])
+    assert torch.allclose(lin.lqr_gain(torch.tensor([tm], dtype=torch.float64))[0], 0.5 * (K[3] + K[4]), atol=1e-12)
+    x0 = x[:1] + 0.1
+    assert torch.allclose(lin.fused()(tm, x0), lin(tm, x0), atol=1e-5)
     with pytest.raises(ValueError, match="unknown head 'lqr'"):
         Policy.for_problem(p, head="lqr")
     with pytest.raises(ValueError, match="head"):
