@@ -641,8 +641,8 @@ def fit(
     head: Optional[str] = _HEAD,
     gain_weight: Optional[float] = typer.Option(None, "--gain-weight", help="SL gain-loss weight; the data then "
                                                 "store feedback gains [1 without control bounds, 0 with]"),
-    restarts: Optional[int] = typer.Option(None, "--restarts", help="extra solves of each round's problem from "
-                                           "perturbed guesses, the lowest cost kept [2]"),
+    restarts: Optional[int] = typer.Option(None, "--restarts", help="extra solves of round 0's problems from "
+                                           "perturbed guesses, the lowest cost kept [0]"),
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""

@@ -56,9 +56,11 @@ class FitConfig:
     ("plain" or "lqr-residual"; None: "lqr-residual" for a problem without control bounds,
     "plain" with them, see :func:`unbounded`).  gain_weight: the SL gain (Sobolev) loss weight of
     every SL stage; the rounds' data then store feedback gains (None: 1 without control bounds,
-    0 with them).  restarts: extra solves of every round's problems from perturbed guesses,
-    the lowest cost kept (:class:`~learner.adaptive.AdaptiveConfig`; local minima in the data
-    mislead the fit).
+    0 with them).  restarts: extra solves of round 0's problems from perturbed guesses, the
+    lowest cost kept (:class:`~learner.adaptive.AdaptiveConfig`): they remove most local minima
+    from the data (spring chain: 14 of the 17 in 500 round-0 solves at 2 restarts, round 0's
+    solves about 3x dearer), but no gain of the policies was measurable beside the run-to-run
+    spread of fine-tuning (benchmarks/results/fit_spring_chain.md), so the default is none.
     """
 
     n: int = 500
@@ -83,7 +85,7 @@ class FitConfig:
     seed: int = 0
     head: str | None = None
     gain_weight: float | None = None
-    restarts: int = 2
+    restarts: int = 0
 
     def gain_weight_for(self, problem) -> float:
         """The SL gain-loss weight for ``problem``: ``gain_weight`` if set, else 1 without control

@@ -124,7 +124,7 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     out = tmp_path / "fit"
     args = ["fit", "-p", "lq", "--out", str(out), "--n", "4", "--jobs", "1", "--epochs", "5",
             "--later-epochs", "2", "--polish-epochs", "4", "--finetune-iters", "2", "--finetune-batch", "16",
-            "--n-test", "3", "--n-sweep", "40"]
+            "--n-test", "3", "--n-sweep", "40", "--restarts", "2"]
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output
     s = json.loads((out / "fit.json").read_text())
@@ -151,7 +151,7 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
         assert f["gain"].shape == (f["u"].shape[0], f["u"].shape[1], 1, 2) and np.isfinite(f["gain"][()]).all()
         assert json.loads(f.attrs["solver"])["restarts"] == 0  # later rounds: no restarts
     with h5py.File(out / "adaptive" / "data_round0.h5") as f:
-        assert json.loads(f.attrs["solver"])["restarts"] == 2  # round 0's solves: fit's 2 restarts
+        assert json.loads(f.attrs["solver"])["restarts"] == 2  # round 0's solves: --restarts 2
     with h5py.File(out / "adaptive" / "train_round1.h5") as f:  # and the rounds still merge
         assert len(f["x0"]) == 8
     mtime = (out / "test.h5").stat().st_mtime_ns
