@@ -15,7 +15,11 @@ the one-off compilation time and the dynamo frame counts (no recompilation while
 
     .venv/bin/python benchmarks/rollout_speed.py [--batch 2048] [--rounds 5] [--threads 1,2]
         [--policy P.pt] [--impls torchdiffeq,ours,ours-compiled] [--warm-cache]
-        [--out benchmarks/results/rollout_speed.md]
+        [--problem quad] [--out benchmarks/results/rollout_speed.md]
+
+``--problem`` (a name or module:Class, e.g. ``examples.spring_chain:SpringChain`` with its
+shipped LQR-residual policy ``--policy models/spring_chain_fit.pt``; ``--T`` applies to a name)
+measures another problem and head at that problem's own horizon.
 
 Needs the optional package torchdiffeq (the bench extra; torchode + torchtyping for torchode).
 The default policy is a fresh 3 x 64 tanh network (seed 0) whose output layer is scaled by
@@ -196,7 +200,8 @@ def measure(a) -> dict:
     """One thread count, in this process: warm-up (the compiled path's first full iteration
     compiles its forward and backward graphs), then ``a.rounds`` interleaved rounds."""
     torch.set_num_threads(a.threads)
-    problem = get_problem("quad", domain="large", T=a.T)
+    problem = (get_problem("quad", domain="large", T=a.T or 16.0) if a.problem == "quad"
+               else get_problem(a.problem, T=a.T) if a.T else get_problem(a.problem))
     pi = make_policy(problem, a.policy)
     x0 = torch.as_tensor(problem.sample_x0(a.batch, 0), dtype=torch.float32)
     impls = [s.strip() for s in a.impls.split(",") if s.strip()]
@@ -237,7 +242,8 @@ def measure(a) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=2048)
-    ap.add_argument("--T", type=float, default=16.0)
+    ap.add_argument("--T", type=float, default=None, help="final time (default: 16 for quad, else the problem's)")
+    ap.add_argument("--problem", default="quad", help="quad (the large domain) or another problem")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--rtol", type=float, default=1e-5)
     ap.add_argument("--atol", type=float, default=1e-5)
@@ -263,8 +269,9 @@ def main(argv=None):
             if not a.warm_cache:
                 env["TORCHINDUCTOR_CACHE_DIR"] = cache.name
             cmd = [sys.executable, os.path.abspath(__file__), "--threads", str(th), "--json", os.path.join(tmp, "r.json"),
-                   "--batch", str(a.batch), "--T", str(a.T), "--rounds", str(a.rounds), "--rtol", str(a.rtol),
-                   "--atol", str(a.atol), "--impls", a.impls] + (["--policy", a.policy] if a.policy else [])
+                   "--batch", str(a.batch), "--T", str(a.T or 0.0), "--rounds", str(a.rounds), "--rtol", str(a.rtol),
+                   "--atol", str(a.atol), "--impls", a.impls, "--problem", a.problem] + (
+                       ["--policy", a.policy] if a.policy else [])
             subprocess.run(cmd, env=env, check=True)
             with open(os.path.join(tmp, "r.json")) as fh:
                 runs.append(json.load(fh))
@@ -280,11 +287,14 @@ def main(argv=None):
 def report(a, runs: list[dict]) -> str:
     env = "".join(f"{k}={os.environ[k]} " for k in ("OMP_WAIT_POLICY",) if k in os.environ)
     cmd = env + "python benchmarks/rollout_speed.py" + "".join(
-        f" --{k} {v}" for k, v in [("batch", a.batch), ("rounds", a.rounds), ("threads", a.threads)])
+        f" --{k} {v}" for k, v in [("batch", a.batch), ("rounds", a.rounds), ("threads", a.threads)]
+        + [("problem", a.problem)] * (a.problem != "quad") + [("policy", a.policy)] * bool(a.policy)
+        + [("impls", a.impls)] * (a.impls != "torchdiffeq,ours,ours-compiled"))
     lines = ["# Rollout speed: seconds per fine-tuning iteration (forward + backward)", "",
              f"Command: `{cmd}` ({datetime.date.today().isoformat()}), on the shared 2-core machine, under load "
              "from other processes.", "",
-             f"Quadrotor large, T = {a.T:g}, batch {a.batch}, RK23 / bosh3, rtol = {a.rtol:g}, atol = {a.atol:g}, "
+             (f"Quadrotor large, T = {a.T or 16.0:g}" if a.problem == "quad" else f"`{a.problem}`")
+             + f", batch {a.batch}, RK23 / bosh3, rtol = {a.rtol:g}, atol = {a.atol:g}, "
              f"float32, CPU ({platform.processor() or platform.machine()}, torch {torch.__version__}), "
              f"policy: {a.policy or 'fresh 3x64 tanh, output layer x0.1'}"
              + "".join(f", {k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY",) if k in os.environ)

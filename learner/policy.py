@@ -293,7 +293,8 @@ class Policy(nn.Module):
         """The LQR head's anchor at t (A,): s_u o(t, x*) (A, m) and G = K(t) + s_u J_o(t, x*)
         (A, m, n), so that pre-squash u = u_d + s_u o(t, x) - s_u o(t, x*) - G (x - x*).
         dedupe: evaluate once per distinct t and gather (eager only)."""
-        if dedupe and t.shape[0] > 1 and not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
+        if (dedupe and t.shape[0] > 1 and not t.requires_grad  # unique has no derivative (t from an ODE solver may carry one)
+                and not (torch.jit.is_tracing() or torch.compiler.is_compiling())):
             tu, inv = torch.unique(t, return_inverse=True)
             if 2 * tu.shape[0] <= t.shape[0]:
                 N_s, G = self._lqr_terms(tu, dtype, mode=mode)

@@ -427,3 +427,16 @@ def test_lqr_head_trains_in_sl_direct_and_finetune(lq_files, tmp_path):
                                                       "--epochs", "1", "--width", "4", "--depth", "1"])
     assert r.exit_code == 0, r.output
     assert Policy.load(tmp_path / "c.pt").head == "lqr-residual"
+
+
+def test_lqr_head_takes_times_that_carry_a_gradient():
+    """t from an ODE solver's step sizes may require grad (torchdiffeq): the head's per-time
+    anchor then skips the deduplication (torch.unique has no derivative), same values."""
+    p = get_problem("lq")
+    pi = scramble(Policy.for_problem(p, seed=0, head="lqr-residual").double(), 2)
+    x = torch.as_tensor(p.sample_x0(4, 1))
+    t = torch.tensor([0.3, 0.3, 0.5, 0.5], dtype=torch.float64, requires_grad=True)
+    u = pi(t, x)
+    u.sum().backward()
+    assert t.grad is not None and torch.isfinite(t.grad).all()
+    torch.testing.assert_close(u.detach(), pi(t.detach(), x), rtol=0, atol=1e-14)
