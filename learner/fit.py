@@ -33,6 +33,18 @@ from typing import Callable
 from .config import _int, _num
 
 
+def _end_compile_workers() -> None:
+    """End torch inductor's compile worker processes, if any were started, so that their CPU
+    counts (as :func:`factory.generate.shutdown_workers` does for the factory's)."""
+    import sys
+
+    if "torch._inductor.async_compile" in sys.modules:
+        try:
+            sys.modules["torch._inductor.async_compile"].shutdown_compile_workers()
+        except Exception:  # noqa: BLE001 - accounting only
+            pass
+
+
 def cpu_seconds() -> float:
     """CPU time [s] of this process and of its children that have ended (workers included once
     their pool is shut down)."""
@@ -187,6 +199,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
     times["adaptive"] = time.perf_counter() - tic
     shutdown_workers()  # so that the workers' CPU counts for this stage
+    _end_compile_workers()  # and torch.compile's (fine-tuning rollouts)
     cpu["adaptive"] = cpu_seconds() - cpu0
 
     tic = time.perf_counter()
