@@ -26,7 +26,6 @@ import datetime
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 
@@ -35,6 +34,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks._report import emit, load  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 from learner.evaluation import EvalConfig, policy_controller, simulate  # noqa: E402
 from learner.policy import Policy  # noqa: E402
@@ -83,7 +83,7 @@ def main() -> None:
     prob = get_problem(a.problem)
     x0 = prob.sample_x0(a.n, a.seed)
     cfg = EvalConfig(rtol=a.rtol, atol=a.rtol)
-    load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load0 = load()
     rows = []
     J_ref = {}
     for head in ("plain", "lqr-residual", "lqr-residual, linear table"):
@@ -115,7 +115,7 @@ def main() -> None:
             rows.append((head, name, v["calls"], statistics.median(v["cpu"]),
                          float(np.max(np.abs(v["J"] / J0 - 1.0))),
                          len(pi.breakpoints()) if pi.breakpoints() is not None else 0))
-    load1 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load1 = load()
     L = ["# Closed-loop evaluation cost: module call, folded network, restarts at the gain knots", "",
          f"Command: `python benchmarks/eval_speed.py {' '.join(sys.argv[1:])}`",
          f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC; {platform.machine()}, 1 torch thread.",
@@ -127,11 +127,7 @@ def main() -> None:
          "|---|---|---|---|---|---|"]
     for head, name, calls, cpu, dJ, knots in rows:
         L.append(f"| {head} | {name} | {knots} | {calls} | {cpu:.2f} | {dJ:.1e} |")
-    text = "\n".join(L) + "\n"
-    print(text)
-    if a.out:
-        with open(a.out, "w") as f:
-            f.write(text)
+    emit("\n".join(L) + "\n", a.out)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import subprocess
 import sys
 import time
 
@@ -29,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from factory.dataset import read_dataset  # noqa: E402
 from factory.generate import generate, shutdown_workers  # noqa: E402
 from factory.options import SolverOptions  # noqa: E402
+from benchmarks._report import emit, load  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 from learner.fit import cpu_seconds  # noqa: E402
 
@@ -49,7 +49,7 @@ def main() -> None:
     os.makedirs(a.workdir, exist_ok=True)
     ways = [("default", {}, SolverOptions()), ("--warm best", {"warm": "best"}, SolverOptions())]
     ways += [(f"--restarts {r}", {}, SolverOptions(restarts=int(r))) for r in a.restarts.split(",") if r.strip()]
-    load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load0 = load()
     res = {}
     for name, gen_kw, opts in ways:
         path = os.path.join(a.workdir, name.strip("-").replace(" ", "_") + ".h5")
@@ -62,7 +62,7 @@ def main() -> None:
                      "cpu": (cpu_seconds() - c0) / a.n, "wall": time.perf_counter() - tic}
         print(f"{name}: {res[name]['cpu']:.3f} CPU-s per state", flush=True)
     best = np.min(np.stack([r["J"] for r in res.values()]), axis=0)
-    load1 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load1 = load()
     L = ["# Local minima in the factory's data: how often, and what finds the better solution", "",
          f"Command: `python benchmarks/local_minima.py {' '.join(sys.argv[1:])}`",
          f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC, {a.jobs} worker processes.",
@@ -79,11 +79,7 @@ def main() -> None:
         L.append(f"| {name} | {int(bad.sum())} of {a.n} | "
                  + (f"{ex[bad].mean():.3f} / {ex[bad].max():.3f}" if bad.any() else "-")
                  + f" | {r['it'].mean():.1f} | {r['cpu']:.3f} |")
-    text = "\n".join(L) + "\n"
-    print(text)
-    if a.out:
-        with open(a.out, "w") as f:
-            f.write(text)
+    emit("\n".join(L) + "\n", a.out)
 
 
 if __name__ == "__main__":
