@@ -12,6 +12,9 @@ data files stay in ``--workdir`` (a rerun resumes them).
 
     python benchmarks/local_minima.py --problem examples.spring_chain:SpringChain --n 500 \\
         --restarts 1,2,4 --jobs 2 --out benchmarks/results/local_minima.md
+
+``--states-from FILE`` solves a data file's rows (initial states and start times) instead, e.g.
+a later round of ``oclearn fit`` (``RUN/adaptive/data_round1.h5``: tails from closed-loop states).
 """
 from __future__ import annotations
 
@@ -37,6 +40,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--problem", default="examples.spring_chain:SpringChain")
     ap.add_argument("--n", type=int, default=500)
+    ap.add_argument("--states-from", default=None,
+                    help="an ocfactory file: solve its rows' initial states and start times instead (e.g. a "
+                         "later round of `oclearn adaptive`: tails from closed-loop states)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--points", type=int, default=81)
     ap.add_argument("--restarts", default="1,2,4", help="comma-separated restart counts")
@@ -47,6 +53,11 @@ def main() -> None:
     a = ap.parse_args()
     prob = get_problem(a.problem)
     os.makedirs(a.workdir, exist_ok=True)
+    states = None
+    if a.states_from:
+        d = read_dataset(a.states_from, fields=["x0", "t0"])
+        states = (d["x0"], d["t0"])
+        a.n = len(d["x0"])
     ways = [("default", {}, SolverOptions()), ("--warm best", {"warm": "best"}, SolverOptions())]
     ways += [(f"--restarts {r}", {}, SolverOptions(restarts=int(r))) for r in a.restarts.split(",") if r.strip()]
     load0 = load()
@@ -55,7 +66,12 @@ def main() -> None:
         path = os.path.join(a.workdir, name.strip("-").replace(" ", "_") + ".h5")
         c0 = cpu_seconds()
         tic = time.perf_counter()
-        generate(prob, n=a.n, seed=a.seed, out=path, options=opts, points=a.points, jobs=a.jobs, quiet=True, **gen_kw)
+        if states is None:
+            generate(prob, n=a.n, seed=a.seed, out=path, options=opts, points=a.points, jobs=a.jobs, quiet=True,
+                     **gen_kw)
+        else:
+            generate(prob, states[0], out=path, t0=states[1], options=opts, points=a.points, jobs=a.jobs, quiet=True,
+                     **gen_kw)
         shutdown_workers()
         d = read_dataset(path, fields=["J", "iterations", "status"])
         res[name] = {"J": np.where(d["status"] == 0, d["J"], np.inf), "it": d["iterations"],
@@ -67,7 +83,9 @@ def main() -> None:
          f"Command: `python benchmarks/local_minima.py {' '.join(sys.argv[1:])}`",
          f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC, {a.jobs} worker processes.",
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
-         f"Problem `{a.problem}`, {a.n} initial states (seed {a.seed}) on [0, T], the solver's defaults otherwise. "
+         f"Problem `{a.problem}`, " + (f"{a.n} initial states (seed {a.seed}) on [0, T]" if states is None else
+                                      f"the {a.n} initial states and start times of the rows of the --states-from file")
+         + ", the solver's defaults otherwise. "
          f"Reference: the lowest J of all the ways below, per state; a local minimum: J above it by more than "
          f"{a.tol:g} relative. CPU: process time of all processes (workers included, gains not computed) per "
          "state; a re-run resumes the files, so its CPU column is only that of what it solved.", "",
