@@ -13,8 +13,9 @@ import argparse
 import hashlib
 import json
 import os
-import shutil
 import sys
+
+import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -28,6 +29,17 @@ def sha256(path: str) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def _relative(obj, run: str):
+    """``obj`` with every string that starts with the folder ``run`` rewritten as RUN/..."""
+    if isinstance(obj, dict):
+        return {k: _relative(v, run) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_relative(v, run) for v in obj)
+    if isinstance(obj, str) and (obj == run or obj.startswith(run + os.sep)):
+        return "RUN" + obj[len(run):]
+    return obj
 
 
 def main() -> None:
@@ -45,7 +57,14 @@ def main() -> None:
     pi = Policy.load(a.policy)  # a loadable policy, or an error before anything is copied
     os.makedirs(MODELS, exist_ok=True)
     dst = os.path.join(MODELS, a.name + ".pt")
-    shutil.copyfile(a.policy, dst)
+    # the checkpoint's training history names its data files: written relative to the run
+    # folder (RUN/adaptive/final.pt -> RUN), so that no path of the training machine ships
+    run = os.path.dirname(os.path.dirname(os.path.abspath(a.policy)))
+    ck = torch.load(a.policy, map_location="cpu", weights_only=True)
+    ck["history"] = _relative(ck.get("history"), run)
+    tmp_pt = dst + ".tmp"
+    torch.save(ck, tmp_pt)
+    os.replace(tmp_pt, dst)
     entry = {"file": a.name + ".pt", "sha256": sha256(dst), "command": a.command, "problem": pi.problem_desc,
              "versions": getattr(pi, "versions", None), "note": a.note}
     if a.fit_json:
