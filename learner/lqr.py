@@ -116,7 +116,7 @@ def gain_table(problem, tol: float = 1e-4, start: int = 17, max_points: int = 40
     than ``tol`` x max |K| is halved, until none is or there are ``max_points`` knots: the gain
     of a large terminal weight has a boundary layer before T (the cart-pole's is thousands of
     times shorter than T).  The cubic's error falls like the fourth power of the spacing
-    against the second for linear interpolation: the spring chain's table (n = 8) needs 33
+    against the second for linear interpolation: the spring chain's table (n = 8) needs 61
     knots at tol 1e-4 against 464 for linear interpolation.  ``slopes=False``: the table for
     linear interpolation instead (dK None; the form of checkpoints written before, kept for
     comparisons).  Used by :class:`learner.policy.Policy`'s ``"lqr-residual"`` head."""
