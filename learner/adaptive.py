@@ -59,9 +59,8 @@ class AdaptiveConfig:
         default).  Later rounds solve without them.  A solve that lands in a local minimum
         teaches the policy the wrong control around its state, and supervised learning cannot
         tell: on the spring chain 17 of 500 round-0 solves were local minima 1-34 % above the
-        best of 4 restarts, and 2 restarts found 14 of them; in rounds 1 and 2 (tails from the
-        closed loops' states) restarts changed no cost by more than 1e-4
-        (benchmarks/results/fit_spring_chain.md).
+        best of 4 restarts, and 2 restarts found 14 of them; the tails of round 1 (from the
+        closed loops' states) had none (benchmarks/results/fit_spring_chain.md).
     reach_box: a reached state is solved from only if every component lies within the initial-
         state box widened by this many half-widths on each side (a zero-width component, such as
         the quadrotor's angular rates, counts as width 1) (10: 11 times the box, wide
@@ -270,9 +269,9 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
             log(f"round {k}: no closed loop left to continue from; round skipped (round {k - 1}'s policy kept)")
             continue
         tic = time.perf_counter()
-        generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=options0 if k == 0 else options,
-                 seed=cfg.seed,
-                 quiet=quiet, round=k, origin=origin, gains=cfg.gains())
+        generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs,
+                 options=options0 if k == 0 else options, seed=cfg.seed, quiet=quiet, round=k, origin=origin,
+                 gains=cfg.gains())
         gen_time = time.perf_counter() - tic
         parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)
                  if not meta["timings"].get(f"round{j}", {}).get("skipped")]

@@ -173,13 +173,13 @@ def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: fl
     mode = policy.squash if policy.bounded else None
     act, depth = policy.activation, policy.depth
     head = getattr(policy, "head", "plain")
-    nH = len(_head_constants(policy))
-    nP = len(policy.fused_params())
+    nH = 0 if head == "plain" else 4 + (policy.lqr_dK is not None)  # len(_head_constants(policy))
     key = ((kind, problem.key(), meth, act, depth, mode, fast, head, nH)
            + ((rtol, atol, norm) if kind == "step" else ()))
     fn = _COMPILED.get(key)
     if fn is not None:
         return fn
+    nP = len(policy.fused_params())
     tab, n = TABLEAUS[meth], problem.n
 
     def make(fast_tanh: bool):
