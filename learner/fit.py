@@ -70,8 +70,8 @@ class FitConfig:
     every SL stage; the rounds' data then store feedback gains (None: 1 without control bounds,
     0 with them).  restarts: extra solves of round 0's problems from perturbed guesses, the
     lowest cost kept (:class:`~learner.adaptive.AdaptiveConfig`): they remove most local minima
-    from the data (spring chain: 14 of the 17 in 500 round-0 solves at 2 restarts, round 0's
-    solves about 3x dearer), but no gain of the policies was measurable beside the run-to-run
+    from the data (spring chain: 14 of the 17 in 500 round-0 solves at 2 restarts, each solve
+    2.75x dearer; benchmarks/results/local_minima.md), but no gain of the policies was measurable beside the run-to-run
     spread of fine-tuning (benchmarks/results/fit_spring_chain.md), so the default is none.
     """
 

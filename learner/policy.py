@@ -403,11 +403,19 @@ class Policy(nn.Module):
         depth, mode = self.depth, self.squash if self.bounded else None
         if self.head == "plain":
             return lambda t, x: fused_apply(P, t, x, act, depth, mode)
-        dtype = P[0].dtype
-        H = [self.x_target.to(dtype), self.lqr_t.to(dtype), self.lqr_K.to(dtype), self.u_d.to(dtype),
-             None if self.lqr_dK is None else self.lqr_dK.to(dtype)]
+        H = self.head_constants(P[0].dtype)
         knots = self.lqr_t.tolist()
         return lambda t, x: fused_lqr_apply(P, H, t, x, act, depth, mode, knots)
+
+    def head_constants(self, dtype: torch.dtype | None = None) -> tuple:
+        """The LQR-residual head's constants (x_target (n,), lqr_t (G,), lqr_K (G, m, n), u_d (m,)
+        and, for a cubic table, lqr_dK (G, m, n)) in ``dtype`` (default: the parameters'): the
+        ``H`` of :func:`fused_lqr_apply`; () for the plain head."""
+        if self.head == "plain":
+            return ()
+        dtype = dtype or next(self.parameters()).dtype
+        H = [self.x_target, self.lqr_t, self.lqr_K, self.u_d] + ([self.lqr_dK] if self.lqr_dK is not None else [])
+        return tuple(h.to(dtype) for h in H)
 
     # ------------------------------------------------------------------ persistence
     def config(self) -> dict[str, Any]:
@@ -523,20 +531,22 @@ def interp_gain(tk: torch.Tensor, K: torch.Tensor, t, knots: "list[float] | None
         s = min(max((float(t) - ks[i]) / h, 0.0), 1.0)
         if dK is None:
             return K[i] * (1.0 - s) + K[i + 1] * s
-        s2, s3 = s * s, s * s * s
-        return ((2 * s3 - 3 * s2 + 1) * K[i] + (s3 - 2 * s2 + s) * h * dK[i] + (3 * s2 - 2 * s3) * K[i + 1]
-                + (s3 - s2) * h * dK[i + 1])
+        return _hermite_mix(s, h, K[i], K[i + 1], dK[i], dK[i + 1])
     t = t.reshape(-1).to(tk.dtype)
     i = (t.unsqueeze(-1) >= tk[1:-1]).sum(-1)
     t0, t1 = tk[i], tk[i + 1]
     s = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0).reshape(-1, 1, 1).to(K.dtype)
     if dK is None:
         return K[i] * (1.0 - s) + K[i + 1] * s
-    h = (t1 - t0).reshape(-1, 1, 1).to(K.dtype)
+    return _hermite_mix(s, (t1 - t0).reshape(-1, 1, 1).to(K.dtype), K[i], K[i + 1], dK[i], dK[i + 1])
+
+
+def _hermite_mix(s, h, K0, K1, dK0, dK1):
+    """The cubic Hermite interpolant at the fraction s of an interval of length h [s] between
+    values K0, K1 and slopes dK0, dK1 (floats or tensors that broadcast)."""
     s2 = s * s
     s3 = s2 * s
-    return ((2 * s3 - 3 * s2 + 1) * K[i] + (s3 - 2 * s2 + s) * h * dK[i] + (3 * s2 - 2 * s3) * K[i + 1]
-            + (s3 - s2) * h * dK[i + 1])
+    return (2 * s3 - 3 * s2 + 1) * K0 + (s3 - 2 * s2 + s) * h * dK0 + (3 * s2 - 2 * s3) * K1 + (s3 - s2) * h * dK1
 
 
 def _act_grad(name: str, z: torch.Tensor, h: torch.Tensor) -> torch.Tensor:

@@ -165,7 +165,7 @@ def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: fl
     fL: the problem's (f, L) as a traced graph (:func:`_traced_dynamics`).
 
     float32 graphs use :func:`learner.policy.rational_tanh` (fuses with its neighbours).  For the
-    LQR-residual head P ends with the head's constants (:func:`_head_constants`) and the policy is
+    LQR-residual head P ends with the head's constants (:meth:`Policy.head_constants`) and the policy is
     :func:`learner.policy.fused_lqr_apply` (library tanh: its anchor's tangents use tanh's slope)."""
     from .policy import fused_apply, fused_lqr_apply
 
@@ -173,7 +173,7 @@ def _compiled(problem, meth: str, policy, kind: str, rtol: float = 0.0, atol: fl
     mode = policy.squash if policy.bounded else None
     act, depth = policy.activation, policy.depth
     head = getattr(policy, "head", "plain")
-    nH = 0 if head == "plain" else 4 + (policy.lqr_dK is not None)  # len(_head_constants(policy))
+    nH = 0 if head == "plain" else 4 + (policy.lqr_dK is not None)  # len(policy.head_constants())
     key = ((kind, problem.key(), meth, act, depth, mode, fast, head, nH)
            + ((rtol, atol, norm) if kind == "step" else ()))
     fn = _COMPILED.get(key)
@@ -240,16 +240,6 @@ def _traced_dynamics(problem, B: int, dtype: torch.dtype, device: torch.device):
             gm = fL
         _TRACED[key] = gm
     return gm
-
-
-def _head_constants(policy) -> tuple:
-    """The LQR-residual head's constant tensors [x_target, lqr_t, lqr_K, u_d(, lqr_dK)] in the
-    policy's dtype (the ``H`` of :func:`learner.policy.fused_lqr_apply`); () for the plain head."""
-    if getattr(policy, "head", "plain") == "plain":
-        return ()
-    dt = next(policy.parameters()).dtype
-    H = [policy.x_target, policy.lqr_t, policy.lqr_K, policy.u_d] + ([policy.lqr_dK] if policy.lqr_dK is not None else [])
-    return tuple(h.to(dt) for h in H)
 
 
 def compiled_available(policy, problem) -> bool:
@@ -398,7 +388,7 @@ def _compiled_trial(tab: Tableau, meth: str, policy, problem, x0: torch.Tensor, 
     """The compiled whole RK trial and right-hand side on the policy's folded parameters (taken
     once per rollout, differentiably), with t and h passed as 0-d tensors so that the step
     size never causes a recompilation."""
-    P = tuple(policy.fused_params()) + _head_constants(policy)
+    P = tuple(policy.fused_params()) + policy.head_constants()
     fL = _traced_dynamics(problem, x0.shape[0], x0.dtype, x0.device)
     cstep = _compiled(problem, meth, policy, "step" if adaptive else "fixed", rtol, atol, norm)
     crhs = _compiled(problem, meth, policy, "rhs")
