@@ -13,6 +13,19 @@ def load() -> str:
         return "?"
 
 
+def machine(load_line: str) -> str:
+    """How loaded the 2-core machine was, from an ``uptime`` line: "the 2-core machine, otherwise
+    idle (load average 0.98)" below a 1-minute load average of 1.5, else "the shared 2-core
+    machine, under load from other processes (load average 8.7)"."""
+    try:
+        avg = float(load_line.split("load average:")[1].split(",")[0])
+    except (IndexError, ValueError):
+        return "the 2-core machine (load not known)"
+    if avg < 1.5:
+        return f"the 2-core machine, otherwise idle (load average {avg:.2f})"
+    return f"the shared 2-core machine, under load from other processes (load average {avg:.2f})"
+
+
 def emit(text: str, out: str | None) -> None:
     """Print a report and, if ``out`` is given, write it there (creating its folder)."""
     print(text)

@@ -40,6 +40,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+from benchmarks._report import load, machine  # noqa: E402
 
 PROBLEMS = {  # tag -> (CLI problem arguments, label)
     "sat": (["--problem", "sat"], "satellite"),
@@ -55,6 +56,10 @@ VARIANTS = {  # name -> (extra pretrain arguments, epochs factor)
     "gain 0.01": (["--gain-weight", "0.01"], 1.0),
     "lqr-residual": (["--head", "lqr-residual"], 1.0),
     "lqr-residual + gain 1": (["--head", "lqr-residual", "--gain-weight", "1"], 1.0),
+    "lqr-residual, 4x epochs": (["--head", "lqr-residual"], 4.0),
+    "lqr-residual + gain 1, 2x epochs": (["--head", "lqr-residual", "--gain-weight", "1"], 2.0),
+    "lqr-residual + gain 1, 3x epochs": (["--head", "lqr-residual", "--gain-weight", "1"], 3.0),
+    "lqr-residual + gain 1, 4x epochs": (["--head", "lqr-residual", "--gain-weight", "1"], 4.0),
     "plain, equal CPU": ([], None),  # epochs x --equal-cpu-factor
 }
 
@@ -125,6 +130,32 @@ class Runner:
         return rec
 
 
+def _copy_test_set(src: str, dst: str, pargs: list[str], n_test: int, restarts: int) -> dict:
+    """Copy a test set solved elsewhere (e.g. by ``oclearn fit``) to ``dst`` after checking that it
+    holds this problem's ``n_test`` states of seed 12345, all solved, with >= ``restarts``
+    restarts; the step record for the state file."""
+    import shutil
+
+    from factory.dataset import read_dataset, read_problem
+    from factory.problems import get_problem
+
+    want = get_problem(pargs[1], **({"domain": pargs[3], "T": float(pargs[5])} if len(pargs) > 2 else {}))
+    got = read_problem(src)
+    d = read_dataset(src, fields=["x0", "status"])
+    x0 = want.sample_x0(n_test, 12345)
+    solver = d["attrs"].get("solver") or {}
+    if not np.all(d["status"] == 0):
+        raise SystemExit(f"--test-from {src}: not every state solved")
+    if got.describe() != want.describe() or d["x0"].shape != x0.shape or not np.allclose(d["x0"], x0, rtol=0, atol=1e-12):
+        raise SystemExit(f"--test-from {src}: not the {n_test} states of seed 12345 of this problem")
+    if int(solver.get("restarts", 0)) < restarts:
+        raise SystemExit(f"--test-from {src}: solved with {solver.get('restarts', 0)} restarts, --restarts asks {restarts}")
+    shutil.copyfile(src, dst)
+    return {"cmd": "copied from RUN/" + os.path.basename(src) + " (--test-from)",
+            "cpu": 0.0, "wall": 0.0, "copied_from": f"RUN/{os.path.basename(src)}",
+            "restarts": int(solver.get("restarts", 0))}
+
+
 def _gain_cpu(state: dict, n: int) -> float | None:
     """CPU [s] of the gains of the n-trajectory set: with-gains minus plain generation; None when
     negative (the with-gains run's worker CPU was not collected)."""
@@ -168,7 +199,9 @@ def _fmt(v, digits=4) -> str:
     if isinstance(v, float) and not np.isfinite(v):
         return "inf"
     if isinstance(v, float):
-        return f"{v:.4f}" if digits == 4 and abs(v) < 100 else f"{v:.{digits}g}"
+        if digits == 4 and abs(v) < 100:  # ratios near 1: five decimals, so that 1e-5 shows
+            return f"{v:.5f}" if abs(v) < 1.1 else f"{v:.4f}"
+        return f"{v:.{digits}g}"
     return str(v)
 
 
@@ -187,6 +220,9 @@ def main() -> None:
     ap.add_argument("--ft-iters", type=int, default=100)
     ap.add_argument("--ft-batch", type=int, default=512)
     ap.add_argument("--baselines", default="lqr", help="baselines evaluated once ('' for none)")
+    ap.add_argument("--heading", default=None, help="the report section's heading [the problem's label]")
+    ap.add_argument("--test-from", default=None,
+                    help="use this already solved test set (same states, e.g. an oclearn fit run's RUN/test.h5)")
     ap.add_argument("--run-dir", default=os.path.join("benchmarks", "runs", "beyond"))
     ap.add_argument("--out", default=None, help="Markdown report (appended to if --append)")
     ap.add_argument("--append", action="store_true", help="append this problem's section to --out")
@@ -198,11 +234,14 @@ def main() -> None:
     missing = []
     rel = lambda *p: os.path.relpath(os.path.join(R.dir, *p), ROOT)  # noqa: E731
     os.makedirs(os.path.join(R.dir, "pol"), exist_ok=True)
-    load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load0 = load()
     cpu_start = _children_cpu() + _self_cpu()
 
     # ---- data
     test = rel("test.h5")
+    if a.test_from and "data test" not in R.state and not a.report_only:
+        R.state["data test"] = _copy_test_set(a.test_from, os.path.join(ROOT, test), pargs, a.n_test, a.restarts)
+        R.save()
     R.cli("data test", ["ocfactory", "-q", "generate", *pargs, "--n", str(a.n_test), "--seed", "12345",
                         "--restarts", str(a.restarts), "--jobs", "1", "--out", test])
     for n in a.n:
@@ -254,9 +293,9 @@ def main() -> None:
             for stage, path, cpu, ep_ in stages:
                 key = os.path.splitext(os.path.basename(path))[0]
                 rep = rel("eval_" + key)
-                if a.report_only and (f"eval {key}" not in R.state or (a.n_sweep and f"sweep {key}" not in R.state)):
+                if a.report_only and f"eval {key}" not in R.state:
                     missing.append(f"n = {n} {v} {stage}")
-                    continue
+                    continue  # (a row whose sweep alone is missing is shown, its sweep "not run")
                 ev = R.cli(f"eval {key}", ["oclearn", "-q", "evaluate", "--policy", path, "--label", "policy",
                                           "--data", test, "--baselines", "", "--out", rep])
                 st = _stats(os.path.join(ROOT, rep, "report.json"), "policy")
@@ -270,27 +309,27 @@ def main() -> None:
 
     # ---- report
     cpu_total = sum(r["cpu"] for r in R.state.values())
-    load1 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load1 = load()
     shown, skip = [], False
     for x in sys.argv[1:]:  # the command that runs the steps (not how this report was rendered)
         if skip:
             skip = False
-        elif x in ("--out", "--append", "--report-only"):
-            skip = x == "--out"
+        elif x in ("--out", "--append", "--report-only", "--heading"):
+            skip = x in ("--out", "--heading")
         else:
             shown.append(x)
     argv = " ".join(shlex.quote(x) for x in shown)
-    L = [f"## {plabel} (`{' '.join(pargs)}`)", "",
+    L = [f"## {a.heading or plabel} (`{' '.join(pargs)}`)", "",
          f"Command: `python benchmarks/beyond_paper.py {argv}`"
          + (" (this table rendered from its finished steps with `--report-only`)" if a.report_only else ""),
-         f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC; machine: the shared 2-core machine "
-         f"under load ({platform.machine()}; every step one process, one thread).",
+         f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC; machine: {machine(load0)} at the start of "
+         f"this invocation ({platform.machine()}; every step one process, one thread).",
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
          f"Test set: {a.n_test} fresh states (seed 12345) solved with `--restarts {a.restarts}`, shared by all rows. "
          f"Training sets: seed 0, n = {', '.join(map(str, a.n))} trajectories, with `--gains`; every variant "
          f"trains on the same file (the plain loss ignores the gains). SL epochs: {epochs} "
          f"({'--epochs' if a.epochs else 'the problem' + chr(39) + 's default'}) "
-         f"or x{a.equal_cpu_factor:g} for the equal-CPU row. "
+         f"or the variant's multiple of it (x{a.equal_cpu_factor:g} for the equal-CPU row). "
          f"Cost ratios: `oclearn evaluate` (DOP853, rtol = atol = 1e-10). "
          + (f"Divergence: {a.n_sweep} further fresh states (seed 54321), closed loops at rtol = atol = 1e-7, "
             f"count of costs > 10x the median or inf (no reference needed)." if a.n_sweep else
@@ -302,7 +341,10 @@ def main() -> None:
                         "not captured: the with-gains run counted less CPU than the plain one, i.e. its "
                         "workers' CPU was lost; benchmarks/results/gains.md has the gains' cost)")
                      for n in a.n)
-         + f"; test set: {R.state['data test']['cpu']:.1f}.", "",
+         + (f"; test set: {R.state['data test']['cpu']:.1f}." if "copied_from" not in R.state["data test"] else
+            f"; test set: copied from `{R.state['data test']['copied_from']}` (`--test-from`: the same states, "
+            f"seed 12345, solved with {R.state['data test']['restarts']} restarts by another command; its CPU "
+            "is not in this section)."), "",
          "CPU [s]: the training command (`oclearn pretrain`, plus `oclearn finetune` where fine-tuned), "
          "start-up included; \"+ gains\" adds the gains' share of the data generation for the rows that use them.",
          "",
@@ -311,12 +353,13 @@ def main() -> None:
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         st, sw = r["stats"], r["sweep"]
+        nosweep = "not run" if a.n_sweep else "-"
         with_gains = f"{r['cpu'] + r['gain_cpu']:.1f}" if r["gain_cpu"] is not None else "n/a"
         L.append(f"| {r['n']} | {r['variant']} | {r['stage']} | {r['epochs']} | {r['cpu']:.1f} | "
                  f"{with_gains} | {_fmt(st['mean'])} | {_fmt(st['max'])} | {_fmt(st['median'])} | "
                  f"{st['n_inf']} | {st['n_ref_not_optimal']} | "
-                 f"{'-' if sw is None else str(sw['diverged']) + ' / ' + str(a.n_sweep)} | "
-                 f"{'-' if sw is None else _fmt(sw['max_over_median'], 3)} |")
+                 f"{nosweep if sw is None else str(sw['diverged']) + ' / ' + str(a.n_sweep)} | "
+                 f"{nosweep if sw is None else _fmt(sw['max_over_median'], 3)} |")
     for b, st, cpu in base_rows:
         L.append(f"| - | baseline {b} | - | - | - | - | {_fmt(st['mean'])} | {_fmt(st['max'])} | "
                  f"{_fmt(st['median'])} | {st['n_inf']} | {st['n_ref_not_optimal']} | - | - |")

@@ -43,6 +43,8 @@ import time
 
 import torch
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks._report import load, machine  # noqa: E402
 from factory.problems import get_problem
 from learner import Policy
 from learner.rollout import closed_loop_rhs, compile_seconds, rollout
@@ -182,11 +184,6 @@ IMPLS = {"torchdiffeq": run_torchdiffeq, "ours": run_ours, "ours-compiled": lamb
          "torchdiffeq-fused-rhs": lambda *a: run_torchdiffeq(*a, fused=True), "torchode": run_torchode}
 
 
-def load() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return "?"
 
 
 def graphs() -> int:
@@ -291,8 +288,8 @@ def report(a, runs: list[dict]) -> str:
         + [("problem", a.problem)] * (a.problem != "quad") + [("policy", a.policy)] * bool(a.policy)
         + [("impls", a.impls)] * (a.impls != "torchdiffeq,ours,ours-compiled"))
     lines = ["# Rollout speed: seconds per fine-tuning iteration (forward + backward)", "",
-             f"Command: `{cmd}` ({datetime.date.today().isoformat()}), on the shared 2-core machine, under load "
-             "from other processes.", "",
+             f"Command: `{cmd}` ({datetime.date.today().isoformat()}), on "
+             f"{machine(runs[0].get('load_before', '?') if runs else '?')} when the first thread count started.", "",
              (f"Quadrotor large, T = {a.T or 16.0:g}" if a.problem == "quad" else f"`{a.problem}`")
              + f", batch {a.batch}, RK23 / bosh3, rtol = {a.rtol:g}, atol = {a.atol:g}, "
              f"float32, CPU ({platform.processor() or platform.machine()}, torch {torch.__version__}), "
