@@ -139,7 +139,9 @@ def _copy_test_set(src: str, dst: str, pargs: list[str], n_test: int, restarts: 
     from factory.dataset import read_dataset, read_problem
     from factory.problems import get_problem
 
-    want = get_problem(pargs[1], **({"domain": pargs[3], "T": float(pargs[5])} if len(pargs) > 2 else {}))
+    opts = dict(zip(pargs[::2], pargs[1::2]))  # {"--problem": "quad", "--domain": "large", "--T": "16"}
+    want = get_problem(opts["--problem"], **({"domain": opts["--domain"]} if "--domain" in opts else {}),
+                       **({"T": float(opts["--T"])} if "--T" in opts else {}))
     got = read_problem(src)
     d = read_dataset(src, fields=["x0", "status"])
     x0 = want.sample_x0(n_test, 12345)
