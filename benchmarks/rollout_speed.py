@@ -184,8 +184,6 @@ IMPLS = {"torchdiffeq": run_torchdiffeq, "ours": run_ours, "ours-compiled": lamb
          "torchdiffeq-fused-rhs": lambda *a: run_torchdiffeq(*a, fused=True), "torchode": run_torchode}
 
 
-
-
 def graphs() -> int:
     """Frames dynamo has compiled in this process so far (first compilations and recompilations)."""
     from torch._dynamo.utils import counters
