@@ -477,6 +477,12 @@ def finetune(
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
     compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
     margin: Optional[float] = _DO_OPTS["margin"],
+    anchors: Optional[str] = typer.Option(None, "--anchors", help="trajectory file whose t0 = 0 rows' optima "
+                                          "anchor a regret term (e.g. the pre-training data)"),
+    anchor_batch: Optional[int] = typer.Option(None, "--anchor-batch", help="anchor states per iteration [128]"),
+    anchor_weight: Optional[float] = typer.Option(None, "--anchor-weight", help="weight of the anchors' term [2]"),
+    anchor_tail: Optional[float] = typer.Option(None, "--anchor-tail",
+                                                help="worst fraction of the anchors' log regrets averaged [0.1]"),
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
     progress: bool = _PROGRESS,
 ):
@@ -490,7 +496,9 @@ def finetune(
     cfg = FinetuneConfig.for_problem(prob, iters=iters, batch=batch, lr=lr,
                                      lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
-                                     dtype=dtype, device=device, compile=compile, loss=loss, margin=margin)
+                                     dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
+                                     anchors=anchors, anchor_batch=anchor_batch, anchor_weight=anchor_weight,
+                                     anchor_tail=anchor_tail)
     _finetune(pi, out, cfg, problem=prob, resume=resume, progress=progress, log=typer.echo)
 
 
@@ -624,14 +632,17 @@ def fit(
     domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
     T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
     out: str = typer.Option(..., "--out", help="directory of the run (resumable)"),
-    n: Optional[int] = typer.Option(None, "--n", help="initial states of the adaptive rounds"),
+    n: Optional[int] = typer.Option(None, "--n", help="initial states of the rounds [the recipe's: 1000 / 500]"),
     jobs: Optional[int] = typer.Option(None, "--jobs", help="factory worker processes"),
     seed: Optional[int] = typer.Option(None, "--seed"),
-    grid: Optional[str] = typer.Option(None, "--grid", help="rounds' time grid [0, 5T/8, 7T/8, T]"),
-    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [the problem's]"),
+    grid: Optional[str] = typer.Option(None, "--grid", help="rounds' time grid [uniform: 0,T; adaptive: "
+                                       "0,5T/8,7T/8,T]"),
+    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [uniform: 300; adaptive: the problem's]"),
     later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
-    polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs", help="SL epochs on all the data (0: none)"),
-    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations (0: none)"),
+    polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs", help="SL epochs on all the data (0: none) "
+                                                "[the recipe's: 0 / 200]"),
+    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations (0: none) "
+                                                 "[the recipe's: 80 / 120]"),
     finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
     finetune_lr: Optional[float] = typer.Option(None, "--finetune-lr", help="fine-tuning lr, cosine down to 1e-5 [3e-4]"),
     n_test: Optional[int] = typer.Option(None, "--n-test", help="fresh test states, solved with restarts"),
@@ -642,7 +653,12 @@ def fit(
     gain_weight: Optional[float] = typer.Option(None, "--gain-weight", help="SL gain-loss weight; the data then "
                                                 "store feedback gains [1 without control bounds, 0 with]"),
     restarts: Optional[int] = typer.Option(None, "--restarts", help="extra solves of round 0's problems from "
-                                           "perturbed guesses, the lowest cost kept [0]"),
+                                           "perturbed guesses, the lowest cost kept [the recipe's: 1 / 0]"),
+    anchors: Optional[bool] = typer.Option(None, "--anchors/--no-anchors", help="fine-tune with a regret term on "
+                                           "the worst of round 0's initial states (their optima known) [the recipe's]"),
+    recipe: Optional[str] = typer.Option(None, "--recipe", help="uniform (one round with gains, restarts, anchored "
+                                         "fine-tuning) | adaptive (IVP rounds, polish) [uniform without control "
+                                         "bounds, adaptive with]"),
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
@@ -652,7 +668,7 @@ def fit(
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
                              finetune_batch=finetune_batch, finetune_lr=finetune_lr, n_test=n_test, test_seed=test_seed,
                              test_restarts=test_restarts, n_sweep=n_sweep, head=head, gain_weight=gain_weight,
-                             restarts=restarts, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
+                             restarts=restarts, anchors=anchors, recipe=recipe, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
     prob = make_problem(problem, domain, T)
     cfg.adaptive_config(prob)  # every stage's settings checked before any work
     _fit(prob, out, cfg, log=typer.echo)

@@ -20,8 +20,9 @@ Rows (where the paper has them; ``--rows`` picks some by id):
                 and its fine-tuning (100 / 1000 iterations)
     do          direct policy optimisation from a random policy (the paper's settings; fewer
                 iterations for the quadrotor unless --do-iters, stated in the table)
-    ours        ``oclearn fit`` at the project's defaults (adaptive rounds, polish, log-J
-                fine-tuning), evaluated on the same test set
+    ours        ``oclearn fit`` at the project's defaults (its uniform recipe for these
+                problems without control bounds: gain data with restarts, the LQR-residual
+                head, anchored log-J fine-tuning), evaluated on the same test set
     ppo         (satellite, needs stable-baselines3) PPO, control hold 0.1 s, --ppo-timesteps
     zero, lqr   the baselines u = u_d and u = u_d - K(t) x
 

@@ -54,6 +54,9 @@ class AdaptiveConfig:
         pass brings the fit error down (benchmarks/results/adaptive_vs_uniform_large.md
         compares the policies before and after it).
     finetune: fine-tuning of the final policy (None: no fine-tuning).
+    anchor_round0: fine-tune with round 0's data (``DIR/data_round0.h5``: its initial states and
+        their optima) as the anchors of :class:`~learner.config.DOConfig` (a regret term on the
+        worst of them), unless ``finetune.anchors`` names a file itself.
     restarts: extra solves of round 0's problems from perturbed guesses, the lowest cost kept
         (the solver's ``restarts``; None: the ``options`` passed to :func:`adaptive`, 0 by
         default).  Later rounds solve without them.  A solve that lands in a local minimum
@@ -82,6 +85,7 @@ class AdaptiveConfig:
     finetune: FinetuneConfig | None = None
     reach_box: float = 10.0
     restarts: int | None = None
+    anchor_round0: bool = False
 
     def gains(self) -> bool:
         """Whether the rounds' data store feedback gains (``ocfactory generate --gains``): when
@@ -121,7 +125,8 @@ def _settings(problem, cfg: AdaptiveConfig) -> dict:
             "points": cfg.points, "sl": to_dict(cfg.sl), "later_epochs": cfg.later_epochs,
             "polish": to_dict(cfg.polish) if cfg.polish else None,
             "finetune": to_dict(cfg.finetune) if cfg.finetune else None,
-            **({"restarts": cfg.restarts} if cfg.restarts is not None else {})}
+            **({"restarts": cfg.restarts} if cfg.restarts is not None else {}),
+            **({"anchor_round0": True} if cfg.anchor_round0 else {})}
 
 
 _POST = ("polish", "finetune")  # stages after the rounds, in order; each works on the one before
@@ -311,6 +316,8 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
                 pretrain(merged, out, stage_cfg, resume=resume, init=current, log=None if quiet else log,
                          progress=not quiet)
             else:
+                if cfg.anchor_round0 and stage_cfg.anchors is None:
+                    stage_cfg = replace(stage_cfg, anchors=os.path.join(out_dir, "data_round0.h5"))
                 finetune(current, out, stage_cfg, problem=prob, resume=resume, log=None if quiet else log,
                          progress=not quiet)
             meta["timings"][stage] = {"seconds": time.perf_counter() - tic, "done": True}

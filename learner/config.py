@@ -10,6 +10,7 @@ decayed x0.5 every 500 epochs; SL batch 1024 (satellite) / 4096 (quadrotor); SL 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
@@ -204,6 +205,10 @@ class DOConfig:
     dtype: str = "float32"
     threads: int | None = 1
     loss: str = "mean"
+    anchors: str | None = None
+    anchor_batch: int = 128
+    anchor_weight: float = 2.0
+    anchor_tail: float = 0.1
 
     def use_compile(self) -> bool | None:
         """The ``compile`` argument of the training rollouts: False when ``compile`` is None and
@@ -245,6 +250,11 @@ class DOConfig:
         _int(prefix + "max_steps", self.max_steps, 1)
         _int(prefix + "seed", self.seed, 0)
         _choice(prefix + "loss", self.loss, LOSSES)
+        if self.anchors is not None and not isinstance(self.anchors, (str, os.PathLike)):
+            _fail(prefix + "anchors", "must be a path", self.anchors)
+        _int(prefix + "anchor_batch", self.anchor_batch, 1)
+        _num(prefix + "anchor_weight", self.anchor_weight, lo_open=False)
+        _num(prefix + "anchor_tail", self.anchor_tail, hi=1.0)
         if self.compile is not None and not isinstance(self.compile, bool):
             _fail(prefix + "compile", "must be True or False", self.compile)
         self.net.validate(prefix)

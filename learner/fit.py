@@ -2,9 +2,13 @@
 
 The recipe behind the README's best results, as one resumable job (``fit``):
 
-1. IVP-enhanced adaptive sampling (:func:`learner.adaptive.adaptive`): ``n`` initial states,
-   rounds on a time grid (default: the paper's quadrotor proportions 0 < 5T/8 < 7T/8 < T),
-   then a polish on all the data and fine-tuning with the log-J loss and a cosine decay.
+1. Data and training (:func:`learner.adaptive.adaptive`), by one of two recipes
+   (:data:`RECIPES`): "uniform" (the default without control bounds) solves 1000 uniform
+   initial states with one restart each and feedback gains, pre-trains the LQR-residual head
+   with the gain loss and fine-tunes with the log-J loss plus a regret term on the worst of
+   those states (anchors); "adaptive" (the default with bounds) runs IVP-enhanced rounds on a
+   time grid (the paper's quadrotor proportions 0 < 5T/8 < 7T/8 < T), a polish on all the data
+   and plain log-J fine-tuning.  Both decay the fine-tuning lr on a cosine.
 2. A fresh test set of ``n_test`` states (seed ``test_seed``) solved with ``test_restarts``
    restarts, so the reference optima are the best found, at a number of intervals N where J is
    converged: N is doubled from the problem's default (at most ``max_doublings`` times) until J
@@ -52,14 +56,30 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+#: The two recipes of ``oclearn fit`` and the defaults each gives the settings left at None.
+#: "uniform": one round of uniform initial states whose data store feedback gains (the gain loss
+#: teaches the network the feedback off the optimal paths, so no IVP rounds are needed), one
+#: restart per solve (the anchors' optima must be the best ones), fine-tuning anchored on them.
+#: "adaptive": the IVP-enhanced rounds, a polish on all the data, plain fine-tuning.
+RECIPES = {
+    "uniform": {"n": 1000, "grid": None, "epochs": 300, "polish_epochs": 0, "finetune_iters": 80,
+                "restarts": 1, "anchors": True},
+    "adaptive": {"n": 500, "grid": None, "epochs": None, "polish_epochs": 200, "finetune_iters": 120,
+                 "restarts": 0, "anchors": False},
+}
+
+
 @dataclass
 class FitConfig:
-    """Every setting of ``oclearn fit`` (None: the problem's own default).
+    """Every setting of ``oclearn fit`` (None: the recipe's or the problem's own default).
 
-    n: initial states of the adaptive rounds.  grid: the rounds' time grid (None: 0, 5T/8,
-    7T/8, T).  epochs / later_epochs: SL epochs of round 0 / of later rounds (None: the
-    problem's SL default / 30 % of it).  polish_epochs: SL epochs on all the data after the
-    rounds (lr 1e-3 halved every quarter).  finetune_iters, finetune_batch, finetune_lr,
+    recipe: "uniform" or "adaptive" (None: "uniform" when the SL stages use the gain loss, i.e. by
+    default for a problem without control bounds, else "adaptive"; :data:`RECIPES` holds what
+    each sets).  n: initial states of the rounds.  grid: the rounds' time grid (None: (0, T) for
+    "uniform", (0, 5T/8, 7T/8, T) for "adaptive").  epochs / later_epochs: SL epochs of round 0 / of
+    later rounds (None: the recipe's, or the problem's SL default / 30 % of it).  polish_epochs:
+    SL epochs on all the data after the rounds (lr 1e-3 halved every quarter).  finetune_iters,
+    finetune_batch, finetune_lr,
     finetune_lr_final: fine-tuning (log-J loss, cosine decay from lr to lr_final).  n_test,
     test_seed, test_restarts: the test set and the restarts of its reference solves.  ref_rtol,
     max_doublings: the convergence in N asked of the test references.  n_sweep, sweep_seed,
@@ -71,16 +91,18 @@ class FitConfig:
     0 with them).  restarts: extra solves of round 0's problems from perturbed guesses, the
     lowest cost kept (:class:`~learner.adaptive.AdaptiveConfig`): they remove most local minima
     from the data (spring chain: 14 of the 17 in 500 round-0 solves at 2 restarts, each solve
-    2.75x dearer; benchmarks/results/local_minima.md), but no gain of the policies was measurable beside the run-to-run
-    spread of fine-tuning (benchmarks/results/fit_spring_chain.md), so the default is none.
+    2.75x dearer; benchmarks/results/local_minima.md).  anchors: fine-tune with round 0's
+    initial states and optima as anchors (a regret term on the worst of them,
+    :class:`~learner.config.DOConfig`); with restarts, so that the anchors' optima are the best
+    found, this is what brings the worst test states down (benchmarks/results/fit_spring_chain.md).
     """
 
-    n: int = 500
+    n: int | None = None
     grid: tuple | None = None
     epochs: int | None = None
     later_epochs: int | None = None
-    polish_epochs: int = 200
-    finetune_iters: int = 120
+    polish_epochs: int | None = None
+    finetune_iters: int | None = None
     finetune_batch: int = 512
     finetune_lr: float = 3e-4
     finetune_lr_final: float = 1e-5
@@ -97,7 +119,28 @@ class FitConfig:
     seed: int = 0
     head: str | None = None
     gain_weight: float | None = None
-    restarts: int = 0
+    restarts: int | None = None
+    anchors: bool | None = None
+    recipe: str | None = None
+
+    def recipe_for(self, problem) -> str:
+        """``recipe`` if set, else "uniform" when the SL stages use the gain loss, else "adaptive"."""
+        if self.recipe is not None:
+            return self.recipe
+        return "uniform" if self.gain_weight_for(problem) > 0 else "adaptive"
+
+    def resolved(self, problem) -> "FitConfig":
+        """This configuration with the recipe's defaults filled in for ``problem`` (recipe, head
+        and gain weight too), as ``fit`` runs and records it."""
+        from dataclasses import replace
+
+        rec = self.recipe_for(problem)
+        T = float(problem.T)
+        fill = {k: v for k, v in RECIPES[rec].items() if getattr(self, k) is None}
+        if self.grid is None:
+            fill["grid"] = (0.0, T) if rec == "uniform" else (0.0, 5 * T / 8, 7 * T / 8, T)
+        return replace(self, recipe=rec, head=self.head_for(problem), gain_weight=self.gain_weight_for(problem),
+                       **fill)
 
     def gain_weight_for(self, problem) -> float:
         """The SL gain-loss weight for ``problem``: ``gain_weight`` if set, else 1 without control
@@ -115,13 +158,17 @@ class FitConfig:
 
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
-        for name, lo in (("n", 1), ("polish_epochs", 0), ("finetune_iters", 0), ("finetune_batch", 1),
-                         ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1), ("seed", 0), ("restarts", 0),
-                         ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0)):
+        for name, lo in (("finetune_batch", 1), ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1),
+                         ("seed", 0), ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0)):
             _int(name, getattr(self, name), lo)
-        for name in ("epochs", "later_epochs"):
+        for name, lo in (("n", 1), ("epochs", 1), ("later_epochs", 1), ("polish_epochs", 0), ("finetune_iters", 0),
+                         ("restarts", 0)):
             if getattr(self, name) is not None:
-                _int(name, getattr(self, name), 1)
+                _int(name, getattr(self, name), lo)
+        if self.recipe is not None and self.recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {self.recipe!r} ({', '.join(RECIPES)})")
+        if self.anchors is not None and not isinstance(self.anchors, bool):
+            raise ValueError(f"anchors must be True or False, got {self.anchors!r}")
         _num("finetune_lr", self.finetune_lr)
         _num("finetune_lr_final", self.finetune_lr_final)
         for name in ("ref_rtol", "sweep_rtol"):
@@ -136,18 +183,17 @@ class FitConfig:
         from .adaptive import AdaptiveConfig
         from .config import FinetuneConfig, SLConfig
 
-        T = float(problem.T)
-        grid = self.grid if self.grid is not None else (0.0, 5 * T / 8, 7 * T / 8, T)
-        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=self.epochs, seed=self.seed,
-                                  head=self.head_for(problem), gain_weight=self.gain_weight_for(problem))
-        later = self.later_epochs if self.later_epochs is not None else max(1, int(0.3 * sl.epochs))
-        ft = (FinetuneConfig.for_problem(problem, iters=self.finetune_iters, batch=self.finetune_batch,
-                                         lr=self.finetune_lr, lr_final=self.finetune_lr_final, loss="log",
-                                         seed=self.seed) if self.finetune_iters else None)
-        cfg = AdaptiveConfig(n=self.n, grid=tuple(grid), jobs=self.jobs, seed=self.seed, sl=sl,
-                             later_epochs=later, polish=sl.polish(self.polish_epochs) if self.polish_epochs else None,
-                             finetune=ft, restarts=self.restarts)
-        return cfg.validate(T)
+        c = self.resolved(problem)
+        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=c.epochs, seed=c.seed,
+                                  head=c.head, gain_weight=c.gain_weight)
+        later = c.later_epochs if c.later_epochs is not None else max(1, int(0.3 * sl.epochs))
+        ft = (FinetuneConfig.for_problem(problem, iters=c.finetune_iters, batch=c.finetune_batch,
+                                         lr=c.finetune_lr, lr_final=c.finetune_lr_final, loss="log",
+                                         seed=c.seed) if c.finetune_iters else None)
+        cfg = AdaptiveConfig(n=c.n, grid=tuple(c.grid), jobs=c.jobs, seed=c.seed, sl=sl,
+                             later_epochs=later, polish=sl.polish(c.polish_epochs) if c.polish_epochs else None,
+                             finetune=ft, restarts=c.restarts, anchor_round0=bool(c.anchors and ft is not None))
+        return cfg.validate(float(problem.T))
 
 
 def unbounded(problem) -> bool:
@@ -187,7 +233,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     from .evaluation import evaluate_policies
 
     prob = get_problem(problem)
-    cfg = (config or FitConfig()).validate()
+    cfg = (config or FitConfig()).validate().resolved(prob)
     acfg = cfg.adaptive_config(prob)  # every stage checked before any work
     check_output_dir(out_dir, "fit folder")
     os.makedirs(out_dir, exist_ok=True)

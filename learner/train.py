@@ -239,6 +239,29 @@ _LOSSES = {"mean": (lambda J: J.mean(), lambda v: v),
            "log": (lambda J: torch.log(J.clamp_min(1e-30)).mean(), lambda v: math.exp(min(v, 700.0)))}
 
 
+def load_anchors(path, problem, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The anchors of :class:`~learner.config.DOConfig`: initial states x0 (D, n) and their
+    optimal costs J* (D,) from the ok rows of the trajectory file ``path`` that start at t0 = 0
+    (ValueError, one line, for a file of another problem or without such rows)."""
+    from factory.dataset import read_dataset
+
+    d = read_dataset(path, ok_only=True, fields=["x0", "t0", "J"])
+    check_problem(d["problem"], problem.describe())
+    keep = (np.abs(d["t0"]) < 1e-12) & np.isfinite(d["J"]) & (d["J"] > 0)
+    if not keep.any():
+        raise ValueError(f"{os.fspath(path)}: no ok row starting at t0 = 0 with a positive cost to anchor on")
+    return (torch.as_tensor(d["x0"][keep], dtype=dtype, device=device),
+            torch.as_tensor(d["J"][keep], dtype=dtype, device=device))
+
+
+def anchor_regret(J: torch.Tensor, J_star: torch.Tensor, tail: float) -> torch.Tensor:
+    """The anchors' loss term: the mean of the worst ``tail`` fraction (at least one) of the log
+    regrets log(J / J*) of a batch (a CVaR; J, J_star (A,)), differentiable in J."""
+    r = torch.log(J.clamp_min(1e-30)) - torch.log(J_star)
+    k = max(1, int(math.ceil(tail * r.shape[0])))
+    return torch.topk(r, k).values.mean()
+
+
 def _do_start(problem, cfg: DOConfig, paths, resume: bool, policy: Policy | None,
               kind: str) -> tuple[Policy, dict | None]:
     """The policy a direct / fine-tuning run starts from and its saved state (None unless
@@ -288,12 +311,16 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     noise_gen = torch.Generator().manual_seed(cfg.seed + 1)
     lb, ub = _training_box(problem, cfg.margin, dtype)
     xv = torch.as_tensor(validation_x0(problem, cfg.n_val, cfg.seed), dtype=dtype, device=device)
+    xa, Ja = load_anchors(cfg.anchors, problem, dtype, device) if cfg.anchors is not None else (None, None)
+    agen = torch.Generator().manual_seed(cfg.seed + 2)  # its own stream: the fresh batches stay those of a run without
     it0, best0, curve, recent, lr_now, rejects = 0, math.inf, [], [], cfg.lr, 0
     if state is not None:
         opt.load_state_dict(state["optimizer"])
         gen.set_state(state["generator"])
         if "noise_generator" in state:  # absent from checkpoints written before it was saved
             noise_gen.set_state(state["noise_generator"])
+        if "anchor_generator" in state:
+            agen.set_state(state["anchor_generator"])
         it0, best0, curve = int(state["iter"]), float(state["best"]), list(state["curve"])
         recent, lr_now, rejects = list(state["recent"]), float(state["lr"]), int(state["rejects"])
         say(f"resuming {kind} at iteration {it0} (best validation cost {best0:.6g}, lr {lr_now:.3g})")
@@ -307,7 +334,8 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         summary=lambda it: {"iters_done": it, "best_val": best.value, "rejects": guard.rejects, "curve": curve},
         state=lambda it: {"iter": it, "best": best.value, "curve": curve, "recent": list(guard.recent),
                           "lr": lr_now, "rejects": guard.rejects, "optimizer": opt.state_dict(),
-                          "generator": gen.get_state(), "noise_generator": noise_gen.get_state()})
+                          "generator": gen.get_state(), "noise_generator": noise_gen.get_state(),
+                          "anchor_generator": agen.get_state()})
     best = BestModel(lambda it: ckpt.save("best", it), best0)
 
     def validate() -> float:
@@ -335,12 +363,19 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         for g in opt.param_groups:  # lr_now (the guard's back-offs) x the cosine schedule
             g["lr"] = lr_now * _cosine(it, cfg.iters, lr_ratio)
         x0 = (lb + (ub - lb) * torch.rand(cfg.batch, problem.n, generator=gen, dtype=dtype)).to(device)
+        if xa is not None:  # (batch + anchor_batch, n): the anchors ride in the same rollout
+            ia = torch.randint(xa.shape[0], (cfg.anchor_batch,), generator=agen).to(device)
+            x0 = torch.cat([x0, xa[ia]])
         event, gn, loss_v, res = "", None, math.nan, None
         try:
             res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.use_compile(), **ro)
-            loss = batch_loss(res.J)
-            loss_v = float(loss.detach())
+            loss = batch_loss(res.J[:cfg.batch])
+            loss_v = float(loss.detach())  # the guard and the curve see the fresh batch's loss
             event = guard.loss_event(loss_v)
+            if xa is not None and not event:
+                reg = anchor_regret(res.J[cfg.batch:], Ja[ia], cfg.anchor_tail)
+                event = "" if math.isfinite(float(reg.detach())) else "nan-anchor"
+                loss = loss + cfg.anchor_weight * reg
             if not event:
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

@@ -124,7 +124,7 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     out = tmp_path / "fit"
     args = ["fit", "-p", "lq", "--out", str(out), "--n", "4", "--jobs", "1", "--epochs", "5",
             "--later-epochs", "2", "--polish-epochs", "4", "--finetune-iters", "2", "--finetune-batch", "16",
-            "--n-test", "3", "--n-sweep", "40", "--restarts", "2"]
+            "--n-test", "3", "--n-sweep", "40", "--restarts", "2", "--recipe", "adaptive", "--anchors"]
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output
     s = json.loads((out / "fit.json").read_text())
@@ -152,6 +152,9 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
         assert json.loads(f.attrs["solver"])["restarts"] == 0  # later rounds: no restarts
     with h5py.File(out / "adaptive" / "data_round0.h5") as f:
         assert json.loads(f.attrs["solver"])["restarts"] == 2  # round 0's solves: --restarts 2
+    ft_cfg = Policy.load(out / "adaptive" / "final.pt").history["finetune"]["config"]
+    assert ft_cfg["anchors"] == str(out / "adaptive" / "data_round0.h5")  # --anchors: round 0's optima
+    assert s["config"]["recipe"] == "adaptive" and s["config"]["anchors"] is True
     with h5py.File(out / "adaptive" / "train_round1.h5") as f:  # and the rounds still merge
         assert len(f["x0"]) == 8
     mtime = (out / "test.h5").stat().st_mtime_ns
@@ -171,11 +174,25 @@ def test_fit_head_and_gain_weight_follow_the_control_bounds():
 
     assert [unbounded(p) for p in (SpringChain(), get_problem("sat"), VanDerPol(), CartPole())] == [1, 1, 0, 0]
     assert not unbounded(get_problem("quad", u_lb=[0, -1, -1, -1]))  # one finite bound is enough
-    a = FitConfig().adaptive_config(SpringChain())
+    a = FitConfig(recipe="adaptive").adaptive_config(SpringChain())
     assert a.sl.gain_weight == 1 and a.polish.gain_weight == 1 and a.gains()
     assert a.sl.net.head == "lqr-residual" and a.polish.net.head == "lqr-residual"
     b = FitConfig().adaptive_config(VanDerPol())
     assert not b.gains() and b.sl.net.head == "plain"
+    # the recipe follows the gain loss: uniform (one round, restarts, anchored fine-tuning) with it
+    u = FitConfig().adaptive_config(SpringChain())
+    assert u.grid == (0.0, 3.0) and u.n == 1000 and u.polish is None and u.restarts == 1 and u.anchor_round0
+    assert u.sl.epochs == 300 and u.finetune.iters == 80 and u.sl.gain_weight == 1 and u.gains()
+    assert b.grid == (0.0, 3.75, 5.25, 6.0) and b.n == 500 and b.polish is not None and b.restarts == 0
+    assert not b.anchor_round0 and b.finetune.iters == 120
+    assert FitConfig(gain_weight=0).recipe_for(SpringChain()) == "adaptive"
+    assert FitConfig(recipe="uniform").adaptive_config(VanDerPol()).grid == (0.0, 6.0)
+    assert not FitConfig(anchors=False, restarts=0).adaptive_config(SpringChain()).anchor_round0
+    assert not FitConfig(finetune_iters=0).adaptive_config(SpringChain()).anchor_round0  # nothing to anchor
+    r = FitConfig(n=7, grid=(0.0, 1.0, 3.0)).resolved(SpringChain())
+    assert (r.n, r.grid, r.recipe, r.head) == (7, (0.0, 1.0, 3.0), "uniform", "lqr-residual")
+    with pytest.raises(ValueError, match="unknown recipe 'ivp'"):
+        FitConfig(recipe="ivp").validate()
     assert FitConfig(head="plain").adaptive_config(SpringChain()).sl.net.head == "plain"
     assert not FitConfig(gain_weight=0).adaptive_config(SpringChain()).gains()
     assert FitConfig(gain_weight=0.1).adaptive_config(VanDerPol()).sl.gain_weight == 0.1

@@ -544,3 +544,39 @@ def test_training_rollouts_compile_only_when_it_pays():
     assert DOConfig(iters=COMPILE_MIN_WORK // 1024, batch=1024).use_compile() is None  # the rollout decides
     assert DOConfig(iters=10, batch=2048, compile=True).use_compile() is True
     assert DOConfig(iters=10 ** 4, batch=2048, compile=False).use_compile() is False
+
+
+def test_anchor_regret_is_the_mean_of_the_worst_tail():
+    from learner.train import anchor_regret
+
+    J = torch.tensor([1.0, 2.0, 4.0, 8.0], requires_grad=True)
+    J_star = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    r = anchor_regret(J, J_star, 0.5)  # the worst two: log 8 and log 4
+    assert float(r.detach()) == pytest.approx((np.log(8.0) + np.log(4.0)) / 2)
+    r.backward()
+    assert J.grad.tolist() == pytest.approx([0.0, 0.0, 0.5 / 4.0, 0.5 / 8.0])
+    assert float(anchor_regret(J.detach(), J_star, 0.01)) == pytest.approx(np.log(8.0))  # at least one
+
+
+def test_anchored_finetune_lowers_the_anchors_worst_regret(lq_data, sat_data, tmp_path):
+    from learner.train import anchor_regret, load_anchors
+
+    p, train, _ = lq_data
+    pre = pretrain(train, tmp_path / "pre.pt", SLConfig(epochs=1, lr=1e-3, batch=64, seed=1), log=None)
+    xa, Ja = load_anchors(train, p, torch.float32, "cpu")
+    assert xa.shape == (79, p.n) and torch.all(Ja > 0)  # the failed row is left out
+
+    def worst(pi):
+        with torch.no_grad():
+            return float(anchor_regret(rollout(pi, p, xa, method="rk45", rtol=1e-6, atol=1e-6).J, Ja, 0.25))
+
+    cfg = FinetuneConfig(iters=30, lr=3e-3, batch=16, method="rk45", val_every=5, n_val=16, seed=0, loss="log",
+                         anchors=str(train), anchor_batch=64, anchor_weight=4.0, anchor_tail=0.25)
+    ft = finetune(pre, tmp_path / "ft.pt", cfg, problem=p, log=None)
+    last = Policy.load(side_paths(tmp_path / "ft.pt")[1])
+    assert max(worst(ft), worst(last)) < 0.5 * worst(pre), (worst(pre), worst(ft), worst(last))
+    with pytest.raises(ValueError, match="anchor_tail must be > 0 and <= 1"):
+        FinetuneConfig(anchor_tail=1.5).validate()
+    _, sat_train = sat_data  # anchors of another problem: refused before any iteration
+    with pytest.raises(ValueError, match="problem"):
+        finetune(pre, tmp_path / "ft2.pt", FinetuneConfig(iters=1, anchors=str(sat_train)), problem=p, log=None)
