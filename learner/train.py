@@ -246,7 +246,11 @@ def load_anchors(path, problem, dtype, device) -> tuple[torch.Tensor, torch.Tens
     from factory.dataset import read_dataset
 
     d = read_dataset(path, ok_only=True, fields=["x0", "t0", "J"])
-    check_problem(d["problem"], problem.describe())
+    try:
+        check_problem(d["problem"], problem.describe())
+    except ValueError:
+        raise ValueError(f"{os.fspath(path)}: the anchors are states of another problem ({d['problem']['problem']}), "
+                         f"not {problem.name}") from None
     keep = (np.abs(d["t0"]) < 1e-12) & np.isfinite(d["J"]) & (d["J"] > 0)
     if not keep.any():
         raise ValueError(f"{os.fspath(path)}: no ok row starting at t0 = 0 with a positive cost to anchor on")

@@ -578,5 +578,5 @@ def test_anchored_finetune_lowers_the_anchors_worst_regret(lq_data, sat_data, tm
     with pytest.raises(ValueError, match="anchor_tail must be > 0 and <= 1"):
         FinetuneConfig(anchor_tail=1.5).validate()
     _, sat_train = sat_data  # anchors of another problem: refused before any iteration
-    with pytest.raises(ValueError, match="problem"):
+    with pytest.raises(ValueError, match="the anchors are states of another problem"):
         finetune(pre, tmp_path / "ft2.pt", FinetuneConfig(iters=1, anchors=str(sat_train)), problem=p, log=None)
