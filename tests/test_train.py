@@ -1,6 +1,7 @@
 """Supervised pre-training, direct optimisation and fine-tuning (API and tiny CLI runs)."""
 import csv
 import json
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -575,6 +576,12 @@ def test_anchored_finetune_lowers_the_anchors_worst_regret(lq_data, sat_data, tm
     ft = finetune(pre, tmp_path / "ft.pt", cfg, problem=p, log=None)
     last = Policy.load(side_paths(tmp_path / "ft.pt")[1])
     assert max(worst(ft), worst(last)) < 0.5 * worst(pre), (worst(pre), worst(ft), worst(last))
+    # a stopped anchored run resumes (its anchor sampler's state is in the checkpoint)
+    short = replace(cfg, iters=3, val_every=1)
+    finetune(pre, tmp_path / "r.pt", short, problem=p, log=None)
+    assert "anchor_generator" in Policy.read_checkpoint(side_paths(tmp_path / "r.pt")[1])["train_state"]
+    finetune(pre, tmp_path / "r.pt", replace(short, iters=5), problem=p, log=None, resume=True)
+    assert Policy.read_checkpoint(side_paths(tmp_path / "r.pt")[1])["train_state"]["iter"] == 5
     with pytest.raises(ValueError, match="anchor_tail must be > 0 and <= 1"):
         FinetuneConfig(anchor_tail=1.5).validate()
     _, sat_train = sat_data  # anchors of another problem: refused before any iteration
