@@ -296,6 +296,32 @@ class Sub:
         return rel(os.path.join(self.folder, *parts))
 
 
+def problem_of(args: list[str]):
+    """The Problem named by a sub-table's ``-p NAME [--domain D] [--T T]`` arguments."""
+    from factory.problems import get_problem
+
+    kw = {"domain": args[args.index("--domain") + 1]} if "--domain" in args else {}
+    if "--T" in args:
+        kw["T"] = float(args[args.index("--T") + 1])
+    return get_problem(args[1], **kw)
+
+
+def fit_note(args: list[str]) -> str:
+    """What ``oclearn fit`` runs at its defaults on the sub-table's problem (its resolved recipe)."""
+    from learner.fit import FitConfig
+
+    c = FitConfig().resolved(problem_of(args))
+    if c.recipe == "uniform":
+        how = (f"{c.n} uniform initial states with feedback gains, {c.restarts} restart per solve, "
+               f"{c.head} head with the gain loss, {c.epochs} SL epochs, {c.finetune_iters} "
+               "fine-tuning iterations of log J anchored on the training optima, cosine decay")
+    else:
+        grid = " < ".join(f"{g:g}" for g in c.grid)
+        how = (f"{c.n} initial states, adaptive rounds on {grid}, {c.polish_epochs} polish epochs, "
+               f"{c.finetune_iters} log-J fine-tuning iterations with a cosine decay")
+    return f"recipe {c.recipe!r}: {how}"
+
+
 def make_subs(table: str, cfg: ReproConfig) -> list[Sub]:
     """The sub-tables of ``table`` (three horizons for quad-small), with their rows."""
     tiny = cfg.tiny
@@ -480,14 +506,9 @@ def inference_times(path: str, problem_args: list[str], folder: str, tiny: bool,
     torch.set_num_threads(1)
     reps = 20 if tiny else 200
     if path.endswith(".zip"):
-        from factory.problems import get_problem
         from learner.ppo import PPOController
 
-        a = problem_args
-        kw = {"domain": a[a.index("--domain") + 1]} if "--domain" in a else {}
-        if "--T" in a:
-            kw["T"] = float(a[a.index("--T") + 1])
-        prob = get_problem(a[1], **kw)
+        prob = problem_of(problem_args)
         ctl = PPOController(os.path.join(ROOT, path), prob)
         lb, ub = np.asarray(prob.x0_lb, float), np.asarray(prob.x0_ub, float)
         call = lambda x: ctl(0.0, x)  # noqa: E731
@@ -667,11 +688,21 @@ def _f(v) -> str:
         return "-"
     if isinstance(v, float) and math.isinf(v):
         return "inf"
+    if isinstance(v, float) and 0.5 <= v < 2:  # a ratio near 1: five decimals, so 1.00003 is not "1"
+        return f"{v:.5f}".rstrip("0").rstrip(".")
     return f"{v:.4g}"
 
 
 def _stat_cells(st: dict) -> list[str]:
     return [_f(st.get(k)) for k in STATS]
+
+
+def max_per_100(ratios: list[float]) -> float | None:
+    """The median over the disjoint 100-state blocks of the test set of each block's max ratio
+    (the paper's tables report the max over 100 test states; ours has 300, and a max grows
+    with the number of states).  None below two blocks."""
+    blocks = [ratios[i:i + 100] for i in range(0, len(ratios) - len(ratios) % 100, 100)]
+    return statistics.median(max(b) for b in blocks) if len(blocks) >= 2 else None
 
 
 def header(cfg: ReproConfig) -> list[str]:
@@ -694,8 +725,8 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
     paper = PAPER.get(sub.key, {})
     L = [f"## {sub.title}", ""]
     data = res["data"]
-    L += ["| controller | mean | std | max | min | median | inf | paper mean | paper std | paper max | paper min | "
-          "paper median | paper note |", "|" + "---|" * 13]
+    L += ["| controller | mean | std | max | min | median | inf | max per 100 | paper mean | paper std | paper max | "
+          "paper min | paper median | paper note |", "|" + "---|" * 14]
     for row, label in sub.rows:
         r = res["results"].get(row)
         p = paper.get(row, {})
@@ -703,7 +734,7 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
         if r is None:
             why = ("not run: stable-baselines3 is not installed" if row == "ppo" and not ppo_available()
                    else "not run (rerun with this row)")
-            L.append(f"| {label} [{row}] | {why} | | | | | | " + " | ".join(pc) + " |")
+            L.append(f"| {label} [{row}] | {why} | | | | | | | " + " | ".join(pc) + " |")
             continue
         labs = list(r["stats"])
         if row == "sl" and len(labs) > 1:
@@ -713,16 +744,21 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
                 fin = [v for v in vals if math.isfinite(v)]
                 cells.append(f"{_f(statistics.mean(vals)) if len(fin) == len(vals) else 'inf'} "
                              f"({_f(min(vals))}-{_f(max(vals))})")
+            m100 = [max_per_100(r["ratios"][lab]) for lab in labs]
+            m100_cell = "-" if None in m100 else f"{_f(statistics.mean(m100))} ({_f(min(m100))}-{_f(max(m100))})"
             L.append(f"| {label} [{row}]: mean (range) over seeds | " + " | ".join(cells)
-                     + f" | {sum(r['stats'][lab]['n_inf'] for lab in labs)} | " + " | ".join(pc) + " |")
-            for lab in labs:
+                     + f" | {sum(r['stats'][lab]['n_inf'] for lab in labs)} | {m100_cell} | " + " | ".join(pc) + " |")
+            for lab, m in zip(labs, m100):
                 L.append(f"| &nbsp;&nbsp;{lab} | " + " | ".join(_stat_cells(r["stats"][lab]))
-                         + f" | {r['stats'][lab]['n_inf']} | | | | | | |")
+                         + f" | {r['stats'][lab]['n_inf']} | {_f(m)} | | | | | | |")
         else:
             for lab in labs:
                 L.append(f"| {label} [{row}] | " + " | ".join(_stat_cells(r["stats"][lab]))
-                         + f" | {r['stats'][lab]['n_inf']} | " + " | ".join(pc) + " |")
+                         + f" | {r['stats'][lab]['n_inf']} | {_f(max_per_100(r['ratios'][lab]))} | "
+                         + " | ".join(pc) + " |")
     L.append("")
+    L += ["max per 100: the median, over the test set's disjoint blocks of 100 states, of each block's max "
+          "(the paper's test sets have 100 states, and a max grows with the number of states).", ""]
     n = next((len(next(iter(r["ratios"].values()))) for r in res["results"].values() if r), None)
     sizes = res["sizes"]
     if sizes:
@@ -737,8 +773,7 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
                  "the 1000-iteration rows continue the 100-iteration policy for 900 more on fresh batches (seed 1). "
                  "Uniform SL + fine-tuning starts from seed 0's SL policy.")
     notes.append("ours: `oclearn fit` at the project's defaults" + (" (tiny: miniature sizes)" if cfg.tiny else "")
-                 + " (500 initial states, adaptive rounds on 0 < 5T/8 < "
-                 "7T/8 < T, polish, log-J fine-tuning with a cosine decay), its own test set reduced to a few states "
+                 + f" ({fit_note(sub.problem)}), its own test set reduced to a few states "
                  "(--n-test) and no sweep, evaluated here on the table's test set.")
     if any(r == "ppo" for r, _ in sub.rows):
         steps = 256 if cfg.tiny else (cfg.ppo_timesteps or PPO_DEFAULT_STEPS)

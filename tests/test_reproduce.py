@@ -86,3 +86,18 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     assert not (tmp_path / "x").exists()
     r = _run("--table", "cartpole")
     assert r.returncode == 2 and r.stderr.startswith("error: --table")
+
+
+def test_max_per_100_is_the_median_of_the_block_maxima():
+    mod = _load_module()
+    ratios = [1.0] * 300
+    ratios[5], ratios[150], ratios[299] = 3.0, 1.5, 1.2  # block maxima 3.0, 1.5, 1.2
+    assert mod.max_per_100(ratios) == 1.5
+    assert mod.max_per_100(ratios[:250]) == 2.25  # two whole blocks (3.0, 1.5); the rest ignored
+    assert mod.max_per_100(ratios[:150]) is None  # one block: no spread to speak of
+
+
+def test_ratios_near_one_keep_their_digits():
+    mod = _load_module()
+    assert mod._f(1.00003) == "1.00003" and mod._f(1.0) == "1" and mod._f(1.026) == "1.026"
+    assert mod._f(125.94) == "125.9" and mod._f(0.00279) == "0.00279" and mod._f(None) == "-"
