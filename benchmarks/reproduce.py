@@ -547,7 +547,7 @@ def inference_times(path: str, problem_args: list[str], folder: str, tiny: bool,
         import onnxruntime as ort
 
         onnx_path = path[:-3] + ".onnx"
-        rec = run_stage(os.path.join(ROOT, folder), f"export {os.path.basename(onnx_path)}", "oclearn",
+        rec = run_stage(os.path.join(ROOT, folder), f"export {onnx_path}", "oclearn",  # one stage per policy
                         ["export", "--policy", path, "--format", "onnx", "--out", onnx_path], log)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = opts.inter_op_num_threads = 1
@@ -683,12 +683,12 @@ def cdf_figure(entry: dict, path: str) -> str | None:
 
 
 # --------------------------------------------------------------------------- report
-def _f(v) -> str:
+def _f(v, ratio: bool = True) -> str:
     if v is None:
         return "-"
     if isinstance(v, float) and math.isinf(v):
         return "inf"
-    if isinstance(v, float) and 0.5 <= v < 2:  # a ratio near 1: five decimals, so 1.00003 is not "1"
+    if ratio and isinstance(v, float) and 0.5 <= v < 2:  # a ratio near 1: five decimals, so 1.00003 is not "1"
         return f"{v:.5f}".rstrip("0").rstrip(".")
     return f"{v:.4g}"
 
@@ -798,9 +798,9 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
             lead = (f"| {row} | {r['train_cpu_s']:.1f} | {r['train_wall_s']:.1f} | {r['eval_cpu_s']:.1f} |" if first
                     else "| | | | |")
             first = False
-            onnx = (f"{_f(it.get('onnx_b1_us'))} | {_f(it.get('onnx_b1024_ms'))}" if it.get("onnx_b1_us") is not None
+            onnx = (f"{_f(it.get('onnx_b1_us'), False)} | {_f(it.get('onnx_b1024_ms'), False)}" if it.get("onnx_b1_us") is not None
                     else f"{(it.get('onnx') or 'n/a')} | n/a" if lab else " | ")
-            L.append(f"{lead} {lab or '-'} | {_f(it.get('torch_b1_us'))} | {_f(it.get('torch_b1024_ms'))} | {onnx} |")
+            L.append(f"{lead} {lab or '-'} | {_f(it.get('torch_b1_us'), False)} | {_f(it.get('torch_b1024_ms'), False)} | {onnx} |")
     L.append("")
     L += ["Commands (in the order they ran; relative to the repository root):", "", "```"]
     L += [v["command"] + f"   # CPU {v['cpu_s']:.1f} s" for k, v in data.items() if k.startswith("data ")]
