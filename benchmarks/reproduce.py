@@ -1,7 +1,7 @@
 """Every table of the paper, one command each: data, training, evaluation, a Markdown report.
 
     python benchmarks/reproduce.py --table satellite|quad-small|quad-large|noise|all [--jobs J]
-        [--out DIR] [--tiny] [--rows a,b,...] [--seeds 3] [--do-iters N] [--ppo-timesteps N]
+        [--out DIR] [--tiny] [--rows a,b,...] [--horizons 4,8] [--seeds 3] [--do-iters N] [--ppo-timesteps N]
 
 Each table is rebuilt from nothing by subprocesses of the command-line tools (``ocfactory
 generate``, ``oclearn pretrain / direct / finetune / adaptive / fit / ppo / evaluate``), run as
@@ -69,6 +69,7 @@ TEST_SEED, VAL_SEED, TRAIN_SEED = 12345, 1, 0
 N_TEST, TEST_RESTARTS, N_VAL = 300, 4, 100
 NOISE = {"satellite": (0.01, 0.025, 0.05), "quad-large": (0.01, 0.05, 0.1, 0.25)}  # docs/conventions.md
 PPO_DEFAULT_STEPS = 16_000_000  # ~1.9 CPU-hours at the 2357 steps/s of benchmarks/results/env_speed.md
+QUAD_SMALL_T = (4, 8, 16)  # the small-domain horizons of the paper's Table 3 [s]
 QUAD_DO_ITERS = 1000  # the paper's 3000 with --do-iters 3000 (about 3x the CPU)
 
 # The paper's numbers (cost ratio J / J* on held-out states), typed from docs/conventions.md and
@@ -119,6 +120,8 @@ class ReproConfig:
     rows: row ids to run (None: all; the report lists every row).  seeds: training seeds of the
     uniform SL row.  do_iters: DO iterations (None: the paper's 2000 for the satellite, 1000 for
     the quadrotor).  ppo_timesteps: PPO environment steps (None: PPO_DEFAULT_STEPS).
+    horizons: the quad-small horizons to run (None: all of QUAD_SMALL_T); the report still shows
+    every horizon, with what earlier runs left.
     """
 
     table: str = "all"
@@ -131,6 +134,7 @@ class ReproConfig:
     do_iters: int | None = None
     ppo_timesteps: int | None = None
     parallel: int | None = None
+    horizons: tuple[int, ...] | None = None
 
     def validate(self) -> "ReproConfig":
         """ValueError (one line naming the option) on a bad setting; returns self."""
@@ -150,6 +154,13 @@ class ReproConfig:
             if bad or not self.rows:
                 raise ValueError(f"--rows: unknown row {bad[0] if bad else ''!r} for --table {self.table} "
                                  f"(known: {', '.join(sorted(known))})")
+        if self.horizons is not None:
+            if self.table != "quad-small":
+                raise ValueError(f"--horizons applies to --table quad-small only, not {self.table}")
+            bad = [T for T in self.horizons if T not in QUAD_SMALL_T]
+            if bad or not self.horizons:
+                raise ValueError(f"--horizons: {bad[0] if bad else 'none given'} is not one of "
+                                 f"{', '.join(map(str, QUAD_SMALL_T))}")
         if os.path.lexists(self.out) and not os.path.isdir(self.out):
             raise ValueError(f"--out {self.out} exists and is not a directory")
         return self
@@ -173,6 +184,10 @@ class ReproConfig:
 
     def wants(self, row: str) -> bool:
         return self.rows is None or row in self.rows
+
+    def runs(self, sub: "Sub") -> bool:
+        """Whether this run trains rows of ``sub`` (--horizons; other horizons are only reported)."""
+        return self.horizons is None or not sub.key.startswith("quad-small/") or int(sub.key[12:]) in self.horizons
 
 
 def row_ids(table: str) -> set[str]:
@@ -340,7 +355,7 @@ def make_subs(table: str, cfg: ReproConfig) -> list[Sub]:
     if table == "quad-small":
         return [Sub(f"quad-small/T{T}", f"Quadrotor, small domain, T = {T}" + note.format(hor(T)),
                     ["-p", "quad", "--domain", "small", "--T", f"{hor(T):g}"], hor(T), 6 if tiny else 500,
-                    os.path.join(out, f"T{T}"), base + tail) for T in (4, 8, 16)]
+                    os.path.join(out, f"T{T}"), base + tail) for T in QUAD_SMALL_T]
     if table == "quad-large":
         rows = base[:2] + [("sl_ft1000", "uniform SL + fine-tuning (1000 it.)"), ("ada", "adaptive SL"),
                            ("ada_ft", "adaptive SL + fine-tuning (100 it.)"),
@@ -368,9 +383,14 @@ def shared_data(sub: Sub, cfg: ReproConfig, log) -> dict:
 
     with ThreadPoolExecutor(cfg.nparallel) as pool:
         recs = dict(pool.map(one, specs.items()))
-    recs["sizes"] = {"train": (sub.n_train, TRAIN_SEED, 0), "val": (n_val, VAL_SEED, 0),
-                     "test": (n_test, TEST_SEED, restarts)}
+    recs["sizes"] = data_sizes(sub, cfg)
     return recs
+
+
+def data_sizes(sub: Sub, cfg: ReproConfig) -> dict:
+    """{set: (states, seed, restarts)} of a sub-table's training, validation and test sets."""
+    n_val, n_test, restarts = (3, 3, 0) if cfg.tiny else (N_VAL, N_TEST, TEST_RESTARTS)
+    return {"train": (sub.n_train, TRAIN_SEED, 0), "val": (n_val, VAL_SEED, 0), "test": (n_test, TEST_SEED, restarts)}
 
 
 def _resume(policy_out: str) -> list[str]:
@@ -568,9 +588,15 @@ def run_sub(sub: Sub, cfg: ReproConfig, log) -> dict:
     results of all its rows (finished earlier or now)."""
     log(f"== {sub.title} ({rel(sub.folder)})")
     os.makedirs(sub.folder, exist_ok=True)
-    wanted = [r for r, _ in sub.rows if cfg.wants(r) and not os.path.isfile(os.path.join(sub.folder, r, "result.json"))]
+    wanted = [r for r, _ in sub.rows if cfg.runs(sub) and cfg.wants(r)
+              and not os.path.isfile(os.path.join(sub.folder, r, "result.json"))]
     if "ppo" in wanted and not ppo_available():
         wanted.remove("ppo")
+    if not cfg.runs(sub):  # another horizon (--horizons): report what earlier runs left, generate nothing
+        return {"sub": sub, "results": {r: _load(os.path.join(sub.folder, r, "result.json"), None) for r, _ in sub.rows},
+                "data": {k: v for name in ("train", "val", "test")
+                         for k, v in _load(os.path.join(sub.folder, f"data_{name}", "stages.json"), {}).items()},
+                "sizes": data_sizes(sub, cfg)}
     data = shared_data(sub, cfg, log)  # recorded stages: skipped on reruns
     pending: dict[str, tuple[dict, list, float]] = {}
 
@@ -888,6 +914,7 @@ def main(argv=None) -> int:
                                                     "with --tiny: OUT)")
     ap.add_argument("--tiny", action="store_true", help="miniature sizes (smoke test)")
     ap.add_argument("--rows", default=None, help="comma-separated row ids (default: all)")
+    ap.add_argument("--horizons", default=None, help="quad-small: comma-separated horizons to run (default 4,8,16)")
     ap.add_argument("--seeds", type=int, default=3, help="training seeds of the uniform SL row")
     ap.add_argument("--do-iters", type=int, default=None, help="DO iterations (default: satellite 2000, quadrotor 1000)")
     ap.add_argument("--parallel", type=int, default=None,
@@ -899,6 +926,11 @@ def main(argv=None) -> int:
                       seeds=a.seeds, do_iters=a.do_iters, ppo_timesteps=a.ppo_timesteps,
                       parallel=a.parallel)
     try:
+        if a.horizons is not None:
+            try:
+                cfg.horizons = tuple(int(h) for h in a.horizons.split(",") if h.strip())
+            except ValueError:
+                raise ValueError(f"--horizons must be comma-separated integers, got {a.horizons!r}") from None
         cfg.validate()
         run(cfg, log=lambda m: print(m, flush=True))
     except ValueError as e:

@@ -101,3 +101,14 @@ def test_ratios_near_one_keep_their_digits():
     mod = _load_module()
     assert mod._f(1.00003) == "1.00003" and mod._f(1.0) == "1" and mod._f(1.026) == "1.026"
     assert mod._f(125.94) == "125.9" and mod._f(0.00279) == "0.00279" and mod._f(None) == "-"
+
+
+def test_horizons_pick_the_quad_small_subtables_that_run():
+    mod = _load_module()
+    cfg = mod.ReproConfig(table="quad-small", horizons=(8,)).validate()
+    assert [cfg.runs(s) for s in mod.make_subs("quad-small", cfg)] == [False, True, False]
+    for bad, table in (((5,), "quad-small"), ((4,), "satellite"), ((), "quad-small")):
+        with pytest.raises(ValueError, match="^--horizons"):
+            mod.ReproConfig(table=table, horizons=bad).validate()
+    r = _run("--table", "quad-small", "--horizons", "eight")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error: --horizons")
