@@ -740,7 +740,8 @@ def header(cfg: ReproConfig) -> list[str]:
     return [f"Made by `python benchmarks/reproduce.py {argv}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
             f"the shared 2-core machine ({platform.machine()}, {os.cpu_count()} cores, load average at the end "
             f"{os.getloadavg()[0]:.1f})" + (" -- a --tiny smoke run: miniature sizes, the numbers mean nothing" if cfg.tiny
-                                             else "") + ".", "",
+                                             else "") + "; rows finished by earlier runs into the same folder "
+            "keep their results, and every row lists the commands that made it.", "",
             "Cost ratio J(closed loop) / J*(open-loop optimum with restarts) on the table's test set; evaluation by "
             f"`oclearn evaluate` (scipy DOP853, rtol = atol = {'1e-6 (tiny)' if cfg.tiny else '1e-10'}; controls "
             "saturated to the problem's bounds). "
