@@ -588,16 +588,12 @@ def run_sub(sub: Sub, cfg: ReproConfig, log) -> dict:
     results of all its rows (finished earlier or now)."""
     log(f"== {sub.title} ({rel(sub.folder)})")
     os.makedirs(sub.folder, exist_ok=True)
-    wanted = [r for r, _ in sub.rows if cfg.runs(sub) and cfg.wants(r)
-              and not os.path.isfile(os.path.join(sub.folder, r, "result.json"))]
+    if not cfg.runs(sub):  # another horizon (--horizons): report what earlier runs left, generate nothing
+        return _collected(sub, cfg)
+    wanted = [r for r, _ in sub.rows if cfg.wants(r) and not os.path.isfile(os.path.join(sub.folder, r, "result.json"))]
     if "ppo" in wanted and not ppo_available():
         wanted.remove("ppo")
-    if not cfg.runs(sub):  # another horizon (--horizons): report what earlier runs left, generate nothing
-        return {"sub": sub, "results": {r: _load(os.path.join(sub.folder, r, "result.json"), None) for r, _ in sub.rows},
-                "data": {k: v for name in ("train", "val", "test")
-                         for k, v in _load(os.path.join(sub.folder, f"data_{name}", "stages.json"), {}).items()},
-                "sizes": data_sizes(sub, cfg)}
-    data = shared_data(sub, cfg, log)  # recorded stages: skipped on reruns
+    shared_data(sub, cfg, log)  # recorded stages: skipped on reruns
     pending: dict[str, tuple[dict, list, float]] = {}
 
     def train(row):
@@ -628,11 +624,16 @@ def run_sub(sub: Sub, cfg: ReproConfig, log) -> dict:
                                  for lab, p in policies.items()}}
             os.makedirs(os.path.join(sub.folder, row), exist_ok=True)
             _save(os.path.join(sub.folder, row, "result.json"), res)
-    results = {r: _load(os.path.join(sub.folder, r, "result.json"), None) for r, _ in sub.rows}
-    data_recs = {k: v for name in ("train", "val", "test")
-                 for k, v in _load(os.path.join(sub.folder, f"data_{name}", "stages.json"), {}).items()}
-    return {"sub": sub, "results": results, "data": data_recs,
-            "sizes": data["sizes"]}
+    return _collected(sub, cfg)
+
+
+def _collected(sub: Sub, cfg: ReproConfig) -> dict:
+    """What the folders of a sub-table hold: every row's result (None if not run), the data sets'
+    command records and sizes."""
+    return {"sub": sub, "results": {r: _load(os.path.join(sub.folder, r, "result.json"), None) for r, _ in sub.rows},
+            "data": {k: v for name in ("train", "val", "test")
+                     for k, v in _load(os.path.join(sub.folder, f"data_{name}", "stages.json"), {}).items()},
+            "sizes": data_sizes(sub, cfg)}
 
 
 # --------------------------------------------------------------------------- noise table
