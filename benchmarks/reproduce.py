@@ -366,25 +366,19 @@ def make_subs(table: str, cfg: ReproConfig) -> list[Sub]:
     raise ValueError(f"no sub-tables for {table}")
 
 
-def shared_data(sub: Sub, cfg: ReproConfig, log) -> dict:
-    """Training, validation and test sets of a sub-table (generated once); their records."""
-    tiny, j = cfg.tiny, str(cfg.njobs())
-    n_val, n_test, restarts = (3, 3, 0) if tiny else (N_VAL, N_TEST, TEST_RESTARTS)
-    specs = {
-        "train": ["--n", str(sub.n_train), "--seed", str(TRAIN_SEED)],
-        "val": ["--n", str(n_val), "--seed", str(VAL_SEED)],
-        "test": ["--n", str(n_test), "--seed", str(TEST_SEED), "--restarts", str(restarts)],
-    }
+def shared_data(sub: Sub, cfg: ReproConfig, log) -> None:
+    """Generate the training, validation and test sets of a sub-table (once: recorded stages)."""
+    j = str(cfg.njobs())
+
     def one(item):
-        name, extra = item
+        name, (n, seed, restarts) = item
+        extra = ["--n", str(n), "--seed", str(seed)] + (["--restarts", str(restarts)] if name == "test" else [])
         # each set in its own folder lock (they are independent): OUT/<table>/data_<name>/
-        return name, run_stage(os.path.join(sub.folder, f"data_{name}"), f"data {name}", "ocfactory",
-                               ["generate", *sub.problem, *extra, "--jobs", j, "--out", sub.path(f"{name}.h5")], log)
+        return run_stage(os.path.join(sub.folder, f"data_{name}"), f"data {name}", "ocfactory",
+                         ["generate", *sub.problem, *extra, "--jobs", j, "--out", sub.path(f"{name}.h5")], log)
 
     with ThreadPoolExecutor(cfg.nparallel) as pool:
-        recs = dict(pool.map(one, specs.items()))
-    recs["sizes"] = data_sizes(sub, cfg)
-    return recs
+        list(pool.map(one, data_sizes(sub, cfg).items()))
 
 
 def data_sizes(sub: Sub, cfg: ReproConfig) -> dict:
