@@ -2,6 +2,7 @@
 
     python benchmarks/reproduce.py --table satellite|quad-small|quad-large|noise|all [--jobs J]
         [--out DIR] [--tiny] [--rows a,b,...] [--horizons 4,8] [--seeds 3] [--do-iters N] [--ppo-timesteps N]
+    python benchmarks/reproduce.py --table ... --ship [--models DIR]   # finished rows' policies into models/
 
 Each table is rebuilt from nothing by subprocesses of the command-line tools (``ocfactory
 generate``, ``oclearn pretrain / direct / finetune / adaptive / fit / ppo / evaluate``), run as
@@ -10,7 +11,7 @@ report are exactly those that ran.  Per table (per horizon T for the small quadr
 one training set (the paper's size), one validation set (for the supervised checkpoint choice)
 and ONE test set of 300 fresh states (seed 12345) solved with 4 restarts, used by every row.
 
-Rows (where the paper has them; ``--rows`` picks some by id):
+Rows (where the paper has them; ``--rows`` picks some by id and starts them in its order):
 
     sl          uniform SL, the paper's settings (``Problem.defaults``), ``--seeds`` training seeds
     sl_ft       uniform SL (seed 0) + fine-tuning, the paper's (100 iterations, lr 1e-4, batch
@@ -121,7 +122,8 @@ class ReproConfig:
     uniform SL row.  do_iters: DO iterations (None: the paper's 2000 for the satellite, 1000 for
     the quadrotor).  ppo_timesteps: PPO environment steps (None: PPO_DEFAULT_STEPS).
     horizons: the quad-small horizons to run (None: all of QUAD_SMALL_T); the report still shows
-    every horizon, with what earlier runs left.
+    every horizon, with what earlier runs left.  ship: train nothing, copy the policy of every
+    finished learned row into ``models`` (default models/) with a manifest entry (ship_rows).
     """
 
     table: str = "all"
@@ -135,6 +137,8 @@ class ReproConfig:
     ppo_timesteps: int | None = None
     parallel: int | None = None
     horizons: tuple[int, ...] | None = None
+    ship: bool = False
+    models: str = "models"
 
     def validate(self) -> "ReproConfig":
         """ValueError (one line naming the option) on a bad setting; returns self."""
@@ -584,7 +588,9 @@ def run_sub(sub: Sub, cfg: ReproConfig, log) -> dict:
     os.makedirs(sub.folder, exist_ok=True)
     if not cfg.runs(sub):  # another horizon (--horizons): report what earlier runs left, generate nothing
         return _collected(sub, cfg)
-    wanted = [r for r, _ in sub.rows if cfg.wants(r) and not os.path.isfile(os.path.join(sub.folder, r, "result.json"))]
+    # rows in the order --rows gives them (they start in that order with --parallel), else the table's
+    order = [r for r in dict.fromkeys(cfg.rows) if r in dict(sub.rows)] if cfg.rows is not None else [r for r, _ in sub.rows]
+    wanted = [r for r in order if not os.path.isfile(os.path.join(sub.folder, r, "result.json"))]
     if "ppo" in wanted and not ppo_available():
         wanted.remove("ppo")
     shared_data(sub, cfg, log)  # recorded stages: skipped on reruns
@@ -873,6 +879,52 @@ TITLES = {"satellite": "The paper's satellite table (T = 20)", "quad-small": "Th
           "noise": "Noise robustness: satellite and large-domain quadrotor"}
 
 
+def model_name(sub: Sub, row: str, policy: str) -> str:
+    """models/ file stem of a row's policy: paper_<sub-table>_<row>[_seed<k>] (letters, digits, - and _)."""
+    seed = os.path.basename(os.path.dirname(policy)) if row == "sl" else ""
+    return "_".join(p for p in ("paper", sub.key.replace("/", "_"), row, seed) if p)
+
+
+def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
+    """Copy the policy of every finished learned row (``.pt``; PPO models are not torch policies)
+    into ``cfg.models`` with a manifest entry: the command that reproduces the row, the commands
+    that made the policy, the data seeds, its test-set figures and training CPU.  Returns the
+    names shipped."""
+    spec = importlib.util.spec_from_file_location("ship_model", os.path.join(ROOT, "benchmarks", "ship_model.py"))
+    shipper = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(shipper)
+    shipper.MODELS, shipper.MANIFEST = cfg.models, os.path.join(cfg.models, "manifest.json")
+    shipped = []
+    for table in cfg.tables():
+        if table == "noise":
+            continue
+        for sub in make_subs(table, cfg):
+            results = _collected(sub, cfg)["results"]
+            for row, label in sub.rows:
+                res = results.get(row)
+                if res is None or not cfg.wants(row):
+                    continue
+                for lab, path in res["policies"].items():
+                    if not path.endswith(".pt"):
+                        continue
+                    name = model_name(sub, row, path)
+                    hor = ["--horizons", sub.key.split("/T")[1]] if sub.key.startswith("quad-small/") else []
+                    st = res["stats"][lab]
+                    extra = {"table": f"benchmarks/results/paper_{table}.md", "row": row, "label": lab,
+                             "stages": [c for c in res["commands"] if not c.startswith("oclearn evaluate")
+                                        and (row != "sl" or path in c)],  # an SL seed: its own command
+                             "seeds": {"train_data": TRAIN_SEED, "val_data": VAL_SEED, "test_data": TEST_SEED,
+                                       "test_restarts": TEST_RESTARTS},
+                             "test": {k: st.get(k) for k in ("n", "mean", "max", "median", "n_inf")},
+                             "cpu_seconds": res.get("train_cpu_s")}
+                    cmd = command_line("python", ["benchmarks/reproduce.py", "--table", table, *hor, "--rows", row])
+                    shipper.ship(name, os.path.join(ROOT, path) if not os.path.isabs(path) else path, cmd,
+                                 note=f"{sub.title}: {lab}", extra=extra, run=os.path.join(ROOT, cfg.out))
+                    log(f"shipped {name} ({lab}: mean {_f(st.get('mean'))}, max {_f(st.get('max'))})")
+                    shipped.append(name)
+    return shipped
+
+
 def run(cfg: ReproConfig, log=print) -> list[str]:
     """Run the requested tables; returns the paths of the reports written."""
     cfg.validate()
@@ -909,18 +961,21 @@ def main(argv=None) -> int:
     ap.add_argument("--results", default=None, help="folder of paper_<table>.md (default benchmarks/results; "
                                                     "with --tiny: OUT)")
     ap.add_argument("--tiny", action="store_true", help="miniature sizes (smoke test)")
-    ap.add_argument("--rows", default=None, help="comma-separated row ids (default: all)")
+    ap.add_argument("--rows", default=None, help="comma-separated row ids, started in this order (default: all)")
     ap.add_argument("--horizons", default=None, help="quad-small: comma-separated horizons to run (default 4,8,16)")
     ap.add_argument("--seeds", type=int, default=3, help="training seeds of the uniform SL row")
     ap.add_argument("--do-iters", type=int, default=None, help="DO iterations (default: satellite 2000, quadrotor 1000)")
     ap.add_argument("--parallel", type=int, default=None,
                     help="rows (and data sets) run at once (default 1; with --tiny 2)")
     ap.add_argument("--ppo-timesteps", type=int, default=None, help=f"PPO steps (default {PPO_DEFAULT_STEPS:,})")
+    ap.add_argument("--ship", action="store_true",
+                    help="train nothing: copy every finished learned row's policy into --models with a manifest entry")
+    ap.add_argument("--models", default="models", help="folder of the shipped policies and manifest.json (--ship)")
     a = ap.parse_args(argv)
     cfg = ReproConfig(table=a.table, jobs=a.jobs, out=a.out, results=a.results, tiny=a.tiny,
                       rows=tuple(r.strip() for r in a.rows.split(",") if r.strip()) if a.rows is not None else None,
                       seeds=a.seeds, do_iters=a.do_iters, ppo_timesteps=a.ppo_timesteps,
-                      parallel=a.parallel)
+                      parallel=a.parallel, ship=a.ship, models=a.models)
     try:
         if a.horizons is not None:
             try:
@@ -928,7 +983,12 @@ def main(argv=None) -> int:
             except ValueError:
                 raise ValueError(f"--horizons must be comma-separated integers, got {a.horizons!r}") from None
         cfg.validate()
-        run(cfg, log=lambda m: print(m, flush=True))
+        log = lambda m: print(m, flush=True)  # noqa: E731
+        if cfg.ship:
+            if not ship_rows(cfg, log):
+                raise ValueError(f"--ship: no finished learned row under {cfg.out} (run the table first)")
+        else:
+            run(cfg, log)
     except ValueError as e:
         sys.stderr.write(f"error: {e}\n")
         return 2

@@ -42,6 +42,42 @@ def _relative(obj, run: str):
     return obj
 
 
+def ship(name: str, policy: str, command: str, note: str = "", extra: dict | None = None,
+         run: str | None = None) -> dict:
+    """Copy ``policy`` to models/NAME.pt (without its resume state) and record it in the manifest.
+
+    command: the command that made it.  extra: more manifest fields (seeds, test figures ...).
+    run: the run folder whose paths inside the checkpoint's history are written as RUN/...
+    (default: two folders above the policy).  Returns the manifest entry.
+    """
+    if not name.replace("-", "").replace("_", "").isalnum():
+        raise ValueError(f"bad model name {name!r} (letters, digits, - and _)")
+    from learner.policy import Policy
+
+    pi = Policy.load(policy)  # a loadable policy, or an error before anything is copied
+    os.makedirs(MODELS, exist_ok=True)
+    dst = os.path.join(MODELS, name + ".pt")
+    # the checkpoint's training history names its data files: written relative to the run
+    # folder (RUN/adaptive/final.pt -> RUN), so that no path of the training machine ships
+    run = os.path.abspath(run) if run else os.path.dirname(os.path.dirname(os.path.abspath(policy)))
+    ck = torch.load(policy, map_location="cpu", weights_only=True)
+    ck["history"] = _relative(ck.get("history"), run)
+    ck.pop("train_state", None)  # optimiser moments and RNG states: for resuming a run, not for using it
+    tmp_pt = dst + ".tmp"
+    torch.save(ck, tmp_pt)
+    os.replace(tmp_pt, dst)
+    entry = {"file": name + ".pt", "sha256": sha256(dst), "command": command, "problem": pi.problem_desc,
+             "versions": getattr(pi, "versions", None), "note": note, **(extra or {})}
+    manifest = json.load(open(MANIFEST)) if os.path.isfile(MANIFEST) else {}
+    manifest[name] = entry
+    tmp = MANIFEST + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(dict(sorted(manifest.items())), fh, indent=1, default=str)
+        fh.write("\n")
+    os.replace(tmp, MANIFEST)
+    return entry
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("name", help="file stem under models/ (letters, digits, - and _)")
@@ -50,39 +86,20 @@ def main() -> None:
     ap.add_argument("--fit-json", help="fit.json of the run: test-set figures and seeds")
     ap.add_argument("--note", default="")
     a = ap.parse_args()
-    if not a.name.replace("-", "").replace("_", "").isalnum():
-        sys.exit(f"error: bad model name {a.name!r}")
-    from learner.policy import Policy
-
-    pi = Policy.load(a.policy)  # a loadable policy, or an error before anything is copied
-    os.makedirs(MODELS, exist_ok=True)
-    dst = os.path.join(MODELS, a.name + ".pt")
-    # the checkpoint's training history names its data files: written relative to the run
-    # folder (RUN/adaptive/final.pt -> RUN), so that no path of the training machine ships
-    run = os.path.dirname(os.path.dirname(os.path.abspath(a.policy)))
-    ck = torch.load(a.policy, map_location="cpu", weights_only=True)
-    ck["history"] = _relative(ck.get("history"), run)
-    tmp_pt = dst + ".tmp"
-    torch.save(ck, tmp_pt)
-    os.replace(tmp_pt, dst)
-    entry = {"file": a.name + ".pt", "sha256": sha256(dst), "command": a.command, "problem": pi.problem_desc,
-             "versions": getattr(pi, "versions", None), "note": a.note}
+    extra = {}
     if a.fit_json:
         with open(a.fit_json) as fh:
             fit = json.load(fh)
         cfg = fit.get("config", {})
-        entry.update(seeds={k: cfg.get(k) for k in ("seed", "test_seed", "sweep_seed")},
+        extra = dict(seeds={k: cfg.get(k) for k in ("seed", "test_seed", "sweep_seed")},
                      test={k: fit["results"]["fit"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
                      sweep=fit.get("sweep"), reference=fit.get("reference", {}).get("note"),
                      cpu_seconds=fit.get("cpu_seconds_this_run"))
-    manifest = json.load(open(MANIFEST)) if os.path.isfile(MANIFEST) else {}
-    manifest[a.name] = entry
-    tmp = MANIFEST + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(dict(sorted(manifest.items())), fh, indent=1, default=str)
-        fh.write("\n")
-    os.replace(tmp, MANIFEST)
-    print(f"{dst}: sha256 {entry['sha256'][:16]}...; manifest updated")
+    try:
+        entry = ship(a.name, a.policy, a.command, a.note, extra)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    print(f"models/{entry['file']}: sha256 {entry['sha256'][:16]}...; manifest updated")
 
 
 if __name__ == "__main__":

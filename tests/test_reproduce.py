@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 SCRIPT = os.path.join(ROOT, "benchmarks", "reproduce.py")
@@ -78,6 +79,33 @@ def test_rerun_skips_finished_rows(tiny_satellite):
     assert "$ " not in r.stdout  # no command ran again
     assert {p: os.path.getmtime(p) for p in before} == before
     assert (tiny_satellite / "paper_satellite.md").exists()
+
+
+def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, tmp_path):
+    import hashlib
+    import json
+
+    from learner.policy import Policy
+
+    models = tmp_path / "models"
+    r = _run("--table", "satellite", "--tiny", "--out", str(tiny_satellite), "--ship", "--models", str(models))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "$ " not in r.stdout  # shipping trains nothing
+    manifest = json.loads((models / "manifest.json").read_text())
+    res = {p.split(os.sep)[-2]: json.load(open(p))
+           for p in glob.glob(str(tiny_satellite / "satellite" / "*" / "result.json"))}
+    want = {lab for v in res.values() for lab, p in v["policies"].items() if p.endswith(".pt")}
+    assert {e["label"] for e in manifest.values()} == want and "paper_satellite_sl_seed1" in manifest
+    for name, e in manifest.items():
+        path = models / e["file"]
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
+        assert "train_state" not in torch.load(path, weights_only=True)  # resume state stays behind
+        pi = Policy.load(str(path))
+        assert pi.problem_desc == e["problem"] and e["command"].startswith("python benchmarks/reproduce.py")
+        assert e["test"] == {k: res[e["row"]]["stats"][e["label"]][k] for k in ("n", "mean", "max", "median", "n_inf")}
+    assert len(manifest["paper_satellite_sl_seed1"]["stages"]) == 1  # its own pretraining command
+    r = _run("--table", "satellite", "--tiny", "--out", str(tmp_path / "empty"), "--ship", "--models", str(models))
+    assert r.returncode == 2 and r.stderr.startswith("error: --ship")
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
