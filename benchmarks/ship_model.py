@@ -2,10 +2,12 @@
 
     python benchmarks/ship_model.py NAME --policy RUN/adaptive/final.pt --fit-json RUN/fit.json \
         --command "oclearn fit -p examples.cartpole:CartPole --out RUN --jobs 2"
+    python benchmarks/ship_model.py NAME --policy P.pt --eval-report EVAL/report.json --command "..."
 
 The manifest entry holds the command that made the policy, its sha256, the software versions
 recorded in the checkpoint, the problem it was trained for, and (with ``--fit-json``) the
-test-set figures and seeds of that run. ``tests/test_models.py`` checks every entry.
+test-set figures and seeds of that run; with ``--eval-report`` the figures of an ``oclearn evaluate``
+run of the policy. ``tests/test_models.py`` checks every entry.
 """
 from __future__ import annotations
 
@@ -84,9 +86,21 @@ def main() -> None:
     ap.add_argument("--policy", required=True)
     ap.add_argument("--command", required=True, help="the command that made the policy")
     ap.add_argument("--fit-json", help="fit.json of the run: test-set figures and seeds")
+    ap.add_argument("--eval-report", help="report.json of an `oclearn evaluate` run of this policy: its test figures")
+    ap.add_argument("--label", help="the policy's label in --eval-report (default: its only controller)")
     ap.add_argument("--note", default="")
     a = ap.parse_args()
     extra = {}
+    if a.eval_report:
+        with open(a.eval_report) as fh:
+            rep = json.load(fh)
+        rows = [r for r in rep["results"] if float(r.get("sigma", 0.0)) == 0.0
+                and (a.label is None or r["controller"] == a.label)]
+        if len(rows) != 1:
+            sys.exit(f"error: --eval-report {a.eval_report}: {len(rows)} noise-free results"
+                     f"{' labelled ' + repr(a.label) if a.label else ''} (want one; pass --label)")
+        extra = dict(test={k: rows[0]["stats"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
+                     evaluation=rep["meta"].get("command"))
     if a.fit_json:
         with open(a.fit_json) as fh:
             fit = json.load(fh)
