@@ -81,6 +81,7 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
 
 
 def main() -> None:
+    global MODELS, MANIFEST
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("name", help="file stem under models/ (letters, digits, - and _)")
     ap.add_argument("--policy", required=True)
@@ -89,6 +90,7 @@ def main() -> None:
     ap.add_argument("--eval-report", help="report.json of an `oclearn evaluate` run of this policy: its test figures")
     ap.add_argument("--label", help="the policy's label in --eval-report (default: its only controller)")
     ap.add_argument("--note", default="")
+    ap.add_argument("--models", default=MODELS, help="folder of the shipped policies and manifest.json")
     a = ap.parse_args()
     extra = {}
     if a.eval_report:
@@ -109,11 +111,12 @@ def main() -> None:
                      test={k: fit["results"]["fit"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
                      sweep=fit.get("sweep"), reference=fit.get("reference", {}).get("note"),
                      cpu_seconds=fit.get("cpu_seconds_this_run"))
+    MODELS, MANIFEST = a.models, os.path.join(a.models, "manifest.json")
     try:
         entry = ship(a.name, a.policy, a.command, a.note, extra)
     except ValueError as e:
         sys.exit(f"error: {e}")
-    print(f"models/{entry['file']}: sha256 {entry['sha256'][:16]}...; manifest updated")
+    print(f"{os.path.join(MODELS, entry['file'])}: sha256 {entry['sha256'][:16]}...; manifest updated")
 
 
 if __name__ == "__main__":

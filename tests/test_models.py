@@ -37,3 +37,29 @@ def test_shipped_policy(name):
     assert np.all(np.isfinite(J)) and np.all(J > 0)
     if "test" in e:
         assert e["test"]["mean"] >= 1 - 1e-6 and e["test"]["max"] >= e["test"]["mean"]
+
+
+def test_ship_model_records_an_evaluate_report(tmp_path):
+    """benchmarks/ship_model.py --eval-report: the test figures of an `oclearn evaluate` run."""
+    import subprocess
+    import sys
+
+    name = sorted(MANIFEST)[0]
+    src = os.path.join(MODELS, MANIFEST[name]["file"])
+    stats = {"n": 3, "n_inf": 0, "mean": 1.01, "max": 1.02, "median": 1.005, "std": 0.0}
+    rep = tmp_path / "report.json"
+    rep.write_text(json.dumps({"meta": {"command": "oclearn evaluate ..."}, "results": [
+        {"controller": "mine", "sigma": 0.0, "stats": stats},
+        {"controller": "mine", "sigma": 0.05, "stats": {**stats, "mean": 2.0}}]}))
+    run = lambda *a: subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "ship_model.py"), *a],  # noqa: E731
+                                    capture_output=True, text=True)
+    r = run("copy", "--policy", src, "--command", "oclearn pretrain ...", "--eval-report", str(rep),
+            "--models", str(tmp_path / "m"))
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "m" / "manifest.json").read_text())["copy"]
+    assert m["test"] == {k: stats[k] for k in ("n", "mean", "max", "median", "n_inf")}
+    assert m["evaluation"] == "oclearn evaluate ..." and m["problem"] == MANIFEST[name]["problem"]
+    assert hashlib.sha256((tmp_path / "m" / "copy.pt").read_bytes()).hexdigest() == m["sha256"]
+    r = run("x", "--policy", src, "--command", "c", "--eval-report", str(rep), "--label", "other",
+            "--models", str(tmp_path / "m2"))
+    assert r.returncode != 0 and r.stderr.startswith("error: --eval-report") and not (tmp_path / "m2").exists()
