@@ -24,6 +24,7 @@ Rows (where the paper has them; ``--rows`` picks some by id and starts them in i
     ours        ``oclearn fit`` at the project's defaults (its uniform recipe for these
                 problems without control bounds: gain data with restarts, the LQR-residual
                 head, anchored log-J fine-tuning), evaluated on the same test set
+    ours_large  (large quadrotor) ``oclearn fit`` with the README's large-domain settings
     ppo         (satellite, needs stable-baselines3) PPO, control hold 0.1 s, --ppo-timesteps
     zero, lqr   the baselines u = u_d and u = u_d - K(t) x
 
@@ -200,7 +201,7 @@ def row_ids(table: str) -> set[str]:
     if table == "satellite":
         return base | {"ppo"}
     if table == "quad-large":
-        return base | {"sl_ft1000", "ada", "ada_ft", "ada_ft1000"}
+        return base | {"sl_ft1000", "ada", "ada_ft", "ada_ft1000", "ours_large"}
     if table == "noise":
         return {f"{t}.{r}" for t in NOISE for r in row_ids(t) - {"zero", "lqr"}}
     return base
@@ -363,7 +364,8 @@ def make_subs(table: str, cfg: ReproConfig) -> list[Sub]:
     if table == "quad-large":
         rows = base[:2] + [("sl_ft1000", "uniform SL + fine-tuning (1000 it.)"), ("ada", "adaptive SL"),
                            ("ada_ft", "adaptive SL + fine-tuning (100 it.)"),
-                           ("ada_ft1000", "adaptive SL + fine-tuning (1000 it.)"), base[2]] + tail
+                           ("ada_ft1000", "adaptive SL + fine-tuning (1000 it.)"), base[2]] + tail[:1] + [
+            ("ours_large", "ours: oclearn fit, the README's large-domain settings")] + tail[1:]
         # the full horizon even in tiny: landing from 40 m in T/8 = 2 s is a hard open-loop problem
         return [Sub("quad-large", "Quadrotor, large domain, T = 16", ["-p", "quad", "--domain", "large", "--T", "16"],
                     16.0, 6 if tiny else 1000, out, rows)]
@@ -463,6 +465,13 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
                      "--finetune-iters", "0"]
         stage("fit", "oclearn", args)
         return {"ours (fit)": d("fit", "adaptive", "final.pt")}, recs
+    if row == "ours_large":  # the README's command for this domain (models/quad_large_fit.pt)
+        args = ["fit", *sub.problem, "--out", d("fit"), "--jobs", str(cfg.njobs()), "--n-sweep", "0",
+                "--n-test", "1" if tiny else "3", "--test-restarts", "0", "--n", "4" if tiny else "1000",
+                "--grid", grid_tiny if tiny else f"0,{sub.T:g}", "--epochs", "30" if tiny else "500",
+                "--polish-epochs", "0", "--finetune-iters", "0" if tiny else "200", "--restarts", "0", "--no-anchors"]
+        stage("fit", "oclearn", args)
+        return {"ours (fit, large-domain settings)": d("fit", "adaptive", "final.pt")}, recs
     if row == "ppo":
         steps = 256 if tiny else (cfg.ppo_timesteps or PPO_DEFAULT_STEPS)
         args = ["ppo", *sub.problem, "--timesteps", str(steps), "--dt", "0.1", "--out", d("model.zip")]
@@ -807,6 +816,10 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
     notes.append("ours: `oclearn fit` at the project's defaults" + (" (tiny: miniature sizes)" if cfg.tiny else "")
                  + f" ({fit_note(sub.problem)}), its own test set reduced to a few states "
                  "(--n-test) and no sweep, evaluated here on the table's test set.")
+    if any(r == "ours_large" for r, _ in sub.rows):
+        notes.append("ours_large: `oclearn fit --n 1000 --grid 0,16 --epochs 500 --polish-epochs 0 --finetune-iters 200 "
+                     "--restarts 0 --no-anchors`, the README's command for the large domain (models/quad_large_fit.pt): "
+                     "uniform data without restarts, 500 SL epochs, 200 fine-tuning iterations of plain log J.")
     if any(r == "ppo" for r, _ in sub.rows):
         steps = 256 if cfg.tiny else (cfg.ppo_timesteps or PPO_DEFAULT_STEPS)
         one_x = 2000 * 1024 * 200  # DO iterations x batch x steps per episode (T = 20 s, hold 0.1 s)
