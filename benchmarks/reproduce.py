@@ -688,7 +688,7 @@ def cdf_figure(entry: dict, path: str) -> str | None:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.ticker import FuncFormatter
+        from matplotlib.ticker import FuncFormatter, NullFormatter
     except ImportError:
         return None
     import numpy as np
@@ -706,10 +706,12 @@ def cdf_figure(entry: dict, path: str) -> str | None:
                 if fin.size:
                     ax.step(np.maximum(fin, 1.0), np.arange(1, fin.size + 1) / r.size, where="post", label=lab)
         ax.set_xscale("log")
-        ax.tick_params(axis="x", which="both", labelsize=6)  # minor labels without overlap
+        ax.tick_params(axis="x", which="both", labelsize=6)
         plain = FuncFormatter(lambda v, _: f"{v:.3g}")  # 1.02, not 1.02x10^0
         ax.xaxis.set_major_formatter(plain)
-        ax.xaxis.set_minor_formatter(plain)
+        lo, hi = ax.get_xlim()
+        # minor labels only where the axis spans less than a decade (else they overlap)
+        ax.xaxis.set_minor_formatter(plain if hi / max(lo, 1e-300) < 10 else NullFormatter())
         ax.set_title(f"sigma = {s:g}")
         ax.set_xlabel("cost ratio J / J*")
         ax.grid(alpha=0.3, which="both")
