@@ -908,7 +908,6 @@ def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
     spec = importlib.util.spec_from_file_location("ship_model", os.path.join(ROOT, "benchmarks", "ship_model.py"))
     shipper = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(shipper)
-    shipper.MODELS, shipper.MANIFEST = cfg.models, os.path.join(cfg.models, "manifest.json")
     shipped = []
     for table in cfg.tables():
         if table == "noise":
@@ -934,7 +933,8 @@ def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
                              "cpu_seconds": res.get("train_cpu_s")}
                     cmd = command_line("python", ["benchmarks/reproduce.py", "--table", table, *hor, "--rows", row])
                     shipper.ship(name, os.path.join(ROOT, path) if not os.path.isabs(path) else path, cmd,
-                                 note=f"{sub.title}: {lab}", extra=extra, run=os.path.join(ROOT, cfg.out))
+                                 note=f"{sub.title}: {lab}", extra=extra, run=os.path.join(ROOT, cfg.out),
+                                 models=cfg.models)
                     log(f"shipped {name} ({lab}: mean {_f(st.get('mean'))}, max {_f(st.get('max'))})")
                     shipped.append(name)
     return shipped

@@ -22,7 +22,6 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 MODELS = os.path.join(ROOT, "models")
-MANIFEST = os.path.join(MODELS, "manifest.json")
 
 
 def sha256(path: str) -> str:
@@ -45,20 +44,22 @@ def _relative(obj, run: str):
 
 
 def ship(name: str, policy: str, command: str, note: str = "", extra: dict | None = None,
-         run: str | None = None) -> dict:
-    """Copy ``policy`` to models/NAME.pt (without its resume state) and record it in the manifest.
+         run: str | None = None, models: str = MODELS) -> dict:
+    """Copy ``policy`` to MODELS/NAME.pt (without its resume state) and record it in
+    MODELS/manifest.json.
 
     command: the command that made it.  extra: more manifest fields (seeds, test figures ...).
     run: the run folder whose paths inside the checkpoint's history are written as RUN/...
-    (default: two folders above the policy).  Returns the manifest entry.
+    (default: two folders above the policy).  models: the folder (default models/).  Returns
+    the manifest entry.
     """
     if not name.replace("-", "").replace("_", "").isalnum():
         raise ValueError(f"bad model name {name!r} (letters, digits, - and _)")
     from learner.policy import Policy
 
     pi = Policy.load(policy)  # a loadable policy, or an error before anything is copied
-    os.makedirs(MODELS, exist_ok=True)
-    dst = os.path.join(MODELS, name + ".pt")
+    os.makedirs(models, exist_ok=True)
+    dst = os.path.join(models, name + ".pt")
     # the checkpoint's training history names its data files: written relative to the run
     # folder (RUN/adaptive/final.pt -> RUN), so that no path of the training machine ships
     run = os.path.abspath(run) if run else os.path.dirname(os.path.dirname(os.path.abspath(policy)))
@@ -70,18 +71,18 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
     os.replace(tmp_pt, dst)
     entry = {"file": name + ".pt", "sha256": sha256(dst), "command": command, "problem": pi.problem_desc,
              "versions": getattr(pi, "versions", None), "note": note, **(extra or {})}
-    manifest = json.load(open(MANIFEST)) if os.path.isfile(MANIFEST) else {}
+    path = os.path.join(models, "manifest.json")
+    manifest = json.load(open(path)) if os.path.isfile(path) else {}
     manifest[name] = entry
-    tmp = MANIFEST + ".tmp"
+    tmp = path + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(dict(sorted(manifest.items())), fh, indent=1, default=str)
         fh.write("\n")
-    os.replace(tmp, MANIFEST)
+    os.replace(tmp, path)
     return entry
 
 
 def main() -> None:
-    global MODELS, MANIFEST
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("name", help="file stem under models/ (letters, digits, - and _)")
     ap.add_argument("--policy", required=True)
@@ -111,12 +112,11 @@ def main() -> None:
                      test={k: fit["results"]["fit"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
                      sweep=fit.get("sweep"), reference=fit.get("reference", {}).get("note"),
                      cpu_seconds=fit.get("cpu_seconds_this_run"))
-    MODELS, MANIFEST = a.models, os.path.join(a.models, "manifest.json")
     try:
-        entry = ship(a.name, a.policy, a.command, a.note, extra)
+        entry = ship(a.name, a.policy, a.command, a.note, extra, models=a.models)
     except ValueError as e:
         sys.exit(f"error: {e}")
-    print(f"{os.path.join(MODELS, entry['file'])}: sha256 {entry['sha256'][:16]}...; manifest updated")
+    print(f"{os.path.join(a.models, entry['file'])}: sha256 {entry['sha256'][:16]}...; manifest updated")
 
 
 if __name__ == "__main__":
