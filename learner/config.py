@@ -163,7 +163,8 @@ class DOConfig:
     step_size: fixed-step mode if set.  val_every / n_val: validation mean cost on a fixed set
     of n_val x0 every val_every iterations (the best policy by it is kept).  val_rtol: the
     validation integrator's tolerance.  clip_grad: max gradient norm (None: no clipping).
-    noise: measurement noise sigma for robustness training.  explode_factor: a batch cost (the
+    noise: measurement noise sigma for robustness training (the validation rollouts see it too,
+    with the same draws at every validation).  explode_factor: a batch cost (the
     mean J, or exp of the mean log J) above explode_factor x the median of the recent accepted
     ones (or a NaN loss / gradient) is a divergence: the step is rejected, the last good state
     restored and lr x lr_backoff.

@@ -343,10 +343,13 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     best = BestModel(lambda it: ckpt.save("best", it), best0)
 
     def validate() -> float:
+        # under the training noise, with the same draws every time (common random numbers), so
+        # that the best validation policy is the best under noise, not the noise-free start
+        nz = {"noise": cfg.noise, "generator": torch.Generator().manual_seed(cfg.seed + 3)} if cfg.noise else {}
         with torch.no_grad():
             try:
                 r = rollout(policy, problem, xv, method=cfg.method, rtol=cfg.val_rtol, atol=cfg.val_rtol,
-                            norm=cfg.norm, step_size=cfg.step_size, max_steps=cfg.max_steps)
+                            norm=cfg.norm, step_size=cfg.step_size, max_steps=cfg.max_steps, **nz)
                 v = float(batch_loss(r.J))
             except RolloutError:
                 v = math.inf

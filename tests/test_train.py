@@ -194,6 +194,31 @@ def test_finetune_lowers_mean_cost_of_fixed_batch(lq_data, tmp_path, loss):
     assert after >= optimum * (1 - 1e-3)
 
 
+def test_validation_sees_the_training_noise_with_the_same_draws(lq_data, tmp_path, monkeypatch):
+    """With --noise the best-validation policy is chosen under that noise (common random numbers
+    across validations), not noise-free, where the starting policy would usually win."""
+    import learner.train as tr
+
+    p, _, _ = lq_data
+    seen = []
+    real = tr.rollout
+
+    def spy(policy, problem, x0, **kw):
+        if x0.shape[0] == 8:  # validation (training batches have 16)
+            g = kw.get("generator")
+            seen.append((kw.get("noise"), None if g is None else g.get_state().clone()))
+        return real(policy, problem, x0, **kw)
+
+    monkeypatch.setattr(tr, "rollout", spy)
+    direct(p, tmp_path / "do.pt", DOConfig(iters=4, batch=16, method="rk45", val_every=2, n_val=8, seed=0,
+                                           noise=0.05), log=None)
+    assert len(seen) >= 2 and all(s == 0.05 for s, _ in seen)
+    assert all(torch.equal(seen[0][1], g) for _, g in seen)
+    seen.clear()
+    direct(p, tmp_path / "do0.pt", DOConfig(iters=2, batch=16, method="rk45", val_every=2, n_val=8, seed=0), log=None)
+    assert seen and all(s is None for s, _ in seen)
+
+
 def test_divergence_guard_rejects_nan_steps(lq_data, tmp_path, monkeypatch):
     import learner.train as tr
 
