@@ -124,7 +124,8 @@ class ReproConfig:
     the quadrotor).  ppo_timesteps: PPO environment steps (None: PPO_DEFAULT_STEPS).
     horizons: the quad-small horizons to run (None: all of QUAD_SMALL_T); the report still shows
     every horizon, with what earlier runs left.  ship: train nothing, copy the policy of every
-    finished learned row into ``models`` (default models/) with a manifest entry (ship_rows).
+    finished learned row into ``models`` (None: models/, or OUT/models with ``tiny``, so that
+    smoke-test policies never land in the repository's models/) with a manifest entry (ship_rows).
     """
 
     table: str = "all"
@@ -139,7 +140,7 @@ class ReproConfig:
     parallel: int | None = None
     horizons: tuple[int, ...] | None = None
     ship: bool = False
-    models: str = "models"
+    models: str | None = None
 
     def validate(self) -> "ReproConfig":
         """ValueError (one line naming the option) on a bad setting; returns self."""
@@ -172,6 +173,11 @@ class ReproConfig:
 
     def tables(self) -> tuple[str, ...]:
         return TABLES if self.table == "all" else (self.table,)
+
+    def models_dir(self) -> str:
+        if self.models is not None:
+            return self.models
+        return os.path.join(self.out, "models") if self.tiny else "models"
 
     def results_dir(self) -> str:
         if self.results is not None:
@@ -902,7 +908,7 @@ def model_name(sub: Sub, row: str, policy: str) -> str:
 
 def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
     """Copy the policy of every finished learned row (``.pt``; PPO models are not torch policies)
-    into ``cfg.models`` with a manifest entry: the command that reproduces the row, the commands
+    into ``cfg.models_dir()`` with a manifest entry: the command that reproduces the row, the commands
     that made the policy, the data seeds, its test-set figures and training CPU.  Returns the
     names shipped."""
     spec = importlib.util.spec_from_file_location("ship_model", os.path.join(ROOT, "benchmarks", "ship_model.py"))
@@ -934,7 +940,7 @@ def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
                     cmd = command_line("python", ["benchmarks/reproduce.py", "--table", table, *hor, "--rows", row])
                     shipper.ship(name, os.path.join(ROOT, path) if not os.path.isabs(path) else path, cmd,
                                  note=f"{sub.title}: {lab}", extra=extra, run=os.path.join(ROOT, cfg.out),
-                                 models=cfg.models)
+                                 models=cfg.models_dir())
                     log(f"shipped {name} ({lab}: mean {_f(st.get('mean'))}, max {_f(st.get('max'))})")
                     shipped.append(name)
     return shipped
@@ -985,7 +991,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ppo-timesteps", type=int, default=None, help=f"PPO steps (default {PPO_DEFAULT_STEPS:,})")
     ap.add_argument("--ship", action="store_true",
                     help="train nothing: copy every finished learned row's policy into --models with a manifest entry")
-    ap.add_argument("--models", default="models", help="folder of the shipped policies and manifest.json (--ship)")
+    ap.add_argument("--models", default=None, help="folder of the shipped policies and manifest.json (--ship; "
+                                                   "default models/, with --tiny OUT/models)")
     a = ap.parse_args(argv)
     cfg = ReproConfig(table=a.table, jobs=a.jobs, out=a.out, results=a.results, tiny=a.tiny,
                       rows=tuple(r.strip() for r in a.rows.split(",") if r.strip()) if a.rows is not None else None,

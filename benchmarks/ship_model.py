@@ -15,6 +15,7 @@ import argparse
 import hashlib
 import json
 import os
+import pickle
 import sys
 
 import torch
@@ -82,6 +83,35 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
     return entry
 
 
+def _json(path: str) -> dict:
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not JSON ({e})") from None
+
+
+def _figures(report: str, label: str | None) -> dict:
+    """Manifest fields from an ``oclearn evaluate`` report.json: the noise-free figures of one controller."""
+    rep = _json(report)
+    rows = [r for r in rep["results"] if float(r.get("sigma", 0.0)) == 0.0 and (label is None or r["controller"] == label)]
+    if len(rows) != 1:
+        raise ValueError(f"--eval-report {report}: {len(rows)} noise-free results"
+                         f"{' labelled ' + repr(label) if label else ''} (want one; pass --label)")
+    return dict(test={k: rows[0]["stats"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
+                evaluation=rep["meta"].get("command"))
+
+
+def _fit_figures(fit_json: str) -> dict:
+    """Manifest fields from an ``oclearn fit`` run's fit.json: seeds, test figures, sweep, CPU."""
+    fit = _json(fit_json)
+    cfg = fit.get("config", {})
+    return dict(seeds={k: cfg.get(k) for k in ("seed", "test_seed", "sweep_seed")},
+                test={k: fit["results"]["fit"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
+                sweep=fit.get("sweep"), reference=fit.get("reference", {}).get("note"),
+                cpu_seconds=fit.get("cpu_seconds_this_run"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("name", help="file stem under models/ (letters, digits, - and _)")
@@ -93,29 +123,13 @@ def main() -> None:
     ap.add_argument("--note", default="")
     ap.add_argument("--models", default=MODELS, help="folder of the shipped policies and manifest.json")
     a = ap.parse_args()
-    extra = {}
-    if a.eval_report:
-        with open(a.eval_report) as fh:
-            rep = json.load(fh)
-        rows = [r for r in rep["results"] if float(r.get("sigma", 0.0)) == 0.0
-                and (a.label is None or r["controller"] == a.label)]
-        if len(rows) != 1:
-            sys.exit(f"error: --eval-report {a.eval_report}: {len(rows)} noise-free results"
-                     f"{' labelled ' + repr(a.label) if a.label else ''} (want one; pass --label)")
-        extra = dict(test={k: rows[0]["stats"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
-                     evaluation=rep["meta"].get("command"))
-    if a.fit_json:
-        with open(a.fit_json) as fh:
-            fit = json.load(fh)
-        cfg = fit.get("config", {})
-        extra = dict(seeds={k: cfg.get(k) for k in ("seed", "test_seed", "sweep_seed")},
-                     test={k: fit["results"]["fit"].get(k) for k in ("n", "mean", "max", "median", "n_inf")},
-                     sweep=fit.get("sweep"), reference=fit.get("reference", {}).get("note"),
-                     cpu_seconds=fit.get("cpu_seconds_this_run"))
+    if a.eval_report and a.fit_json:
+        sys.exit("error: --eval-report and --fit-json both give test figures: pass one")
     try:
+        extra = _figures(a.eval_report, a.label) if a.eval_report else _fit_figures(a.fit_json) if a.fit_json else {}
         entry = ship(a.name, a.policy, a.command, a.note, extra, models=a.models)
-    except ValueError as e:
-        sys.exit(f"error: {e}")
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError, pickle.UnpicklingError) as e:  # a missing or malformed file: one line
+        sys.exit(f"error: {e if isinstance(e, ValueError) else f'{type(e).__name__}: {e}'}")
     print(f"{os.path.join(a.models, entry['file'])}: sha256 {entry['sha256'][:16]}...; manifest updated")
 
 

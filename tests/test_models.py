@@ -63,3 +63,24 @@ def test_ship_model_records_an_evaluate_report(tmp_path):
     r = run("x", "--policy", src, "--command", "c", "--eval-report", str(rep), "--label", "other",
             "--models", str(tmp_path / "m2"))
     assert r.returncode != 0 and r.stderr.startswith("error: --eval-report") and not (tmp_path / "m2").exists()
+
+
+def test_policy_gains_of_an_lqr_residual_policy_are_the_lqr_gains():
+    """benchmarks/policy_gains.py: at x* the LQR-residual head's Jacobian is -K_lqr(t) exactly."""
+    import importlib.util
+
+    from learner.lqr import LQRController
+
+    name = next((n for n, e in MANIFEST.items() if n == "paper_quad-large_ours_large"), None)
+    if name is None:
+        pytest.skip("policy not shipped")
+    spec = importlib.util.spec_from_file_location("policy_gains", os.path.join(ROOT, "benchmarks", "policy_gains.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    path = os.path.join(MODELS, MANIFEST[name]["file"])
+    times = [0.0, 7.5, 15.0]
+    g, med = mod.gains(path, times, 8, 0)
+    lqr = LQRController(Policy.load(path).make_problem())
+    want = [np.linalg.norm(lqr.K(t), 2) for t in times]
+    np.testing.assert_allclose(g, want, rtol=1e-3)  # the head's tabulated gain: 1e-4 of max |K|
+    assert np.isfinite(med) and med > 0

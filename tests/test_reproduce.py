@@ -104,6 +104,11 @@ def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, t
         assert pi.problem_desc == e["problem"] and e["command"].startswith("python benchmarks/reproduce.py")
         assert e["test"] == {k: res[e["row"]]["stats"][e["label"]][k] for k in ("n", "mean", "max", "median", "n_inf")}
     assert len(manifest["paper_satellite_sl_seed1"]["stages"]) == 1  # its own pretraining command
+    before = sorted(os.listdir(os.path.join(ROOT, "models")))
+    r = _run("--table", "satellite", "--tiny", "--out", str(tiny_satellite), "--ship")  # tiny: into OUT/models
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tiny_satellite / "models" / "manifest.json").exists()
+    assert sorted(os.listdir(os.path.join(ROOT, "models"))) == before
     r = _run("--table", "satellite", "--tiny", "--out", str(tmp_path / "empty"), "--ship", "--models", str(models))
     assert r.returncode == 2 and r.stderr.startswith("error: --ship")
 
