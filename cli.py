@@ -687,6 +687,8 @@ def ppo(
     dt: Optional[float] = typer.Option(None, "--dt", help="control hold [s]"),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate"),
     seed: Optional[int] = typer.Option(None, "--seed", help="networks, action noise and initial states"),
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", help="steps between validations of the "
+                                             "deterministic policy; OUT is the best one (0: none, OUT is the last)"),
     resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.zip"),
 ):
     """Reinforcement learning baseline: stable-baselines3 PPO on the problem's batched environment
@@ -698,7 +700,8 @@ def ppo(
     except ImportError:
         raise ValueError("PPO needs the rl extra: pip install -e .[rl]") from None
     cfg = PPOConfig()
-    over = {k: v for k, v in dict(total_timesteps=timesteps, n_envs=envs, learning_rate=lr, seed=seed).items()
+    over = {k: v for k, v in dict(total_timesteps=timesteps, n_envs=envs, learning_rate=lr, seed=seed,
+                                  eval_every=eval_every).items()
             if v is not None}
     cfg = replace(cfg, **over, env=replace(cfg.env, dt=dt) if dt is not None else cfg.env).validate()
     prob = make_problem(problem, domain, T)

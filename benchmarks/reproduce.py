@@ -486,7 +486,8 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
         if os.path.exists(os.path.join(ROOT, d("model.last.zip"))):
             args.append("--resume")
         stage("ppo", "oclearn", args)
-        return {"PPO": d("model.zip")}, recs
+        # the model of the best validation (oclearn ppo's default) and the last one
+        return {"PPO": d("model.zip"), "PPO, last iterate": d("model.last.zip")}, recs
     raise ValueError(f"row {row!r} has no training")
 
 
@@ -907,8 +908,8 @@ def model_name(sub: Sub, row: str, policy: str) -> str:
 
 
 def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
-    """Copy the policy of every finished learned row (``.pt``; PPO models are not torch policies)
-    into ``cfg.models_dir()`` with a manifest entry: the command that reproduces the row, the commands
+    """Copy the policy of every finished learned row (a ``.pt`` policy, or PPO's best-validation
+    ``.zip``; its last iterate is evaluated, not shipped) into ``cfg.models_dir()`` with a manifest entry: the command that reproduces the row, the commands
     that made the policy, the data seeds, its test-set figures and training CPU.  Returns the
     names shipped."""
     spec = importlib.util.spec_from_file_location("ship_model", os.path.join(ROOT, "benchmarks", "ship_model.py"))
@@ -925,7 +926,7 @@ def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
                 if res is None or not cfg.wants(row):
                     continue
                 for lab, path in res["policies"].items():
-                    if not path.endswith(".pt"):
+                    if not (path.endswith(".pt") or path.endswith("model.zip")):
                         continue
                     name = model_name(sub, row, path)
                     hor = ["--horizons", sub.key.split("/T")[1]] if sub.key.startswith("quad-small/") else []

@@ -46,8 +46,8 @@ def _relative(obj, run: str):
 
 def ship(name: str, policy: str, command: str, note: str = "", extra: dict | None = None,
          run: str | None = None, models: str = MODELS) -> dict:
-    """Copy ``policy`` to MODELS/NAME.pt (without its resume state) and record it in
-    MODELS/manifest.json.
+    """Copy ``policy`` to MODELS/NAME.pt (without its resume state), or a PPO model (``.zip``
+    from ``oclearn ppo``) to MODELS/NAME.zip, and record it in MODELS/manifest.json.
 
     command: the command that made it.  extra: more manifest fields (seeds, test figures ...).
     run: the run folder whose paths inside the checkpoint's history are written as RUN/...
@@ -56,6 +56,22 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
     """
     if not name.replace("-", "").replace("_", "").isalnum():
         raise ValueError(f"bad model name {name!r} (letters, digits, - and _)")
+    if policy.endswith(".zip"):
+        entry = _ship_ppo(name, policy, command, note, extra, models)
+    else:
+        entry = _ship_policy(name, policy, command, note, extra, run, models)
+    path = os.path.join(models, "manifest.json")
+    manifest = json.load(open(path)) if os.path.isfile(path) else {}
+    manifest[name] = entry
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(dict(sorted(manifest.items())), fh, indent=1, default=str)
+        fh.write("\n")
+    os.replace(tmp, path)
+    return entry
+
+
+def _ship_policy(name, policy, command, note, extra, run, models) -> dict:
     from learner.policy import Policy
 
     pi = Policy.load(policy)  # a loadable policy, or an error before anything is copied
@@ -70,17 +86,23 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
     tmp_pt = dst + ".tmp"
     torch.save(ck, tmp_pt)
     os.replace(tmp_pt, dst)
-    entry = {"file": name + ".pt", "sha256": sha256(dst), "command": command, "problem": pi.problem_desc,
-             "versions": getattr(pi, "versions", None), "note": note, **(extra or {})}
-    path = os.path.join(models, "manifest.json")
-    manifest = json.load(open(path)) if os.path.isfile(path) else {}
-    manifest[name] = entry
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(dict(sorted(manifest.items())), fh, indent=1, default=str)
-        fh.write("\n")
-    os.replace(tmp, path)
-    return entry
+    return {"file": name + ".pt", "sha256": sha256(dst), "command": command, "problem": pi.problem_desc,
+            "versions": getattr(pi, "versions", None), "note": note, **(extra or {})}
+
+
+def _ship_ppo(name, model, command, note, extra, models) -> dict:
+    """A PPO model (stable-baselines3 zip from ``oclearn ppo``), copied as it is."""
+    import shutil
+
+    from learner.ppo import _load
+
+    meta = _load(model).ocfactory_meta  # a loadable ocfactory PPO model, or an error first
+    os.makedirs(models, exist_ok=True)
+    dst = os.path.join(models, name + ".zip")
+    shutil.copyfile(model, dst + ".tmp")
+    os.replace(dst + ".tmp", dst)
+    return {"file": name + ".zip", "kind": "ppo", "sha256": sha256(dst), "command": command,
+            "problem": meta["problem"], "versions": meta.get("versions"), "note": note, **(extra or {})}
 
 
 def _json(path: str) -> dict:

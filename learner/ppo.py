@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -64,6 +65,14 @@ class PPOConfig:
     seed: seeds SB3 (networks, action noise) and the environments' initial states.
     threads: torch CPU threads during training (None: torch's default).
     checkpoint_every: environment steps between saves of ``OUT.last.zip`` (for ``resume``).
+    eval_every: environment steps between validations of the deterministic policy (0: none, and
+        OUT is the last model). A validation runs the closed loops of ``eval_states`` initial
+        states drawn from the problem's box (``eval_seed``) through
+        :func:`learner.evaluation.simulate` (DOP853 at ``eval_rtol``) and scores them by the mean
+        of log J (a blown-up loop scores inf); OUT is the best-scoring model, kept meanwhile as
+        ``OUT.best.zip``. PPO's training cost (stochastic actions) is a poor guide: on the
+        satellite it rose from 8 to 4.7e6 within 5 M steps of a 16 M-step run.
+    eval_states, eval_seed, eval_rtol: the validation's initial states, their seed, its tolerance.
     """
 
     total_timesteps: int = 1_000_000
@@ -89,13 +98,21 @@ class PPOConfig:
     seed: int = 0
     threads: int | None = 1
     checkpoint_every: int = 200_000
+    eval_every: int = 500_000
+    eval_states: int = 64
+    eval_seed: int = 1
+    eval_rtol: float = 1e-6
 
     def validate(self) -> "PPOConfig":
         """Raise ValueError on a bad setting; return self."""
-        for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+        for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+                     "eval_every", "eval_states", "eval_seed"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            low = 0 if name in ("eval_every", "eval_seed") else 1
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low):
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        if not (isinstance(self.eval_rtol, (int, float)) and 0 < self.eval_rtol < 1):
+            raise ValueError(f"eval_rtol must be in (0, 1), got {self.eval_rtol!r}")
         rollout = self.n_steps * self.n_envs
         if rollout < 2 or rollout % self.batch_size:
             raise ValueError(f"n_steps * n_envs = {rollout} must be >= 2 and a multiple of batch_size = {self.batch_size}")
@@ -142,20 +159,71 @@ def last_path(out: str) -> str:
     return root + ".last" + (ext or ".zip")
 
 
-class _Report(BaseCallback):
-    """Progress (environment steps, mean cost J of the last 100 finished episodes) and periodic saves."""
+def best_path(out: str) -> str:
+    """The best-validation model so far beside ``out``: ``ppo.zip`` -> ``ppo.best.zip``."""
+    root, ext = os.path.splitext(out)
+    return root + ".best" + (ext or ".zip")
 
-    def __init__(self, bar: Progress, save, every: int):
+
+class _Validation:
+    """The deterministic policy's closed loops from fixed initial states: mean J (inf if any
+    loop blows up), by the same evaluator as every controller."""
+
+    def __init__(self, problem: Problem, cfg: PPOConfig):
+        from .evaluation import EvalConfig
+
+        self.problem = problem
+        self.x0 = problem.sample_x0(cfg.eval_states, cfg.eval_seed)  # (eval_states, n)
+        self.config = EvalConfig(rtol=cfg.eval_rtol, atol=cfg.eval_rtol)
+
+    def __call__(self, model: PPO) -> float:
+        from .evaluation import simulate
+
+        J = simulate(self.problem, PPOController(model, self.problem), self.x0, config=self.config).J
+        return float(np.mean(J)) if np.all(np.isfinite(J)) else float("inf")
+
+
+class _Report(BaseCallback):
+    """Progress (environment steps, mean cost J of the last 100 finished episodes), periodic
+    saves and validations (``validate(model)`` every ``eval_every`` steps, the best model kept
+    by ``keep(model)``; history rows (steps, validation mean J, training J) in ``self.state``)."""
+
+    def __init__(self, bar: Progress, save, every: int, validate=None, eval_every: int = 0, keep=None,
+                 state: dict | None = None):
         super().__init__()
         self.bar, self.save, self.every = bar, save, every
+        self.validate, self.eval_every, self.keep = validate, eval_every, keep
+        self.state = state if state is not None else {"best": None, "best_steps": None, "history": []}
         self.costs: list[float] = []
         self.next_save = every
+        self.next_eval = eval_every
+
+    def _on_training_start(self) -> None:
+        self.next_save = self.num_timesteps + self.every
+        self.next_eval = self.num_timesteps + self.eval_every
+
+    def check(self, model: PPO) -> None:
+        """Validate ``model`` now; keep it if it is the best so far."""
+        score = self.validate(model)
+        train = float(np.mean(self.costs)) if self.costs else float("nan")
+        self.state["history"].append([int(model.num_timesteps), score, train])
+        best = self.state["best"]
+        if best is None or score < best:
+            self.state.update(best=score, best_steps=int(model.num_timesteps))
+            model.ocfactory_meta["validation"] = self.state
+            self.keep(model)
+        model.ocfactory_meta["validation"] = self.state
+        self.bar.message(f"validation at {model.num_timesteps} steps: mean J {score:.6g} "
+                         f"(best {self.state['best']:.6g} at {self.state['best_steps']})")
 
     def _on_step(self) -> bool:
         self.costs.extend(i["J"] for i in self.locals["infos"] if "J" in i)
         self.costs = self.costs[-100:]
         fields = {"J": float(np.mean(self.costs))} if self.costs else {}
         self.bar.update(self.training_env.num_envs, **fields)
+        if self.validate is not None and self.num_timesteps >= self.next_eval:
+            self.check(self.model)
+            self.next_eval = self.num_timesteps + self.eval_every
         if self.num_timesteps >= self.next_save:
             self.save(self.model)
             self.next_save = self.num_timesteps + self.every
@@ -170,7 +238,7 @@ def _save(model: PPO, path: str) -> None:
 
 def _same_run(a: dict, b: dict) -> bool:
     """Equal configurations apart from the run's length, threads and checkpoint spacing."""
-    skip = {"total_timesteps", "threads", "checkpoint_every"}
+    skip = {"total_timesteps", "threads", "checkpoint_every", "eval_every"}
     return {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
 
 
@@ -181,13 +249,18 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
     ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C or
     SIGTERM (:func:`factory.interrupt.handled`; the KeyboardInterrupt is re-raised after it);
     ``resume=True`` continues from it up to ``config.total_timesteps`` (refused if it was made
-    with other settings: anything but ``total_timesteps``, ``threads`` and ``checkpoint_every``). A resumed run starts fresh
-    episodes and rollouts, so it is not bit-identical to an uninterrupted one.
+    with other settings: anything but ``total_timesteps``, ``threads``, ``checkpoint_every`` and
+    ``eval_every``). A resumed run starts fresh episodes and rollouts, so it is not bit-identical
+    to an uninterrupted one. With ``config.eval_every`` the deterministic policy is validated
+    every so many steps and at the end; OUT is the best-validating model (kept meanwhile as
+    ``OUT.best.zip``; the validation history in ``OUT`` with the extension ``.csv`` and in the
+    model's ``ocfactory_meta["validation"]``), otherwise the last one.
     Returns ``out``. Raises ValueError on a bad configuration or output path.
     """
     cfg = (config or PPOConfig()).validate()
     out = check_output(out, "PPO model")
     last = check_output(last_path(out), "PPO checkpoint")
+    best = check_output(best_path(out), "PPO best model")
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     env = BatchedControlEnv(problem, cfg.n_envs, cfg.env, dtype=getattr(torch, cfg.env_dtype))
@@ -195,6 +268,7 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
     meta = {"format": MODEL_FORMAT, "format_version": MODEL_VERSION, "problem": problem.describe(),
             "problem_key": problem.key(), "env": cfg.env.to_dict(), "ppo": cfg.to_dict(),
             "versions": {**versions(), "stable_baselines3": sb3.__version__, "gymnasium": gym.__version__}}
+    state = None
     if resume and os.path.exists(last):
         model = _load(last)
         old = model.ocfactory_meta
@@ -202,13 +276,20 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
             raise ValueError(f"{last} was trained with other settings or another problem; "
                              "delete it or train without resume")
         model.set_env(env)
+        state = old.get("validation")
+        if state is not None and state.get("best_steps") is not None and not os.path.isfile(best):
+            state = None  # the best model's file is gone: validation starts afresh
         model.ocfactory_meta = meta
     else:
         model = PPO("MlpPolicy", env, device="cpu", verbose=0, **cfg.sb3_kwargs())
         model.ocfactory_meta = meta
+    validate = _Validation(problem, cfg) if cfg.eval_every else None
     done = int(model.num_timesteps)
     with handled(), Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
-        report = _Report(bar, lambda m: _save(m, last), cfg.checkpoint_every)
+        report = _Report(bar, lambda m: _save(m, last), cfg.checkpoint_every, validate, cfg.eval_every,
+                         lambda m: _save(m, best), state)
+        if state is not None:
+            model.ocfactory_meta["validation"] = report.state
         try:
             if done < cfg.total_timesteps:
                 model.learn(cfg.total_timesteps - done, callback=report, reset_num_timesteps=not done)
@@ -216,9 +297,25 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
             _save(model, last)
             bar.message(f"interrupted at {model.num_timesteps} steps; saved {last}; rerun with resume to continue")
             raise
-        _save(model, out)
-        _save(model, last)
+        if validate is not None:
+            hist = report.state["history"]
+            if not hist or hist[-1][0] != model.num_timesteps:
+                report.check(model)  # the last model competes too
+            _write_history(os.path.splitext(out)[0] + ".csv", hist)
+            _save(model, last)
+            with atomic_write(out, "PPO model") as tmp:
+                shutil.copyfile(best, tmp)
+        else:
+            _save(model, out)
+            _save(model, last)
     return out
+
+
+def _write_history(path: str, rows: list) -> None:
+    with atomic_write(path, "PPO validation history") as tmp:
+        with open(tmp, "w") as fh:
+            fh.write("steps,val_mean_J,train_J\n")
+            fh.writelines(f"{s},{v:.9g},{t:.9g}\n" for s, v, t in rows)
 
 
 def _load(path: str) -> PPO:

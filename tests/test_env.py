@@ -259,6 +259,37 @@ def test_ppo_resume(tmp_path):
         train_ppo(p, PPOConfig(**TINY), str(tmp_path / "no" / "dir.zip"), verbosity=0)
 
 
+def test_ppo_keeps_the_best_validating_model(tmp_path, monkeypatch):
+    """With eval_every, OUT is the model of the best validation (mean closed-loop J of the
+    deterministic policy on fixed states), not the last; the history goes to OUT's .csv and the
+    model's metadata, and survives a resume."""
+    import learner.ppo as ppo
+
+    p = get_problem("lq")
+    out = str(tmp_path / "ppo.zip")
+    scores = iter([5.0, 2.0, 7.0, 3.0, 1.0])  # validations at 256, 512, 768 (end), then 1024 and 1280
+    monkeypatch.setattr(ppo._Validation, "__call__", lambda self, model: next(scores))
+    cfg = PPOConfig(**{**TINY, "total_timesteps": 768, "eval_every": 256})
+    train_ppo(p, cfg, out, verbosity=0)
+    best = PPOController(out, p)
+    assert best.model.num_timesteps == 512  # the best score, not the last model (768)
+    assert PPOController(last_path(out), p).model.num_timesteps == 768
+    val = best.meta["validation"]
+    assert val["best"] == 2.0 and val["best_steps"] == 512
+    rows = (tmp_path / "ppo.csv").read_text().splitlines()
+    assert rows[0] == "steps,val_mean_J,train_J" and [r.split(",")[:2] for r in rows[1:]] == [
+        ["256", "5"], ["512", "2"], ["768", "7"]]
+    train_ppo(p, PPOConfig(**{**TINY, "total_timesteps": 1280, "eval_every": 256}), out, resume=True, verbosity=0)
+    assert PPOController(out, p).model.num_timesteps == 1280  # 1.0 beats the resumed best 2.0
+    assert len((tmp_path / "ppo.csv").read_text().splitlines()) == 1 + 5
+    monkeypatch.undo()
+    J = ppo._Validation(p, PPOConfig(eval_states=4))(PPOController(out, p).model)  # the real score
+    assert np.isfinite(J) and J > 0
+    for bad in (dict(eval_every=-1), dict(eval_states=0), dict(eval_rtol=0.0)):
+        with pytest.raises(ValueError):
+            PPOConfig(**bad).validate()
+
+
 @pytest.mark.parametrize("sig", [None, "SIGTERM"])
 def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch, sig):
     """Ctrl-C (or SIGTERM) during training: OUT.last.zip is saved, OUT is not written, resume

@@ -18,7 +18,7 @@ MANIFEST = json.load(open(os.path.join(MODELS, "manifest.json"))) if os.path.isf
 
 
 def test_every_shipped_file_is_in_the_manifest():
-    files = sorted(f for f in os.listdir(MODELS) if f.endswith(".pt"))
+    files = sorted(f for f in os.listdir(MODELS) if f.endswith((".pt", ".zip")))
     assert files, "no shipped policies"
     assert files == sorted(e["file"] for e in MANIFEST.values())
 
@@ -29,11 +29,20 @@ def test_shipped_policy(name):
     path = os.path.join(MODELS, e["file"])
     assert hashlib.sha256(open(path, "rb").read()).hexdigest() == e["sha256"]
     assert e["command"].split()[0] in ("oclearn", "ocfactory", "python")
-    pi = Policy.load(path, dtype=torch.float64)
-    assert pi.problem_desc == e["problem"]
-    prob = pi.make_problem()
+    if e["file"].endswith(".zip"):  # a PPO model (oclearn ppo)
+        pytest.importorskip("stable_baselines3")
+        from factory.problems import from_description
+        from learner.ppo import PPOController
+
+        prob = from_description(e["problem"])
+        controller = PPOController(path, prob)
+    else:
+        pi = Policy.load(path, dtype=torch.float64)
+        assert pi.problem_desc == e["problem"]
+        prob = pi.make_problem()
+        controller = policy_controller(pi)
     x0 = prob.sample_x0(4, 0)
-    J = closed_loop_costs(prob, policy_controller(pi), x0, 0.0, config=EvalConfig(rtol=1e-6, atol=1e-6))
+    J = closed_loop_costs(prob, controller, x0, 0.0, config=EvalConfig(rtol=1e-6, atol=1e-6))
     assert np.all(np.isfinite(J)) and np.all(J > 0)
     if "test" in e:
         assert e["test"]["mean"] >= 1 - 1e-6 and e["test"]["max"] >= e["test"]["mean"]

@@ -85,6 +85,7 @@ def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, t
     import hashlib
     import json
 
+    from factory.problems import from_description
     from learner.policy import Policy
 
     models = tmp_path / "models"
@@ -94,14 +95,21 @@ def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, t
     manifest = json.loads((models / "manifest.json").read_text())
     res = {p.split(os.sep)[-2]: json.load(open(p))
            for p in glob.glob(str(tiny_satellite / "satellite" / "*" / "result.json"))}
-    want = {lab for v in res.values() for lab, p in v["policies"].items() if p.endswith(".pt")}
+    # every .pt policy and PPO's best-validation model (not its last iterate)
+    want = {lab for v in res.values() for lab, p in v["policies"].items() if p.endswith((".pt", "model.zip"))}
     assert {e["label"] for e in manifest.values()} == want and "paper_satellite_sl_seed1" in manifest
     for name, e in manifest.items():
         path = models / e["file"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
+        assert e["command"].startswith("python benchmarks/reproduce.py")
+        if e["file"].endswith(".zip"):
+            from learner.ppo import PPOController
+
+            assert e["kind"] == "ppo" and PPOController(str(path), from_description(e["problem"])).meta["validation"]
+            continue
         assert "train_state" not in torch.load(path, weights_only=True)  # resume state stays behind
         pi = Policy.load(str(path))
-        assert pi.problem_desc == e["problem"] and e["command"].startswith("python benchmarks/reproduce.py")
+        assert pi.problem_desc == e["problem"]
         assert e["test"] == {k: res[e["row"]]["stats"][e["label"]][k] for k in ("n", "mean", "max", "median", "n_inf")}
     assert len(manifest["paper_satellite_sl_seed1"]["stages"]) == 1  # its own pretraining command
     before = sorted(os.listdir(os.path.join(ROOT, "models")))
