@@ -422,6 +422,8 @@ _DO_OPTS = dict(
     compile=typer.Option(None, "--compile/--no-compile", help="torch.compile the rollout steps (~1 min once, then faster)"),
     loss=typer.Option(None, "--loss", help="mean (batch mean of J) | log (batch mean of log J)"),
     margin=typer.Option(None, "--margin", help="draw training x0 from the box widened by this fraction per side"),
+    chunk=typer.Option(None, "--chunk", help="roll the batch out this many states at a time (gradients accumulate; "
+                       "bounds memory, which grows with batch x steps)"),
 )
 
 
@@ -441,7 +443,7 @@ def direct(
     noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
     compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
-    margin: Optional[float] = _DO_OPTS["margin"],
+    margin: Optional[float] = _DO_OPTS["margin"], chunk: Optional[int] = _DO_OPTS["chunk"],
     width: Optional[int] = typer.Option(None, help="hidden units per layer"),
     depth: Optional[int] = typer.Option(None, help="hidden layers"),
     activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
@@ -458,7 +460,7 @@ def direct(
                                lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
-                               **_net_over(width, depth, activation, head))
+                               chunk=chunk, **_net_over(width, depth, activation, head))
     _direct(prob, out, cfg, resume=resume, progress=progress, log=typer.echo)
 
 
@@ -476,7 +478,7 @@ def finetune(
     noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
     compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
-    margin: Optional[float] = _DO_OPTS["margin"],
+    margin: Optional[float] = _DO_OPTS["margin"], chunk: Optional[int] = _DO_OPTS["chunk"],
     anchors: Optional[str] = typer.Option(None, "--anchors", help="trajectory file whose t0 = 0 rows' optima "
                                           "anchor a regret term (e.g. the pre-training data)"),
     anchor_batch: Optional[int] = typer.Option(None, "--anchor-batch", help="anchor states per iteration [128]"),
@@ -498,7 +500,7 @@ def finetune(
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                      dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
                                      anchors=anchors, anchor_batch=anchor_batch, anchor_weight=anchor_weight,
-                                     anchor_tail=anchor_tail)
+                                     anchor_tail=anchor_tail, chunk=chunk)
     _finetune(pi, out, cfg, problem=prob, resume=resume, progress=progress, log=typer.echo)
 
 

@@ -461,6 +461,8 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
     if row == "do":
         iters = cfg.do_iters or (QUAD_DO_ITERS if is_quad else 2000)
         args = ["direct", *sub.problem, *(ft_tiny if tiny else ["--iters", str(iters)]), "--out", d("policy.pt")]
+        if sub.key == "quad-large":  # 2048 random-policy rollouts of 800+ rk23 steps need > 24 GB at once
+            args += ["--chunk", "512"]
         stage("direct", "oclearn", args + _resume(d("policy.pt")))
         return {"DO": d("policy.pt")}, recs
     if row == "ours":

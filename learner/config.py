@@ -178,6 +178,12 @@ class DOConfig:
     log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the
     expected log cost ratio, the quantity controllers are judged by, and one diverging sample
     (J 1e6 against a typical 5) no longer swamps a batch's gradient.  Validation uses the same form.
+    chunk: roll the batch out this many states at a time, back-propagating each chunk's share of
+        the loss before the next (gradients accumulate: the same loss, memory about chunk x
+        steps instead of batch x steps; the anchors get a chunk of their own).  Each chunk takes
+        its own adaptive steps, so the result is not bit-identical to one rollout.  None: the
+        whole batch at once.  Back-propagation keeps every step of a rollout: from a random
+        policy on the large quadrotor domain (800 rk23 steps) batch 2048 needed more than 24 GB.
     """
 
     iters: int = 3000
@@ -210,6 +216,7 @@ class DOConfig:
     anchor_batch: int = 128
     anchor_weight: float = 2.0
     anchor_tail: float = 0.1
+    chunk: int | None = None
 
     def use_compile(self) -> bool | None:
         """The ``compile`` argument of the training rollouts: False when ``compile`` is None and
@@ -225,6 +232,8 @@ class DOConfig:
 
         _int(prefix + "iters", self.iters, 1)
         _int(prefix + "batch", self.batch, 1)
+        if self.chunk is not None:
+            _int(prefix + "chunk", self.chunk, 1)
         _num(prefix + "lr", self.lr)
         _num(prefix + "lr_final", self.lr_final, optional=True)
         if self.lr_final is not None and self.lr_final > self.lr:

@@ -374,6 +374,8 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
             ia = torch.randint(xa.shape[0], (cfg.anchor_batch,), generator=agen).to(device)
             x0 = torch.cat([x0, xa[ia]])
         event, gn, loss_v, res = "", None, math.nan, None
+        if cfg.chunk is not None and x0.shape[0] > cfg.chunk:
+            return chunked(it, x0, ia if xa is not None else None, vc)
         try:
             res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.use_compile(), **ro)
             loss = batch_loss(res.J[:cfg.batch])
@@ -394,6 +396,10 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
             event = f"rollout-failed({e})"
         steps, rejected = (res.steps, res.rejected) if res is not None else (None, None)
         del res
+        return finish_step(it, event, loss_v, vc, gn, steps, rejected)
+
+    def finish_step(it, event, loss_v, vc, gn, steps, rejected) -> StepRecord:
+        nonlocal lr_now
         if event:
             lr_now = guard.reject(lr_now)  # applied at the top of the next iteration
             say(f"iteration {it}: {event}; step rejected, parameters restored, lr -> {lr_now:.3g}")
@@ -407,6 +413,42 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
         curve.append([it, loss_v, vc])
         return StepRecord(it + 1, [it, loss_v, vc, opt.param_groups[0]["lr"], gn, steps, rejected,
                                    time.perf_counter() - t_start, ""], {"J": loss_v, "val": vc, "steps": steps})
+
+    def chunked(it, x0, ia, vc) -> StepRecord:
+        """The same step with the batch rolled out ``cfg.chunk`` states at a time, each chunk's
+        share of the loss back-propagated at once (gradients accumulate; memory ~ chunk x steps).
+        The batch losses are means, so the sum of the shares is the whole batch's loss."""
+        B = cfg.batch
+        event, gn, loss_v, steps, rejected = "", None, 0.0, 0, 0
+        opt.zero_grad(set_to_none=True)
+        try:
+            for a in range(0, B, cfg.chunk):
+                res = rollout(policy, problem, x0[a:min(a + cfg.chunk, B)], noise=cfg.noise, generator=noise_gen,
+                              compile=cfg.use_compile(), **ro)
+                part = batch_loss(res.J) * (res.J.shape[0] / B)
+                loss_v += float(part.detach())
+                steps, rejected = max(steps, res.steps), max(rejected, res.rejected)
+                del res
+                if not math.isfinite(loss_v):
+                    break
+                part.backward()
+                del part
+            event = guard.loss_event(loss_v)
+            if ia is not None and not event:  # the anchors: a chunk of their own
+                res = rollout(policy, problem, x0[B:], noise=cfg.noise, generator=noise_gen, **ro)
+                reg = anchor_regret(res.J, Ja[ia], cfg.anchor_tail)
+                del res
+                if math.isfinite(float(reg.detach())):
+                    (cfg.anchor_weight * reg).backward()
+                else:
+                    event = "nan-anchor"
+            if not event:
+                gn = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad if cfg.clip_grad else math.inf))
+                if not math.isfinite(gn):
+                    event = "nan-grad"
+        except RolloutError as e:
+            event = f"rollout-failed({e})"
+        return finish_step(it, event, loss_v, vc, gn, steps, rejected)
 
     with CSVLog(paths.csv, ["iter", "loss", "val_cost", "lr", "grad_norm", "steps", "rejected_steps", "seconds",
                             "event"], resume_at=it0 if state is not None else None) as csvw:

@@ -240,6 +240,7 @@ CASES = [
     ("oclearn", "ppo -p lq --dt nan --out m.zip", 2),
     ("oclearn", "ppo -p lq --lr -1 --out m.zip", 2),
     ("oclearn", "ppo -p lq --eval-every -1 --out m.zip", 2),
+    ("oclearn", "direct -p lq --chunk 0 --out d.pt", 2),
     ("oclearn", "ppo -p nosuch --out m.zip", 2),
     ("oclearn", "ppo -p lq --out adir", 2),
     ("oclearn", "demo --n-train 0", 2),

@@ -612,3 +612,23 @@ def test_anchored_finetune_lowers_the_anchors_worst_regret(lq_data, sat_data, tm
     _, sat_train = sat_data  # anchors of another problem: refused before any iteration
     with pytest.raises(ValueError, match="the anchors are states of another problem"):
         finetune(pre, tmp_path / "ft2.pt", FinetuneConfig(iters=1, anchors=str(sat_train)), problem=p, log=None)
+
+
+@pytest.mark.parametrize("loss", ["mean", "log"])
+def test_chunked_direct_step_equals_the_whole_batch(tmp_path, loss):
+    """DOConfig.chunk rolls the batch out a few states at a time and accumulates the gradient:
+    with a fixed step (the same steps for every chunk) the loss and the updated parameters equal
+    those of one rollout of the whole batch; with anchors too."""
+    p = get_problem("lq")
+    anchors = tmp_path / "anchors.h5"
+    write_dataset(anchors, p, np.random.default_rng(3).uniform(-1, 1, size=(6, p.n)))
+    cfg = DOConfig(iters=2, batch=10, method="rk4", step_size=p.T / 20, val_every=1, n_val=4, seed=0,
+                   dtype="float64", loss=loss, anchors=str(anchors), anchor_batch=4, compile=False)
+    whole = direct(p, tmp_path / "whole.pt", cfg, log=None, progress=False)
+    parts = direct(p, tmp_path / "parts.pt", replace(cfg, chunk=3), log=None, progress=False)
+    for a, b in zip(whole.parameters(), parts.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+    rows = [list(csv.DictReader(open(tmp_path / f"{k}.csv"))) for k in ("whole", "parts")]
+    assert [float(r["loss"]) for r in rows[0][:2]] == pytest.approx([float(r["loss"]) for r in rows[1][:2]], rel=1e-12)
+    with pytest.raises(ValueError, match="chunk"):
+        DOConfig(chunk=0).validate()
