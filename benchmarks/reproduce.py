@@ -804,8 +804,8 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
                 L.append(f"| &nbsp;&nbsp;{lab} | " + " | ".join(_stat_cells(r["stats"][lab]))
                          + f" | {r['stats'][lab]['n_inf']} | {_f(m)} | | | | | | |")
         else:
-            for lab in labs:
-                L.append(f"| {label} [{row}] | " + " | ".join(_stat_cells(r["stats"][lab]))
+            for i, lab in enumerate(labs):  # a row's further policies (PPO's last iterate) by their labels
+                L.append(f"| {label if i == 0 else label + ': ' + lab} [{row}] | " + " | ".join(_stat_cells(r["stats"][lab]))
                          + f" | {r['stats'][lab]['n_inf']} | {_f(max_per_100(r['ratios'][lab]))} | "
                          + " | ".join(pc) + " |")
     L.append("")
@@ -838,7 +838,9 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
         notes.append(f"PPO: {steps:,} environment steps (hold 0.1 s, {per_ep} steps per episode: {steps // per_ep:,} "
                      f"episodes); the paper's 1x = the DO sample count = 2000 x 1024 = 2.05 M episodes "
                      f"({one_x:.2e} steps), so this run has {100 * steps / one_x:.2g}% of the paper's 1x "
-                     f"({20 * steps / one_x:.2g}% of its 5x).")
+                     f"({20 * steps / one_x:.2g}% of its 5x). \"PPO\" is the best-validating model (`oclearn ppo`'s "
+                     "default: the deterministic policy's closed loops from 64 fixed states every 500,000 steps, "
+                     "history in model.csv), \"PPO, last iterate\" the model at the end of training.")
     L += [f"- {x}" for x in notes] + [""]
     L += ["Compute and inference per row (CPU s of all processes; inference: per call, one thread, float32):", "",
           "| row | training CPU [s] | training wall [s] | evaluation CPU [s] | policy | torch batch 1 [us] | "
