@@ -29,8 +29,9 @@ Rows (where the paper has them; ``--rows`` picks some by id and starts them in i
     zero, lqr   the baselines u = u_d and u = u_d - K(t) x
 
 ``--table noise`` evaluates every learned controller of the satellite and large-quadrotor
-tables (run those first) under measurement noise (the paper's sigma levels) on their test sets
-and draws one CDF figure per problem, one column per sigma.
+tables (run those first; of PPO its best model, not the last iterate) under measurement noise
+(the paper's sigma levels) on their test sets and draws one CDF figure per problem, one column
+per sigma.
 
 Resumable: every row's artefacts go to OUT/<table>/<row>/; a command that finished is recorded
 in that folder's ``stages.json`` and not rerun, a row whose ``result.json`` exists is skipped,
@@ -673,7 +674,8 @@ def run_noise(cfg: ReproConfig, log) -> list[dict]:
             if src is None:
                 missing[row] = f"not run: run --table {table} --rows {row} first"
                 continue
-            pending[row] = src["policies"]
+            # PPO: its best model only (the diverged last iterate, ~1e6 x optimal, is in the table)
+            pending[row] = dict(list(src["policies"].items())[:1]) if row == "ppo" else src["policies"]
         if pending:
             controllers = {lab: p for pol in pending.values() for lab, p in pol.items()}
             stats, ratios = evaluate(nsub.folder, sub.path("test.h5"), controllers, [], sigmas, log, cfg.tiny)
