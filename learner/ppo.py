@@ -208,11 +208,10 @@ class _Report(BaseCallback):
         train = float(np.mean(self.costs)) if self.costs else float("nan")
         self.state["history"].append([int(model.num_timesteps), score, train])
         best = self.state["best"]
+        model.ocfactory_meta["validation"] = self.state  # saved with every model from here on
         if best is None or score < best:
             self.state.update(best=score, best_steps=int(model.num_timesteps))
-            model.ocfactory_meta["validation"] = self.state
             self.keep(model)
-        model.ocfactory_meta["validation"] = self.state
         self.bar.message(f"validation at {model.num_timesteps} steps: mean J {score:.6g} "
                          f"(best {self.state['best']:.6g} at {self.state['best_steps']})")
 
