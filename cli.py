@@ -17,7 +17,7 @@ import math
 import os
 import sys
 import traceback
-from typing import Any, NoReturn, Optional, Sequence
+from typing import Any, List, NoReturn, Optional, Sequence
 
 import typer
 from typer.core import TyperGroup
@@ -479,8 +479,9 @@ def finetune(
     dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
     compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
     margin: Optional[float] = _DO_OPTS["margin"], chunk: Optional[int] = _DO_OPTS["chunk"],
-    anchors: Optional[str] = typer.Option(None, "--anchors", help="trajectory file whose t0 = 0 rows' optima "
-                                          "anchor a regret term (e.g. the pre-training data)"),
+    anchors: Optional[List[str]] = typer.Option(None, "--anchors", help="trajectory file whose t0 = 0 rows' optima "
+                                                "anchor a regret term (e.g. the pre-training data); "
+                                                "repeat for several files"),
     anchor_batch: Optional[int] = typer.Option(None, "--anchor-batch", help="anchor states per iteration [128]"),
     anchor_weight: Optional[float] = typer.Option(None, "--anchor-weight", help="weight of the anchors' term [2]"),
     anchor_tail: Optional[float] = typer.Option(None, "--anchor-tail",
@@ -499,7 +500,8 @@ def finetune(
                                      lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
                                      val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
                                      dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
-                                     anchors=anchors, anchor_batch=anchor_batch, anchor_weight=anchor_weight,
+                                     anchors=(anchors[0] if len(anchors) == 1 else list(anchors)) if anchors else None,
+                                     anchor_batch=anchor_batch, anchor_weight=anchor_weight,
                                      anchor_tail=anchor_tail, chunk=chunk)
     _finetune(pi, out, cfg, problem=prob, resume=resume, progress=progress, log=typer.echo)
 

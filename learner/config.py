@@ -260,8 +260,10 @@ class DOConfig:
         _int(prefix + "max_steps", self.max_steps, 1)
         _int(prefix + "seed", self.seed, 0)
         _choice(prefix + "loss", self.loss, LOSSES)
-        if self.anchors is not None and not isinstance(self.anchors, (str, os.PathLike)):
-            _fail(prefix + "anchors", "must be a path", self.anchors)
+        paths = (self.anchors,) if isinstance(self.anchors, (str, os.PathLike)) else self.anchors
+        if self.anchors is not None and not (isinstance(paths, (list, tuple)) and paths
+                                             and all(isinstance(a, (str, os.PathLike)) for a in paths)):
+            _fail(prefix + "anchors", "must be a path or a list of paths", self.anchors)
         _int(prefix + "anchor_batch", self.anchor_batch, 1)
         _num(prefix + "anchor_weight", self.anchor_weight, lo_open=False)
         _num(prefix + "anchor_tail", self.anchor_tail, hi=1.0)

@@ -274,7 +274,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
         sweep = divergence_sweep(prob, meta["final"], cfg)
         if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
             sweep["check"] = _check_flagged(prob, meta["final"], np.asarray(sweep.pop("flagged_x0")), ref["N"], cfg,
-                                            os.path.join(out_dir, "sweep_check.h5"))
+                                            os.path.join(out_dir, "sweep_check.h5"), median=sweep["median"])
         else:
             sweep.pop("flagged_x0")
         times["sweep"] = time.perf_counter() - tic
@@ -293,6 +293,9 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
             c = sweep["check"]
             say(f"  of these, {c['solved']} solved (with {cfg.test_restarts} restarts): cost ratio mean {c['mean']:.4g}, "
                 f"max {c['max']:.4g}; {c['above_1_1']} above 1.1")
+            say(f"  their optima: {c['optimum_above']} themselves above {cfg.sweep_factor:g}x the median (an expensive "
+                f"part of the box), {c['policy_above']} below it (loops the policy put above it"
+                + (f", ratio max {c['policy_max']:.4g})" if c["policy_max"] is not None else ")"))
     say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
         + f"; total this run {summary['cpu_seconds_this_run']:.0f} s")
@@ -355,10 +358,16 @@ def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
 MAX_CHECKED = 64
 
 
-def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str) -> dict:
+def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str, median: float | None = None) -> dict:
     """Solve the flagged sweep states (the most expensive first, at most MAX_CHECKED) like the
     test set and return the policy's cost-ratio statistics on them: a loop that merely starts
-    in an expensive corner has a ratio near 1, a diverging one does not."""
+    in an expensive corner has a ratio near 1, a diverging one does not.
+
+    With the sweep's ``median`` closed-loop cost, the solved states are also split by their
+    optimum: ``optimum_above`` counts those whose J* itself exceeds ``cfg.sweep_factor`` x the
+    median (no controller can bring them under the threshold: the box is that expensive there);
+    ``policy_above`` the others, the loops the policy alone put above it (``policy_max``: their
+    largest ratio)."""
     import numpy as np
     import torch
 
@@ -377,8 +386,15 @@ def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str
     ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
     J = closed_loop_costs(prob, ctrl, d["x0"], 0.0, config=EvalConfig())
     r = J / d["J"]
-    return {"solved": int(len(r)), "of": int(len(x0)), "mean": float(np.mean(r)) if len(r) else float("nan"),
-            "max": float(np.max(r)) if len(r) else float("nan"), "above_1_1": int(np.sum(r > 1.1))}
+    out = {"solved": int(len(r)), "of": int(len(x0)), "mean": float(np.mean(r)) if len(r) else float("nan"),
+           "max": float(np.max(r)) if len(r) else float("nan"), "above_1_1": int(np.sum(r > 1.1))}
+    if median is not None:
+        expensive = d["J"] > cfg.sweep_factor * median  # (solved,) the optimum itself above the threshold
+        mine = ~expensive & ~(J <= cfg.sweep_factor * median)  # the policy's loop above it, the optimum not
+        out.update(optimum_above=int(expensive.sum()), policy_above=int(mine.sum()),
+                   policy_max=float(np.max(r[mine])) if mine.any() else None,
+                   optimum_max_over_median=float(np.max(d["J"]) / median) if len(r) else float("nan"))
+    return out
 
 
 def _holds_states(path: str, x0) -> bool:

@@ -282,6 +282,10 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
     else:
         model = PPO("MlpPolicy", env, device="cpu", verbose=0, **cfg.sb3_kwargs())
         model.ocfactory_meta = meta
+    # SB3's default logger makes an (empty) folder in the system's temp dir at every learn()
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
     validate = _Validation(problem, cfg) if cfg.eval_every else None
     done = int(model.num_timesteps)
     with handled(), Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:

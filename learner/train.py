@@ -241,10 +241,14 @@ _LOSSES = {"mean": (lambda J: J.mean(), lambda v: v),
 
 def load_anchors(path, problem, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
     """The anchors of :class:`~learner.config.DOConfig`: initial states x0 (D, n) and their
-    optimal costs J* (D,) from the ok rows of the trajectory file ``path`` that start at t0 = 0
-    (ValueError, one line, for a file of another problem or without such rows)."""
+    optimal costs J* (D,) from the ok rows of the trajectory file ``path`` (or of every file of a
+    list of paths, concatenated) that start at t0 = 0 (ValueError, one line, for a file of
+    another problem or without such rows)."""
     from factory.dataset import read_dataset
 
+    if isinstance(path, (list, tuple)):
+        parts = [load_anchors(p, problem, dtype, device) for p in path]
+        return torch.cat([x for x, _ in parts]), torch.cat([J for _, J in parts])
     d = read_dataset(path, ok_only=True, fields=["x0", "t0", "J"])
     try:
         check_problem(d["problem"], problem.describe())

@@ -246,13 +246,20 @@ def test_ppo_controller_saturates_to_bounds(tmp_path):
     assert np.all(np.abs(u) <= 0.5) and np.all(np.isfinite(u))
 
 
-def test_ppo_resume(tmp_path):
+def test_ppo_resume(tmp_path, monkeypatch):
+    import tempfile
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))  # where SB3's default logger makes its folders
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
     p = get_problem("lq")
     out = str(tmp_path / "ppo.zip")
     train_ppo(p, PPOConfig(**TINY), out, verbosity=0)
     assert last_path(out) == str(tmp_path / "ppo.last.zip")
     train_ppo(p, PPOConfig(**{**TINY, "total_timesteps": 1024}), out, resume=True, verbosity=0)
     assert PPOController(out, p).model.num_timesteps == 1024
+    assert list(tmp.iterdir()) == []  # no log folder left behind, fresh or resumed
     with pytest.raises(ValueError, match="other settings"):
         train_ppo(p, PPOConfig(**{**TINY, "learning_rate": 1e-3}), out, resume=True, verbosity=0)
     with pytest.raises(ValueError):

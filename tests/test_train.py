@@ -171,6 +171,14 @@ def test_cli_direct_and_finetune(sat_data, tmp_path):
     assert r.exit_code == 2 and "lr_final must be <= lr" in r.output
     h = Policy.load(ft, problem=p).history
     assert "pretrain" in h and h["finetune"]["config"]["method"] == "rk45" and h["finetune"]["iters_done"] >= 0
+    # --anchors once: one file (the checkpoint records a path); repeated: all of them
+    for files, recorded in (([train], str(train)), ([train, train], [str(train), str(train)])):
+        out = tmp_path / f"fa{len(files)}.pt"
+        r = runner.invoke(learn_app, ["finetune", "--policy", str(pre), "--out", str(out), "--iters", "1", "--batch", "8",
+                                      "--n-val", "4", "--rtol", "1e-3", "--atol", "1e-3", "--no-progress",
+                                      "--anchor-batch", "4"] + [a for f in files for a in ("--anchors", str(f))])
+        assert r.exit_code == 0, r.output
+        assert Policy.load(out, problem=p).history["finetune"]["config"]["anchors"] == recorded
     r = runner.invoke(learn_app, ["direct", "--problem", "nosuch", "--out", str(do)])
     assert r.exit_code == 2 and "unknown problem" in r.output
 
@@ -591,6 +599,11 @@ def test_anchored_finetune_lowers_the_anchors_worst_regret(lq_data, sat_data, tm
     pre = pretrain(train, tmp_path / "pre.pt", SLConfig(epochs=1, lr=1e-3, batch=64, seed=1), log=None)
     xa, Ja = load_anchors(train, p, torch.float32, "cpu")
     assert xa.shape == (79, p.n) and torch.all(Ja > 0)  # the failed row is left out
+    x2, J2 = load_anchors([train, str(train)], p, torch.float32, "cpu")  # several files: concatenated
+    assert torch.equal(x2, torch.cat([xa, xa])) and torch.equal(J2, torch.cat([Ja, Ja]))
+    FinetuneConfig(anchors=[str(train), str(train)]).validate()
+    with pytest.raises(ValueError, match="anchors must be a path or a list of paths"):
+        FinetuneConfig(anchors=[]).validate()
 
     def worst(pi):
         with torch.no_grad():
