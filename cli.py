@@ -726,7 +726,7 @@ def learn_demo(
     finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch", help="initial states per iteration"),
     seed: Optional[int] = typer.Option(None, "--seed"),
 ):
-    """The main job: satellite data -> pretrain -> fine-tune -> evaluate (a few minutes)."""
+    """The main job: satellite data -> pretrain -> fine-tune -> evaluate (under a minute on 2 cores)."""
     from learner.pipeline import DemoConfig, run_pipeline_demo
 
     run_pipeline_demo(DemoConfig(**_given(out=out, n_train=n_train, n_val=n_val, jobs=jobs, epochs=epochs,

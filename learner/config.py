@@ -172,7 +172,7 @@ class DOConfig:
     compile: torch.compile the whole RK trial of the training rollouts (None: on when it pays,
     i.e. when iters x batch >= COMPILE_MIN_WORK (the one-off compilation, about a minute, costs
     what roughly 70 iterations at batch 2048 save) and the rollout's own rule allows it (float32
-    CPU batches of 512 or more, plain head); benchmarks/results/rollout_speed.md).
+    CPU batches of 512 or more, plain or LQR-residual head); benchmarks/results/rollout_speed.md).
     threads: torch intra-op threads (None: torch default; 1 by default, see SLConfig).
     loss: "mean" (the paper: batch mean of J) or "log" (batch mean of log J).  Since
     log J = log(J / J*) + log J*(x0) and J* does not depend on the policy, "log" minimises the

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 @dataclass
 class DemoConfig:
-    """Sizes of the demo (defaults: a few minutes on 2 cores).  out: the run's folder;
+    """Sizes of the demo (defaults: under a minute on 2 cores, about 36 s wall).  out: the run's folder;
     n_train / n_val: training trajectories and validation states; jobs: solver processes;
     epochs: supervised epochs; finetune_iters / finetune_batch: fine-tuning iterations and x0
     per iteration; seed: sampling and training seed."""
