@@ -60,9 +60,7 @@ class NewtonOptions:
     """max_iter: Newton iterations.  ctol: largest constraint violation |g|_inf accepted.
     step_tol: largest full-step change of w (in w's units) accepted as converged.
     min_alpha: smallest line-search step before a problem is given up.
-    delta0, delta_max: first and largest Hessian shift of the inertia correction.
-    lm0, lm_alpha: a step shorter than lm_alpha raises the next iteration's Hessian shift
-    (Levenberg-Marquardt: to at least lm0, else 10x); a full step lowers it 10x."""
+    delta0, delta_max: first and largest Hessian shift of the inertia correction."""
 
     max_iter: int = 60
     ctol: float = 1e-9
@@ -70,8 +68,6 @@ class NewtonOptions:
     min_alpha: float = 1e-6
     delta0: float = 1e-6
     delta_max: float = 1e8
-    lm0: float = 0.0
-    lm_alpha: float = 0.25
 
 
 @dataclass
@@ -127,8 +123,7 @@ class BatchedNewton:
         xN = ca.SX.sym("xN", n)
         Mx = tr.fns.M(xN)
         self._term = ca.Function("term", [xN], [dense(Mx), dense(ca.gradient(Mx, xN)), dense(ca.hessian(Mx, xN)[0])])
-        self._maps: dict[tuple, ca.Function] = {}
-        self.trace: list | None = None  # (iteration, problems, alpha, |g|_inf, J, |dw|_inf, delta) per iteration
+        self._maps: dict[tuple, tuple] = {}  # (which, K) -> the mapped function, its buffer, outputs, inputs
         C, D = tr.C, tr.D  # C[r, j]: d/dtau of state basis r at node j; D[r]: its value at 1
         self.Ccol = C[1:, 1:].T  # (d, d): [j, r] coefficient of Xc_r in defect j
         self.C0 = C[0, 1:]  # (d,): coefficient of X_k in defect j
@@ -164,7 +159,7 @@ class BatchedNewton:
         tr = self.tr
         return w[:, tr.ix_bound], w[:, tr.ix_x], w[:, tr.ix_u]
 
-    def _residuals(self, x0, h, Xb, Xc, U, F):
+    def _residuals(self, x0, Xb, Xc, F):
         """g0 (B, n), defects (B, N, d, n), continuity (B, N, n) from h f at the points F (B, N, d, n)."""
         g0 = Xb[:, 0] - x0
         xp = self.C0[None, None, :, None] * Xb[:, :-1, None, :] + np.einsum("jr,zkrn->zkjn", self.Ccol, Xc)
@@ -183,7 +178,7 @@ class BatchedNewton:
         F = F.reshape(B, N, d, n)
         Mv = self._eval("term", Xb[:, N])[0].reshape(B)
         J = Lw.reshape(B, N * d).sum(axis=1) + Mv
-        return (J,) + self._residuals(x0, h, Xb, Xc, U, F)
+        return (J,) + self._residuals(x0, Xb, Xc, F)
 
     # -- one Newton step ------------------------------------------------------------------------
     def _linearise(self, x0, h, w, mu) -> dict:
@@ -204,7 +199,7 @@ class BatchedNewton:
         Hv = out[5].reshape(B, N, d, nv, nv)  # symmetric
         tM = self._eval("term", Xb[:, N])
         Mv, Mg, MH = tM[0].reshape(B), tM[1].reshape(B, n), tM[2]
-        g0, gc, ge = self._residuals(x0, h, Xb, Xc, U, F)
+        g0, gc, ge = self._residuals(x0, Xb, Xc, F)
         # interval condensing: Gc dXc + Gu dU - C0 dX_k = -gc, Gc = blockdiag(h f_x) - Ccol (x) I
         dn, dm = d * n, d * m
         Gc = -np.einsum("jr,ab->jarb", self.Ccol, np.eye(n))[None, None].repeat(B, 0).repeat(N, 1)
@@ -342,7 +337,6 @@ class BatchedNewton:
         mu = np.zeros((B, self.N, self.d, self.n)) if lam0 is None else np.asarray(lam0)[:, tr.ig_coll]
         lam = np.zeros((B, tr.ng)) if lam0 is None else np.array(lam0, float)
         d_last = np.zeros(B)  # the last Hessian shift used (IPOPT's inertia-correction memory)
-        lm = np.zeros(B)  # a Levenberg-Marquardt shift: raised after short steps, lowered after full ones
         active = np.ones(B, bool)
         conv = np.zeros(B, bool)
         iters = np.zeros(B, int)
@@ -356,7 +350,7 @@ class BatchedNewton:
                 break
             with np.errstate(all="ignore"):
                 L = self._linearise(x0[idx], h[idx], w[idx], mu[idx])
-                delta = lm[idx].copy()
+                delta = np.zeros(len(idx))
                 dw, (l0, mun, nu), dJ, pd = self._qp(L, delta)
                 while not pd.all():  # inertia correction: shift the non-PD problems until PD
                     bad = ~pd
@@ -402,13 +396,7 @@ class BatchedNewton:
                 todo &= ~small
                 active[gi[small]] = False
             stepmax = np.abs(dw).max(1)
-            if self.trace is not None:
-                self.trace.append((it, gi.copy(), alpha.copy(), cmax.copy(), J.copy(), stepmax.copy(), delta[good].copy()))
             w[gi] = wnew
-            if o.lm0 > 0:
-                lm[gi] = np.where(alpha <= o.lm_alpha, np.maximum(10 * np.maximum(lm[gi], delta[good]), o.lm0),
-                                  lm[gi] / 10)
-                lm[gi[lm[gi] < o.lm0 / 100]] = 0.0
             a4 = alpha[:, None, None, None]
             mu[gi] = a4 * mun + (1 - a4) * mu[gi]
             lam[gi] = self._lam_g(l0, mun, nu)

@@ -390,9 +390,9 @@ def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str
            "max": float(np.max(r)) if len(r) else float("nan"), "above_1_1": int(np.sum(r > 1.1))}
     if median is not None:
         expensive = d["J"] > cfg.sweep_factor * median  # (solved,) the optimum itself above the threshold
-        mine = ~expensive & ~(J <= cfg.sweep_factor * median)  # the policy's loop above it, the optimum not
-        out.update(optimum_above=int(expensive.sum()), policy_above=int(mine.sum()),
-                   policy_max=float(np.max(r[mine])) if mine.any() else None,
+        by_policy = ~expensive & ~(J <= cfg.sweep_factor * median)  # the loop above it (or blown up), J* not
+        out.update(optimum_above=int(expensive.sum()), policy_above=int(by_policy.sum()),
+                   policy_max=float(np.max(r[by_policy])) if by_policy.any() else None,
                    optimum_max_over_median=float(np.max(d["J"]) / median) if len(r) else float("nan"))
     return out
 

@@ -259,7 +259,7 @@ def test_ppo_resume(tmp_path, monkeypatch):
     assert last_path(out) == str(tmp_path / "ppo.last.zip")
     train_ppo(p, PPOConfig(**{**TINY, "total_timesteps": 1024}), out, resume=True, verbosity=0)
     assert PPOController(out, p).model.num_timesteps == 1024
-    assert list(tmp.iterdir()) == []  # no log folder left behind, fresh or resumed
+    assert list(tmp.glob("SB3-*")) == []  # no log folder left behind, fresh or resumed (torch may cache there)
     with pytest.raises(ValueError, match="other settings"):
         train_ppo(p, PPOConfig(**{**TINY, "learning_rate": 1e-3}), out, resume=True, verbosity=0)
     with pytest.raises(ValueError):
