@@ -276,6 +276,12 @@ def generate(
                                                 "converged in N on the first 3 states"),
     gains: bool = typer.Option(_GO.gains, "--gains", help="also store the feedback gains K = du*/dx at every "
                                                           "sample (dataset gain (rows, points, m, n))"),
+    guess_policy: Optional[str] = typer.Option(None, "--guess-policy",
+                                               help="solve each state from this policy's closed loop (an oclearn "
+                                                    "checkpoint for the same problem; needs torch)"),
+    guess_guard: float = typer.Option(_GO.guess_guard, "--guess-guard",
+                                      help="with --guess-policy: also solve cold where the loop's cost exceeds "
+                                           "the solution's by more than this fraction"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
     from factory.generate import ClusterLost, generate as _generate
@@ -286,7 +292,7 @@ def generate(
                        restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
     gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, dask_timeout=dask_timeout, warm=warm,
                    chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet,
-                   check_convergence=check_convergence, gains=gains).validate()
+                   check_convergence=check_convergence, gains=gains, guess_guard=guess_guard).validate()
     if n is not None and n <= 0:
         raise ValueError(f"--n must be >= 1, got {n}")
     if initial_states is None and n is None:
@@ -297,9 +303,10 @@ def generate(
         out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
         os.makedirs("datasets", exist_ok=True)
     x0s = read_states(initial_states, prob.n) if initial_states else None
+    guesses = _policy_guesses(guess_policy, prob) if guess_policy else None
     try:
         res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
-                        options=opts, settings=gen)
+                        options=opts, settings=gen, guesses=guesses)
     except KeyboardInterrupt as e:
         _interrupted(e, f"the rows solved so far are kept in {out}; rerun the same command to resume")
     except ClusterLost as e:
@@ -309,6 +316,19 @@ def generate(
     shutdown_workers()
     if res["file_rows"] and res["file_ok"] == 0:
         raise typer.Exit(1)
+
+
+def _policy_guesses(path: str, prob):
+    """``--guess-policy``: the checkpoint's closed loops as a guess source (ValueError, one line,
+    for a missing file, a file that is no policy or one trained for another problem)."""
+    if not os.path.isfile(path):
+        raise ValueError(f"--guess-policy: no such file {path}")
+    try:
+        from learner.guesses import PolicyGuesses
+        from learner.policy import Policy
+    except ImportError as e:
+        raise ValueError(f"--guess-policy needs the learner (torch): {e}") from None
+    return PolicyGuesses(Policy.load(path, problem=prob), label=f"policy {os.path.basename(path)}")
 
 
 @factory_app.command()
@@ -599,6 +619,9 @@ def adaptive(
     finetune_loss: Optional[str] = typer.Option(None, "--finetune-loss", help="mean | log"),
     finetune_margin: Optional[float] = typer.Option(None, "--finetune-margin", help="widen the sampling box"),
     N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
+    policy_guesses: bool = typer.Option(False, "--policy-guesses/--no-policy-guesses",
+                                        help="rounds k > 0: solve from the current policy's closed loops, with "
+                                             "the guard of ocfactory generate --guess-policy [off: cold]"),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     """IVP-enhanced adaptive sampling: solve, train, simulate to t_k, solve from there, retrain."""
@@ -620,7 +643,7 @@ def adaptive(
     cfg = AdaptiveConfig(**_given(n=n, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None,
                                   jobs=jobs, seed=seed, points=points, later_epochs=later_epochs,
                                   reach_box=reach_box),
-                         sl=sl, polish=polish, finetune=ft)
+                         sl=sl, polish=polish, finetune=ft, guess_from_policy=policy_guesses)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
     from factory.generate import shutdown_workers  # the workers' CPU then counts in this process's rusage
 
@@ -663,6 +686,9 @@ def fit(
     recipe: Optional[str] = typer.Option(None, "--recipe", help="uniform (one round with gains, restarts, anchored "
                                          "fine-tuning) | adaptive (IVP rounds, polish) [uniform without control "
                                          "bounds, adaptive with]"),
+    policy_guesses: bool = typer.Option(False, "--policy-guesses/--no-policy-guesses",
+                                        help="rounds k > 0: solve from the current policy's closed loops, with "
+                                             "the guard of ocfactory generate --guess-policy [off: cold]"),
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
@@ -672,7 +698,7 @@ def fit(
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
                              finetune_batch=finetune_batch, finetune_lr=finetune_lr, n_test=n_test, test_seed=test_seed,
                              test_restarts=test_restarts, n_sweep=n_sweep, head=head, gain_weight=gain_weight,
-                             restarts=restarts, anchors=anchors, recipe=recipe, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
+                             restarts=restarts, anchors=anchors, recipe=recipe, policy_guesses=policy_guesses, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
     prob = make_problem(problem, domain, T)
     cfg.adaptive_config(prob)  # every stage's settings checked before any work
     _fit(prob, out, cfg, log=typer.echo)

@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/factory_throughput.py                      # 300 quad large T=16 + 300 satellite
     .venv/bin/python benchmarks/factory_throughput.py --n 40 --variants fallback guarded
     .venv/bin/python benchmarks/factory_throughput.py --variants fallback guarded:warm_guard=0.05,warm_checkpoint=8
+    .venv/bin/python benchmarks/factory_throughput.py --variants fallback fallback:guess=1   # from a shipped policy
 
 Each variant (a ``--warm`` mode, optionally with GenerateOptions fields) runs
 ``factory.generate.generate`` on the same states into a fresh temporary file; its cost is the
@@ -10,8 +11,10 @@ CPU time of all processes per trajectory (the machine may be shared: wall time w
 other users).  A reference run with 4 restarts (warm off) adds the best cost found per state:
 the quality figures are the share of states at the best of all runs (1e-6 relative), the states
 worse than the first variant (today's default) by more than 1e-4 relative, successes and
-verified rows.  Also reported: the split of a row's CPU (solve, verification, resampling, the
-rest) and, with ``--scaling-jobs``, wall-time scaling over worker processes.  Writes
+verified rows.  A variant with ``guess=1`` solves every state from the closed loop of the
+setting's shipped policy (``POLICIES``; ``ocfactory generate --guess-policy``), its simulation
+counted in the CPU; ``guess_guard=G`` sets the guard.  Also: the split of a row's CPU (solve,
+verification, resampling, the rest) and, with ``--scaling-jobs``, wall-time scaling over worker processes.  Writes
 benchmarks/results/factory_throughput.md (``--out``).
 
 Paper reference: 1000 quadrotor trajectories in 12.8 min on 24 processes, i.e. about
@@ -31,6 +34,13 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 PAPER_CORE_S = 24 * 12.8 * 60 / 1000  # core-seconds per quadrotor trajectory in the paper
+
+#: The shipped policy of each setting used by a ``guess=1`` variant (trained on other states:
+#: the fits sample theirs with seed 0, this benchmark with --seed).
+POLICIES = {
+    "quad-large-T16": "models/quad_large_fit.pt",
+    "satellite": "models/paper_satellite_ours.pt",
+}
 
 SETTINGS = {
     "quad-large-T16": dict(problem="quad", domain="large", T=16.0),
@@ -94,8 +104,19 @@ def parse_variant(v: str) -> tuple[str, dict]:
     kw = {}
     for item in filter(None, rest.split(",")):
         k, _, val = item.partition("=")
-        kw[k] = float(val) if k == "warm_guard" else int(val)
+        kw[k] = float(val) if k in ("warm_guard", "guess_guard") else int(val)
     return mode, kw
+
+
+def _guess_source(name: str, prob, kw: dict):
+    """The shipped policy's closed loops for a ``guess=1`` variant (the option removed from kw)."""
+    if not kw.pop("guess", 0):
+        return None
+    from learner.guesses import PolicyGuesses
+    from learner.policy import Policy
+
+    path = os.path.join(os.path.dirname(__file__), "..", POLICIES[name])
+    return PolicyGuesses(Policy.load(path, problem=prob), label=POLICIES[name])
 
 
 def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, restarts: int = 0) -> dict:
@@ -110,11 +131,12 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
     s = SETTINGS[name]
     prob = get_problem(s["problem"], domain=s["domain"], T=s["T"])
     mode, kw = parse_variant(variant)
+    guesses = _guess_source(name, prob, kw)
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "bench.h5")
         load0, c0, t = load(), os.times(), time.perf_counter()
         generate(prob, n=n, seed=seed, out=out, jobs=jobs, warm=mode, quiet=True,
-                 options=SolverOptions(restarts=restarts), **kw)
+                 options=SolverOptions(restarts=restarts), guesses=guesses, **kw)
         wall = time.perf_counter() - t
         if jobs > 1:  # stop the loky workers so that their CPU time is accounted (RUSAGE_CHILDREN)
             shutdown_workers()
@@ -175,6 +197,9 @@ def compare(name: str, n: int, seed: int, variants: list[str], jobs: int, ref_jo
     """The variants side by side (the first is the reference default) and the best of (cold,
     every warm variant, a run with 4 restarts) per state; quality figures against both."""
     run_variant(name, 3, seed + 7, "guarded")  # build the NLP and its solvers here first: no variant pays for it
+    for v in variants:
+        if "guess=1" in v:  # and the policy's first calls (torch's lazy set-up)
+            run_variant(name, 3, seed + 7, v)
     runs = [run_variant(name, n, seed, v, jobs) for v in variants]
     for r in runs:
         print(f"{name:15s} n={n} {r['variant']:28s} cpu-s/traj {r['cpu'] / n:.4f}  wall {r['wall']:.1f} s  "

@@ -30,7 +30,7 @@ from .options import SolverOptions
 from .problems import Problem, get_problem
 
 __all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transcription", "transcription", "solve",
-           "solve_guarded", "predicted_cost", "verify", "open_loop_defect", "STATUS_OK"]
+           "solve_guarded", "solve_guessed", "node_times", "predicted_cost", "verify", "open_loop_defect", "STATUS_OK"]
 
 STATUS_OK = "ok"
 #: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
@@ -346,6 +346,25 @@ class Transcription:
         w[self.ix_u] = other.control_at(w_other, t0, tc).reshape(N, d, m)
         return w
 
+    def guess_from_samples(self, t0: float, t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """An initial guess on this grid from a sampled trajectory (e.g. a closed loop): t (K,)
+        increasing times [s] covering [t0, T], x (K, n) states, u (K, m) controls, linearly
+        interpolated onto the nodes (exact where t holds :meth:`node_times`)."""
+        n, m, N = self.problem.n, self.problem.m, self.N
+        h = (self.problem.T - t0) / N
+        tb = t0 + np.arange(N + 1) * h
+        tc = (t0 + (np.arange(N)[:, None] + self.tau[None, 1:]) * h).ravel()
+        t, x, u = np.asarray(t, float), np.asarray(x, float), np.asarray(u, float)
+
+        def at(ts, v):  # (len(ts), cols)
+            return np.stack([np.interp(ts, t, v[:, j]) for j in range(v.shape[1])], axis=1)
+
+        w = np.zeros(self.nw)
+        w[self.ix_bound] = at(tb, x)
+        w[self.ix_x] = at(tc, x).reshape(N, self.d, n)
+        w[self.ix_u] = at(tc, u).reshape(N, self.d, m)
+        return w
+
     # -- evaluation of the polynomials --------------------------------------------------------
     def _locate(self, t0, t):
         h = (self.problem.T - t0) / self.N
@@ -411,6 +430,13 @@ def transcription(problem: Problem, N: int, degree: int, scheme: str) -> Transcr
     if key not in _CACHE:
         _CACHE[key] = Transcription(problem, int(N), int(degree), str(scheme))
     return _CACHE[key]
+
+
+def node_times(problem: Problem, options: SolverOptions | None = None, t0: float = 0.0) -> np.ndarray:
+    """The node times [s] of ``options``' grid on [t0, T] (interval starts, interior collocation
+    points, T): where a sampled guess for :func:`solve_guessed` is interpolated exactly."""
+    opts = (options or SolverOptions()).validate()
+    return transcription(problem, *grid_of(problem, opts)).node_times(float(t0))
 
 
 def grid_of(problem: Problem, opts: SolverOptions) -> tuple:
@@ -740,14 +766,52 @@ def solve_guarded(problem: "str | Problem", x0, neighbour: Solution | None, t0: 
     if not check and abs(float(neighbour.t0) - float(warm.t0)) <= 1e-12 and \
             warm.J <= pred + guard * max(abs(pred), 1e-8):
         return warm
-    cold = solve(problem, x0, t0=t0, options=options)
-    best = cold if _rank(cold) < _rank(warm) and not (
-        cold.success == warm.success and cold.J >= warm.J - 1e-9 * abs(warm.J)) else warm
-    other = warm if best is cold else cold
+    return _checked(warm, solve(problem, x0, t0=t0, options=options), tstart)
+
+
+def _checked(first: Solution, cold: Solution, tstart: float) -> Solution:
+    """The better of a warm / guessed solution and a cold one (a verified one first, then the
+    lower cost; ``first`` on a tie to 1e-9 relative), with ``rival_J`` the other's cost and the
+    iterations and attempts of both."""
+    best = cold if _rank(cold) < _rank(first) and not (
+        cold.success == first.success and cold.J >= first.J - 1e-9 * abs(first.J)) else first
+    other = first if best is cold else cold
     best.rival_J = float(other.J) if other.success else float("inf")
-    best.iterations = warm.iterations + cold.iterations
-    best.attempts = tuple(warm.attempts) + tuple(cold.attempts)
+    best.iterations = first.iterations + cold.iterations
+    best.attempts = tuple(first.attempts) + tuple(cold.attempts)
     best.solve_time = time.perf_counter() - tstart
+    return best
+
+
+def solve_guessed(problem: "str | Problem", x0, guess: tuple, t0: float = 0.0, options: SolverOptions | None = None,
+                  max_iter: int | None = None, guard: float = 0.02) -> Solution:
+    """A solve from a sampled trajectory (e.g. a policy's closed loop from x0) with a cost guard.
+
+    guess: (t (K,), x (K, n), u (K, m), J) on [t0, T] (times [s]; J the trajectory's own cost,
+    NaN if unknown).  The trajectory, interpolated onto the grid (:meth:`Transcription.
+    guess_from_samples`), starts a cold IPOPT solve (at most ``max_iter`` iterations; if it fails,
+    the solver's own strategy follows inside :func:`solve`).  Its solution is accepted when it is
+    verified and J <= (1 + guard) x its cost; otherwise (the trajectory was far from optimal, so
+    its solution may be another local minimum) a cold solve follows and the better result is
+    kept, with method "guess+cold" and ``rival_J`` the other's cost.  ``iterations`` and
+    ``attempts`` count both solves.
+    """
+    if not (np.isfinite(guard) and guard >= 0):
+        raise ValueError(f"guard must be a finite number >= 0, got {guard}")
+    tstart = time.perf_counter()
+    prob = problem if isinstance(problem, Problem) else get_problem(problem)
+    opts = (options or SolverOptions()).validate()
+    t, x, u, J_guess = guess
+    grid = grid_of(prob, opts)
+    w = transcription(prob, *grid).guess_from_samples(float(t0), t, x, u)
+    sol = solve(prob, x0, t0=t0, options=opts, guesses=[Guess(w, grid, "guess", max_iter)], guess_mode="first")
+    if not (sol.success and sol.method.startswith("guess")):
+        return sol  # the guess failed: the result of the solver's own strategy after it
+    if np.isfinite(J_guess) and float(J_guess) <= sol.J + guard * max(abs(sol.J), 1e-8):
+        return sol
+    best = _checked(sol, solve(prob, x0, t0=t0, options=opts), tstart)
+    if not best.method.endswith("+refined"):
+        best.method = "guess+cold"
     return best
 
 

@@ -46,7 +46,7 @@ from .options import GenerateOptions, SolverOptions
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
 #: How a row was produced (dataset ``method``, int8; attr ``method_codes``).
 METHOD_CODES = {0: "direct", 1: "warm", 2: "space-march", 3: "time-march", 4: "restart", 5: "refined",
-                6: "warm-neighbour", -1: "none"}
+                6: "warm-neighbour", 7: "guess", 8: "guess+cold", -1: "none"}
 
 #: Root attributes that must agree for two files (or a file and a run) to be combined.
 #: (Not the format version: a run of this version resumes or extends a file of an earlier one.)
@@ -859,6 +859,17 @@ def _problem_lines(a: dict) -> list[str]:
     return lines
 
 
+def method_codes_json(*attrs) -> str:
+    """The ``method_codes`` table of files' attributes and of this version (codes are only ever
+    added, never reassigned, so the union is every file's table)."""
+    codes: dict[str, str] = {}
+    for a in attrs:
+        v = a.get("method_codes", "{}")
+        codes.update(json.loads(v) if isinstance(v, (str, bytes)) else v)
+    codes.update({str(k): v for k, v in METHOD_CODES.items()})
+    return canonical_json(codes)
+
+
 def _union_of_codes(inputs: list, metas: list) -> dict:
     """The status code table of a merge: rows keep their codes, so the inputs' tables must agree
     where they overlap (one reason a code, one code a reason; a code only one input added for a
@@ -919,6 +930,7 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
                                             "solver": _norm_setting("solver", a.get("solver"))}
                                            for p, a in zip(inputs, metas)])
     attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
+    attrs["method_codes"] = method_codes_json(*metas)
     attrs["requests"] = "[]"
     with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
         optional = tuple(k for k in OPTIONAL_FIELDS if k in f)

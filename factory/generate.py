@@ -35,11 +35,11 @@ import numpy as np
 
 from . import dataset as ds
 from . import interrupt
-from .collocation import Solution, solve, solve_guarded
+from .collocation import Solution, solve, solve_guarded, solve_guessed
 from .defaults import CHECK_STATES, warn_if_unconverged
 from .files import check_output
-from .options import (CHUNK_DIVISOR, DEFAULT_WARM_CHECKPOINT, DEFAULT_WARM_GUARD, MAX_CHUNK, GenerateOptions,
-                      SolverOptions)
+from .options import (CHUNK_DIVISOR, DEFAULT_GUESS_GUARD, DEFAULT_WARM_CHECKPOINT, DEFAULT_WARM_GUARD, MAX_CHUNK,
+                      GenerateOptions, SolverOptions)
 from .problems import Problem, from_description, get_problem
 from .progress import Progress, verbosity
 
@@ -108,6 +108,7 @@ class ChunkSpec:
     gains: bool = False
     warm_guard: float = DEFAULT_WARM_GUARD
     warm_checkpoint: int = DEFAULT_WARM_CHECKPOINT
+    guess_guard: float = DEFAULT_GUESS_GUARD
 
 
 def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Solution) -> dict:
@@ -132,8 +133,11 @@ def _add_gain(row: dict, prob: Problem, sol: Solution) -> None:
 
 
 def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
-    """Worker: solve ``tasks`` = [(index, x0, t0), ...] in order; return one row dict per task.
+    """Worker: solve ``tasks`` = [(index, x0, t0) or (index, x0, t0, guess), ...] in order;
+    return one row dict per task.
 
+    A task with a guess (t, x, u, J) is solved from it (:func:`factory.collocation.solve_guessed`,
+    ``spec.guess_guard``) and not from a neighbour.
     Each state gets the nearest solved state of this chunk (within ``warm_radius``, scaled
     domain) as a shifted guess, or in mode "guarded" as a primal-dual warm start with a guard
     (:func:`factory.collocation.solve_guarded`; every ``warm_checkpoint``-th state also solved
@@ -149,7 +153,9 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     solved: list[tuple[np.ndarray, Solution]] = []
     rows = []
     accepted: list[tuple[int, int]] = []  # guarded: (row position, solved position) warm-accepted since a checkpoint
-    for pos, (idx, x0, t0) in enumerate(tasks):
+    for pos, task in enumerate(tasks):
+        idx, x0, t0 = task[:3]
+        guess = task[3] if len(task) > 3 else None
         tstart = time.perf_counter()
         x0 = np.asarray(x0, float)
         z = (x0 - lb) / sc
@@ -160,7 +166,10 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
             if d[j] <= spec.warm_radius:
                 near = solved[j][1]
         try:
-            if spec.warm == "guarded":
+            if guess is not None:
+                sol = solve_guessed(prob, x0, guess, t0=float(t0), options=opts, max_iter=spec.warm_max_iter,
+                                    guard=float(spec.guess_guard))
+            elif spec.warm == "guarded":
                 check = pos % int(spec.warm_checkpoint) == 0
                 sol = solve_guarded(prob, x0, near, t0=float(t0), options=opts, warm_max_iter=spec.warm_max_iter,
                                     guard=float(spec.warm_guard), check=check)
@@ -177,7 +186,7 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
                 _add_gain(row, prob, sol)
             if sol.success:
                 solved.append((z, sol))
-                if spec.warm == "guarded" and sol.method.startswith("warm"):
+                if spec.warm == "guarded" and guess is None and sol.method.startswith("warm"):
                     accepted.append((len(rows), len(solved) - 1))
                 if len(solved) > 32:
                     solved.pop(0)
@@ -447,11 +456,41 @@ def chunks(order: np.ndarray, chunk_size: int | None = None) -> list[np.ndarray]
     return out
 
 
-def _tasks(p: Plan, todo: list[int], chunk_size: int | None) -> list[list]:
-    """The pending states in chain order, cut into chunks of (index, x0, t0) tasks."""
+def _tasks(p: Plan, todo: list[int], chunk_size: int | None, guesses: dict | None = None) -> list[list]:
+    """The pending states in chain order, cut into chunks of (index, x0, t0) tasks, with the
+    state's guess appended where ``guesses`` (request position -> guess) has one."""
     lb, sc = domain_scale(p.prob)
     order = np.asarray(todo)[chain_order((p.x0s[todo] - lb) / sc)]
-    return [[(int(p.start + i), p.x0s[i], float(p.t0s[i])) for i in ch] for ch in chunks(order, chunk_size)]
+    g = guesses or {}
+    return [[(int(p.start + i), p.x0s[i], float(p.t0s[i])) + ((g[int(i)],) if int(i) in g else ()) for i in ch]
+            for ch in chunks(order, chunk_size)]
+
+
+def _guesses(p: Plan, todo: list[int], opts: SolverOptions, source, quiet: bool) -> dict:
+    """request position -> (t (K,), x (K, n), u (K, m), J) from ``source`` for the pending states
+    (those it gives no finite trajectory for are solved as without guesses); ValueError (one
+    line) on a malformed answer."""
+    tic = time.perf_counter()
+    got = source(p.prob, opts, p.x0s[todo], p.t0s[todo])
+    if len(got) != len(todo):
+        raise ValueError(f"the guess source returned {len(got)} guesses for {len(todo)} states")
+    n, m = p.prob.n, p.prob.m
+    out = {}
+    for i, g in zip(todo, got):
+        if g is None:
+            continue
+        t, x, u, J = (np.asarray(g[0], float), np.asarray(g[1], np.float32), np.asarray(g[2], np.float32),
+                      float(g[3]))
+        K = len(t)
+        if t.ndim != 1 or K < 2 or x.shape != (K, n) or u.shape != (K, m):
+            raise ValueError(f"a guess must be (t (K,), x (K, {n}), u (K, {m}), J); got shapes {t.shape}, "
+                             f"{x.shape}, {u.shape}")
+        if np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(t)):
+            out[int(i)] = (t, x, u, J)
+    if not quiet and verbosity() > 0:
+        print(f"guesses from {getattr(source, 'label', 'the guess source')}: {len(out)} of {len(todo)} states "
+              f"in {time.perf_counter() - tic:.1f} s", flush=True)
+    return out
 
 
 def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
@@ -461,6 +500,8 @@ def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
     else:
         w = ds.TrajectoryWriter(p.out, min_interval=gen.flush_interval)
     try:
+        if p.mode != "new" and w.attrs.get("method_codes") != ds.method_codes_json(w.attrs):
+            w.set_attr("method_codes", ds.method_codes_json(w.attrs))  # a file of an earlier version
         if p.mode in ("new", "append"):
             p.start = w.add_request(p.x0s, p.t0s, p.info)
             if p.mode == "append" and int(w.attrs.get("seed", -1)) != p.info["seed"]:
@@ -478,7 +519,7 @@ def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
 # ------------------------------------------------------------------------------------------ main API
 def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | None = None, t0=0.0,
              options: SolverOptions | None = None, settings: GenerateOptions | None = None, round: int = 0,
-             origin=None, domain: str | None = None, T: float | None = None, **kw) -> dict:
+             origin=None, domain: str | None = None, T: float | None = None, guesses=None, **kw) -> dict:
     """Solve the open-loop problems from many initial states into the HDF5 file ``out``.
 
     problem: a name or a Problem (``domain``/``T`` apply to a name).
@@ -492,6 +533,12 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     states, only the missing indices are solved; other settings are refused (ValueError, file
     untouched) unless ``overwrite``; other states are refused unless ``append`` (adds them as a
     new request).  round/origin: recorded per row (adaptive sampling).
+    guesses: None, or a guess source: a callable ``(problem, options, x0s (B, n), t0s (B,)) ->``
+    B entries, each None or (t (K,), x (K, n), u (K, m), J) (a trajectory on [t0, T], e.g. a
+    policy's closed loop, with its cost; :func:`factory.collocation.node_times` are the times
+    where it is used exactly), called in this process for the pending states only; each state
+    with a guess is solved from it with ``settings.guess_guard`` (:func:`factory.collocation.
+    solve_guessed`).  Its ``label`` attribute, if any, is recorded in the request.
     Returns a summary dict (counts of this run and of the file).  SIGINT / SIGTERM raise
     :class:`factory.interrupt.Interrupted` after committing the rows received.
     """
@@ -506,9 +553,13 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     out = check_output(out, "output file")
     prob = get_problem(problem, domain=domain, T=T)
     p = plan(prob, out, x0s, n, seed, t0, origin, round, opts, gen)
+    if guesses is not None:
+        if not callable(guesses):
+            raise ValueError("guesses must be a callable guess source (see generate's docstring)")
+        p.info["guesses"] = {"source": str(getattr(guesses, "label", "callable")), "guard": float(gen.guess_guard)}
     client, own_client = _connect(gen.scheduler) if gen.backend == "dask" else (None, False)
     try:
-        result = _run_and_write(p, opts, gen, client)
+        result = _run_and_write(p, opts, gen, client, guesses)
     finally:
         if own_client:
             with contextlib.suppress(Exception):
@@ -525,7 +576,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     return result
 
 
-def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -> dict:
+def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client, source=None) -> dict:
     """Open the writer, solve the pending states, commit their rows; the writer is closed
     (pending rows committed) whatever happens."""
     writer = _open_writer(p, gen)
@@ -538,13 +589,14 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client) -
             if todo and gen.check_convergence:
                 warn_if_unconverged(p.prob, opts, p.x0s[todo[:CHECK_STATES]], p.t0s[todo[:CHECK_STATES]])
             if todo:
+                guesses = _guesses(p, todo, opts, source, gen.quiet) if source is not None else None
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
                                  float(gen.warm_radius), int(gen.warm_max_iter), bool(gen.gains),
-                                 float(gen.warm_guard), int(gen.warm_checkpoint))
+                                 float(gen.warm_guard), int(gen.warm_checkpoint), float(gen.guess_guard))
                 t_solve = time.perf_counter()
                 # closing(): on an error or an interrupt the pool / the cluster's futures are
                 # released now, not when the generator is garbage-collected
-                with contextlib.closing(_run(spec, _tasks(p, todo, gen.chunk_size), gen, client)) as rows:
+                with contextlib.closing(_run(spec, _tasks(p, todo, gen.chunk_size, guesses), gen, client)) as rows:
                     _write(p, writer, rows, result, Progress(f"{p.prob.name} -> {os.path.basename(p.out)}",
                                                              len(todo), 0, verbosity=0 if gen.quiet else None))
                 result["wall_time"] = time.perf_counter() - t_solve

@@ -27,6 +27,12 @@ DEFAULT_WARM_GUARD = 0.02
 #: Mode "guarded": every k-th state of a chunk (in chain order, the first included) is also
 #: solved cold (a checkpoint), the better result kept.
 DEFAULT_WARM_CHECKPOINT = 4
+#: Per-state guesses (e.g. a policy's closed loops, ``ocfactory generate --guess-policy``): a
+#: solution from the guess is accepted without a cold solve when the guess's own cost (the closed
+#: loop's) is at most (1 + this) x the solution's; above it the state is also solved cold, the
+#: better kept.  (Large-domain quadrotor: a near-optimal policy's loops lie 0.1-0.8 % above the
+#: optimum; a loop that follows another local minimum lay 3-4 % above.)
+DEFAULT_GUESS_GUARD = 0.02
 #: Seconds between commits of the dataset writer (at least; longer when the file is large).
 DEFAULT_FLUSH_INTERVAL = 1.0
 #: Largest number of states in one worker task.
@@ -172,6 +178,8 @@ class GenerateOptions:
         to [0, 1]^n) of a neighbour used.  warm_max_iter: IPOPT iterations of that attempt.
         warm_guard, warm_checkpoint: mode "guarded" only (DEFAULT_WARM_GUARD, DEFAULT_WARM_CHECKPOINT;
         with it a warm_max_iter of about 15 measured best: a warm start that needs more seldom pays).
+    guess_guard: runs with per-state guesses (``generate(..., guesses=...)``) only: see
+        DEFAULT_GUESS_GUARD; the guess's solve is capped at warm_max_iter IPOPT iterations.
     chunk_size: states per worker task (None: guided, see CHUNK_DIVISOR).
     flush_interval: seconds between commits at least.
     dask_timeout: seconds a dask run waits for a worker (at start and when all are lost) [s].
@@ -194,6 +202,7 @@ class GenerateOptions:
     warm_max_iter: int = DEFAULT_WARM_MAX_ITER
     warm_guard: float = DEFAULT_WARM_GUARD
     warm_checkpoint: int = DEFAULT_WARM_CHECKPOINT
+    guess_guard: float = DEFAULT_GUESS_GUARD
     chunk_size: int | None = None
     flush_interval: float = DEFAULT_FLUSH_INTERVAL
     dask_timeout: float = 60.0
@@ -213,6 +222,7 @@ class GenerateOptions:
         _int("warm_max_iter", self.warm_max_iter, 1)
         _pos("warm_guard", self.warm_guard, allow_zero=True)
         _int("warm_checkpoint", self.warm_checkpoint, 1)
+        _pos("guess_guard", self.guess_guard, allow_zero=True)
         if self.chunk_size is not None:
             _int("chunk_size", self.chunk_size, 1)
         _pos("flush_interval", self.flush_interval, allow_zero=True)

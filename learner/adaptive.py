@@ -72,6 +72,14 @@ class AdaptiveConfig:
         counted.  The same
         bound freezes a runaway loop during the simulation, so one diverging state cannot
         shrink the shared step of the whole batch.
+    guess_from_policy: rounds k > 0 solve each reached state from the current policy's closed
+        loop from it (:class:`learner.guesses.PolicyGuesses`: the loop at the collocation nodes,
+        with a cost guard that adds a cold solve where the loop is more than 2 % above the
+        solution; ``factory.collocation.solve_guessed``) instead of cold.  Off by default: on
+        the cart-pole's rounds the tails' cold solves took 5 IPOPT iterations, the solves from
+        the round-0 policy's loops as many, and the guard fired on every state (a tail's cost is
+        small, so an early policy's loop is far above it relatively): twice the CPU.  Round 0
+        has no policy and solves cold either way.
     """
 
     n: int = 1000
@@ -86,6 +94,7 @@ class AdaptiveConfig:
     reach_box: float = 10.0
     restarts: int | None = None
     anchor_round0: bool = False
+    guess_from_policy: bool = False
 
     def gains(self) -> bool:
         """Whether the rounds' data store feedback gains (``ocfactory generate --gains``): when
@@ -111,6 +120,8 @@ class AdaptiveConfig:
             _int("restarts", self.restarts, 0)
         if self.later_epochs is not None:
             _int("later_epochs", self.later_epochs, 1)
+        if not isinstance(self.guess_from_policy, bool):
+            raise ValueError(f"guess_from_policy must be true or false, got {self.guess_from_policy!r}")
         self.sl.validate("sl.")
         if self.polish is not None:
             self.polish.validate("polish.")
@@ -274,9 +285,14 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
             log(f"round {k}: no closed loop left to continue from; round skipped (round {k - 1}'s policy kept)")
             continue
         tic = time.perf_counter()
+        guesses = None
+        if k > 0 and cfg.guess_from_policy:
+            from .guesses import PolicyGuesses
+
+            guesses = PolicyGuesses(policy, label=f"policy_round{k - 1}.pt")
         generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs,
                  options=options0 if k == 0 else options, seed=cfg.seed, quiet=quiet, round=k, origin=origin,
-                 gains=cfg.gains())
+                 gains=cfg.gains(), guesses=guesses)
         gen_time = time.perf_counter() - tic
         parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)
                  if not meta["timings"].get(f"round{j}", {}).get("skipped")]

@@ -95,6 +95,8 @@ class FitConfig:
     initial states and optima as anchors (a regret term on the worst of them,
     :class:`~learner.config.DOConfig`); with restarts, so that the anchors' optima are the best
     found, this is what brings the worst test states down (benchmarks/results/fit_spring_chain.md).
+    policy_guesses: rounds k > 0 solve from the current policy's closed loops
+        (:attr:`~learner.adaptive.AdaptiveConfig.guess_from_policy`; off by default).
     """
 
     n: int | None = None
@@ -122,6 +124,7 @@ class FitConfig:
     restarts: int | None = None
     anchors: bool | None = None
     recipe: str | None = None
+    policy_guesses: bool = False
 
     def recipe_for(self, problem) -> str:
         """``recipe`` if set, else "uniform" when the SL stages use the gain loss, else "adaptive"."""
@@ -192,7 +195,8 @@ class FitConfig:
                                          seed=c.seed) if c.finetune_iters else None)
         cfg = AdaptiveConfig(n=c.n, grid=tuple(c.grid), jobs=c.jobs, seed=c.seed, sl=sl,
                              later_epochs=later, polish=sl.polish(c.polish_epochs) if c.polish_epochs else None,
-                             finetune=ft, restarts=c.restarts, anchor_round0=bool(c.anchors and ft is not None))
+                             finetune=ft, restarts=c.restarts, anchor_round0=bool(c.anchors and ft is not None),
+                             guess_from_policy=c.policy_guesses)
         return cfg.validate(float(problem.T))
 
 

@@ -13,7 +13,8 @@ from learner.adaptive import AdaptiveConfig, reached_states
 
 ARGS = ["adaptive", "--problem", "quad", "--domain", "small", "--T", "4", "--n", "5", "--grid", "0,2,3,4",
         "--jobs", "1", "--epochs", "15", "--later-epochs", "5", "--N", "10", "--points", "11", "--width", "16",
-        "--depth", "2", "--reach-box", "1e3", "--quiet"]  # the barely trained policy lets the quadrotor fall
+        "--depth", "2", "--reach-box", "1e3", "--policy-guesses",  # the barely trained policy lets the
+        "--quiet"]  # quadrotor fall
 
 
 def test_tiny_adaptive_run(tmp_path):
@@ -34,6 +35,12 @@ def test_tiny_adaptive_run(tmp_path):
                 pol = Policy.load(out / f"policy_round{k - 1}.pt")
                 reached = reached_states(p, pol, x0, tk, reach_box=1e3)
                 np.testing.assert_allclose(f["x0"][:], reached[f["origin"][:]], rtol=1e-6, atol=1e-8)
+                # solved from that policy's closed loops (the guard may add cold solves; a loop of this
+                # barely trained policy from which IPOPT fails leaves its state to the cold strategy)
+                codes = json.loads(f.attrs["method_codes"])
+                assert {codes[str(c)] for c in f["method"][:]} & {"guess", "guess+cold"}
+                req = json.loads(f.attrs["requests"])[0]
+                assert req["guesses"]["source"] == f"policy_round{k - 1}.pt"
     with h5py.File(out / "train_round2.h5", "r") as f:
         assert len(f["x0"]) == 15 and sorted(set(f["round"][:])) == [0, 1, 2]
     meta = json.loads((out / "adaptive.json").read_text())

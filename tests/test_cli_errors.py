@@ -131,6 +131,10 @@ CASES = [
     ("ocfactory", "generate -p sat --initial-states missing.npy --out g.h5", 2),
     ("ocfactory", "generate -p sat --initial-states {fx}/x0.npy --out g.h5", 2),  # 2 components, n = 6
     ("ocfactory", "generate -p sat --n 1 --out {fx}/data.h5", 2),  # a file of another problem: refused
+    ("ocfactory", "generate -p sat --n 1 --out g.h5 --guess-policy missing.pt", 2),
+    ("ocfactory", "generate -p sat --n 1 --out g.h5 --guess-policy {fx}/pol.pt", 2),  # the LQ toy's policy
+    ("ocfactory", "generate -p sat --n 1 --out g.h5 --guess-policy {fx}/text.h5", 2),  # not a checkpoint
+    ("ocfactory", "generate -p lq --n 1 --out g.h5 --guess-policy {fx}/pol.pt --guess-guard -1", 2),
     # ------------------------------------------------------------------ ocfactory info / merge
     ("ocfactory", "info missing.h5", 2),
     ("ocfactory", "info adir", 2),
