@@ -293,17 +293,19 @@ def generate(
     gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, dask_timeout=dask_timeout, warm=warm,
                    chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet,
                    check_convergence=check_convergence, gains=gains, guess_guard=guess_guard).validate()
+    if guess_guard != _GO.guess_guard and not guess_policy:
+        raise ValueError("--guess-guard needs --guess-policy")
     if n is not None and n <= 0:
         raise ValueError(f"--n must be >= 1, got {n}")
     if initial_states is None and n is None:
         raise ValueError("give --n (sampled states) or --initial-states FILE")
     prob = make_problem(problem, domain, T)
+    guesses = _policy_guesses(guess_policy, prob) if guess_policy else None
     if out is None:  # datasets live in datasets/ by default
         dom = getattr(prob, "domain", None)
         out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
         os.makedirs("datasets", exist_ok=True)
     x0s = read_states(initial_states, prob.n) if initial_states else None
-    guesses = _policy_guesses(guess_policy, prob) if guess_policy else None
     try:
         res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
                         options=opts, settings=gen, guesses=guesses)

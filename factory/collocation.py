@@ -87,10 +87,12 @@ class Solution:
     error and scaled state error, every interval integrated from its own start; :func:`verify`).
     open_loop_defect: the open-loop re-simulation figure (NaN unless
     ``SolverOptions.verify_open_loop``; :func:`open_loop_defect`).  method: what produced the result: "direct", "warm", "space-march",
-    "time-march", "restart<i>", a guess's method (e.g. "warm-neighbour"), "+refined" appended
+    "time-march", "restart<i>", a guess's method (e.g. "warm-neighbour", "guess"), "guess+cold"
+    (:func:`solve_guessed` with both solves), "+refined" appended
     after refinement.  intervals: collocation intervals N of the result (refinement doubles
-    them).  attempts: every stage tried, in order.  rival_J: :func:`solve_guarded` with both a
-    warm and a cold solve: the cost of the one not kept (NaN otherwise).
+    them).  attempts: every stage tried, in order.  rival_J: :func:`solve_guarded` /
+    :func:`solve_guessed` with both a warm (guessed) and a cold solve: the cost of the one not
+    kept (NaN otherwise).
     """
 
     problem: Problem
@@ -112,7 +114,7 @@ class Solution:
     intervals: int = 0
     attempts: tuple = ()
     grid: tuple = ()  # (N, degree, scheme) of the result's transcription
-    rival_J: float = float("nan")  # solve_guarded: cost of the other solve when both ran (NaN: one ran)
+    rival_J: float = float("nan")  # solve_guarded / solve_guessed: the other solve's cost when both ran
     _nlp: NLPResult | None = field(default=None, repr=False)  # primal-dual NLP vectors, for warm starts
 
     @property
@@ -349,7 +351,9 @@ class Transcription:
     def guess_from_samples(self, t0: float, t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """An initial guess on this grid from a sampled trajectory (e.g. a closed loop): t (K,)
         increasing times [s] covering [t0, T], x (K, n) states, u (K, m) controls, linearly
-        interpolated onto the nodes (exact where t holds :meth:`node_times`)."""
+        interpolated onto the nodes (exact where t holds :meth:`node_times`, except, for the
+        Radau scheme, the control at an interval's last point, which shares its time with the
+        next interval's start: the guess takes the value sampled there)."""
         n, m, N = self.problem.n, self.problem.m, self.N
         h = (self.problem.T - t0) / N
         tb = t0 + np.arange(N + 1) * h
@@ -789,12 +793,15 @@ def solve_guessed(problem: "str | Problem", x0, guess: tuple, t0: float = 0.0, o
 
     guess: (t (K,), x (K, n), u (K, m), J) on [t0, T] (times [s]; J the trajectory's own cost,
     NaN if unknown).  The trajectory, interpolated onto the grid (:meth:`Transcription.
-    guess_from_samples`), starts a cold IPOPT solve (at most ``max_iter`` iterations; if it fails,
-    the solver's own strategy follows inside :func:`solve`).  Its solution is accepted when it is
-    verified and J <= (1 + guard) x its cost; otherwise (the trajectory was far from optimal, so
-    its solution may be another local minimum) a cold solve follows and the better result is
-    kept, with method "guess+cold" and ``rival_J`` the other's cost.  ``iterations`` and
-    ``attempts`` count both solves.
+    guess_from_samples`), starts a cold IPOPT solve (at most ``max_iter`` iterations; if it does
+    not converge, the solver's own strategy follows inside :func:`solve`).  Its solution is
+    accepted when it is verified and its cost and the trajectory's differ by at most ``guard``
+    relative (|J_guess - J| <= guard |J|).  Otherwise a cold solve follows and the better result
+    is kept, with method "guess+cold" and ``rival_J`` the other's cost: a trajectory far above
+    its solution was far from optimal, so the solution may be another local minimum; one below
+    it (a feasible trajectory cheaper than the "optimum") proves that IPOPT went elsewhere; a
+    solution that converged but failed verification gets the cold strategy's chance.
+    ``iterations`` and ``attempts`` count both solves.
     """
     if not (np.isfinite(guard) and guard >= 0):
         raise ValueError(f"guard must be a finite number >= 0, got {guard}")
@@ -805,9 +812,9 @@ def solve_guessed(problem: "str | Problem", x0, guess: tuple, t0: float = 0.0, o
     grid = grid_of(prob, opts)
     w = transcription(prob, *grid).guess_from_samples(float(t0), t, x, u)
     sol = solve(prob, x0, t0=t0, options=opts, guesses=[Guess(w, grid, "guess", max_iter)], guess_mode="first")
-    if not (sol.success and sol.method.startswith("guess")):
-        return sol  # the guess failed: the result of the solver's own strategy after it
-    if np.isfinite(J_guess) and float(J_guess) <= sol.J + guard * max(abs(sol.J), 1e-8):
+    if not sol.method.startswith("guess"):
+        return sol  # the guess did not converge: the result of the solver's own strategy after it
+    if sol.success and np.isfinite(J_guess) and abs(float(J_guess) - sol.J) <= guard * max(abs(sol.J), 1e-8):
         return sol
     best = _checked(sol, solve(prob, x0, t0=t0, options=opts), tstart)
     if not best.method.endswith("+refined"):

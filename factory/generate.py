@@ -476,21 +476,30 @@ def _guesses(p: Plan, todo: list[int], opts: SolverOptions, source, quiet: bool)
         raise ValueError(f"the guess source returned {len(got)} guesses for {len(todo)} states")
     n, m = p.prob.n, p.prob.m
     out = {}
+    form = f"a guess must be None or (t (K,), x (K, {n}), u (K, {m}), J) with t increasing over [t0, T]"
     for i, g in zip(todo, got):
         if g is None:
             continue
-        t, x, u, J = (np.asarray(g[0], float), np.asarray(g[1], np.float32), np.asarray(g[2], np.float32),
-                      float(g[3]))
-        K = len(t)
-        if t.ndim != 1 or K < 2 or x.shape != (K, n) or u.shape != (K, m):
-            raise ValueError(f"a guess must be (t (K,), x (K, {n}), u (K, {m}), J); got shapes {t.shape}, "
-                             f"{x.shape}, {u.shape}")
-        if np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(t)):
-            out[int(i)] = (t, x, u, J)
+        try:
+            t, x, u, J = (np.asarray(g[0], float), np.asarray(g[1], float), np.asarray(g[2], float), float(g[3]))
+        except (TypeError, ValueError, IndexError):
+            raise ValueError(f"{form}; got {type(g).__name__}") from None
+        K = len(t) if t.ndim == 1 else 0
+        if K < 2 or x.shape != (K, n) or u.shape != (K, m):
+            raise ValueError(f"{form}; got shapes {t.shape}, {x.shape}, {u.shape}")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(t))):
+            continue  # no usable trajectory (e.g. a loop that blew up): solved as without a guess
+        if np.any(np.diff(t) <= 0) or t[0] > p.t0s[i] + 1e-9 or t[-1] < p.prob.T - 1e-9:
+            raise ValueError(f"{form}; got times {t[0]:g} .. {t[-1]:g} for t0 = {p.t0s[i]:g}, T = {p.prob.T:g}")
+        out[int(i)] = (t, x, u, J)
     if not quiet and verbosity() > 0:
-        print(f"guesses from {getattr(source, 'label', 'the guess source')}: {len(out)} of {len(todo)} states "
+        print(f"guesses from {_label(source)}: {len(out)} of {len(todo)} states "
               f"in {time.perf_counter() - tic:.1f} s", flush=True)
     return out
+
+
+def _label(source) -> str:
+    return str(getattr(source, "label", "guess source"))
 
 
 def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
@@ -538,7 +547,8 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     policy's closed loop, with its cost; :func:`factory.collocation.node_times` are the times
     where it is used exactly), called in this process for the pending states only; each state
     with a guess is solved from it with ``settings.guess_guard`` (:func:`factory.collocation.
-    solve_guessed`).  Its ``label`` attribute, if any, is recorded in the request.
+    solve_guessed`).  A new request (not a resumed or extended one) records its ``label``
+    attribute, if any, and the guard.
     Returns a summary dict (counts of this run and of the file).  SIGINT / SIGTERM raise
     :class:`factory.interrupt.Interrupted` after committing the rows received.
     """
@@ -556,7 +566,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     if guesses is not None:
         if not callable(guesses):
             raise ValueError("guesses must be a callable guess source (see generate's docstring)")
-        p.info["guesses"] = {"source": str(getattr(guesses, "label", "callable")), "guard": float(gen.guess_guard)}
+        p.info["guesses"] = {"source": _label(guesses), "guard": float(gen.guess_guard)}
     client, own_client = _connect(gen.scheduler) if gen.backend == "dask" else (None, False)
     try:
         result = _run_and_write(p, opts, gen, client, guesses)

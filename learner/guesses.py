@@ -23,14 +23,20 @@ class PolicyGuesses:
     rtol: tolerance of the closed-loop integration (DOP853; atol the same): the loop is a guess,
         and its cost need only be good enough for the guard (a few 1e-3 relative).
     batch: loops integrated together (memory: batch x nodes x (n + m) floats).
+    reach_box: a loop is frozen (and gives no guess) once a component leaves a few times the
+        initial-state box widened by this many half-widths per side, as in the adaptive rounds'
+        simulation (:func:`learner.adaptive.reached_states`), so one runaway loop does not
+        shrink the step that the whole batch shares.
     """
 
-    def __init__(self, policy, label: str = "policy", rtol: float = 1e-6, batch: int = 1024):
+    def __init__(self, policy, label: str = "policy", rtol: float = 1e-6, batch: int = 1024,
+                 reach_box: float = 10.0):
         self.policy, self.label, self.rtol, self.batch = policy, str(label), float(rtol), int(batch)
+        self.reach_box = float(reach_box)
 
     def __call__(self, problem, options, x0s: np.ndarray, t0s: np.ndarray) -> list:
         """B entries (x0s (B, n), t0s (B,)): (t (K,), x (K, n), u (K, m), J) per state, None for a
-        loop that blew up."""
+        loop that ran away (or a batch whose integration failed)."""
         from factory.collocation import node_times
 
         from .evaluation import EvalConfig, _saturates, policy_controller, simulate
@@ -39,7 +45,11 @@ class PolicyGuesses:
         sat = (lambda u: u) if _saturates(ctrl, problem) else problem.saturate
         x0s, t0s = np.atleast_2d(np.asarray(x0s, float)), np.asarray(t0s, float).reshape(-1)
         out: list = [None] * len(x0s)
-        cfg = EvalConfig(rtol=self.rtol, atol=self.rtol)
+        lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
+        mid, half = (lb + ub) / 2, np.where(ub - lb > 1e-12, (ub - lb) / 2, 0.5)
+        far = (1.0 + self.reach_box) * half
+        # frozen at a few times the widened box, as in reached_states
+        cfg = EvalConfig(rtol=self.rtol, atol=self.rtol, blowup=float(np.max(np.abs(mid) + 4 * far)))
         for t0 in np.unique(t0s):
             ts = node_times(problem, options, float(t0))  # (K,)
             group = np.flatnonzero(t0s == t0)
@@ -47,6 +57,8 @@ class PolicyGuesses:
                 ids = group[s:s + self.batch]
                 cl = simulate(problem, ctrl, x0s[ids], float(t0), config=cfg, t_eval=ts)
                 X = cl.X  # (b, K, n)
+                if X is None or X.shape[1] != len(ts):
+                    continue  # the integration failed: these states are solved without guesses
                 U = np.stack([sat(np.asarray(ctrl(float(t), X[:, k]), float)) for k, t in enumerate(ts)],
                              axis=1)  # (b, K, m)
                 for j, i in enumerate(ids):

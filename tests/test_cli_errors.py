@@ -135,6 +135,7 @@ CASES = [
     ("ocfactory", "generate -p sat --n 1 --out g.h5 --guess-policy {fx}/pol.pt", 2),  # the LQ toy's policy
     ("ocfactory", "generate -p sat --n 1 --out g.h5 --guess-policy {fx}/text.h5", 2),  # not a checkpoint
     ("ocfactory", "generate -p lq --n 1 --out g.h5 --guess-policy {fx}/pol.pt --guess-guard -1", 2),
+    ("ocfactory", "generate -p lq --n 1 --guess-guard 0.05", 2),  # without --guess-policy (default --out)
     # ------------------------------------------------------------------ ocfactory info / merge
     ("ocfactory", "info missing.h5", 2),
     ("ocfactory", "info adir", 2),

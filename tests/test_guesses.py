@@ -20,6 +20,17 @@ def _samples(prob, sol, opts, t0=0.0):
     return t, tr.state_at(sol.w, t0, t), tr.control_at(sol.w, t0, t), sol.J
 
 
+@pytest.mark.parametrize("scheme,t0", [("radau", 0.3), ("legendre", 0.0)])
+def test_guess_from_the_optimum_on_both_schemes(scheme, t0):
+    p = LinearQuadratic()
+    opts = SolverOptions(scheme=scheme, degree=3)
+    x0 = p.sample_x0(1, 3)[0]
+    cold = solve(p, x0, t0=t0, options=opts)
+    got = solve_guessed(p, x0, _samples(p, cold, opts, t0), t0=t0, options=opts)
+    assert got.success and got.method == "guess" and got.iterations <= 2
+    assert abs(got.J - cold.J) <= 1e-9 * abs(cold.J)
+
+
 def test_guess_from_the_optimum_is_accepted_in_few_iterations():
     p = get_problem("sat")
     opts = SolverOptions()
@@ -45,7 +56,9 @@ def test_guard_adds_a_cold_solve_when_the_guess_costs_much_more():
     assert got.success and got.method == "guess+cold"
     assert np.isfinite(got.rival_J) and abs(got.J - cold.J) <= 1e-8 * cold.J
     assert len(got.attempts) >= 2 and got.attempts[0].method == "guess"
-    # an unknown cost (NaN) is not trusted either; a guard of 20 % accepts the 10 % guess
+    # a guess claiming 10 % less than its solution (IPOPT went elsewhere) and an unknown cost (NaN)
+    # are not trusted either; a guard of 20 % accepts the 10 % guess
+    assert solve_guessed(p, x0, (t, x, u, 0.9 * J), options=opts).method == "guess+cold"
     assert solve_guessed(p, x0, (t, x, u, np.nan), options=opts).method == "guess+cold"
     assert solve_guessed(p, x0, (t, x, u, 1.1 * J), options=opts, guard=0.2).method == "guess"
     with pytest.raises(ValueError, match="guard"):
@@ -103,6 +116,12 @@ def test_generate_refuses_a_malformed_guess_source(tmp_path):
     bad = lambda prob, o, xs, ts: [(np.linspace(0, prob.T, 3), np.zeros((3, 5)), np.zeros((3, prob.m)), 1.0)] * 2
     with pytest.raises(ValueError, match="a guess must be"):
         generate(p, x0, str(tmp_path / "c.h5"), quiet=True, guesses=bad)
+    short = lambda prob, o, xs, ts: [(np.linspace(0, prob.T / 2, 3), np.zeros((3, prob.n)),
+                                      np.zeros((3, prob.m)), 1.0)] * 2
+    with pytest.raises(ValueError, match="got times 0 .. "):  # does not reach T
+        generate(p, x0, str(tmp_path / "e.h5"), quiet=True, guesses=short)
+    with pytest.raises(ValueError, match="got float"):
+        generate(p, x0, str(tmp_path / "f.h5"), quiet=True, guesses=lambda *a: [1.0, None])
     with pytest.raises(ValueError, match="guess_guard"):
         generate(p, x0, str(tmp_path / "d.h5"), quiet=True, guess_guard=-0.1)
 
@@ -127,6 +146,7 @@ def test_policy_guesses_give_closed_loops_on_the_node_grid():
     # the untrained policy's loops are far from optimal: the guard adds cold solves, same optima
     rows = [solve_guessed(p, x0[i], got[i], t0=t0s[i], options=opts) for i in range(3)]
     for i, s in enumerate(rows):
+        assert s.method == "guess+cold" and got[i][3] > 1.02 * s.J
         assert s.success and abs(s.J - solve(p, x0[i], t0=t0s[i], options=opts).J) <= 1e-8 * s.J
 
 
@@ -143,6 +163,8 @@ def test_cli_generate_guess_policy(tmp_path):
     assert "guesses from policy pol.pt: 3 of 3 states" in r.output
     with h5py.File(out) as f:
         assert (f["status"][()] == 0).all()
+        codes = json.loads(f.attrs["method_codes"])
+        assert {codes[str(c)] for c in f["method"][()]} <= {"guess", "guess+cold"}
         assert json.loads(f.attrs["requests"])[0]["guesses"] == {"source": "policy pol.pt", "guard": 0.05}
 
 
@@ -161,6 +183,11 @@ def test_a_file_of_an_earlier_version_gets_the_new_method_codes(tmp_path):
         codes = json.loads(f.attrs["method_codes"])
         assert codes["7"] == "guess" and codes["8"] == "guess+cold"
         assert sorted(codes[str(c)] for c in f["method"][()]) == ["direct", "direct", "guess"]
-    merge([str(old)], str(tmp_path / "m.h5"))
+    older = tmp_path / "older.h5"  # another file of the earlier version, first in the merge
+    generate(p, x0[:1], str(older), quiet=True)
+    with h5py.File(older, "a") as f:
+        f.attrs["method_codes"] = json.dumps({k: v for k, v in codes.items() if v not in ("guess", "guess+cold")})
+    merge([str(older), str(old)], str(tmp_path / "m.h5"))
     with h5py.File(tmp_path / "m.h5") as f:
-        assert json.loads(f.attrs["method_codes"])["7"] == "guess"
+        codes = json.loads(f.attrs["method_codes"])
+        assert codes["7"] == "guess" and "guess" in [codes[str(c)] for c in f["method"][()]]
