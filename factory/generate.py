@@ -545,7 +545,8 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     guesses: None, or a guess source: a callable ``(problem, options, x0s (B, n), t0s (B,)) ->``
     B entries, each None or (t (K,), x (K, n), u (K, m), J) (a trajectory on [t0, T], e.g. a
     policy's closed loop, with its cost; :func:`factory.collocation.node_times` are the times
-    where it is used exactly), called in this process for the pending states only; each state
+    where it is used exactly), called in this process for the pending states only, before the
+    file is written (a source that fails leaves the file as it was); each state
     with a guess is solved from it with ``settings.guess_guard`` (:func:`factory.collocation.
     solve_guessed`).  A new request (not a resumed or extended one) records its ``label``
     attribute, if any, and the guard.
@@ -589,6 +590,12 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
 def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client, source=None) -> dict:
     """Open the writer, solve the pending states, commit their rows; the writer is closed
     (pending rows committed) whatever happens."""
+    guesses = None
+    if source is not None:  # asked before the file is touched: a failing source leaves nothing behind
+        done = set() if p.mode in ("new", "append") else \
+            {int(i) for i in ds.read_dataset(p.out, fields=["index"])["index"]}
+        pending = [i for i in range(len(p.x0s)) if p.mode in ("new", "append") or (p.start + i) not in done]
+        guesses = _guesses(p, pending, opts, source, gen.quiet) if pending else {}
     writer = _open_writer(p, gen)
     try:
         with interrupt.handled():
@@ -599,7 +606,6 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client, s
             if todo and gen.check_convergence:
                 warn_if_unconverged(p.prob, opts, p.x0s[todo[:CHECK_STATES]], p.t0s[todo[:CHECK_STATES]])
             if todo:
-                guesses = _guesses(p, todo, opts, source, gen.quiet) if source is not None else None
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
                                  float(gen.warm_radius), int(gen.warm_max_iter), bool(gen.gains),
                                  float(gen.warm_guard), int(gen.warm_checkpoint), float(gen.guess_guard))

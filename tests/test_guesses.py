@@ -1,5 +1,6 @@
 """Solves from given trajectories (a policy's closed loops): the guard, generate, the CLI."""
 import json
+import os
 
 import h5py
 import numpy as np
@@ -122,6 +123,7 @@ def test_generate_refuses_a_malformed_guess_source(tmp_path):
         generate(p, x0, str(tmp_path / "e.h5"), quiet=True, guesses=short)
     with pytest.raises(ValueError, match="got float"):
         generate(p, x0, str(tmp_path / "f.h5"), quiet=True, guesses=lambda *a: [1.0, None])
+    assert sorted(os.listdir(tmp_path)) == []  # the source is asked before any file is written
     with pytest.raises(ValueError, match="guess_guard"):
         generate(p, x0, str(tmp_path / "d.h5"), quiet=True, guess_guard=-0.1)
 
