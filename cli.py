@@ -280,8 +280,8 @@ def generate(
                                                help="solve each state from this policy's closed loop (an oclearn "
                                                     "checkpoint for the same problem; needs torch)"),
     guess_guard: float = typer.Option(_GO.guess_guard, "--guess-guard",
-                                      help="with --guess-policy: also solve cold where the loop's cost exceeds "
-                                           "the solution's by more than this fraction"),
+                                      help="with --guess-policy: also solve cold where the loop's cost and the "
+                                           "solution's differ by more than this fraction"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
     from factory.generate import ClusterLost, generate as _generate

@@ -335,12 +335,16 @@ class Transcription:
         w[self.ix_u] = ud
         return w
 
+    def _grid_times(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """(tb (N+1,), tc (N*d,)): the interval boundaries and the collocation points on [t0, T]."""
+        h = (self.problem.T - t0) / self.N
+        return (t0 + np.arange(self.N + 1) * h,
+                (t0 + (np.arange(self.N)[:, None] + self.tau[None, 1:]) * h).ravel())
+
     def guess_from(self, other: "Transcription", w_other: np.ndarray, t0: float) -> np.ndarray:
         """An initial guess on this grid from another transcription's solution polynomials."""
         n, m, N, d = self.problem.n, self.problem.m, self.N, self.d
-        h = (self.problem.T - t0) / N
-        tb = t0 + np.arange(N + 1) * h
-        tc = (t0 + (np.arange(N)[:, None] + self.tau[None, 1:]) * h).ravel()
+        tb, tc = self._grid_times(t0)
         w = np.zeros(self.nw)
         w[self.ix_bound] = other.state_at(w_other, t0, tb)
         w[self.ix_bound[N]] = w_other[other.ix_bound[other.N]]
@@ -355,9 +359,7 @@ class Transcription:
         Radau scheme, the control at an interval's last point, which shares its time with the
         next interval's start: the guess takes the value sampled there)."""
         n, m, N = self.problem.n, self.problem.m, self.N
-        h = (self.problem.T - t0) / N
-        tb = t0 + np.arange(N + 1) * h
-        tc = (t0 + (np.arange(N)[:, None] + self.tau[None, 1:]) * h).ravel()
+        tb, tc = self._grid_times(t0)
         t, x, u = np.asarray(t, float), np.asarray(x, float), np.asarray(u, float)
 
         def at(ts, v):  # (len(ts), cols)

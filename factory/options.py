@@ -29,8 +29,8 @@ DEFAULT_WARM_GUARD = 0.02
 DEFAULT_WARM_CHECKPOINT = 4
 #: Per-state guesses (e.g. a policy's closed loops, ``ocfactory generate --guess-policy``): a
 #: solution from the guess is accepted without a cold solve when the guess's own cost (the closed
-#: loop's) is at most (1 + this) x the solution's; above it the state is also solved cold, the
-#: better kept.  (Large-domain quadrotor: a near-optimal policy's loops lie 0.1-0.8 % above the
+#: loop's) and the solution's differ by at most this fraction of the solution's; otherwise the
+#: state is also solved cold, the better kept.  (Large-domain quadrotor: a near-optimal policy's loops lie 0.1-0.8 % above the
 #: optimum; a loop that follows another local minimum lay 3-4 % above.)
 DEFAULT_GUESS_GUARD = 0.02
 #: Seconds between commits of the dataset writer (at least; longer when the file is large).

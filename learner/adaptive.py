@@ -74,8 +74,8 @@ class AdaptiveConfig:
         shrink the shared step of the whole batch.
     guess_from_policy: rounds k > 0 solve each reached state from the current policy's closed
         loop from it (:class:`learner.guesses.PolicyGuesses`: the loop at the collocation nodes,
-        with a cost guard that adds a cold solve where the loop is more than 2 % above the
-        solution; ``factory.collocation.solve_guessed``) instead of cold.  Off by default: on
+        with a cost guard that adds a cold solve where the loop's cost and the solution's differ
+        by more than 2 %; ``factory.collocation.solve_guessed``) instead of cold.  Off by default: on
         the cart-pole's rounds the tails' cold solves took 5 IPOPT iterations, the solves from
         the round-0 policy's loops as many, and the guard fired on every state (a tail's cost is
         small, so an early policy's loop is far above it relatively): twice the CPU.  Round 0
@@ -148,14 +148,9 @@ def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: flo
     """States (B, n) at t_end of the policy's closed loops from x0 at t = 0; NaN rows for loops
     that left the initial-state box widened by ``reach_box`` half-widths per side (blown up or
     merely run away: see :class:`AdaptiveConfig`)."""
-    from .evaluation import EvalConfig, policy_controller, simulate
+    from .evaluation import EvalConfig, policy_controller, simulate, widened_box
 
-    lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
-    mid, half = (lb + ub) / 2, np.where(ub - lb > 1e-12, (ub - lb) / 2, 0.5)  # a zero width counts as 1
-    far = (1.0 + reach_box) * half
-    # the simulation freezes a loop once a component exceeds `blowup` in magnitude: at a few times
-    # the widened box, so a runaway loop stops costing steps long before it would reach 1e6
-    blowup = float(np.max(np.abs(mid) + 4 * far))
+    mid, far, blowup = widened_box(problem, reach_box)
     sim = problem if t_end >= problem.T else _horizon(problem, t_end)
     J, X = simulate(sim, policy_controller(policy), x0, 0.0, 0.0, EvalConfig(rtol=1e-8, atol=1e-8, blowup=blowup),
                     t_eval=np.array([t_end]))

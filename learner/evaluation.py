@@ -359,6 +359,17 @@ def _ppo_controller(path: str, problem):
     return PPOController(path, problem)
 
 
+def widened_box(problem, reach_box: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(mid (n,), far (n,), blowup): the initial-state box's centre, its half-widths widened by
+    ``reach_box`` half-widths per side (a zero width counts as 1), and a freezing threshold for
+    :class:`EvalConfig` at a few times that box, so that a runaway loop stops costing steps of a
+    shared batch long before it would reach the default 1e6."""
+    lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
+    mid, half = (lb + ub) / 2, np.where(ub - lb > 1e-12, (ub - lb) / 2, 0.5)
+    far = (1.0 + float(reach_box)) * half
+    return mid, far, float(np.max(np.abs(mid) + 4 * far))
+
+
 def policy_controller(policy):
     """Adapter: a learner Policy (evaluated in float64, no grad) as a numpy controller."""
     import torch

@@ -5,8 +5,8 @@ policy's closed loop from it (states at the collocation grid's nodes, the policy
 there, the loop's cost for the guard of :func:`factory.collocation.solve_guessed`): a
 near-optimal policy's loop is a few IPOPT iterations from the optimum.  Used by ``ocfactory
 generate --guess-policy`` and, opt-in (``--policy-guesses``), by the adaptive rounds
-(:mod:`learner.adaptive`), whose new states lie on the current policy's loops.  The factory itself stays free of torch: it only
-calls the source.
+(:mod:`learner.adaptive`), whose new states lie on the current policy's loops.  The factory
+itself stays free of torch: it only calls the source.
 """
 from __future__ import annotations
 
@@ -39,17 +39,13 @@ class PolicyGuesses:
         loop that ran away (or a batch whose integration failed)."""
         from factory.collocation import node_times
 
-        from .evaluation import EvalConfig, _saturates, policy_controller, simulate
+        from .evaluation import EvalConfig, _saturates, policy_controller, simulate, widened_box
 
         ctrl = policy_controller(self.policy)
         sat = (lambda u: u) if _saturates(ctrl, problem) else problem.saturate
         x0s, t0s = np.atleast_2d(np.asarray(x0s, float)), np.asarray(t0s, float).reshape(-1)
         out: list = [None] * len(x0s)
-        lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
-        mid, half = (lb + ub) / 2, np.where(ub - lb > 1e-12, (ub - lb) / 2, 0.5)
-        far = (1.0 + self.reach_box) * half
-        # frozen at a few times the widened box, as in reached_states
-        cfg = EvalConfig(rtol=self.rtol, atol=self.rtol, blowup=float(np.max(np.abs(mid) + 4 * far)))
+        cfg = EvalConfig(rtol=self.rtol, atol=self.rtol, blowup=widened_box(problem, self.reach_box)[2])
         for t0 in np.unique(t0s):
             ts = node_times(problem, options, float(t0))  # (K,)
             group = np.flatnonzero(t0s == t0)
