@@ -691,6 +691,13 @@ def fit(
     policy_guesses: bool = typer.Option(False, "--policy-guesses/--no-policy-guesses",
                                         help="rounds k > 0: solve from the current policy's closed loops, with "
                                              "the guard of ocfactory generate --guess-policy [off: cold]"),
+    mine: Optional[int] = typer.Option(None, "--mine", help="regret mining after fine-tuning: fresh states solved "
+                                       "from the policy's loops, the highest-regret ones as anchors of more "
+                                       "fine-tuning (0: none) [0]"),
+    mine_top: Optional[int] = typer.Option(None, "--mine-top", help="mined states kept as anchors [256]"),
+    mine_iters: Optional[int] = typer.Option(None, "--mine-iters", help="fine-tuning iterations of the mining "
+                                             "stage; its last iterate is the final policy [100]"),
+    mine_seed: Optional[int] = typer.Option(None, "--mine-seed", help="sampling seed of the mined states [777]"),
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
@@ -700,7 +707,8 @@ def fit(
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
                              finetune_batch=finetune_batch, finetune_lr=finetune_lr, n_test=n_test, test_seed=test_seed,
                              test_restarts=test_restarts, n_sweep=n_sweep, head=head, gain_weight=gain_weight,
-                             restarts=restarts, anchors=anchors, recipe=recipe, policy_guesses=policy_guesses, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
+                             restarts=restarts, anchors=anchors, recipe=recipe, policy_guesses=policy_guesses, mine=mine,
+                             mine_top=mine_top, mine_iters=mine_iters, mine_seed=mine_seed, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
     prob = make_problem(problem, domain, T)
     cfg.adaptive_config(prob)  # every stage's settings checked before any work
     _fit(prob, out, cfg, log=typer.echo)

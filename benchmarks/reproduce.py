@@ -25,6 +25,9 @@ Rows (where the paper has them; ``--rows`` picks some by id and starts them in i
                 problems without control bounds: gain data with restarts, the LQR-residual
                 head, anchored log-J fine-tuning), evaluated on the same test set
     ours_large  (large quadrotor) ``oclearn fit`` with the README's large-domain settings
+    ours_mined  (large quadrotor) the same plus regret mining (``--mine 4096``); its fit folder
+                starts as a copy of ``ours_large``'s finished adaptive stage when there is one
+                (the same settings, so fit resumes there and only mines)
     ppo         (satellite, needs stable-baselines3) PPO, control hold 0.1 s, --ppo-timesteps
     zero, lqr   the baselines u = u_d and u = u_d - K(t) x
 
@@ -56,6 +59,7 @@ import os
 import platform
 import resource
 import shlex
+import shutil
 import statistics
 import subprocess
 import sys
@@ -208,7 +212,7 @@ def row_ids(table: str) -> set[str]:
     if table == "satellite":
         return base | {"ppo"}
     if table == "quad-large":
-        return base | {"sl_ft1000", "ada", "ada_ft", "ada_ft1000", "ours_large"}
+        return base | {"sl_ft1000", "ada", "ada_ft", "ada_ft1000", "ours_large", "ours_mined"}
     if table == "noise":
         return {f"{t}.{r}" for t in NOISE for r in row_ids(t) - {"zero", "lqr"}}
     return base
@@ -372,7 +376,8 @@ def make_subs(table: str, cfg: ReproConfig) -> list[Sub]:
         rows = base[:2] + [("sl_ft1000", "uniform SL + fine-tuning (1000 it.)"), ("ada", "adaptive SL"),
                            ("ada_ft", "adaptive SL + fine-tuning (100 it.)"),
                            ("ada_ft1000", "adaptive SL + fine-tuning (1000 it.)"), base[2]] + tail[:1] + [
-            ("ours_large", "ours: oclearn fit, the README's large-domain settings")] + tail[1:]
+            ("ours_large", "ours: oclearn fit, the README's large-domain settings"),
+            ("ours_mined", "ours: the large-domain settings + regret mining (--mine 4096)")] + tail[1:]
         # the full horizon even in tiny: landing from 40 m in T/8 = 2 s is a hard open-loop problem
         return [Sub("quad-large", "Quadrotor, large domain, T = 16", ["-p", "quad", "--domain", "large", "--T", "16"],
                     16.0, 6 if tiny else 1000, out, rows)]
@@ -474,13 +479,23 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
                      "--finetune-iters", "0"]
         stage("fit", "oclearn", args)
         return {"ours (fit)": d("fit", "adaptive", "final.pt")}, recs
-    if row == "ours_large":  # the README's command for this domain (models/quad_large_fit.pt)
+    if row in ("ours_large", "ours_mined"):  # the README's commands for this domain
         args = ["fit", *sub.problem, "--out", d("fit"), "--jobs", str(cfg.njobs()), "--n-sweep", "0",
                 "--n-test", "1" if tiny else "3", "--test-restarts", "0", "--n", "4" if tiny else "1000",
                 "--grid", grid_tiny if tiny else f"0,{sub.T:g}", "--epochs", "30" if tiny else "500",
                 "--polish-epochs", "0", "--finetune-iters", "0" if tiny else "200", "--restarts", "0", "--no-anchors"]
+        if row == "ours_large":
+            stage("fit", "oclearn", args)
+            return {"ours (fit, large-domain settings)": d("fit", "adaptive", "final.pt")}, recs
+        args += ["--mine", "12", "--mine-top", "3", "--mine-iters", "2"] if tiny else ["--mine", "4096"]
+        done = os.path.join(ROOT, sub.path("ours_large", "fit", "adaptive"))
+        if not os.path.exists(os.path.join(ROOT, d("fit"))) and os.path.isfile(
+                os.path.join(sub.folder, "ours_large", "result.json")):
+            # ours_large's adaptive stage was run with these very settings: fit resumes there
+            shutil.copytree(done, os.path.join(ROOT, d("fit", "adaptive")))
+            log(f"  (copied {rel(done)} -> {d('fit', 'adaptive')}: fit resumes after it)")
         stage("fit", "oclearn", args)
-        return {"ours (fit, large-domain settings)": d("fit", "adaptive", "final.pt")}, recs
+        return {"ours (fit + regret mining)": d("fit", "mining", "final.pt")}, recs
     if row == "ppo":
         steps = 256 if tiny else (cfg.ppo_timesteps or PPO_DEFAULT_STEPS)
         args = ["ppo", *sub.problem, "--timesteps", str(steps), "--dt", "0.1", "--out", d("model.zip")]
@@ -833,6 +848,12 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
         notes.append("ours_large: `oclearn fit --n 1000 --grid 0,16 --epochs 500 --polish-epochs 0 --finetune-iters 200 "
                      "--restarts 0 --no-anchors`, the README's command for the large domain (models/quad_large_fit.pt): "
                      "uniform data without restarts, 500 SL epochs, 200 fine-tuning iterations of plain log J.")
+    if any(r == "ours_mined" for r, _ in sub.rows):
+        notes.append("ours_mined: the same command with `--mine 4096` (learner.mining: 4096 fresh states, seed 777, "
+                     "solved from the fine-tuned policy's loops; the 256 of highest regret J_pi / J as anchors of 100 "
+                     "more fine-tuning iterations, whose last iterate is the policy); when ours_large had finished, "
+                     "its fit folder's adaptive stage was copied first, so this row's CPU is what its fit command ran "
+                     "after the copy (add ours_large's for the whole).")
     if any(r == "ppo" for r, _ in sub.rows):
         steps = 256 if cfg.tiny else (cfg.ppo_timesteps or PPO_DEFAULT_STEPS)
         one_x = 2000 * 1024 * 200  # DO iterations x batch x steps per episode (T = 20 s, hold 0.1 s)

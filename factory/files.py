@@ -139,3 +139,14 @@ def write_text(path: str | os.PathLike, text: str, what: str | None = None) -> N
         with open(tmp, "w") as fh:
             fh.write(text)
             fh.flush()
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """The hex sha256 of a file's bytes (read in 1 MiB blocks)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -197,6 +197,15 @@ def _problem(problem):
     return get_problem(problem)
 
 
+def _same(a, b) -> bool:
+    """Whether two recorded settings agree, a setting that only one of them has counting as
+    agreeing while it is None there: an option added in a later version, off (None) by default,
+    does not make a run of an earlier version redo its stages."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return all(_same(a.get(k), b.get(k)) for k in set(a) | set(b))
+    return a == b
+
+
 def _copy(src: str, dst: str) -> None:
     """Copy a file atomically (a full disk leaves ``dst`` as it was and raises DiskFull)."""
     from factory.files import atomic_write
@@ -226,10 +235,10 @@ def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> 
             old = json.load(f)
         new = json.loads(json.dumps(settings))
         prev = old.get("settings") or {}
-        if {k: v for k, v in prev.items() if k not in _POST} != {k: v for k, v in new.items() if k not in _POST}:
+        if not _same({k: v for k, v in prev.items() if k not in _POST}, {k: v for k, v in new.items() if k not in _POST}):
             raise ValueError(f"{out_dir} holds an adaptive run with other settings; use another --out")
         meta = old
-        changed = [k for k in _POST if prev.get(k) != new.get(k)]
+        changed = [k for k in _POST if not _same(prev.get(k), new.get(k))]
         if changed:  # keep the rounds; redo the first changed stage and every stage after it
             redo = _POST[_POST.index(changed[0]):]
             log(f"{' / '.join(changed)} settings changed: the rounds are kept, {' and '.join(redo)} redone")

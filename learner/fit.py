@@ -9,6 +9,9 @@ The recipe behind the README's best results, as one resumable job (``fit``):
    those states (anchors); "adaptive" (the default with bounds) runs IVP-enhanced rounds on a
    time grid (the paper's quadrotor proportions 0 < 5T/8 < 7T/8 < T), a polish on all the data
    and plain log-J fine-tuning.  Both decay the fine-tuning lr on a cosine.
+   Optionally (``mine`` > 0), regret mining (:mod:`learner.mining`): fresh states solved from
+   the fine-tuned policy's own loops, the highest-regret ones as anchors of more fine-tuning,
+   whose last iterate becomes the final policy (``OUT/mining``).
 2. A fresh test set of ``n_test`` states (seed ``test_seed``) solved with ``test_restarts``
    restarts, so the reference optima are the best found, at a number of intervals N where J is
    converged: N is doubled from the problem's default (at most ``max_doublings`` times) until J
@@ -97,6 +100,12 @@ class FitConfig:
     found, this is what brings the worst test states down (benchmarks/results/fit_spring_chain.md).
     policy_guesses: rounds k > 0 solve from the current policy's closed loops
         (:attr:`~learner.adaptive.AdaptiveConfig.guess_from_policy`; off by default).
+    mine, mine_top, mine_iters, mine_seed: regret mining after fine-tuning (:mod:`learner.mining`;
+        0 states: none, the default): ``mine`` fresh states (seed ``mine_seed``) solved from the
+        policy's loops, the ``mine_top`` of highest regret J_pi / J as anchors of ``mine_iters``
+        more fine-tuning iterations (lr 1e-4 to ``finetune_lr_final``), whose last iterate is the
+        final policy.  On the large quadrotor domain it took the test max from 1.08 to 1.05 at a
+        mean 1.0038 -> 1.006 (benchmarks/results/fit_quad_large.md).
     """
 
     n: int | None = None
@@ -125,6 +134,10 @@ class FitConfig:
     anchors: bool | None = None
     recipe: str | None = None
     policy_guesses: bool = False
+    mine: int = 0
+    mine_top: int = 256
+    mine_iters: int = 100
+    mine_seed: int = 777
 
     def recipe_for(self, problem) -> str:
         """``recipe`` if set, else "uniform" when the SL stages use the gain loss, else "adaptive"."""
@@ -162,7 +175,8 @@ class FitConfig:
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
         for name, lo in (("finetune_batch", 1), ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1),
-                         ("seed", 0), ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0)):
+                         ("seed", 0), ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0), ("mine", 0),
+                         ("mine_top", 1), ("mine_iters", 1), ("mine_seed", 0)):
             _int(name, getattr(self, name), lo)
         for name, lo in (("n", 1), ("epochs", 1), ("later_epochs", 1), ("polish_epochs", 0), ("finetune_iters", 0),
                          ("restarts", 0)):
@@ -179,7 +193,20 @@ class FitConfig:
         _num("sweep_factor", self.sweep_factor, lo=1.0)
         if self.gain_weight is not None:
             _num("gain_weight", self.gain_weight, lo=0.0, lo_open=False)
+        if self.mine:
+            if self.mine_seed in (self.test_seed, self.sweep_seed):
+                raise ValueError(f"mine_seed {self.mine_seed} is the test or sweep seed: the mined states must be "
+                                 f"fresh ones")
+            self.mine_config().validate()
         return self
+
+    def mine_config(self):
+        """The :class:`~learner.mining.MineConfig` of the mining stage (``mine`` > 0)."""
+        from .mining import MineConfig
+
+        return MineConfig(pool=self.mine, top=self.mine_top, iters=self.mine_iters, seed=self.mine_seed,
+                          batch=self.finetune_batch, lr_final=self.finetune_lr_final, train_seed=self.seed + 1,
+                          jobs=self.jobs)
 
     def adaptive_config(self, problem):
         """The :class:`~learner.adaptive.AdaptiveConfig` of step 1 for ``problem`` (validated)."""
@@ -245,18 +272,34 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     cpu0, times, cpu = cpu_seconds(), {}, {}
 
     tic = time.perf_counter()
-    say(f"[1/4] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
+    say(f"[1/{5 if cfg.mine else 4}] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
     meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
     times["adaptive"] = time.perf_counter() - tic
     shutdown_workers()  # so that the workers' CPU counts for this stage
     _end_compile_workers()  # and torch.compile's (fine-tuning rollouts)
     cpu["adaptive"] = cpu_seconds() - cpu0
 
+    final, mining = meta["final"], None
+    steps = 5 if cfg.mine else 4
+    if cfg.mine:
+        from .mining import mine
+
+        tic = time.perf_counter()
+        say(f"[2/{steps}] regret mining: {cfg.mine} fresh states solved from the policy's loops, the {cfg.mine_top} "
+            f"of highest regret as anchors of {cfg.mine_iters} more fine-tuning iterations")
+        mining = mine(prob, final, os.path.join(out_dir, "mining"), cfg.mine_config(), quiet=quiet, log=say)
+        final = mining["final"]
+        times["mining"] = time.perf_counter() - tic
+        shutdown_workers()
+        _end_compile_workers()
+        cpu["mining"] = cpu_seconds() - cpu0 - sum(cpu.values())
+    step = iter(range(steps - 2, steps + 1))
+
     tic = time.perf_counter()
     test = os.path.join(out_dir, "test.h5")
     x_test = prob.sample_x0(cfg.n_test, cfg.test_seed)  # the states generate(n=, seed=) draws
     ref = _reference_intervals(prob, x_test[:3], cfg, os.path.join(out_dir, "reference_N.json"))
-    say(f"[2/4] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts at "
+    say(f"[{next(step)}/{steps}] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts at "
         f"N = {ref['N']} ({ref['note']})")
     generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test,
              options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
@@ -265,8 +308,8 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     cpu["test data"] = cpu_seconds() - cpu0 - sum(cpu.values())
 
     tic = time.perf_counter()
-    say("[3/4] closed-loop evaluation")
-    ev = evaluate_policies([meta["final"]], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
+    say(f"[{next(step)}/{steps}] closed-loop evaluation")
+    ev = evaluate_policies([final], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
                            command="oclearn fit")
     times["evaluate"] = time.perf_counter() - tic
     cpu["evaluate"] = cpu_seconds() - cpu0 - sum(cpu.values())
@@ -274,16 +317,16 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
     tic = time.perf_counter()
     sweep = None
     if cfg.n_sweep:
-        say(f"[4/4] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
-        sweep = divergence_sweep(prob, meta["final"], cfg)
+        say(f"[{next(step)}/{steps}] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
+        sweep = divergence_sweep(prob, final, cfg)
         if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
-            sweep["check"] = _check_flagged(prob, meta["final"], np.asarray(sweep.pop("flagged_x0")), ref["N"], cfg,
+            sweep["check"] = _check_flagged(prob, final, np.asarray(sweep.pop("flagged_x0")), ref["N"], cfg,
                                             os.path.join(out_dir, "sweep_check.h5"), median=sweep["median"])
         else:
             sweep.pop("flagged_x0")
         times["sweep"] = time.perf_counter() - tic
         cpu["sweep"] = cpu_seconds() - cpu0 - sum(cpu.values())
-    summary = {"problem": prob.describe(), "config": asdict(cfg), "final": meta["final"], "times": times,
+    summary = {"problem": prob.describe(), "config": asdict(cfg), "final": final, "mining": mining, "times": times,
                "cpu_seconds_this_run": cpu_seconds() - cpu0, "cpu_seconds_by_stage": cpu, "reference": ref, "sweep": sweep,
                "results": {r["controller"]: r["stats"] for r in ev["results"]}}
     write_text(os.path.join(out_dir, "fit.json"), json.dumps(summary, indent=1, default=str))

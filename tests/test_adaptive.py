@@ -63,6 +63,13 @@ def test_tiny_adaptive_run(tmp_path):
     assert r.exit_code == 0 and r.output.count("done (kept") == 3, r.output
     assert "the rounds are kept, finetune redone" in r.output
     assert Policy.read_checkpoint(out / "final.pt")["history"]["finetune"]["config"]["loss"] == "mean"
+    # a run of an earlier version, whose records lack an option added since (off: None), is not redone
+    meta = json.loads((out / "adaptive.json").read_text())
+    assert meta["settings"]["finetune"].pop("chunk") is None
+    (out / "adaptive.json").write_text(json.dumps(meta))
+    before = (out / "final.pt").read_bytes()
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)] + ft + ["--finetune-loss", "mean"])
+    assert r.exit_code == 0 and "redone" not in r.output and (out / "final.pt").read_bytes() == before, r.output
     # a polish stage added before the fine-tuning: both redone, on top of the kept rounds
     r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out), "--polish-epochs", "4"] + ft)
     assert r.exit_code == 0 and "polish / finetune settings changed" in r.output, r.output

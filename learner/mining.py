@@ -1,0 +1,170 @@
+"""Regret mining: fine-tune a policy on the fresh states where it is furthest from a local optimum.
+
+A policy fitted to uniform data is worst where the optimal feedback changes fastest, e.g. near
+the states where two families of extremals exchange the lead: there the data, at their spacing,
+mix controls of both families and a smooth network blurs them.  Its test-set maximum is set by
+a few such states, which neither more uniform data nor fine-tuning on uniform batches reach
+(benchmarks/results/fit_quad_large.md).  Mining looks for them without a reference:
+
+1. ``pool`` fresh states (seed ``seed``) are solved from the policy's own closed loops
+   (:class:`learner.guesses.PolicyGuesses`, with the factory's two-sided guard): the optimum
+   found is the local optimum of the family the policy follows (or a cold solve's, if lower),
+   so the regret J_pi / J measures how far the policy is from a solution it can reach, not the
+   distance to another family that it could only reach by a jump.
+2. The policy's closed loops from the pool (DOP853 at ``rtol``) give J_pi; the ``top`` states of
+   highest regret become anchors (their solutions re-solved into a dataset file of their own).
+3. Fine-tuning from the policy, ``iters`` iterations of the log-J loss on fresh uniform batches
+   plus the anchors' regret term (:class:`learner.config.DOConfig`: the worst ``anchor_tail`` of
+   ``anchor_batch`` anchors per iteration, weight ``anchor_weight``); the **last iterate** is
+   the result, since the validation set's mean log J, by which fine-tuning otherwise keeps its
+   best policy, does not see the tail this stage trades a little of the mean for.
+
+Files in the stage's folder: ``stage.json`` (the policy's sha256 and the settings: a rerun
+with another policy or other settings is refused), ``pool.h5``, ``regret.npy`` ((2, P): J_pi and J of the pool's ok
+rows), ``anchors.h5``, ``mined.pt`` / ``mined.last.pt`` (fine-tuning), ``final.pt`` and
+``mining.json``.  Every step resumes.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+
+from .config import _int, _num
+
+
+@dataclass
+class MineConfig:
+    """Settings of a mining stage (module docstring).
+
+    pool: fresh states solved from the policy's loops.  top: the highest-regret ones kept as
+    anchors.  seed: the pool's sampling seed (must differ from the test and sweep seeds).
+    rtol: tolerance of the closed loops that give J_pi.  iters, batch, lr, lr_final: the
+    fine-tuning (log-J loss, cosine decay).  anchor_batch, anchor_tail, anchor_weight: the regret
+    term (:class:`learner.config.DOConfig`).  train_seed: the fine-tuning's sampling seed.
+    jobs: factory worker processes.
+    """
+
+    pool: int = 4096
+    top: int = 256
+    seed: int = 777
+    rtol: float = 1e-8
+    iters: int = 100
+    batch: int = 512
+    lr: float = 1e-4
+    lr_final: float = 1e-5
+    anchor_batch: int = 128
+    anchor_tail: float = 0.1
+    anchor_weight: float = 2.0
+    train_seed: int = 1
+    jobs: int = 2
+
+    def validate(self) -> "MineConfig":
+        """ValueError (one line naming the option) on a bad setting; returns self."""
+        for name, lo in (("pool", 1), ("top", 1), ("seed", 0), ("iters", 1), ("batch", 1), ("anchor_batch", 1),
+                         ("train_seed", 0), ("jobs", 1)):
+            _int("mine_" + name, getattr(self, name), lo)
+        if self.top > self.pool:
+            raise ValueError(f"mine_top ({self.top}) must not exceed the pool ({self.pool})")
+        _num("mine_rtol", self.rtol, lo=1e-13, hi=1.0, lo_open=False, hi_open=True)
+        _num("mine_lr", self.lr)
+        _num("mine_lr_final", self.lr_final)
+        _num("mine_anchor_tail", self.anchor_tail, lo=0.0, hi=1.0, lo_open=True, hi_open=False)
+        _num("mine_anchor_weight", self.anchor_weight, lo=0.0, lo_open=False)
+        return self
+
+    def finetune_config(self, problem, anchors: str):
+        """The stage's :class:`~learner.config.FinetuneConfig` for ``problem`` (validated)."""
+        from .config import FinetuneConfig
+
+        return FinetuneConfig.for_problem(problem, iters=self.iters, batch=self.batch, lr=self.lr,
+                                          lr_final=self.lr_final, loss="log", seed=self.train_seed,
+                                          anchors=anchors, anchor_batch=self.anchor_batch,
+                                          anchor_tail=self.anchor_tail, anchor_weight=self.anchor_weight).validate()
+
+
+def _quantiles(r: np.ndarray) -> dict:
+    return {"median": float(np.median(r)), "p99": float(np.quantile(r, 0.99)), "max": float(r.max()),
+            "above_1_03": int((r > 1.03).sum()), "above_1_05": int((r > 1.05).sum())}
+
+
+def mine(problem, policy_path: str, out_dir: str, config: MineConfig | None = None, quiet: bool = True,
+         log: Callable[[str], None] | None = print) -> dict:
+    """Run (or resume) a mining stage from the policy ``policy_path`` into ``out_dir``.
+
+    Returns the summary written to ``out_dir/mining.json``: the settings, the pool's regret
+    statistics (median, p99, max, counts above 1.03 and 1.05), the anchors' regret range and
+    ``final`` (the path of the resulting policy).
+    """
+    import torch
+
+    from factory.dataset import read_dataset
+    from factory.files import sha256_of, write_text
+    from factory.generate import generate
+
+    from .evaluation import EvalConfig, closed_loop_costs, policy_controller
+    from .guesses import PolicyGuesses
+    from .policy import Policy
+    from .train import finetune
+
+    cfg = (config or MineConfig()).validate()
+    say = log or (lambda s: None)
+    os.makedirs(out_dir, exist_ok=True)
+    summary_path, final = os.path.join(out_dir, "mining.json"), os.path.join(out_dir, "final.pt")
+    digest = sha256_of(policy_path)
+    settings = {k: v for k, v in asdict(cfg).items() if k != "jobs"}  # what the stage's files depend on
+    stamp = os.path.join(out_dir, "stage.json")
+    if os.path.exists(stamp):
+        with open(stamp) as fh:
+            old = json.load(fh)
+        if old.get("policy_sha256") != digest:
+            raise ValueError(f"{out_dir} holds the mining stage of another policy: remove that folder to mine "
+                             f"from {policy_path}")
+        if old.get("settings") != settings:
+            diff = sorted(k for k in settings if old.get("settings", {}).get(k) != settings[k])
+            raise ValueError(f"{out_dir} holds a mining stage with other settings ({', '.join(diff)}): remove that "
+                             f"folder or use another --out")
+    else:
+        write_text(stamp, json.dumps({"policy": os.path.abspath(policy_path), "policy_sha256": digest,
+                                      "settings": settings}, indent=1))
+    if os.path.exists(summary_path) and os.path.exists(final):
+        with open(summary_path) as fh:
+            return json.load(fh)
+    policy = Policy.load(policy_path, problem=problem, dtype=torch.float64)
+    guesses = PolicyGuesses(policy, label=f"policy {os.path.basename(policy_path)}")
+    pool = os.path.join(out_dir, "pool.h5")
+    say(f"mining: {cfg.pool} fresh states (seed {cfg.seed}) solved from the policy's closed loops -> {pool}")
+    generate(problem, n=cfg.pool, seed=cfg.seed, out=pool, guesses=guesses, jobs=cfg.jobs, quiet=quiet)
+    d = read_dataset(pool, ok_only=True, fields=["x0", "J"])
+    regret_path = os.path.join(out_dir, "regret.npy")
+    if os.path.exists(regret_path) and np.load(regret_path).shape == (2, len(d["J"])):
+        J_pi = np.load(regret_path)[0]
+    else:
+        J_pi = closed_loop_costs(problem, policy_controller(policy), d["x0"], 0.0,
+                                 config=EvalConfig(rtol=cfg.rtol, atol=cfg.rtol))  # (P,)
+        np.save(regret_path, np.stack([J_pi, d["J"]]))
+    regret = J_pi / d["J"]  # (P,); inf for a loop that blew up
+    top = np.argsort(-np.where(np.isfinite(regret), regret, np.inf), kind="stable")[:cfg.top]
+    anchors = os.path.join(out_dir, "anchors.h5")
+    say(f"mining: regret of the pool median {np.median(regret):.4g}, p99 {np.quantile(regret, 0.99):.4g}, "
+        f"max {regret.max():.4g}; the {len(top)} highest ({regret[top].min():.4g}-{regret[top].max():.4g}) "
+        f"-> {anchors}")
+    generate(problem, d["x0"][top], out=anchors, guesses=guesses, jobs=cfg.jobs, quiet=quiet)
+    out = os.path.join(out_dir, "mined.pt")
+    last = out[:-3] + ".last.pt"
+    ft = cfg.finetune_config(problem, anchors)
+    say(f"mining: {cfg.iters} fine-tuning iterations with the anchors -> {out} (the last iterate is kept)")
+    finetune(policy_path, out, ft, problem=problem, resume=os.path.exists(last), log=None if quiet else log,
+             progress=not quiet)
+    Policy.load(last, problem=problem).save(final)  # the last iterate, without the resume state
+    summary = {"config": asdict(cfg), "policy": os.path.abspath(policy_path), "policy_sha256": digest, "pool_ok": int(len(regret)),
+               "regret": _quantiles(regret[np.isfinite(regret)]) if np.isfinite(regret).any() else None, "blown_up": int((~np.isfinite(regret)).sum()),
+               "anchors_regret": [float(regret[top].min()), float(regret[top].max())], "final": final}
+    write_text(summary_path, json.dumps(summary, indent=1))
+    return summary
+
+
+__all__ = ["MineConfig", "mine"]

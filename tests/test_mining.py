@@ -1,0 +1,92 @@
+"""Regret mining (learner.mining, `oclearn fit --mine`): fresh states solved from the policy's own
+loops, the highest-regret ones as anchors of more fine-tuning whose last iterate is kept."""
+import json
+from dataclasses import replace
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import learn_app
+from factory.problems import get_problem
+from learner.fit import FitConfig
+from learner.mining import MineConfig, mine
+from learner.policy import Policy
+
+
+def _tiny_fit(out, *extra):
+    args = ["fit", "-p", "lq", "--out", str(out), "--n", "6", "--jobs", "1", "--epochs", "5",
+            "--finetune-iters", "2", "--finetune-batch", "16", "--n-test", "3", "--n-sweep", "0",
+            "--mine", "12", "--mine-top", "4", "--mine-iters", "3", *extra]
+    return CliRunner().invoke(learn_app, args)
+
+
+def test_fit_mines_the_highest_regret_states_and_keeps_the_last_iterate(tmp_path):
+    out = tmp_path / "fit"
+    r = _tiny_fit(out)
+    assert r.exit_code == 0, r.output
+    assert "[2/5] regret mining" in r.output
+    s = json.loads((out / "fit.json").read_text())
+    m = s["mining"]
+    assert s["final"] == m["final"] == str(out / "mining" / "final.pt")
+    assert s["results"]["fit"]["mean"] >= 1 - 1e-6  # the mined policy is what was evaluated
+    assert m["pool_ok"] == 12 and m["regret"]["max"] >= m["regret"]["median"] >= 1 - 1e-6
+    # the anchors are the pool's 4 states of highest regret J_pi / J, with the pool's optima
+    J_pi, J = np.load(out / "mining" / "regret.npy")
+    with h5py.File(out / "mining" / "pool.h5") as f:
+        order = np.argsort(f["index"][()])
+        x_pool = f["x0"][()][order]
+    with h5py.File(out / "mining" / "anchors.h5") as f:
+        order = np.argsort(f["index"][()])
+        x_anchor, J_anchor = f["x0"][()][order], f["J"][()][order]
+    top = np.argsort(-(J_pi / J), kind="stable")[:4]
+    np.testing.assert_allclose(x_anchor, x_pool[top])
+    np.testing.assert_allclose(J_anchor, J[top], rtol=1e-8)
+    assert m["anchors_regret"] == pytest.approx([float((J_pi / J)[top].min()), float((J_pi / J)[top].max())])
+    # the final policy is the fine-tuning's last iterate, anchored on that file
+    final = Policy.load(out / "mining" / "final.pt")
+    last = Policy.load(out / "mining" / "mined.last.pt")
+    for k, v in final.state_dict().items():
+        assert torch.equal(v, last.state_dict()[k])
+    ft = final.history["finetune"]["config"]
+    assert ft["anchors"] == str(out / "mining" / "anchors.h5") and ft["iters"] == 3 and ft["seed"] == 1
+    # a rerun resumes: nothing mined or trained again
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "mining").iterdir()}
+    r = _tiny_fit(out)
+    assert r.exit_code == 0, r.output
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "mining").iterdir()} == before
+
+
+def test_a_mining_folder_of_another_policy_is_refused(tmp_path):
+    p = get_problem("lq")
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    Policy.for_problem(p, width=8, depth=1, seed=0).save(a)
+    Policy.for_problem(p, width=8, depth=1, seed=1).save(b)
+    cfg = MineConfig(pool=6, top=2, iters=1, batch=8, anchor_batch=4, jobs=1)
+    s = mine(p, str(a), str(tmp_path / "m"), cfg, log=None)
+    assert s["pool_ok"] == 6 and (tmp_path / "m" / "final.pt").exists()
+    with pytest.raises(ValueError, match="another policy"):
+        mine(p, str(b), str(tmp_path / "m"), cfg, log=None)
+    with pytest.raises(ValueError, match=r"other settings \(top\)"):
+        mine(p, str(a), str(tmp_path / "m"), replace(cfg, top=3), log=None)
+    assert mine(p, str(a), str(tmp_path / "m"), replace(cfg, jobs=2), log=None) == s  # jobs: no matter
+
+
+@pytest.mark.parametrize("over, match", [
+    ({"mine": 10, "mine_top": 20}, "mine_top"),
+    ({"mine": 10, "mine_seed": 12345}, "test or sweep seed"),
+    ({"mine": 10, "mine_iters": 0}, "mine_iters"),
+    ({"mine": -1}, "mine"),
+])
+def test_bad_mining_settings_are_refused(over, match):
+    with pytest.raises(ValueError, match=match):
+        FitConfig(**over).validate()
+
+
+def test_bad_mining_option_is_one_line_on_the_command_line(tmp_path):
+    r = CliRunner().invoke(learn_app, ["fit", "-p", "lq", "--out", str(tmp_path / "f"), "--mine", "10",
+                                       "--mine-top", "20"])
+    assert r.exit_code == 2 and "mine_top" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "f").exists()
