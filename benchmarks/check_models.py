@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -38,6 +39,15 @@ def test_set(name: str, runs: str) -> tuple[str | None, str]:
     sub = os.path.join(table, f"T{T}") if T else table
     hor = f" --horizons {T}" if T else ""
     return os.path.join(runs, sub, "test.h5"), f"python benchmarks/reproduce.py --table {table}{hor} --rows zero"
+
+
+def _rel_diff(a: float, b: float) -> float:
+    """|a - b| / |b|; 0 for equal values (infinities included), inf where it is not defined."""
+    if a == b:
+        return 0.0
+    if not (math.isfinite(a) and math.isfinite(b)) or b == 0:
+        return math.inf
+    return abs(a - b) / abs(b)
 
 
 def check_one(name: str, entry: dict, models: str, data: str) -> dict:
@@ -64,7 +74,9 @@ def check_one(name: str, entry: dict, models: str, data: str) -> dict:
                                EvalConfig(baselines=()), defect=ref.defect)["results"][0]
     now = {k: float(res["stats"][k]) for k in STATS}
     then = {k: float(entry["test"][k]) for k in STATS}
-    diff = max(abs(now[k] - then[k]) / abs(then[k]) for k in STATS)
+    diff = max(_rel_diff(now[k], then[k]) for k in STATS)
+    if int(res["stats"]["n_inf"]) != int(entry["test"].get("n_inf", 0)) or int(res["stats"]["n"]) != int(entry["test"]["n"]):
+        diff = math.inf  # other counts of states or of blown-up loops
     return {"name": name, "data": data, "then": then, "now": now, "diff": diff, "n": int(res["stats"]["n"]),
             "cpu_s": time.process_time() - tic}
 
@@ -72,6 +84,10 @@ def check_one(name: str, entry: dict, models: str, data: str) -> dict:
 def _rel(path: str) -> str:
     p = os.path.relpath(path, ROOT)
     return path if p.startswith("..") else p
+
+
+def _ok(row: dict, tol: float) -> bool:
+    return row["diff"] <= tol  # False for NaN too
 
 
 def report(rows: list[dict], skipped: list[tuple[str, str]], tol: float, commit: str) -> str:
@@ -87,8 +103,8 @@ def report(rows: list[dict], skipped: list[tuple[str, str]], tol: float, commit:
         t, n = r["then"], r["now"]
         out.append(f"| {r['name']} | `{_rel(r['data'])}` | {t['mean']:.6g} / {t['max']:.6g} / {t['median']:.6g} | "
                    f"{n['mean']:.6g} / {n['max']:.6g} / {n['median']:.6g} | {r['diff']:.1e}"
-                   f"{'' if r['diff'] <= tol else ' **differs**'} | {r['cpu_s']:.0f} |")
-    bad = [r["name"] for r in rows if r["diff"] > tol]
+                   f"{'' if _ok(r, tol) else ' **differs**'} | {r['cpu_s']:.0f} |")
+    bad = [r["name"] for r in rows if not _ok(r, tol)]
     out += ["", f"{len(rows) - len(bad)} of {len(rows)} checked policies reproduce their manifest figures"
             + (f"; differing: {', '.join(bad)}." if bad else "."),
             f"CPU: {sum(r['cpu_s'] for r in rows):.0f} s of evaluation in all."]
@@ -149,7 +165,7 @@ def main(argv=None) -> int:
     with open(a.out, "w") as fh:
         fh.write(report(rows, skipped, a.tol, commit))
     print(f"report written to {a.out}")
-    return 1 if any(r["diff"] > a.tol for r in rows) else 0
+    return 1 if not all(_ok(r, a.tol) for r in rows) else 0
 
 
 if __name__ == "__main__":

@@ -488,12 +488,17 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
             stage("fit", "oclearn", args)
             return {"ours (fit, large-domain settings)": d("fit", "adaptive", "final.pt")}, recs
         args += ["--mine", "12", "--mine-top", "3", "--mine-iters", "2"] if tiny else ["--mine", "4096"]
-        done = os.path.join(ROOT, sub.path("ours_large", "fit", "adaptive"))
-        if not os.path.exists(os.path.join(ROOT, d("fit"))) and os.path.isfile(
-                os.path.join(sub.folder, "ours_large", "result.json")):
-            # ours_large's adaptive stage was run with these very settings: fit resumes there
-            shutil.copytree(done, os.path.join(ROOT, d("fit", "adaptive")))
-            log(f"  (copied {rel(done)} -> {d('fit', 'adaptive')}: fit resumes after it)")
+        src, dst = os.path.join(ROOT, sub.path("ours_large", "fit", "adaptive")), os.path.join(ROOT, d("fit"))
+        large = os.path.join(sub.folder, "ours_large")
+        with _folder_lock(large):  # ours_large's fit, recorded once it succeeded, not running now
+            finished = "fit" in _load(os.path.join(large, "stages.json"), {}) and os.path.isdir(src)
+            if finished and not os.path.exists(dst):
+                # ours_large's adaptive stage ran with these very settings: fit resumes after it
+                tmp = dst + ".copying"
+                shutil.rmtree(tmp, ignore_errors=True)  # a copy interrupted earlier
+                shutil.copytree(src, os.path.join(tmp, "adaptive"))
+                os.rename(tmp, dst)
+                log(f"  (copied {rel(src)} -> {d('fit', 'adaptive')}: fit resumes after it)")
         stage("fit", "oclearn", args)
         return {"ours (fit + regret mining)": d("fit", "mining", "final.pt")}, recs
     if row == "ppo":

@@ -197,13 +197,22 @@ def _problem(problem):
     return get_problem(problem)
 
 
+#: Settings added after runs were recorded, with the value that behaves as the versions before
+#: them did: a record without the key counts as holding that value.
+_ADDED = {"chunk": None}
+
+
 def _same(a, b) -> bool:
-    """Whether two recorded settings agree, a setting that only one of them has counting as
-    agreeing while it is None there: an option added in a later version, off (None) by default,
-    does not make a run of an earlier version redo its stages."""
+    """Whether two recorded settings agree, a key of :data:`_ADDED` that only one of them has
+    counting as its old value: a run of an earlier version is not redone for an option it
+    predates, at that option's off value."""
     if isinstance(a, dict) and isinstance(b, dict):
-        return all(_same(a.get(k), b.get(k)) for k in set(a) | set(b))
+        return all(_same(a[k] if k in a else _ADDED.get(k, _MISSING), b[k] if k in b else _ADDED.get(k, _MISSING))
+                   for k in set(a) | set(b))
     return a == b
+
+
+_MISSING = object()  # a key absent from one record and not in _ADDED: never equal
 
 
 def _copy(src: str, dst: str) -> None:

@@ -194,10 +194,15 @@ class FitConfig:
         if self.gain_weight is not None:
             _num("gain_weight", self.gain_weight, lo=0.0, lo_open=False)
         if self.mine:
-            if self.mine_seed in (self.test_seed, self.sweep_seed):
-                raise ValueError(f"mine_seed {self.mine_seed} is the test or sweep seed: the mined states must be "
-                                 f"fresh ones")
+            if self.mine_seed in (self.test_seed, self.sweep_seed, self.seed):
+                raise ValueError(f"mine_seed {self.mine_seed} is the test, sweep or training seed: the mined states "
+                                 f"must be fresh ones")
             self.mine_config().validate()
+        else:
+            given = [f"mine_{k}" for k, v in (("top", self.mine_top), ("iters", self.mine_iters), ("seed", self.mine_seed))
+                     if v != getattr(FitConfig, f"mine_{k}")]
+            if given:
+                raise ValueError(f"{', '.join(given)} set without mine (the mining stage's pool size): give --mine N")
         return self
 
     def mine_config(self):

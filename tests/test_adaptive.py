@@ -263,3 +263,13 @@ def test_round_with_no_state_left_is_skipped(tmp_path):
     skipped = [k for k in (1, 2) if meta["timings"][f"round{k}"].get("skipped")]
     assert skipped and all(not (tmp_path / "run" / f"data_round{k}.h5").exists() for k in skipped)
     assert (tmp_path / "run" / "final.pt").exists()
+
+
+def test_settings_of_an_earlier_version_agree_only_on_the_listed_added_options():
+    from learner.adaptive import _same
+
+    assert _same({"a": 1}, {"a": 1, "chunk": None})  # an option added since, at its old value
+    assert _same({"ft": {"a": 1}}, {"ft": {"a": 1, "chunk": None}})
+    assert not _same({"a": 1}, {"a": 1, "chunk": 512})  # that option used
+    assert not _same({"a": 1}, {"a": 1, "other": None})  # an option not known to be added later
+    assert not _same({"a": 1}, {"a": 2})

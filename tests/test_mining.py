@@ -59,26 +59,51 @@ def test_fit_mines_the_highest_regret_states_and_keeps_the_last_iterate(tmp_path
     assert {p.name: p.stat().st_mtime_ns for p in (out / "mining").iterdir()} == before
 
 
-def test_a_mining_folder_of_another_policy_is_refused(tmp_path):
+def test_mine_ranks_by_the_policy_s_own_regret_and_redoes_what_changed(tmp_path):
+    """A barely trained policy: regrets far apart. The anchors are the top states by J_pi / J with
+    J_pi from an independent closed-loop evaluation; a rerun with another top keeps the pool, one
+    from another policy redoes everything."""
+    from learner.evaluation import EvalConfig, closed_loop_costs, policy_controller
+
     p = get_problem("lq")
     a, b = tmp_path / "a.pt", tmp_path / "b.pt"
     Policy.for_problem(p, width=8, depth=1, seed=0).save(a)
     Policy.for_problem(p, width=8, depth=1, seed=1).save(b)
-    cfg = MineConfig(pool=6, top=2, iters=1, batch=8, anchor_batch=4, jobs=1)
-    s = mine(p, str(a), str(tmp_path / "m"), cfg, log=None)
-    assert s["pool_ok"] == 6 and (tmp_path / "m" / "final.pt").exists()
-    with pytest.raises(ValueError, match="another policy"):
-        mine(p, str(b), str(tmp_path / "m"), cfg, log=None)
-    with pytest.raises(ValueError, match=r"other settings \(top\)"):
-        mine(p, str(a), str(tmp_path / "m"), replace(cfg, top=3), log=None)
-    assert mine(p, str(a), str(tmp_path / "m"), replace(cfg, jobs=2), log=None) == s  # jobs: no matter
+    cfg = MineConfig(pool=8, top=3, iters=2, batch=8, anchor_batch=4, jobs=1)
+    m = tmp_path / "m"
+    s = mine(p, str(a), str(m), cfg, log=None)
+    with h5py.File(m / "pool.h5") as f:
+        order = np.argsort(f["index"][()])
+        x_pool, J = f["x0"][()][order], f["J"][()][order]
+    J_pi = closed_loop_costs(p, policy_controller(Policy.load(a, dtype=torch.float64)), x_pool, 0.0,
+                             config=EvalConfig(rtol=1e-8, atol=1e-8))
+    regret = J_pi / J
+    assert regret.max() > 1.01 and np.ptp(regret) > 1e-3  # distinguishable
+    with h5py.File(m / "anchors.h5") as f:
+        x_anchor = f["x0"][()][np.argsort(f["index"][()])]
+    np.testing.assert_allclose(x_anchor, x_pool[np.argsort(-regret)[:3]])
+    assert s["anchors_regret"] == pytest.approx([np.sort(regret)[-3], regret.max()], rel=1e-6)
+    pool_time = (m / "pool.h5").stat().st_mtime_ns
+    said = []
+    s2 = mine(p, str(a), str(m), replace(cfg, top=2), log=said.append)  # only the anchors and after redone
+    assert any("redoing anchors.h5" in line for line in said) and (m / "pool.h5").stat().st_mtime_ns == pool_time
+    with h5py.File(m / "anchors.h5") as f:
+        assert len(f["x0"]) == 2
+    assert s2["anchors_regret"][0] == pytest.approx(np.sort(regret)[-2], rel=1e-6)
+    assert mine(p, str(a), str(m), replace(cfg, top=2, jobs=2), log=None) == s2  # jobs: nothing to redo
+    said = []
+    s3 = mine(p, str(b), str(m), cfg, log=said.append)  # another policy: all of it
+    assert any("redoing pool.h5" in line for line in said) and s3["policy_sha256"] != s["policy_sha256"]
 
 
 @pytest.mark.parametrize("over, match", [
     ({"mine": 10, "mine_top": 20}, "mine_top"),
-    ({"mine": 10, "mine_seed": 12345}, "test or sweep seed"),
+    ({"mine": 10, "mine_seed": 12345}, "test, sweep or training seed"),
     ({"mine": 10, "mine_iters": 0}, "mine_iters"),
     ({"mine": -1}, "mine"),
+    ({"mine": 10, "mine_seed": 0}, "training seed"),
+    ({"mine": 300, "finetune_lr_final": 2e-4}, "finetune-lr-final"),
+    ({"mine_top": 10}, "without mine"),
 ])
 def test_bad_mining_settings_are_refused(over, match):
     with pytest.raises(ValueError, match=match):
