@@ -104,8 +104,9 @@ class FitConfig:
         0 states: none, the default): ``mine`` fresh states (seed ``mine_seed``) solved from the
         policy's loops, the ``mine_top`` of highest regret J_pi / J as anchors of ``mine_iters``
         more fine-tuning iterations (lr 1e-4 to ``finetune_lr_final``), whose last iterate is the
-        final policy.  On the large quadrotor domain it took the test max from 1.08 to 1.05 at a
-        mean 1.0038 -> 1.006 (benchmarks/results/fit_quad_large.md).
+        final policy.  On the large quadrotor domain it took the test max from 1.081 to 1.051 at a
+        mean 1.0038 -> 1.006 (seed 0; seeds 1, 2: 1.099 -> 1.063, 1.187 -> 1.157;
+        benchmarks/results/fit_quad_large.md).
     """
 
     n: int | None = None

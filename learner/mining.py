@@ -41,7 +41,7 @@ class MineConfig:
     """Settings of a mining stage (module docstring).
 
     pool: fresh states solved from the policy's loops.  top: the highest-regret ones kept as
-    anchors.  seed: the pool's sampling seed (must differ from the test and sweep seeds).
+    anchors.  seed: the pool's sampling seed (``oclearn fit`` refuses its test, sweep and training seeds).
     rtol: tolerance of the closed loops that give J_pi.  iters, batch, lr, lr_final: the
     fine-tuning (log-J loss, cosine decay).  anchor_batch, anchor_tail, anchor_weight: the regret
     term (:class:`learner.config.DOConfig`).  train_seed: the fine-tuning's sampling seed.
