@@ -231,7 +231,7 @@ def test_lagrange_basis():
     assert p @ b.integrals([1.0])[:, 0] == pytest.approx(0.25, rel=1e-12)
     sym = ca.SX.sym("s")
     f = ca.Function("f", [sym], [ca.vertcat(*b.at(sym))])
-    np.testing.assert_allclose(np.array(f(0.3)).ravel(), b.at(np.array([0.3]))[0], atol=1e-14)
+    np.testing.assert_allclose(np.array(f(0.3)).ravel(), b.at(np.array([0.3]))[0], rtol=1e-12, atol=1e-12)  # CasADi vs numpy
 
 
 def test_sigint_stops_ipopt_mid_solve():

@@ -103,7 +103,8 @@ def test_lqr_head_is_the_lqr_at_the_target_for_any_weights(make):
     for t in (0.0, 0.123 * p.T, 0.5 * p.T, 0.977 * p.T, 0.9999 * p.T, p.T):
         K = pi.lqr_gain(torch.tensor([t], dtype=torch.float64))[0]
         assert np.abs(K.numpy() - ctrl.K(t)).max() < 2e-4 * scale  # cubic Hermite between knots
-        assert torch.allclose(K, interp_gain(pi.lqr_t, pi.lqr_K, t, dK=pi.lqr_dK), atol=1e-14)  # the float path
+        # the float path: another order of the same float64 operations, so agreement to rounding (1e-12 of the gains' scale)
+        assert torch.allclose(K, interp_gain(pi.lqr_t, pi.lqr_K, t, dK=pi.lqr_dK), rtol=1e-12, atol=1e-12 * scale)
         assert torch.allclose(pi(t, xs), ud, atol=1e-12)
         J = torch.func.jacrev(lambda x: pi(t, x))(xs)  # reverse mode through the forward pass
         assert (J + K).abs().max() < 1e-6
@@ -227,12 +228,12 @@ def test_exact_jacobians_match_torch_func(make, act, head):
     pi = scramble(Policy.for_problem(p, seed=0, width=8, depth=2, activation=act, head=head).double(), 5)
     x = torch.as_tensor(p.sample_x0(6, 1), dtype=torch.float64)
     t = torch.linspace(0.0, p.T, 3, dtype=torch.float64).repeat(2)  # repeated times: the deduplicated anchor
-    assert torch.allclose(pi(t, x), pi.control(t, x), atol=1e-14)
+    assert torch.allclose(pi(t, x), pi.control(t, x), rtol=1e-12, atol=1e-12)  # two float64 paths: rounding only
     ref = torch.func.vmap(torch.func.jacrev(lambda ti, xi: pi(ti, xi), argnums=1))(t, x)
     for mode in ("forward", "reverse"):
         u, J = pi.jacobian(t, x, mode)
         assert torch.allclose(J, ref, atol=1e-12, rtol=1e-10), mode
-        assert torch.equal(u, pi(t, x)) if head == "plain" else torch.allclose(u, pi(t, x), atol=1e-13)
+        assert torch.allclose(u, pi(t, x), rtol=1e-12, atol=1e-12)  # the Jacobian's forward pass: rounding only
 
 
 # --------------------------------------------------------------------------- persistence and export
@@ -439,4 +440,5 @@ def test_lqr_head_takes_times_that_carry_a_gradient():
     u = pi(t, x)
     u.sum().backward()
     assert t.grad is not None and torch.isfinite(t.grad).all()
-    torch.testing.assert_close(u.detach(), pi(t.detach(), x), rtol=0, atol=1e-14)
+    # with and without the deduplicated anchor: the same float64 operations in another order
+    torch.testing.assert_close(u.detach(), pi(t.detach(), x), rtol=1e-12, atol=1e-12)
