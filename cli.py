@@ -2,7 +2,7 @@
 
 Global options go before the command name (``ocfactory -q generate ...``): ``--version``,
 ``-q/--quiet`` (errors only) and ``-v/--verbose`` (tracebacks of internal errors too); they set
-:func:`factory.progress.set_verbosity`, which every command's progress reporter obeys.
+:func:`factory.common.progress.set_verbosity`, which every command's progress reporter obeys.
 
 Every command is wrapped by :func:`cli_errors`: bad input (ValueError, OSError, KeyError, a
 refused output path, a full disk) is one line ``error: ...`` on stderr and exit code 2, Ctrl-C
@@ -23,8 +23,8 @@ import typer
 from typer.core import TyperGroup
 
 from factory import __version__
-from factory.files import DiskFull, OutputError
-from factory.progress import set_verbosity, verbosity
+from factory.common.files import DiskFull, OutputError
+from factory.common.progress import set_verbosity, verbosity
 
 INTERRUPTED = "interrupted; rerun the same command to resume"
 # click's base of usage errors, as typer raises them (recent typer versions vendor click)
@@ -156,7 +156,7 @@ def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
 
 
 # --------------------------------------------------------------------------- ocfactory demo
-from factory.options import GenerateOptions as _GenOpts, SolverOptions as _SolverOpts  # noqa: E402
+from factory.solver.options import GenerateOptions as _GenOpts, SolverOptions as _SolverOpts  # noqa: E402
 
 _SO, _GO = _SolverOpts(), _GenOpts()  # the defaults of the factory's commands
 # the solver options of `solve` and `generate` (defaults from SolverOptions)
@@ -182,7 +182,7 @@ def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:
 @cli_errors
 def demo(count: int = typer.Option(3, help="states per setting"), seed: int = typer.Option(0)):
     """The main job on a small embedded default (see README)."""
-    from factory.demo import run_demo
+    from factory.run.demo import run_demo
 
     if count <= 0:
         raise ValueError(f"count must be > 0, got {count}")
@@ -212,7 +212,7 @@ def solve(
 ):
     """Solve one open-loop problem and print its cost, status and time."""
     from factory import solve as _solve
-    from factory.files import check_output
+    from factory.common.files import check_output
 
     opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
                        restarts=restarts, defect_tol=defect_tol, refine=refine,
@@ -230,7 +230,7 @@ def solve(
                + (f"open-loop defect {sol.open_loop_defect:.2e}  " if open_loop else "")
                + f"time {sol.solve_time:.3f} s")
     if plot:
-        from factory.plotting import plot_solution
+        from factory.solver.plotting import plot_solution
 
         plot_solution(sol, plot)
         typer.echo(f"plot written to {plot}")
@@ -284,8 +284,8 @@ def generate(
                                            "solution's differ by more than this fraction"),
 ):
     """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
-    from factory.generate import ClusterLost, generate as _generate
-    from factory.statefiles import read_states
+    from factory.run.generate import ClusterLost, generate as _generate
+    from factory.storage.statefiles import read_states
 
     # every option is validated before any file is read or written
     opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
@@ -313,7 +313,7 @@ def generate(
         _interrupted(e, f"the rows solved so far are kept in {out}; rerun the same command to resume")
     except ClusterLost as e:
         fail(str(e), 1)
-    from factory.generate import shutdown_workers  # so that the workers' CPU counts in this process's rusage
+    from factory.run.generate import shutdown_workers  # so that the workers' CPU counts in this process's rusage
 
     shutdown_workers()
     if res["file_rows"] and res["file_ok"] == 0:
@@ -326,8 +326,8 @@ def _policy_guesses(path: str, prob):
     if not os.path.isfile(path):
         raise ValueError(f"--guess-policy: no such file {path}")
     try:
-        from learner.guesses import PolicyGuesses
-        from learner.policy import Policy
+        from learner.workflows.guesses import PolicyGuesses
+        from learner.model.policy import Policy
     except ImportError as e:
         raise ValueError(f"--guess-policy needs the learner (torch): {e}") from None
     return PolicyGuesses(Policy.load(path, problem=prob), label=f"policy {os.path.basename(path)}")
@@ -344,7 +344,7 @@ def info(
     """Summary of a dataset file: problem, counts ok/failed, cost statistics, solve times."""
     import json as _json
 
-    from factory.dataset import check_file, format_summary, summarize
+    from factory.storage.dataset import check_file, format_summary, summarize
 
     if check:
         c = check_file(file)
@@ -363,15 +363,15 @@ def merge(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT if it exists"),
 ):
     """Concatenate dataset files of the same problem and settings (refuses others)."""
-    from factory.dataset import merge as _merge
+    from factory.storage.dataset import merge as _merge
 
     s = _merge(files, out, overwrite=overwrite)
     typer.echo(f"{out}: {s['rows']} rows (ok {s['ok']}, failed {s['failed']}) from {len(files)} files")
 
 
 # --------------------------------------------------------------------------- oclearn (learner)
-# Defaults of the learner commands come from the configuration dataclasses (learner.config,
-# learner.adaptive.AdaptiveConfig, learner.pipeline.DemoConfig) and the problem's own settings
+# Defaults of the learner commands come from the configuration dataclasses (learner.training.config,
+# learner.workflows.adaptive.AdaptiveConfig, learner.workflows.pipeline.DemoConfig) and the problem's own settings
 # (Problem.defaults): every option below is None unless given, and the dataclass decides.
 def _net_over(width, depth, activation, head=None) -> dict:
     return {k: v for k, v in {"width": width, "depth": depth, "activation": activation, "head": head}.items()
@@ -415,9 +415,9 @@ def pretrain(
     progress: bool = _PROGRESS,
 ):
     """Supervised pre-training: MSE on scaled u over the (t, x, u) samples of ok trajectories."""
-    from factory.dataset import read_problem
-    from learner.config import SLConfig
-    from learner.train import pretrain as _pretrain
+    from factory.storage.dataset import read_problem
+    from learner.training.config import SLConfig
+    from learner.training.train import pretrain as _pretrain
 
     cfg = SLConfig.for_problem(read_problem(data), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
                                lr_gamma=lr_gamma, val_every=val_every, seed=seed, dtype=dtype, device=device,
@@ -474,8 +474,8 @@ def direct(
     progress: bool = _PROGRESS,
 ):
     """Direct policy optimisation from a random policy: loss = mean closed-loop J of fresh x0 batches."""
-    from learner.config import DOConfig
-    from learner.train import direct as _direct
+    from learner.training.config import DOConfig
+    from learner.training.train import direct as _direct
 
     prob = make_problem(problem, domain, T)
     cfg = DOConfig.for_problem(prob, iters=iters, batch=batch, lr=lr,
@@ -512,9 +512,9 @@ def finetune(
     progress: bool = _PROGRESS,
 ):
     """Fine-tune a pre-trained policy with the direct objective (Pre-train and Fine-tune)."""
-    from learner.config import FinetuneConfig
-    from learner.policy import Policy
-    from learner.train import finetune as _finetune
+    from learner.training.config import FinetuneConfig
+    from learner.model.policy import Policy
+    from learner.training.train import finetune as _finetune
 
     pi = Policy.load(policy)
     prob = pi.make_problem()
@@ -536,7 +536,7 @@ def export(
     out: Optional[str] = typer.Option(None, "--out", help="output file (default: POLICY with .onnx / .ts)"),
 ):
     """Export a policy (t (B,), x (B, n) -> u (B, m), float32) to ONNX or TorchScript."""
-    from learner.export import DEFAULT_FORMAT, FORMATS, export_policy
+    from learner.model.export import DEFAULT_FORMAT, FORMATS, export_policy
 
     fmt = (fmt or DEFAULT_FORMAT).lower()
     if fmt not in FORMATS:
@@ -569,8 +569,8 @@ def evaluate(
     noise_rate: Optional[float] = typer.Option(None, help="zero-order-hold rate of the noise [Hz] (default: 50)"),
 ):
     """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV."""
-    from learner.evaluation import EvalConfig, evaluate_policies
-    from learner.report import markdown_table
+    from learner.evaluation.closed_loop import EvalConfig, evaluate_policies
+    from learner.evaluation.report import markdown_table
 
     given = {"rtol": rtol, "atol": rtol, "noise_rate": noise_rate, "seed": seed,
              "noises": None if noise is None else tuple(parse_floats(noise, "--noise")),
@@ -627,9 +627,9 @@ def adaptive(
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     """IVP-enhanced adaptive sampling: solve, train, simulate to t_k, solve from there, retrain."""
-    from factory.collocation import SolverOptions
-    from learner.adaptive import AdaptiveConfig, adaptive as _adaptive
-    from learner.config import FinetuneConfig, SLConfig
+    from factory.solver.collocation import SolverOptions
+    from learner.workflows.adaptive import AdaptiveConfig, adaptive as _adaptive
+    from learner.training.config import FinetuneConfig, SLConfig
 
     prob = make_problem(problem, domain, T)
     sl = SLConfig.for_problem(prob, sampling="adaptive", epochs=epochs, lr=lr,
@@ -647,7 +647,7 @@ def adaptive(
                                   reach_box=reach_box),
                          sl=sl, polish=polish, finetune=ft, guess_from_policy=policy_guesses)
     meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
-    from factory.generate import shutdown_workers  # the workers' CPU then counts in this process's rusage
+    from factory.run.generate import shutdown_workers  # the workers' CPU then counts in this process's rusage
 
     shutdown_workers()
     typer.echo(f"final policy: {meta['final']}")
@@ -701,7 +701,7 @@ def fit(
 ):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
     restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
-    from learner.fit import FitConfig, fit as _fit
+    from learner.workflows.fit import FitConfig, fit as _fit
 
     cfg = FitConfig(**_given(n=n, jobs=jobs, seed=seed, epochs=epochs, later_epochs=later_epochs,
                              polish_epochs=polish_epochs, finetune_iters=finetune_iters,
@@ -736,7 +736,7 @@ def ppo(
     from dataclasses import replace
 
     try:
-        from learner.ppo import PPOConfig, train_ppo
+        from learner.rl.ppo import PPOConfig, train_ppo
     except ImportError:
         raise ValueError("PPO needs the rl extra: pip install -e .[rl]") from None
     cfg = PPOConfig()
@@ -763,7 +763,7 @@ def learn_demo(
     seed: Optional[int] = typer.Option(None, "--seed"),
 ):
     """The main job: satellite data -> pretrain -> fine-tune -> evaluate (under a minute on 2 cores)."""
-    from learner.pipeline import DemoConfig, run_pipeline_demo
+    from learner.workflows.pipeline import DemoConfig, run_pipeline_demo
 
     run_pipeline_demo(DemoConfig(**_given(out=out, n_train=n_train, n_val=n_val, jobs=jobs, epochs=epochs,
                                           finetune_iters=finetune_iters, finetune_batch=finetune_batch,

@@ -32,21 +32,21 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from factory.collocation import SolverOptions  # noqa: E402
-from factory.dataset import summarize  # noqa: E402
-from factory.generate import generate  # noqa: E402
+from factory.solver.collocation import SolverOptions  # noqa: E402
+from factory.storage.dataset import summarize  # noqa: E402
+from factory.run.generate import generate  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
-from learner.adaptive import AdaptiveConfig, adaptive  # noqa: E402
-from learner.checkpoint import SettingsMismatch  # noqa: E402
-from learner.config import FinetuneConfig, SLConfig  # noqa: E402
-from learner.evaluation import (  # noqa: E402
+from learner.workflows.adaptive import AdaptiveConfig, adaptive  # noqa: E402
+from learner.training.checkpoint import SettingsMismatch  # noqa: E402
+from learner.training.config import FinetuneConfig, SLConfig  # noqa: E402
+from learner.evaluation.closed_loop import (  # noqa: E402
     EvalConfig,
     closed_loop_costs,
     policy_controller,
     evaluate_policies,
 )
-from learner.policy import Policy  # noqa: E402
-from learner.train import finetune, pretrain  # noqa: E402
+from learner.model.policy import Policy  # noqa: E402
+from learner.training.train import finetune, pretrain  # noqa: E402
 
 PAPER = {  # Table 3 (small, T=16) and Table 4 (large, T=16): mean / max of the cost ratio
     "small": {"uniform SL": "9.59 / 51.2", "uniform SL + FT": "2.31 / 6.93"},

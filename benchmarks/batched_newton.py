@@ -5,7 +5,7 @@ transcription at once in numpy, eliminating the collocation states per interval 
 Riccati recursion over the intervals (exact-Hessian SQP, i.e. Newton on the KKT conditions of the
 equality-constrained NLP; the transcription's own w and g, so converged results are IPOPT's).
 This script holds that solver and measures it on the same cold starts as IPOPT (the factory's
-solver, ``factory.collocation.solve`` without verification): CPU per trajectory, iterations,
+solver, ``factory.solver.collocation.solve`` without verification): CPU per trajectory, iterations,
 convergence and agreement of J; and how far apart the nearest neighbours of a dataset's
 initial states are (what a warm start from a neighbour has to bridge).
 
@@ -13,7 +13,7 @@ initial states are (what a warm start from a neighbour has to bridge).
 
 Not part of the factory: it did not beat IPOPT (``benchmarks/results/batched_newton.md``).
 
-The solver.  Many problems of one :class:`~factory.collocation.Transcription` are solved at once, in numpy.
+The solver.  Many problems of one :class:`~factory.solver.collocation.Transcription` are solved at once, in numpy.
 Each iteration is one exact-Hessian SQP step, i.e. Newton's method on the KKT conditions of the
 equality-constrained NLP ``min J(w) s.t. g(w) = 0`` (the transcription's own w and g, so that its
 solutions unpack, verify and store exactly like IPOPT's):
@@ -429,8 +429,8 @@ def neighbour_distances(problem, sizes=(1000, 10_000, 100_000), seed: int = 1) -
 
 def main() -> None:
     from benchmarks._report import emit, load, machine
-    from factory.collocation import solve, transcription
-    from factory.options import SolverOptions
+    from factory.solver.collocation import solve, transcription
+    from factory.solver.options import SolverOptions
     from factory.problems import get_problem
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -14,7 +14,7 @@ training set, the variants
 
 each pre-trained with ``oclearn pretrain`` and evaluated with ``oclearn evaluate`` (DOP853 at
 1e-10) on the test set, plus a reference-free divergence count on ``--n-sweep`` fresh states
-(seed 54321; :func:`learner.evaluation.closed_loop_costs` at rtol = atol = 1e-7: costs above
+(seed 54321; :func:`learner.evaluation.closed_loop.closed_loop_costs` at rtol = atol = 1e-7: costs above
 10x the median, or infinite). Optionally fine-tuning (``oclearn finetune``, log J) of some
 variants. Every step is a subprocess CLI call whose CPU time (resource.getrusage of the
 children) is recorded; a finished step is skipped when the script is rerun (state in
@@ -136,7 +136,7 @@ def _copy_test_set(src: str, dst: str, pargs: list[str], n_test: int, restarts: 
     restarts; the step record for the state file."""
     import shutil
 
-    from factory.dataset import read_dataset, read_problem
+    from factory.storage.dataset import read_dataset, read_problem
     from factory.problems import get_problem
 
     opts = dict(zip(pargs[::2], pargs[1::2]))  # {"--problem": "quad", "--domain": "large", "--T": "16"}
@@ -180,8 +180,8 @@ def divergence(policy_path: str, problem_desc: dict, count: int, seed: int) -> d
     import torch
 
     from factory.problems import from_description
-    from learner.evaluation import EvalConfig, closed_loop_costs, policy_controller
-    from learner.policy import Policy
+    from learner.evaluation.closed_loop import EvalConfig, closed_loop_costs, policy_controller
+    from learner.model.policy import Policy
 
     torch.set_num_threads(1)
     p = from_description(problem_desc)
@@ -251,8 +251,8 @@ def main() -> None:
                                    "--jobs", "1", "--out", rel(f"train_n{n}_gains.h5")])
         R.cli(f"data n{n} plain", ["ocfactory", "-q", "generate", *pargs, "--n", str(n), "--seed", "0",
                                    "--jobs", "1", "--out", rel(f"train_n{n}_plain.h5")])
-    from factory.dataset import read_dataset, read_problem
-    from learner.config import SLConfig
+    from factory.storage.dataset import read_dataset, read_problem
+    from learner.training.config import SLConfig
 
     prob = read_problem(os.path.join(ROOT, test))
     d = read_dataset(os.path.join(ROOT, test), fields=["status"])["problem"]

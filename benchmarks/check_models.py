@@ -7,7 +7,7 @@ as it is now, and compare with the figures their manifest entries hold.
 Every ``models/paper_<table>[_T<T>]_<row>...`` entry was evaluated by ``benchmarks/reproduce.py``
 on the test set ``RUNS/<table>[/T<T>]/test.h5`` (300 states, seed 12345, 4 restarts) with
 ``oclearn evaluate``'s defaults (DOP853, rtol = atol = 1e-10).  This script runs the same
-evaluation in-process (``learner.evaluation.evaluate_controllers``) and reports, per policy, the
+evaluation in-process (``learner.evaluation.closed_loop.evaluate_controllers``) and reports, per policy, the
 manifest's mean / max / median, today's, and the largest relative difference.  A test set that
 is not there (a fresh clone) is named with the command that makes it; entries without a table
 (``oclearn fit`` runs, whose test sets live in their own run folders) are listed as not checked.
@@ -54,9 +54,9 @@ def check_one(name: str, entry: dict, models: str, data: str) -> dict:
     """Evaluate one shipped policy on ``data``; returns its figures, today's and the time taken."""
     import torch
 
-    from learner.evaluation import EvalConfig, _ppo_controller, evaluate_controllers, load_reference, \
+    from learner.evaluation.closed_loop import EvalConfig, _ppo_controller, evaluate_controllers, load_reference, \
         policy_controller
-    from learner.policy import Policy, check_problem
+    from learner.model.policy import Policy, check_problem
     from factory.problems import from_description
 
     torch.set_num_threads(1)

@@ -6,7 +6,7 @@ compress like solved ones; no solving).  Two measurements:
 * **marginal commit**: a finished file of N rows, then ``--commits`` commits of ``--batch`` rows
   appended to it; bytes written (``wchar`` of /proc/self/io: every byte this process passed to
   write()) and wall time per commit, per row.  The new scheme for every N, the old scheme (the
-  writer of format version 1, taken from git: ``git show REV:factory/dataset.py``) up to
+  writer of format version 1, taken from git: ``git show REV:factory/storage/dataset.py``) up to
   ``--old-max``.
 * **whole run**: N rows committed ``--batch`` at a time from an empty file, then finished (merges
   and the final sorted file included): bytes written per row, against the file size per row.
@@ -34,7 +34,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from factory import dataset as ds  # noqa: E402
-from factory.layout import Dims, create_layout  # noqa: E402
+from factory.storage.layout import Dims, create_layout  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 
 K, N_STATE, M = 101, 12, 4
@@ -88,8 +88,8 @@ def build_finished(path: str, n_rows: int, n_requested: int, version: int, block
 
 
 def load_old_module(rev: str):
-    """factory/dataset.py as of ``rev`` (the old writer), imported from a temporary file."""
-    src = subprocess.run(["git", "show", f"{rev}:factory/dataset.py"], capture_output=True, text=True, check=True,
+    """factory/storage/dataset.py as of ``rev`` (the old writer), imported from a temporary file."""
+    src = subprocess.run(["git", "show", f"{rev}:factory/storage/dataset.py"], capture_output=True, text=True, check=True,
                          cwd=os.path.dirname(os.path.abspath(__file__))).stdout
     path = os.path.join(tempfile.gettempdir(), f"ocfactory_dataset_{rev}.py")
     with open(path, "w") as fh:
@@ -185,7 +185,7 @@ def write_report(a, lines, load_before: float) -> None:
            "Bytes written: `wchar` of /proc/self/io (all bytes passed to write()).\n",
            "## Marginal commit on a finished file of N rows\n",
            f"Median of {a.commits} commits. old = the copy-per-commit writer of format version 1 "
-           f"(`git show {OLD_REV}:factory/dataset.py`), new = shard + virtual-dataset master. The files of N rows "
+           f"(`git show {OLD_REV}:factory/storage/dataset.py`), new = shard + virtual-dataset master. The files of N rows "
            "are built uncompressed (fast to build; 24.5 kB a row): the old commit copies the file, so its "
            "cost follows that size; the new one links it.\n",
            "| scheme | N rows | file [MB] | ms / commit | ms / row | kB written / row |",

@@ -1,10 +1,10 @@
-"""The derived collocation step of problems that declare none (factory/defaults.py): J at the
+"""The derived collocation step of problems that declare none (factory/solver/defaults.py): J at the
 derived N against J at 4N, for the step factor c in use and its neighbours.
 
     python benchmarks/derived_step.py --out benchmarks/results/derived_step.md
 
 rate = max |eig(df/dx)| at (x_target, u_d); N(c) = T rate / c within the clips of
-factory.defaults (the factor in use is STEP_FACTOR); 5 random states per problem (seed 0),
+factory.solver.defaults (the factor in use is STEP_FACTOR); 5 random states per problem (seed 0),
 degree-4 Legendre, refinement off.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from factory import SolverOptions, solve  # noqa: E402
-from factory.defaults import STEP_FACTOR, derived_step, linear_rate  # noqa: E402
+from factory.solver.defaults import STEP_FACTOR, derived_step, linear_rate  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 
 PROBLEMS = ["lq", "examples.vanderpol:VanDerPol", "examples.cartpole:CartPole", "examples.spring_chain:SpringChain"]
@@ -50,7 +50,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     lines = ["# Derived collocation step: J at N vs 4N\n",
              f"`python benchmarks/derived_step.py --factors {' '.join(map(str, a.factors))} --states {a.states}`; "
-             f"the factor in use is c = {STEP_FACTOR} (h = c / rate within the clips of factory/defaults.py).\n",
+             f"the factor in use is c = {STEP_FACTOR} (h = c / rate within the clips of factory/solver/defaults.py).\n",
              "| problem | rate [1/s] | c | h [s] | N | max rel. J error vs 4N | median | CPU s per solve at N |",
              "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r[0]} | {r[1]:.3f} | {r[2]} | {r[3]:.4g} | {r[4]} | {r[5]:.1e} | {r[6]:.1e} | {r[7]:.3f} |" for r in rows]

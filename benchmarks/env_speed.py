@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from factory.problems import get_problem
-from learner.env import BatchedControlEnv, ControlEnv
-from learner.ppo import PPOConfig, train_ppo
+from learner.rl.env import BatchedControlEnv, ControlEnv
+from learner.rl.ppo import PPOConfig, train_ppo
 
 
 def single_rate(problem, steps: int, rng: np.random.Generator) -> float:

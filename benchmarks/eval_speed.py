@@ -4,13 +4,13 @@ head's gain table in cubic Hermite form (the default) against the linear one of 
 
 For each head (plain, LQR-residual with each table) a policy of the problem with seeded random residual weights
 (``--scale`` x a standard normal on every layer: a smooth, non-trivial feedback, no training
-needed) is evaluated by :func:`learner.evaluation.simulate` (DOP853, ``--rtol``) from ``--n``
+needed) is evaluated by :func:`learner.evaluation.closed_loop.simulate` (DOP853, ``--rtol``) from ``--n``
 states of the box, three ways:
 
 - ``module``: the controller calls ``Policy.forward`` and integrates across every knot (the
   evaluator before breakpoints);
 - ``fused``: the folded network ``Policy.fused`` (same u to round-off), still across the knots;
-- ``fused + breakpoints``: what :func:`learner.evaluation.policy_controller` gives now (the
+- ``fused + breakpoints``: what :func:`learner.evaluation.closed_loop.policy_controller` gives now (the
   integration restarts at each knot).
 
 Reports right-hand-side calls (deterministic), CPU seconds (median of ``--rounds``) and the
@@ -36,13 +36,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks._report import emit, load  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
-from learner.evaluation import EvalConfig, policy_controller, simulate  # noqa: E402
-from learner.policy import Policy  # noqa: E402
+from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate  # noqa: E402
+from learner.model.policy import Policy  # noqa: E402
 
 
 def _policy(prob, head: str, scale: float, seed: int) -> Policy:
     if head == "lqr-residual, linear table":
-        from learner.lqr import gain_table
+        from learner.model.lqr import gain_table
 
         t, K, _ = gain_table(prob, start=65, slopes=False)  # the table of checkpoints before the slopes
         pi = Policy.for_problem(prob, seed=seed, head="lqr-residual").double()

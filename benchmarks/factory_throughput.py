@@ -6,7 +6,7 @@
     .venv/bin/python benchmarks/factory_throughput.py --variants fallback fallback:guess=1   # from a shipped policy
 
 Each variant (a ``--warm`` mode, optionally with GenerateOptions fields) runs
-``factory.generate.generate`` on the same states into a fresh temporary file; its cost is the
+``factory.run.generate.generate`` on the same states into a fresh temporary file; its cost is the
 CPU time of all processes per trajectory (the machine may be shared: wall time would measure the
 other users).  A reference run with 4 restarts (warm off) adds the best cost found per state:
 the quality figures are the share of states at the best of all runs (1e-6 relative), the states
@@ -59,7 +59,7 @@ def load() -> str:
 def run_one(name: str, n: int, jobs: int, warm: str, seed: int) -> dict:
     import h5py
 
-    from factory.generate import generate, shutdown_workers
+    from factory.run.generate import generate, shutdown_workers
     from factory.problems import get_problem
 
     s = SETTINGS[name]
@@ -112,8 +112,8 @@ def _guess_source(name: str, prob, kw: dict):
     """The shipped policy's closed loops for a ``guess=1`` variant (the option removed from kw)."""
     if not kw.pop("guess", 0):
         return None
-    from learner.guesses import PolicyGuesses
-    from learner.policy import Policy
+    from learner.workflows.guesses import PolicyGuesses
+    from learner.model.policy import Policy
 
     path = os.path.join(os.path.dirname(__file__), "..", POLICIES[name])
     return PolicyGuesses(Policy.load(path, problem=prob), label=POLICIES[name])
@@ -125,7 +125,7 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
     import h5py
 
     from factory import SolverOptions
-    from factory.generate import generate, shutdown_workers
+    from factory.run.generate import generate, shutdown_workers
     from factory.problems import get_problem
 
     s = SETTINGS[name]
@@ -156,9 +156,9 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
 
 def cost_split(name: str, n: int, seed: int) -> dict:
     """CPU-s per trajectory of the default cold solve without verification, of the verification
-    (:func:`factory.collocation.verify`) and of resampling onto the output grid, on ``n`` states."""
+    (:func:`factory.solver.collocation.verify`) and of resampling onto the output grid, on ``n`` states."""
     from factory import SolverOptions
-    from factory.collocation import solve, verify
+    from factory.solver.collocation import solve, verify
     from factory.problems import get_problem
 
     s = SETTINGS[name]
@@ -182,7 +182,7 @@ def cost_split(name: str, n: int, seed: int) -> dict:
 
 def neighbour_distance(name: str, n: int, seed: int) -> float:
     """Median distance (domain box scaled to [0, 1]^n) between consecutive states of the chain."""
-    from factory.generate import chain_order, domain_scale
+    from factory.run.generate import chain_order, domain_scale
     from factory.problems import get_problem
 
     s = SETTINGS[name]

@@ -25,8 +25,8 @@ def main() -> None:
     import numpy as np
 
     from factory.problems import from_description, get_problem
-    from factory.generate import shutdown_workers
-    from learner.fit import FitConfig, _check_flagged, cpu_seconds, divergence_sweep
+    from factory.run.generate import shutdown_workers
+    from learner.workflows.fit import FitConfig, _check_flagged, cpu_seconds, divergence_sweep
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run", nargs="?", help="an `oclearn fit` output folder")

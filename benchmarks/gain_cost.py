@@ -1,4 +1,4 @@
-"""CPU cost of the feedback gains (factory/gains.py) against the solve itself, per trajectory.
+"""CPU cost of the feedback gains (factory/solver/gains.py) against the solve itself, per trajectory.
 
     python benchmarks/gain_cost.py --n 20 --out benchmarks/results/gains.md
 
@@ -23,9 +23,9 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from factory import solve  # noqa: E402
-from factory.gains import feedback_gains  # noqa: E402
-from factory.generate import _limit_threads  # noqa: E402
-from factory.options import DEFAULT_POINTS  # noqa: E402
+from factory.solver.gains import feedback_gains  # noqa: E402
+from factory.run.generate import _limit_threads  # noqa: E402
+from factory.solver.options import DEFAULT_POINTS  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 
 SETTINGS = {"satellite": ("satellite", {}), "quadrotor-small": ("quadrotor", {"domain": "small"}),
@@ -91,7 +91,7 @@ def main() -> None:
         "process, one BLAS thread, process CPU seconds per trajectory.",
         "",
         "Solve: `factory.solve` with the default `SolverOptions` (cold start, CVODES verification). Gains: "
-        "`factory.gains.feedback_gains` from the solution's node grid at the K output times, as `generate --gains` "
+        "`factory.solver.gains.feedback_gains` from the solution's node grid at the K output times, as `generate --gains` "
         "computes them. One-off builds excluded (columns on the right).",
         "",
         "| setting | trajectories (ok) | node grid | solve median [CPU s] | solve p90 | gains median [CPU s] | gains p90 "

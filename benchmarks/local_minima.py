@@ -1,7 +1,7 @@
 """How often the factory's default solve lands in a local minimum, and what finds the better one.
 
 Solves the same ``--n`` initial states (``--seed``) with ``ocfactory generate``'s machinery
-(:func:`factory.generate.generate`) several ways: the default (a cold solve, a neighbour's
+(:func:`factory.run.generate.generate`) several ways: the default (a cold solve, a neighbour's
 trajectory only after a failure), ``--warm best`` (also a solve from the nearest solved
 neighbour's shifted trajectory, the lower cost kept), and ``--restarts R`` for each R of
 ``--restarts`` (R extra solves from perturbed guesses, the lowest cost kept).  The best J found
@@ -28,12 +28,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from factory.dataset import read_dataset  # noqa: E402
-from factory.generate import generate, shutdown_workers  # noqa: E402
-from factory.options import SolverOptions  # noqa: E402
+from factory.storage.dataset import read_dataset  # noqa: E402
+from factory.run.generate import generate, shutdown_workers  # noqa: E402
+from factory.solver.options import SolverOptions  # noqa: E402
 from benchmarks._report import emit, load  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
-from learner.fit import cpu_seconds  # noqa: E402
+from learner.workflows.fit import cpu_seconds  # noqa: E402
 
 
 def main() -> None:

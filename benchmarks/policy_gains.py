@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def gains(path: str, times: list[float], n: int, seed: int) -> tuple[np.ndarray, float]:
     """(|dpi/dx(t, x*)| for t in times, median |dpi/dx(0, x0)| over n states of the box)."""
-    from learner.policy import Policy
+    from learner.model.policy import Policy
 
     pi = Policy.load(path, dtype=torch.float64)
     prob = pi.make_problem()

@@ -339,7 +339,7 @@ def problem_of(args: list[str]):
 
 def fit_note(args: list[str]) -> str:
     """What ``oclearn fit`` runs at its defaults on the sub-table's problem (its resolved recipe)."""
-    from learner.fit import FitConfig
+    from learner.workflows.fit import FitConfig
 
     c = FitConfig().resolved(problem_of(args))
     if c.recipe == "uniform":
@@ -563,7 +563,7 @@ def inference_times(path: str, problem_args: list[str], folder: str, tiny: bool,
     torch.set_num_threads(1)
     reps = 20 if tiny else 200
     if path.endswith(".zip"):
-        from learner.ppo import PPOController
+        from learner.rl.ppo import PPOController
 
         prob = problem_of(problem_args)
         ctl = PPOController(os.path.join(ROOT, path), prob)
@@ -572,7 +572,7 @@ def inference_times(path: str, problem_args: list[str], folder: str, tiny: bool,
         make = lambda B: lb + (ub - lb) * np.random.default_rng(0).random((B, len(lb)))  # noqa: E731
         onnx_ok = False
     else:
-        from learner.policy import Policy
+        from learner.model.policy import Policy
 
         pi = Policy.load(os.path.join(ROOT, path), dtype=torch.float32).eval()
 
@@ -854,7 +854,7 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
                      "--restarts 0 --no-anchors`, the README's command for the large domain (models/quad_large_fit.pt): "
                      "uniform data without restarts, 500 SL epochs, 200 fine-tuning iterations of plain log J.")
     if any(r == "ours_mined" for r, _ in sub.rows):
-        notes.append("ours_mined: the same command with `--mine 4096` (learner.mining: 4096 fresh states, seed 777, "
+        notes.append("ours_mined: the same command with `--mine 4096` (learner.workflows.mining: 4096 fresh states, seed 777, "
                      "solved from the fine-tuned policy's loops; the 256 of highest regret J_pi / J as anchors of 100 "
                      "more fine-tuning iterations, whose last iterate is the policy); when ours_large had finished, "
                      "its fit folder's adaptive stage was copied first, so this row's CPU is what its fit command ran "

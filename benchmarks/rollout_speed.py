@@ -3,7 +3,7 @@
 Quadrotor large, T = 16, batch 2048, RK23 (Bogacki-Shampine), rtol = atol = 1e-5, float32, on
 the same policy and batch of x0, for
   * torchdiffeq:   odeint(method="bosh3") on the closed-loop right-hand side (plain policy call)
-  * ours:          learner.rollout.rollout, eager (step search under no_grad, accepted steps in
+  * ours:          learner.simulation.rollout.rollout, eager (step search under no_grad, accepted steps in
                    the graph)
   * ours-compiled: the same with compile=True (one torch.compile-d graph per whole RK trial)
   (optional: torchdiffeq-fused-rhs, torchdiffeq on our fused right-hand side; torchode)
@@ -47,7 +47,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from benchmarks._report import load, machine  # noqa: E402
 from factory.problems import get_problem
 from learner import Policy
-from learner.rollout import closed_loop_rhs, compile_seconds, rollout
+from learner.simulation.rollout import closed_loop_rhs, compile_seconds, rollout
 
 
 def make_policy(problem, path: str | None):
@@ -147,7 +147,7 @@ NOTES = """## What the compiled path is, and what was profiled
   a few percent.  Every implementation takes about the same number of evaluations (nfe), so
   eager gains are bounded; the compiled path fuses the element-wise work.
 - `compile=True` (and `compile=None`, the default, for float32 CPU training rollouts of batch
-  >= `learner.rollout.AUTO_COMPILE_MIN_BATCH`): one `torch.compile`-d graph (inductor, C++ on
+  >= `learner.simulation.rollout.AUTO_COMPILE_MIN_BATCH`): one `torch.compile`-d graph (inductor, C++ on
   CPU, `dynamic=False`) per whole RK trial: every stage (the fused policy with a rational tanh
   that fuses with its neighbours and has tanh's gradient 1 - y^2, a multiply-add in the
   backward pass instead of the rational's long derivative; dynamics; running cost), the
@@ -332,7 +332,7 @@ def report(a, runs: list[dict]) -> str:
             lines.append("\nSkipped: " + "; ".join(f"{k} ({v})" for k, v in r["skipped"].items()))
         lines.append("")
     lines += ["torchdiffeq: `odeint(method=\"bosh3\")` on a plain closed-loop function with the policy module "
-              "(what a user would write); ours: `learner.rollout.rollout` eagerly; ours-compiled: the same with "
+              "(what a user would write); ours: `learner.simulation.rollout.rollout` eagerly; ours-compiled: the same with "
               "`compile=True` (one torch.compile-d graph per whole RK trial).", "", NOTES]
     return "\n".join(lines)
 

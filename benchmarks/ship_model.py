@@ -23,7 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 MODELS = os.path.join(ROOT, "models")
 
-from factory.files import sha256_of as sha256  # noqa: E402 - after the path set-up above
+from factory.common.files import sha256_of as sha256  # noqa: E402 - after the path set-up above
 
 
 def _relative(obj, run: str):
@@ -65,7 +65,7 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
 
 
 def _ship_policy(name, policy, command, note, extra, run, models) -> dict:
-    from learner.policy import Policy
+    from learner.model.policy import Policy
 
     pi = Policy.load(policy)  # a loadable policy, or an error before anything is copied
     os.makedirs(models, exist_ok=True)
@@ -87,7 +87,7 @@ def _ship_ppo(name, model, command, note, extra, models) -> dict:
     """A PPO model (stable-baselines3 zip from ``oclearn ppo``), copied as it is."""
     import shutil
 
-    from learner.ppo import _load
+    from learner.rl.ppo import _load
 
     meta = _load(model).ocfactory_meta  # a loadable ocfactory PPO model, or an error first
     os.makedirs(models, exist_ok=True)

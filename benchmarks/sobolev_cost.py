@@ -5,7 +5,7 @@ the factory's files, x in the x0 box; u, K random: the cost does not depend on t
 with the paper's 3 x 64 tanh network in float32:
 
 - one SL epoch: plain MSE on u (today's loss) / + the gain term with the exact Jacobian of
-  ``Policy.jacobian`` (reverse mode by hand when m <= n; ``learner.train.sobolev_terms``) /
+  ``Policy.jacobian`` (reverse mode by hand when m <= n; ``learner.training.train.sobolev_terms``) /
   + the gain term with ``torch.func.vmap(jacrev)`` (the reference way), for both heads;
 - rollout-style policy calls (all states share t, forward + backward), the fused closure of
   each head;
@@ -35,9 +35,9 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from factory.problems import get_problem  # noqa: E402
-from learner.policy import Policy  # noqa: E402
-from learner.rollout import rollout  # noqa: E402
-from learner.train import sobolev_terms  # noqa: E402
+from learner.model.policy import Policy  # noqa: E402
+from learner.simulation.rollout import rollout  # noqa: E402
+from learner.training.train import sobolev_terms  # noqa: E402
 
 
 def jac_func(policy: Policy, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

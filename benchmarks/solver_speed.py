@@ -4,7 +4,7 @@ For n random initial states of each setting (satellite T=20, quadrotor small T=1
 T=16) this measures, on the SAME states:
   * collocation (``factory.solve``, cold, default options, after one warm-up solve so that the
     once-per-process NLP build is excluded; the build time is reported separately);
-  * the indirect PMP/solve_bvp baseline with space-marching (``factory.indirect.solve_indirect``,
+  * the indirect PMP/solve_bvp baseline with space-marching (``factory.solver.indirect.solve_indirect``,
     per-state wall-clock cap ``--bvp-timeout``, a timeout counts as a failure);
   * median / p90 wall time per solve, success rates, ratio of medians, cost agreement;
   * collocation warm-started from the neighbouring solution vs cold on a state perturbed by
@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import factory  # noqa: E402
 from factory import collocation as col  # noqa: E402
-from factory.indirect import pmp_functions, solve_indirect  # noqa: E402
+from factory.solver.indirect import pmp_functions, solve_indirect  # noqa: E402
 from factory.problems import get_problem  # noqa: E402
 
 SETTINGS = {
@@ -137,7 +137,7 @@ def report(results, args) -> str:
         "",
         "Collocation: `factory.solve` with default `SolverOptions` (Legendre degree 4, h = 0.5 s, IPOPT tol 1e-9, "
         "MUMPS, CVODES verification), cold start (linear state guess, u = u_d), NLP built once per process "
-        "(build time below, excluded). Baseline: `factory.indirect.solve_indirect` (CasADi-derived PMP "
+        "(build time below, excluded). Baseline: `factory.solver.indirect.solve_indirect` (CasADi-derived PMP "
         "system with analytic Jacobians, solve_bvp tol 1e-6, space-marching from the target with a secant "
         "predictor, march tol 1e-3 then a polish at 1e-6), timeouts count as failures. Times are wall "
         "seconds per trajectory.",

@@ -11,8 +11,8 @@
 Use them by name on the command line, e.g. ``ocfactory solve --problem examples.cartpole:CartPole
 --x0 0.5,0,0.3,0``.
 """
-from .cartpole import CartPole
-from .spring_chain import SpringChain
-from .vanderpol import VanDerPol
+from examples.cartpole import CartPole
+from examples.spring_chain import SpringChain
+from examples.vanderpol import VanDerPol
 
 __all__ = ["CartPole", "VanDerPol", "SpringChain"]

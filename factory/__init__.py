@@ -1,7 +1,7 @@
 """ocfactory: open-loop optimal control solutions at scale (CasADi collocation + IPOPT)."""
-from .problems import Problem, get_problem
-from .options import GenerateOptions, SolverOptions
-from .collocation import Guess, Solution, solve
+from factory.problems import Problem, get_problem
+from factory.solver.options import GenerateOptions, SolverOptions
+from factory.solver.collocation import Guess, Solution, solve
 
 __version__ = "0.1.0"
 __all__ = ["Problem", "get_problem", "solve", "Solution", "Guess", "SolverOptions", "GenerateOptions",

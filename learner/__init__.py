@@ -10,13 +10,13 @@ The package face: ``Policy``; the functions ``rollout``, ``rollout_cost``, ``pre
 ``direct``, ``finetune``, ``export_policy``, ``adaptive``, ``run_pipeline_demo``, ``resolve_device``;
 the result ``RolloutResult``; the configurations ``NetConfig``, ``SLConfig``, ``DOConfig``,
 ``FinetuneConfig``, ``AdaptiveConfig``, ``DemoConfig``.  ``rollout`` and ``adaptive`` share their
-module's name, so they are bound here at import (a later ``import learner.rollout`` then leaves
+module's name, so they are bound here at import (a later ``import learner.simulation.rollout`` then leaves
 the function in place); the rest is imported lazily, so that ``import learner`` only needs torch
-and numpy.  The modules themselves: ``sys.modules["learner.rollout"]``, ``learner.train``, ...
+and numpy.  The modules themselves: ``sys.modules["learner.simulation.rollout"]``, ``learner.training.train``, ...
 """
-from .adaptive import AdaptiveConfig, adaptive
-from .policy import Policy
-from .rollout import RolloutResult, rollout, rollout_cost
+from learner.workflows.adaptive import AdaptiveConfig, adaptive
+from learner.model.policy import Policy
+from learner.simulation.rollout import RolloutResult, rollout, rollout_cost
 
 _EAGER = ["Policy", "rollout", "rollout_cost", "RolloutResult", "adaptive", "AdaptiveConfig"]
 _LAZY = {"pretrain": "train", "direct": "train", "finetune": "train",

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from cli import learn_app
 from factory.problems import get_problem
 from learner import Policy
-from learner.adaptive import AdaptiveConfig, reached_states
+from learner.workflows.adaptive import AdaptiveConfig, reached_states
 
 ARGS = ["adaptive", "--problem", "quad", "--domain", "small", "--T", "4", "--n", "5", "--grid", "0,2,3,4",
         "--jobs", "1", "--epochs", "15", "--later-epochs", "5", "--N", "10", "--points", "11", "--width", "16",
@@ -109,9 +109,9 @@ def test_bad_grid():
     (["--n", "0"], "n must be an integer >= 1"),
 ])
 def test_every_stage_is_checked_before_round_0(tmp_path, monkeypatch, extra, msg):
-    import factory.generate
+    import factory.run.generate
 
-    monkeypatch.setattr(factory.generate, "generate", lambda *a, **k: pytest.fail("round 0 started"))
+    monkeypatch.setattr(factory.run.generate, "generate", lambda *a, **k: pytest.fail("round 0 started"))
     args = [a for a in ARGS]
     for opt in ("--grid", "--n"):  # replace, not repeat, an option of ARGS
         if opt in extra:
@@ -145,7 +145,7 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     assert s["reference"]["converged"] and s["reference"]["checks"][0]["change_to_2N"] <= 1e-5
     assert s["sweep"]["n"] == 40 and 0 <= s["sweep"]["diverged"] <= 40 and s["sweep"]["median"] > 0
     # flagged sweep states are solved and scored against their optima
-    from learner.fit import FitConfig, _check_flagged
+    from learner.workflows.fit import FitConfig, _check_flagged
 
     prob = get_problem("lq")
     c = _check_flagged(prob, s["final"], prob.sample_x0(2, 7), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
@@ -184,7 +184,7 @@ def test_fit_head_and_gain_weight_follow_the_control_bounds():
     from examples.cartpole import CartPole
     from examples.spring_chain import SpringChain
     from examples.vanderpol import VanDerPol
-    from learner.fit import FitConfig, unbounded
+    from learner.workflows.fit import FitConfig, unbounded
 
     assert [unbounded(p) for p in (SpringChain(), get_problem("sat"), VanDerPol(), CartPole())] == [1, 1, 0, 0]
     assert not unbounded(get_problem("quad", u_lb=[0, -1, -1, -1]))  # one finite bound is enough
@@ -218,8 +218,8 @@ def test_fit_reference_intervals_double_until_converged(tmp_path):
     """The test references' N doubles while J changes by more than ref_rtol between N and 2N,
     at most max_doublings times, and says so when it never converged."""
     from examples.vanderpol import VanDerPol
-    from learner.fit import FitConfig, _reference_intervals
-    from factory.options import SolverOptions
+    from learner.workflows.fit import FitConfig, _reference_intervals
+    from factory.solver.options import SolverOptions
 
     prob = VanDerPol()
     N0 = SolverOptions().intervals(prob)
@@ -266,7 +266,7 @@ def test_round_with_no_state_left_is_skipped(tmp_path):
 
 
 def test_settings_of_an_earlier_version_agree_only_on_the_listed_added_options():
-    from learner.adaptive import _same
+    from learner.workflows.adaptive import _same
 
     assert _same({"a": 1}, {"a": 1, "chunk": None})  # an option added since, at its old value
     assert _same({"ft": {"a": 1}}, {"ft": {"a": 1, "chunk": None}})

@@ -35,7 +35,7 @@ def _refuse_work(*a, **kw):
 @pytest.fixture(scope="module")
 def fx(tmp_path_factory):
     """Valid inputs: an LQ dataset, a policy of the LQ toy, state and cost files, a text file."""
-    from factory.generate import generate
+    from factory.run.generate import generate
     from factory.problems import LinearQuadratic
     from learner import Policy
 
@@ -333,7 +333,7 @@ def probe(monkeypatch):
      "error: internal error: ZeroDivisionError: division by zero (rerun with -v for the traceback)"),
 ])
 def test_exceptions_map_to_one_line_and_exit_codes(probe, exc, code, text):
-    from factory.progress import set_verbosity
+    from factory.common.progress import set_verbosity
 
     probe["exc"] = exc
     r = CliRunner().invoke(learn_app, ["probe"])
@@ -342,7 +342,7 @@ def test_exceptions_map_to_one_line_and_exit_codes(probe, exc, code, text):
 
 
 def test_disk_full_and_refused_outputs_are_exit_2(probe, tmp_path):
-    from factory.files import DiskFull, check_output
+    from factory.common.files import DiskFull, check_output
 
     probe["exc"] = DiskFull("x.h5", "12 rows are safe, rerun to resume")
     r = CliRunner().invoke(learn_app, ["probe"])
@@ -356,7 +356,7 @@ def test_disk_full_and_refused_outputs_are_exit_2(probe, tmp_path):
 
 
 def test_verbose_shows_the_traceback_of_internal_errors(probe):
-    from factory.progress import set_verbosity
+    from factory.common.progress import set_verbosity
 
     probe["exc"] = ZeroDivisionError("division by zero")
     r = CliRunner().invoke(learn_app, ["-v", "probe"])
@@ -366,7 +366,7 @@ def test_verbose_shows_the_traceback_of_internal_errors(probe):
 
 def test_version_and_verbosity_options():
     from factory import __version__
-    from factory.progress import set_verbosity, verbosity
+    from factory.common.progress import set_verbosity, verbosity
 
     for app_name, app in APPS.items():
         r = CliRunner().invoke(app, ["--version"])
@@ -382,7 +382,7 @@ def test_version_and_verbosity_options():
 
 
 def test_quiet_silences_progress(monkeypatch, capsys):
-    from factory.progress import Progress, set_verbosity
+    from factory.common.progress import Progress, set_verbosity
 
     try:
         CliRunner().invoke(learn_app, ["-q", "evaluate"])

@@ -64,7 +64,7 @@ def test_solve_ctrl_c_mid_ipopt_exits_130():
     import os
     import signal
 
-    from factory import interrupt
+    from factory.common import interrupt
 
     def hook():
         os.kill(os.getpid(), signal.SIGINT)

@@ -6,7 +6,7 @@ import pytest
 from factory import SolverOptions, get_problem, solve
 from dataclasses import replace
 
-from factory.collocation import verify
+from factory.solver.collocation import verify
 from factory.problems import LinearQuadratic
 
 SAT = get_problem("sat")
@@ -89,7 +89,7 @@ def test_corrupted_solution_is_caught():
 
 
 def test_failed_verification_is_reported_not_good(monkeypatch):
-    import factory.collocation as C
+    import factory.solver.collocation as C
 
     monkeypatch.setattr(C, "verify", lambda *a, **k: 1.0)
     sol = solve(SAT, SAT.sample_x0(1, 5)[0])
@@ -207,7 +207,7 @@ def test_solve_reports_its_strategy_and_takes_guesses():
 
 
 def test_one_layout_of_the_decision_vector():
-    from factory.collocation import transcription
+    from factory.solver.collocation import transcription
 
     tr = transcription(QUAD_S, 5, 3, "radau")
     ix = np.concatenate([tr.ix_bound.ravel(), tr.ix_x.ravel(), tr.ix_u.ravel()])
@@ -217,7 +217,7 @@ def test_one_layout_of_the_decision_vector():
 
 
 def test_lagrange_basis():
-    from factory.lagrange import LagrangeBasis, collocation_nodes
+    from factory.solver.lagrange import LagrangeBasis, collocation_nodes
 
     tau = collocation_nodes(4, "legendre")
     b = LagrangeBasis(tau)
@@ -238,7 +238,7 @@ def test_sigint_stops_ipopt_mid_solve():
     import os
     import signal
 
-    from factory import interrupt
+    from factory.common import interrupt
 
     x0 = QUAD_L.sample_x0(1, 14)[0]
     calls = []
@@ -276,7 +276,7 @@ def test_unstable_problem_verifies_by_local_defect():
     the defaults, with J converged in N, while the open-loop re-simulation figure of the same
     solutions is far off (round-off amplified over 5 s): it is reported, never the gate."""
     from examples import CartPole
-    from factory.collocation import open_loop_defect
+    from factory.solver.collocation import open_loop_defect
 
     p = CartPole()
     corners = np.array([[1, 1, 0.6, 1], [-1, 0.5, -0.6, -1], [0.3, -1, 0.2, 0.7]], float)
@@ -319,7 +319,7 @@ QUAD_X = [-4.582842463289168, -24.03560251337631, 34.249143871603536, 0.00514275
 
 
 def test_guard_rejects_a_warm_start_in_another_local_minimum():
-    from factory.collocation import predicted_cost, solve_guarded
+    from factory.solver.collocation import predicted_cost, solve_guarded
 
     quad = get_problem("quad", domain="large", T=16.0)
     nb = solve(quad, QUAD_NB)
@@ -339,7 +339,7 @@ def test_guard_rejects_a_warm_start_in_another_local_minimum():
 
 
 def test_guarded_warm_start_accepts_a_close_neighbour_and_checkpoints():
-    from factory.collocation import predicted_cost, solve_guarded
+    from factory.solver.collocation import predicted_cost, solve_guarded
 
     x0 = SAT.sample_x0(1, 13)[0]
     nb = solve(SAT, x0)

@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
-from factory import dataset as ds
+from factory.storage import dataset as ds
 from factory.problems import get_problem
 
 K = 5

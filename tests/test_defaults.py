@@ -1,4 +1,4 @@
-"""Derived defaults (factory/defaults.py): h from the linearisation, the convergence check in N."""
+"""Derived defaults (factory/solver/defaults.py): h from the linearisation, the convergence check in N."""
 import math
 
 import numpy as np
@@ -6,9 +6,10 @@ import pytest
 
 from examples import VanDerPol
 from factory import SolverOptions
-from factory import defaults as dflt
-from factory.dataset import read_dataset
-from factory.generate import generate
+from factory.solver import convergence as conv
+from factory.solver import defaults as dflt
+from factory.storage.dataset import read_dataset
+from factory.run.generate import generate
 from factory.problems import Problem, get_problem
 
 
@@ -60,18 +61,18 @@ def test_declared_steps_and_explicit_N_are_unchanged():
     assert SolverOptions().intervals(get_problem("sat")) == 40
     assert SolverOptions().intervals(get_problem("quad")) == 32
     assert SolverOptions(N=17).intervals(Oscillator()) == 17
-    assert dflt.declares_step(get_problem("sat"), SolverOptions())
-    assert dflt.declares_step(Oscillator(), SolverOptions(N=17))
-    assert not dflt.declares_step(Oscillator(), SolverOptions())
+    assert conv.declares_step(get_problem("sat"), SolverOptions())
+    assert conv.declares_step(Oscillator(), SolverOptions(N=17))
+    assert not conv.declares_step(Oscillator(), SolverOptions())
 
 
 def test_convergence_check_measures_the_change_in_J():
     p = VanDerPol()  # the control bound switches: J converges slowly in N (kinks)
     x0s = p.sample_x0(2, 0)
-    coarse = dflt.convergence_check(p, SolverOptions(N=10), x0s)
+    coarse = conv.convergence_check(p, SolverOptions(N=10), x0s)
     assert coarse.N == 10 and coarse.states == 2 and not coarse.converged and coarse.suggested_N == 40
-    assert coarse.change > dflt.CONVERGENCE_RTOL
-    smooth = dflt.convergence_check(get_problem("lq"), SolverOptions(), get_problem("lq").sample_x0(2, 0))
+    assert coarse.change > conv.CONVERGENCE_RTOL
+    smooth = conv.convergence_check(get_problem("lq"), SolverOptions(), get_problem("lq").sample_x0(2, 0))
     assert smooth.converged and smooth.change < 1e-10 and smooth.suggested_N == smooth.N == 20
 
 
@@ -95,11 +96,11 @@ def test_generate_warns_when_J_is_not_converged_and_writes_the_same_rows(tmp_pat
 
 def test_generate_is_silent_when_J_is_converged(tmp_path, capsys, monkeypatch):
     calls = []
-    real = dflt.convergence_check
-    monkeypatch.setattr(dflt, "convergence_check", lambda *a, **k: calls.append(a) or real(*a, **k))
+    real = conv.convergence_check
+    monkeypatch.setattr(conv, "convergence_check", lambda *a, **k: calls.append(a) or real(*a, **k))
     lq = get_problem("lq")
     generate(lq, lq.sample_x0(5, 1), tmp_path / "lq.h5", points=11, quiet=True)
     assert capsys.readouterr().err == ""
-    assert len(calls) == 1 and len(calls[0][2]) == dflt.CHECK_STATES  # 3 states, once
+    assert len(calls) == 1 and len(calls[0][2]) == conv.CHECK_STATES  # 3 states, once
     generate(get_problem("sat"), get_problem("sat").sample_x0(1, 1), tmp_path / "sat.h5", points=11, quiet=True)
     assert len(calls) == 1  # a declared h: no check

@@ -1,4 +1,4 @@
-"""Reinforcement-learning environments (learner/env.py) and PPO (learner/ppo.py)."""
+"""Reinforcement-learning environments (learner/rl/env.py) and PPO (learner/rl/ppo.py)."""
 import warnings
 
 import numpy as np
@@ -12,9 +12,9 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from examples.vanderpol import VanDerPol  # noqa: E402
 from factory.problems import LinearQuadratic, get_problem  # noqa: E402
-from learner.env import BatchedControlEnv, ControlEnv, EnvConfig, control_spec  # noqa: E402
-from learner.evaluation import simulate  # noqa: E402
-from learner.ppo import PPOConfig, PPOController, last_path, train_ppo  # noqa: E402
+from learner.rl.env import BatchedControlEnv, ControlEnv, EnvConfig, control_spec  # noqa: E402
+from learner.evaluation.closed_loop import simulate  # noqa: E402
+from learner.rl.ppo import PPOConfig, PPOController, last_path, train_ppo  # noqa: E402
 
 
 @pytest.mark.parametrize("name", ["sat", "quad", "lq"])
@@ -270,7 +270,7 @@ def test_ppo_keeps_the_best_validating_model(tmp_path, monkeypatch):
     """With eval_every, OUT is the model of the best validation (mean closed-loop J of the
     deterministic policy on fixed states), not the last; the history goes to OUT's .csv and the
     model's metadata, and survives a resume."""
-    import learner.ppo as ppo
+    import learner.rl.ppo as ppo
 
     p = get_problem("lq")
     out = str(tmp_path / "ppo.zip")
@@ -304,7 +304,7 @@ def test_ppo_interrupt_saves_and_resumes(tmp_path, monkeypatch, sig):
     import os
     import signal
 
-    import learner.ppo as ppo
+    import learner.rl.ppo as ppo
 
     p = get_problem("lq")
     out = str(tmp_path / "ppo.zip")

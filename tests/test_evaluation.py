@@ -8,8 +8,8 @@ from typer.testing import CliRunner
 
 from factory import solve
 from factory.problems import LinearQuadratic, get_problem
-from learner.evaluation import EvalConfig, closed_loop_costs, evaluate_policies, ratio_stats, simulate
-from learner.lqr import LQRController, ZeroController, linearise
+from learner.evaluation.closed_loop import EvalConfig, closed_loop_costs, evaluate_policies, ratio_stats, simulate
+from learner.model.lqr import LQRController, ZeroController, linearise
 
 
 def _reference_file(path, problem, x0s, **kw):
@@ -201,8 +201,8 @@ def test_simulate_saturates_once_per_right_hand_side(monkeypatch):
 
 
 def test_ratios_below_one_count_as_reference_not_optimal(capsys):
-    from learner.evaluation import evaluate_controllers
-    from learner.report import markdown_table
+    from learner.evaluation.closed_loop import evaluate_controllers
+    from learner.evaluation.report import markdown_table
 
     p, x0, J_bounded, defect = _bounded_references()
     free = get_problem("sat", T=5.0)  # without bounds the LQR beats the bounded optimum: not a better controller
@@ -216,8 +216,8 @@ def test_ratios_below_one_count_as_reference_not_optimal(capsys):
 
 
 def test_report_lists_reference_not_optimal(tmp_path):
-    from learner.evaluation import evaluate_controllers
-    from learner.report import write_report
+    from learner.evaluation.closed_loop import evaluate_controllers
+    from learner.evaluation.report import write_report
 
     p = LinearQuadratic()
     x0 = p.sample_x0(2, 0)
@@ -287,7 +287,7 @@ def test_cli_labels_name_the_policies(tmp_path):
 
 
 def test_progress_lines_per_controller_and_noise_level_without_a_terminal(capsys):
-    from learner.evaluation import evaluate_controllers
+    from learner.evaluation.closed_loop import evaluate_controllers
 
     p = LinearQuadratic()
     x0 = p.sample_x0(2, 0)
@@ -306,7 +306,7 @@ def test_ctrl_c_during_evaluate_exits_130_and_writes_nothing(tmp_path, monkeypat
     import os
     import signal
 
-    import learner.evaluation as evaluation
+    import learner.evaluation.closed_loop as evaluation
     from cli import learn_app
 
     args, pol = _lq_reference(tmp_path)

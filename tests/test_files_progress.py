@@ -5,8 +5,8 @@ import os
 
 import pytest
 
-from factory.files import DiskFull, OutputError, atomic_write, check_output, check_output_dir, write_text
-from factory.progress import Progress
+from factory.common.files import DiskFull, OutputError, atomic_write, check_output, check_output_dir, write_text
+from factory.common.progress import Progress
 
 
 def test_atomic_write_replaces_or_keeps(tmp_path):

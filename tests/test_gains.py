@@ -1,4 +1,4 @@
-"""Feedback gains K = du*/dx (factory/gains.py): against the exact LQ Riccati gain, against finite
+"""Feedback gains K = du*/dx (factory/solver/gains.py): against the exact LQ Riccati gain, against finite
 differences of re-solved tail problems, on saturated controls, and through the HDF5 files."""
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from scipy.integrate import solve_ivp
 from typer.testing import CliRunner
 
 from cli import factory_app
-from factory import dataset as ds
+from factory.storage import dataset as ds
 from factory import solve
-from factory.gains import feedback_gains, free_mask
+from factory.solver.gains import feedback_gains, free_mask
 from factory.problems import get_problem
 
 
@@ -48,7 +48,7 @@ def test_lq_gain_is_the_riccati_gain():
 
 
 def test_bad_input_is_refused():
-    from factory.options import GenerateOptions
+    from factory.solver.options import GenerateOptions
 
     with pytest.raises(ValueError, match="gains"):
         GenerateOptions(gains="yes").validate()

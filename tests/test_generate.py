@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from cli import factory_app
 from factory import SolverOptions
-from factory.generate import chain_order, generate
-from factory.statefiles import read_states
+from factory.run.generate import chain_order, generate
+from factory.storage.statefiles import read_states
 
 runner = CliRunner()
 BIN = os.path.join(os.path.dirname(sys.executable), "ocfactory")
@@ -266,7 +266,7 @@ def test_interrupt_keeps_rows_and_exits_130(tmp_path, jobs, sig):
 def test_sigint_mid_solve_at_jobs_1(tmp_path):
     """An interrupt inside IPOPT (the default --jobs 1 runs in this process) stops the run;
     the chunks committed before are kept."""
-    from factory import interrupt
+    from factory.common import interrupt
 
     out = tmp_path / "m.h5"
     calls = []
@@ -356,7 +356,7 @@ def test_dask_local_cluster(tmp_path):
 def test_dask_without_workers_fails_with_a_clear_message(tmp_path):
     """A cluster with no worker (all lost) fails the run after dask_timeout; the file keeps its rows."""
     distributed = pytest.importorskip("distributed")
-    from factory.generate import ClusterLost
+    from factory.run.generate import ClusterLost
 
     out = tmp_path / "d0.h5"
     with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1", dashboard_address=None) as cluster:
@@ -386,7 +386,7 @@ def test_neighbour_rescues_failed_cold_solves(tmp_path):
 def test_guarded_rows_do_not_depend_on_jobs(tmp_path):
     """warm "guarded": chunks and neighbours come from the chain alone, so 1 and 2 workers give
     the same cost on every row; every row is ok and verified, and the guard settings are recorded."""
-    from factory.generate import chunks
+    from factory.run.generate import chunks
 
     order = np.arange(40)
     assert [len(c) for c in chunks(order)] == [5, 5, 4, 4, 3, 3, 2, 2, 2, 2] + [1] * 8  # remaining / 8
@@ -404,7 +404,7 @@ def test_guarded_rows_do_not_depend_on_jobs(tmp_path):
             solver = json.loads(f.attrs["solver"])
         assert "warm" in used and solver["warm_start"] == "guarded" and solver["warm_checkpoint"] == 4
     assert np.array_equal(J[1], J[2])
-    from factory.generate import GenerateOptions, solver_settings
+    from factory.run.generate import GenerateOptions, solver_settings
     from factory.problems import get_problem
 
     off = solver_settings(get_problem("sat"), SolverOptions(), GenerateOptions(warm="off"))
@@ -421,7 +421,7 @@ def test_guarded_checkpoint_backfills_the_chain(tmp_path):
     from dataclasses import asdict
 
     from factory import solve
-    from factory.generate import ChunkSpec, solve_chunk
+    from factory.run.generate import ChunkSpec, solve_chunk
     from factory.problems import get_problem
     from test_collocation import QUAD_NB, QUAD_X  # tests/ is on sys.path (no package)
 

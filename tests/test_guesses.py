@@ -9,8 +9,8 @@ from typer.testing import CliRunner
 
 from cli import factory_app
 from factory import SolverOptions, solve
-from factory.collocation import node_times, solve_guessed
-from factory.generate import generate
+from factory.solver.collocation import node_times, solve_guessed
+from factory.run.generate import generate
 from factory.problems import LinearQuadratic, get_problem
 
 
@@ -130,8 +130,8 @@ def test_generate_refuses_a_malformed_guess_source(tmp_path):
 
 def test_policy_guesses_give_closed_loops_on_the_node_grid():
     from learner import Policy
-    from learner.evaluation import EvalConfig, policy_controller, simulate
-    from learner.guesses import PolicyGuesses
+    from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate
+    from learner.workflows.guesses import PolicyGuesses
 
     p = LinearQuadratic()
     pi = Policy.for_problem(p, x_lb=p.x0_lb, x_ub=p.x0_ub, width=4, depth=1, seed=0)
@@ -171,7 +171,7 @@ def test_cli_generate_guess_policy(tmp_path):
 
 
 def test_a_file_of_an_earlier_version_gets_the_new_method_codes(tmp_path):
-    from factory.dataset import merge
+    from factory.storage.dataset import merge
 
     p = LinearQuadratic()
     x0 = p.sample_x0(3, 4)

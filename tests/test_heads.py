@@ -9,11 +9,11 @@ from typer.testing import CliRunner
 
 from factory.problems import get_problem
 from learner import Policy
-from learner.config import DOConfig, FinetuneConfig, NetConfig, SLConfig
-from learner.lqr import LQRController
-from learner.policy import interp_gain, squash
-from learner.rollout import rollout
-from learner.train import direct, pretrain, sobolev_terms
+from learner.training.config import DOConfig, FinetuneConfig, NetConfig, SLConfig
+from learner.model.lqr import LQRController
+from learner.model.policy import interp_gain, squash
+from learner.simulation.rollout import rollout
+from learner.training.train import direct, pretrain, sobolev_terms
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -122,7 +122,7 @@ def test_lqr_head_is_the_lqr_at_the_target_for_any_weights(make):
 def test_lqr_head_with_zero_residual_is_optimal_on_lq(monkeypatch):
     import importlib
 
-    ro = importlib.import_module("learner.rollout")
+    ro = importlib.import_module("learner.simulation.rollout")
 
     monkeypatch.setattr(ro, "COMPILE_BACKEND", "aot_eager")  # the production graph, no code generation
     monkeypatch.setattr(ro, "_COMPILED", {})
@@ -160,7 +160,7 @@ def test_gain_table_is_a_c1_cubic_within_its_tolerance(make):
     """The head's gain table: cubic Hermite through the Riccati gain and its exact slope, within
     tol x max |K| everywhere on [0, T] (checked on a grid 16x finer than the knots), C1 at the
     knots, and with far fewer knots than linear interpolation needs at the same tolerance."""
-    from learner.lqr import gain_table
+    from learner.model.lqr import gain_table
 
     p = make()
     ctrl = LQRController(p)
@@ -190,7 +190,7 @@ def test_gain_table_is_a_c1_cubic_within_its_tolerance(make):
 def test_closed_loops_restart_at_the_heads_gain_knots():
     """The evaluator integrates piecewise between the head's knots (its gain is piecewise linear
     in t): the same costs as one integration across them, in fewer right-hand-side calls."""
-    from learner.evaluation import EvalConfig, policy_controller, simulate
+    from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate
 
     p = vanderpol()
     pi = scramble(Policy.for_problem(p, seed=0, head="lqr-residual").double(), 5, std=0.3)
@@ -273,7 +273,7 @@ def test_checkpoint_round_trip_and_old_checkpoints_load_as_plain(tmp_path):
 
 
 def test_export_of_the_lqr_head(tmp_path):
-    from learner.export import export_policy
+    from learner.model.export import export_policy
 
     p = vanderpol()
     pi = scramble(Policy.for_problem(p, seed=0, head="lqr-residual").double(), 4).float()
@@ -326,7 +326,7 @@ def test_gain_loss_gradient_matches_finite_differences(make, head):
 
 def _reference_sl(data, cfg: SLConfig) -> dict:
     """The supervised loop as it was before the gain term (u MSE only), for the bit-identity check."""
-    from learner.data import load_samples
+    from learner.training.data import load_samples
 
     tr = load_samples(data)
     p = get_problem("lq", T=2.0)
@@ -367,7 +367,7 @@ def test_gain_weight_zero_is_bit_identical_to_plain_sl(lq_files, tmp_path):
 
 
 def _gain_error(policy: Policy, data) -> float:
-    from learner.data import load_samples
+    from learner.training.data import load_samples
 
     s = load_samples(data)
     pi = policy.double()
@@ -407,8 +407,8 @@ def test_gain_weight_without_gains_and_bad_heads_are_refused(lq_files, tmp_path)
 
 
 def test_lqr_head_trains_in_sl_direct_and_finetune(lq_files, tmp_path):
-    from learner.evaluation import policy_controller
-    from learner.train import finetune
+    from learner.evaluation.closed_loop import policy_controller
+    from learner.training.train import finetune
 
     p, _, without_gain, _ = lq_files
     net = NetConfig(width=8, depth=1, head="lqr-residual")

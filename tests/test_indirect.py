@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import factory
-from factory.indirect import IndirectSolution, solve_indirect
+from factory.solver.indirect import IndirectSolution, solve_indirect
 from factory.problems import LinearQuadratic, get_problem
 
 

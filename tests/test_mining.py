@@ -1,4 +1,4 @@
-"""Regret mining (learner.mining, `oclearn fit --mine`): fresh states solved from the policy's own
+"""Regret mining (learner.workflows.mining, `oclearn fit --mine`): fresh states solved from the policy's own
 loops, the highest-regret ones as anchors of more fine-tuning whose last iterate is kept."""
 import json
 from dataclasses import replace
@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 
 from cli import learn_app
 from factory.problems import get_problem
-from learner.fit import FitConfig
-from learner.mining import MineConfig, mine
-from learner.policy import Policy
+from learner.workflows.fit import FitConfig
+from learner.workflows.mining import MineConfig, mine
+from learner.model.policy import Policy
 
 
 def _tiny_fit(out, *extra):
@@ -63,7 +63,7 @@ def test_mine_ranks_by_the_policy_s_own_regret_and_redoes_what_changed(tmp_path)
     """A barely trained policy: regrets far apart. The anchors are the top states by J_pi / J with
     J_pi from an independent closed-loop evaluation; a rerun with another top keeps the pool, one
     from another policy redoes everything."""
-    from learner.evaluation import EvalConfig, closed_loop_costs, policy_controller
+    from learner.evaluation.closed_loop import EvalConfig, closed_loop_costs, policy_controller
 
     p = get_problem("lq")
     a, b = tmp_path / "a.pt", tmp_path / "b.pt"

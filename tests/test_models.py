@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from learner.evaluation import EvalConfig, closed_loop_costs, policy_controller
-from learner.policy import Policy
+from learner.evaluation.closed_loop import EvalConfig, closed_loop_costs, policy_controller
+from learner.model.policy import Policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODELS = os.path.join(ROOT, "models")
@@ -32,7 +32,7 @@ def test_shipped_policy(name):
     if e["file"].endswith(".zip"):  # a PPO model (oclearn ppo)
         pytest.importorskip("stable_baselines3")
         from factory.problems import from_description
-        from learner.ppo import PPOController
+        from learner.rl.ppo import PPOController
 
         prob = from_description(e["problem"])
         controller = PPOController(path, prob)
@@ -78,7 +78,7 @@ def test_policy_gains_of_an_lqr_residual_policy_are_the_lqr_gains():
     """benchmarks/policy_gains.py: at x* the LQR-residual head's Jacobian is -K_lqr(t) exactly."""
     import importlib.util
 
-    from learner.lqr import LQRController
+    from learner.model.lqr import LQRController
 
     name = next((n for n, e in MANIFEST.items() if n == "paper_quad-large_ours_large"), None)
     if name is None:

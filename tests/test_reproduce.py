@@ -86,7 +86,7 @@ def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, t
     import json
 
     from factory.problems import from_description
-    from learner.policy import Policy
+    from learner.model.policy import Policy
 
     models = tmp_path / "models"
     r = _run("--table", "satellite", "--tiny", "--out", str(tiny_satellite), "--ship", "--models", str(models))
@@ -103,7 +103,7 @@ def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, t
         assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
         assert e["command"].startswith("python benchmarks/reproduce.py")
         if e["file"].endswith(".zip"):
-            from learner.ppo import PPOController
+            from learner.rl.ppo import PPOController
 
             assert e["kind"] == "ppo" and PPOController(str(path), from_description(e["problem"])).meta["validation"]
             continue

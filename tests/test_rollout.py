@@ -6,7 +6,7 @@ from scipy.integrate import solve_ivp
 
 from factory.problems import get_problem
 from learner import Policy
-from learner.rollout import RolloutError, rollout
+from learner.simulation.rollout import RolloutError, rollout
 
 torch.set_num_threads(1)
 
@@ -133,7 +133,7 @@ def test_divergence_raises():
 
 
 def test_rollout_cost_numpy_and_divergence():
-    from learner.rollout import rollout_cost
+    from learner.simulation.rollout import rollout_cost
 
     p = get_problem("lq", T=1.0)
     pi = Policy.for_problem(p, seed=0)
@@ -186,7 +186,7 @@ def test_compiled_graphs_are_cached_by_problem_key(monkeypatch):
 
     from factory.problems import LinearQuadratic
 
-    ro = importlib.import_module("learner.rollout")  # the module (the package exports the function)
+    ro = importlib.import_module("learner.simulation.rollout")  # the module (the package exports the function)
 
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)  # the cache, not the compiler
     monkeypatch.setattr(ro, "_COMPILED", {})
@@ -203,7 +203,7 @@ def test_compiled_graphs_are_cached_by_problem_key(monkeypatch):
 def _ro():
     import importlib
 
-    return importlib.import_module("learner.rollout")
+    return importlib.import_module("learner.simulation.rollout")
 
 
 def test_auto_compile_decision():
@@ -290,7 +290,7 @@ def test_compiled_step_matches_eager_and_finite_differences(monkeypatch):
 def test_rational_tanh_value_and_gradient():
     """The compiled float32 graphs' activation: tanh's value to float32 round-off, and tanh's
     gradient 1 - y^2 (saturating beyond the clamp)."""
-    from learner.policy import rational_tanh
+    from learner.model.policy import rational_tanh
 
     x = torch.linspace(-10.0, 10.0, 2001, dtype=torch.float32, requires_grad=True)
     y = rational_tanh(x)

@@ -1,13 +1,13 @@
-"""factory.statefiles: the one reader of initial-state and per-state value files."""
+"""factory.storage.statefiles: the one reader of initial-state and per-state value files."""
 import shutil
 
 import h5py
 import numpy as np
 import pytest
 
-from factory import dataset as ds
+from factory.storage import dataset as ds
 from factory.problems import get_problem
-from factory.statefiles import read_states, read_values
+from factory.storage.statefiles import read_states, read_values
 
 
 def _trajectory_file(path, x0s, order, finish):

@@ -7,9 +7,9 @@ import h5py
 import numpy as np
 import pytest
 
-from factory import commit as cm
-from factory import dataset as ds
-from factory.files import DiskFull
+from factory.storage import commit as cm
+from factory.storage import dataset as ds
+from factory.common.files import DiskFull
 from factory.problems import get_problem
 
 K, N, M = 101, 12, 4  # quadrotor-shaped rows, as generate writes them

@@ -8,7 +8,7 @@ import time
 import h5py
 import numpy as np
 
-from factory import dataset as ds
+from factory.storage import dataset as ds
 
 BIN = [sys.executable, "-c", "from cli import factory_app; factory_app()"]
 

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import factory_app
-from factory import dataset as ds
+from factory.storage import dataset as ds
 from factory.problems import get_problem
 
 K = 5
@@ -33,7 +33,7 @@ def _write(path, order, status=None):
 
 
 def test_same_rows_in_any_completion_order_read_the_same(tmp_path):
-    from learner.data import load_samples
+    from learner.training.data import load_samples
 
     a, b = tmp_path / "a.h5", tmp_path / "b.h5"
     _write(a, [0, 1, 2, 3, 4])
@@ -73,7 +73,7 @@ def _v1_file(path, order):
 
 
 def test_format_version_1_files_read_and_resume(tmp_path):
-    from learner.data import load_samples
+    from learner.training.data import load_samples
 
     p = tmp_path / "v1.h5"
     _v1_file(p, [2, 0, 1])
@@ -94,7 +94,7 @@ def test_format_version_1_files_read_and_resume(tmp_path):
 
 
 def test_load_samples_opens_the_file_once(tmp_path, monkeypatch):
-    from learner.data import load_samples
+    from learner.training.data import load_samples
 
     p = tmp_path / "a.h5"
     _write(p, [1, 0])
@@ -173,7 +173,7 @@ def test_merge_cli_refuses_a_device(tmp_path):
 
 def test_generate_resumes_a_format_1_file_made_before_verify_open_loop(tmp_path):
     from factory import SolverOptions
-    from factory.generate import generate
+    from factory.run.generate import generate
 
     """A format-1 file's ``solver`` lacks the report-only ``verify_open_loop``: it compares as
     the default (off), so ``generate`` extends the file instead of refusing other settings."""

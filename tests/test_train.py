@@ -13,10 +13,10 @@ import factory
 from cli import learn_app
 from factory.problems import get_problem
 from learner import Policy
-from learner.checkpoint import side_paths
-from learner.config import DOConfig, FinetuneConfig, SLConfig
-from learner.rollout import rollout
-from learner.train import direct, finetune, pretrain
+from learner.training.checkpoint import side_paths
+from learner.training.config import DOConfig, FinetuneConfig, SLConfig
+from learner.simulation.rollout import rollout
+from learner.training.train import direct, finetune, pretrain
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -205,7 +205,7 @@ def test_finetune_lowers_mean_cost_of_fixed_batch(lq_data, tmp_path, loss):
 def test_validation_sees_the_training_noise_with_the_same_draws(lq_data, tmp_path, monkeypatch):
     """With --noise the best-validation policy is chosen under that noise (common random numbers
     across validations), not noise-free, where the starting policy would usually win."""
-    import learner.train as tr
+    import learner.training.train as tr
 
     p, _, _ = lq_data
     seen = []
@@ -228,7 +228,7 @@ def test_validation_sees_the_training_noise_with_the_same_draws(lq_data, tmp_pat
 
 
 def test_divergence_guard_rejects_nan_steps(lq_data, tmp_path, monkeypatch):
-    import learner.train as tr
+    import learner.training.train as tr
 
     p, _, _ = lq_data
     calls = {"n": 0}
@@ -260,7 +260,7 @@ def test_divergence_guard_rejects_nan_steps(lq_data, tmp_path, monkeypatch):
 
 
 def test_training_batches_cover_the_widened_box(lq_data, tmp_path, monkeypatch):
-    import learner.train as tr
+    import learner.training.train as tr
 
     p, _, _ = lq_data
     seen, real = [], tr.rollout
@@ -295,7 +295,7 @@ def test_pretrain_warm_start_from_init(lq_data, tmp_path):
 def test_resume_check_reads_old_checkpoints_as_they_ran(lq_data):
     from dataclasses import asdict
 
-    from learner.checkpoint import SettingsMismatch, check_resume as _check_resume
+    from learner.training.checkpoint import SettingsMismatch, check_resume as _check_resume
 
     p, _, _ = lq_data
     pi = Policy.for_problem(p, width=4, depth=1)
@@ -345,7 +345,7 @@ def test_validate_accepts_the_defaults():
 
 
 def test_resolve_device():
-    from learner.device import resolve_device
+    from learner.model.device import resolve_device
 
     assert resolve_device("cpu") == torch.device("cpu")
     with pytest.raises(ValueError, match="unknown device 'foo'"):
@@ -368,7 +368,7 @@ def test_resolve_device():
     (["direct", "-p", "lq", "--out", "/nonexistent_dir_xyz/do.pt"], "does not exist"),
 ])
 def test_cli_direct_refuses_before_any_work(tmp_path, monkeypatch, args, msg):
-    import learner.train as tr
+    import learner.training.train as tr
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(tr, "rollout", lambda *a, **k: pytest.fail("work started"))
@@ -412,8 +412,8 @@ def _state(path):
 def test_full_disk_keeps_old_files_and_leaves_no_temporaries(lq_data, tmp_path, monkeypatch):
     import errno
 
-    import learner.policy as pol
-    from factory.files import DiskFull
+    import learner.model.policy as pol
+    from factory.common.files import DiskFull
 
     p, _, _ = lq_data
     out = tmp_path / "do.pt"
@@ -450,7 +450,7 @@ def test_interrupt_keeps_last_checkpoint_and_resumes_exactly(lq_data, tmp_path, 
     import os
     import signal
 
-    from learner.callbacks import Callback, TrainingInterrupted
+    from learner.training.callbacks import Callback, TrainingInterrupted
 
     p, _, _ = lq_data
 
@@ -484,9 +484,9 @@ def test_last_checkpoint_saved_once_at_the_end_and_final_validation_is_protected
     import os
     import signal
 
-    import learner.checkpoint as ck
-    import learner.train as tr
-    from learner.callbacks import Callback, TrainingInterrupted
+    import learner.training.checkpoint as ck
+    import learner.training.train as tr
+    from learner.training.callbacks import Callback, TrainingInterrupted
 
     p, _, _ = lq_data
     saves, real_save = [], ck.Checkpointer.save
@@ -521,7 +521,7 @@ def test_last_checkpoint_saved_once_at_the_end_and_final_validation_is_protected
 
 
 def test_progress_plain_lines_and_quiet(lq_data, tmp_path, capsys):
-    from factory.progress import set_verbosity, verbosity
+    from factory.common.progress import set_verbosity, verbosity
 
     _, train, _ = lq_data
     pretrain(train, tmp_path / "a.pt", SLConfig(epochs=2, batch=256, seed=0), log=None)
@@ -540,17 +540,19 @@ def test_progress_plain_lines_and_quiet(lq_data, tmp_path, capsys):
 def test_package_face_exports_functions():
     import importlib
 
-    importlib.import_module("learner.rollout")
-    importlib.import_module("learner.adaptive")
-    from learner import adaptive, rollout, rollout_cost, run_pipeline_demo
+    importlib.import_module("learner.simulation.rollout")
+    importlib.import_module("learner.workflows.adaptive")
+    from learner import rollout_cost, run_pipeline_demo
+    from learner.workflows import adaptive
+    from learner.simulation import rollout
 
     assert callable(rollout) and rollout.__name__ == "rollout" and adaptive.__name__ == "adaptive"
-    assert callable(rollout_cost) and run_pipeline_demo.__module__ == "learner.pipeline"
+    assert callable(rollout_cost) and run_pipeline_demo.__module__ == "learner.workflows.pipeline"
 
 
 def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
-    import learner.train as tr
-    from learner.callbacks import TrainingInterrupted
+    import learner.training.train as tr
+    from learner.training.callbacks import TrainingInterrupted
 
     def interrupted(*a, **k):
         raise TrainingInterrupted("interrupted after 2 of 5; rerun with --resume to continue from x.last.pt")
@@ -562,7 +564,7 @@ def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
 
 
 def test_demo_options_are_checked_first(tmp_path):
-    from learner.pipeline import DemoConfig
+    from learner.workflows.pipeline import DemoConfig
 
     with pytest.raises(ValueError, match="finetune_iters must be an integer >= 1"):
         DemoConfig(out=str(tmp_path / "d"), finetune_iters=0).validate()
@@ -572,7 +574,7 @@ def test_demo_options_are_checked_first(tmp_path):
 
 def test_training_rollouts_compile_only_when_it_pays():
     """compile=None compiles only runs long enough to repay the one-off compilation."""
-    from learner.config import COMPILE_MIN_WORK, DOConfig
+    from learner.training.config import COMPILE_MIN_WORK, DOConfig
 
     assert DOConfig(iters=10, batch=2048).use_compile() is False
     assert DOConfig(iters=COMPILE_MIN_WORK // 1024, batch=1024).use_compile() is None  # the rollout decides
@@ -581,7 +583,7 @@ def test_training_rollouts_compile_only_when_it_pays():
 
 
 def test_anchor_regret_is_the_mean_of_the_worst_tail():
-    from learner.train import anchor_regret
+    from learner.training.train import anchor_regret
 
     J = torch.tensor([1.0, 2.0, 4.0, 8.0], requires_grad=True)
     J_star = torch.tensor([1.0, 1.0, 1.0, 1.0])
@@ -593,7 +595,7 @@ def test_anchor_regret_is_the_mean_of_the_worst_tail():
 
 
 def test_anchored_finetune_lowers_the_anchors_worst_regret(lq_data, sat_data, tmp_path):
-    from learner.train import anchor_regret, load_anchors
+    from learner.training.train import anchor_regret, load_anchors
 
     p, train, _ = lq_data
     pre = pretrain(train, tmp_path / "pre.pt", SLConfig(epochs=1, lr=1e-3, batch=64, seed=1), log=None)

@@ -13,11 +13,11 @@ import inspect
 import math
 from importlib.metadata import entry_points
 
-from .base import CANONICAL_NAMES, Problem, canonical_name, problem_key
-from .lq import LinearQuadratic
-from .ops import get_ops, ops_for
-from .quadrotor import Quadrotor
-from .satellite import Satellite
+from factory.problems.base import CANONICAL_NAMES, Problem, canonical_name, problem_key
+from factory.problems.lq import LinearQuadratic
+from factory.problems.ops import get_ops, ops_for
+from factory.problems.quadrotor import Quadrotor
+from factory.problems.satellite import Satellite
 
 BUILTIN = {"satellite": Satellite, "quadrotor": Quadrotor, "lq": LinearQuadratic}  # registry name -> class
 ALIASES = {**BUILTIN, **{short: BUILTIN[full] for short, full in CANONICAL_NAMES.items()}}

@@ -7,7 +7,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .ops import Ops, ops_for
+from factory.problems.ops import Ops, ops_for
 
 
 class Problem(ABC):

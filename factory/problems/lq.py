@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Problem
+from factory.problems.base import Problem
 
 A_DEFAULT = [[0.0, 1.0], [-1.0, -0.2]]
 B_DEFAULT = [[0.0], [1.0]]

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from .base import Problem, quadratic
+from factory.problems.base import Problem, quadratic
 
 MASS = 2.0  # kg
 JX, JY, JZ = 1.2416, 1.2416, 2.4832  # kg m^2

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from .base import Problem, quadratic
+from factory.problems.base import Problem, quadratic
 
 # B u: torque from three momentum wheels; J: inertia; h: angular momentum of the rigid body.
 B = np.array([[1.0, 1 / 20, 1 / 10], [1 / 15, 1.0, 1 / 10], [1 / 10, 1 / 15, 1.0]])

@@ -1,0 +1,83 @@
+"""The convergence-in-N check of the collocation.
+
+``convergence_check(problem, opts, states)``: J from a few initial states at N and 2N
+intervals; the largest relative change says whether J is converged in N.
+``warn_if_unconverged``: that check before a :func:`factory.run.generate.generate` run (first
+CHECK_STATES pending states; skipped when ``--N`` is given, the problem declares ``h`` or
+``GenerateOptions.check_convergence`` is off), one warning line on stderr, never an error.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from factory.problems import Problem
+from factory.solver.collocation import solve
+from factory.solver.options import SolverOptions
+
+#: Largest relative change of J between N and 2N that counts as converged.
+CONVERGENCE_RTOL = 1e-6
+#: Initial states the convergence check solves (the first requested ones).
+CHECK_STATES = 3
+
+
+def declares_step(problem: Problem, opts: SolverOptions) -> bool:
+    """Whether N is fixed by the user (``opts.N``) or by the problem (a declared ``h``)."""
+    return opts.N is not None or "h" in problem.defaults("solver")
+
+
+@dataclass(frozen=True)
+class Convergence:
+    """J at N and 2N intervals from a few initial states.
+
+    N: the intervals checked.  change: largest relative change |J(2N) - J(N)| / |J(2N)| over the
+    states solved at both (0.0 when none was).  states: how many were compared.
+    converged: change <= CONVERGENCE_RTOL.  suggested_N: 4N when not converged, else N.
+    """
+
+    N: int
+    change: float
+    states: int
+
+    @property
+    def converged(self) -> bool:
+        return self.change <= CONVERGENCE_RTOL
+
+    @property
+    def suggested_N(self) -> int:
+        return self.N if self.converged else 4 * self.N
+
+    def warning(self, name: str) -> str:
+        """The one-line warning for problem ``name``."""
+        return (f"warning: J not converged in N for problem {name} ({self.change:.1e} between N={self.N} and "
+                f"N={2 * self.N}); pass --N {self.suggested_N}")
+
+
+def convergence_check(problem: Problem, opts: SolverOptions, states, t0s=None) -> Convergence:
+    """Solve ``states`` (B, n) (start times ``t0s`` (B,), default 0) at N = opts.intervals(problem)
+    and at 2N (no refinement, no restarts) and compare J."""
+
+    N = opts.intervals(problem)
+    states = np.atleast_2d(np.asarray(states, float))
+    t0s = np.zeros(len(states)) if t0s is None else np.broadcast_to(np.asarray(t0s, float), (len(states),))
+    changes = []
+    for x0, t0 in zip(states, t0s):
+        Js = [solve(problem, x0, t0=float(t0), options=replace(opts, N=k, refine=0, restarts=0)).J for k in (N, 2 * N)]
+        if all(np.isfinite(Js)):
+            changes.append(abs(Js[1] - Js[0]) / max(abs(Js[1]), 1e-300))
+    return Convergence(N=N, change=float(max(changes, default=0.0)), states=len(changes))
+
+
+def warn_if_unconverged(problem: Problem, opts: SolverOptions, states, t0s=None) -> Convergence | None:
+    """Before a run: when neither the user nor the problem fixes N, check the first CHECK_STATES
+    of ``states`` and print :meth:`Convergence.warning` on stderr if J is not converged (not an
+    error).  Returns the check, or None when skipped."""
+    if declares_step(problem, opts) or len(states) == 0:
+        return None
+    t0s = None if t0s is None else np.asarray(t0s, float)[:CHECK_STATES]
+    result = convergence_check(problem, opts, np.asarray(states)[:CHECK_STATES], t0s)
+    if not result.converged:
+        print(result.warning(problem.name), file=sys.stderr, flush=True)
+    return result

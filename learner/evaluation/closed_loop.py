@@ -1,0 +1,494 @@
+"""Closed-loop evaluation of feedback controllers against reference optima (cost ratios).
+
+A controller is any callable ``u = c(t, x)`` with t a float [s] and x (B, n) -> u (B, m)
+(numpy). Its output is saturated to the problem's control bounds (when it has them,
+:meth:`factory.problems.Problem.saturate`) once before it is applied: by :func:`simulate`, or by
+the controller itself when it says so (``saturates = True`` and its ``problem`` of the same key,
+as the baselines of :mod:`learner.model.lqr` and :class:`learner.rl.ppo.PPOController`).  :func:`simulate`
+integrates the whole batch of closed loops with scipy's DOP853 at a tight tolerance
+(independent of the torch integrators used in training) with the running
+cost as an extra state, and returns each state's total cost J = int L dt + M(x(T)).
+
+Measurement noise (robustness): the controller sees x(t) + n(t), each component of n uniform
+in [-sigma, sigma], held constant over intervals of 1 / noise_rate seconds (zero-order hold),
+drawn from a seeded generator; with noise the integrator is classical RK4 with a few fixed
+steps per hold interval (default 4 at 50 Hz: h = 5 ms).
+
+A closed loop that blows up (non-finite or |x| > blowup) is frozen, and its cost and ratio
+are reported as inf and counted, never crashing the run. A ratio below 1 - (1e-6 + the
+reference's recorded defect) means the reference is not the optimum (a local minimum or an
+inexact solve); such states are counted apart ("reference not optimal"), never silently as a
+better controller.
+
+Entry points, from the inside out: :func:`simulate` (one batch, one start time),
+:func:`closed_loop_costs` (mixed start times), :func:`evaluate_controllers` (cost ratios of
+several controllers at several noise levels) and :func:`evaluate_policies` (the ``oclearn
+evaluate`` job: files in, report out).
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from typing import Callable, NamedTuple, Sequence
+
+import numpy as np
+from factory.solver.compiled import compiled
+from factory.storage.statefiles import read_states, read_values
+from factory.storage.dataset import read_dataset
+from factory.common.progress import Progress
+from factory.common.files import check_output_dir
+from factory.common.interrupt import handled
+from factory.problems import from_description, get_problem
+from learner.model.lqr import LQRController, ZeroController
+from learner.model.policy import Policy, check_problem
+from learner.evaluation.report import write_report
+
+BASELINES = ("zero", "lqr")
+REFERENCE_TOL = 1e-6  # ratios below 1 - (this + the reference's defect): the reference is not optimal
+_MAX_NOISE_RATE = 1e4  # [Hz]; beyond it the fixed-step RK4 loop would run for hours
+
+
+@dataclass
+class EvalConfig:
+    """Settings of an evaluation: integrator, noise levels, baselines.
+
+    rtol, atol: DOP853 tolerances of the noise-free closed loops (the training integrators use
+        1e-5); ``oclearn evaluate`` and ``oclearn demo`` both use these defaults.
+    noises: measurement-noise levels sigma (state units) to evaluate at, each >= 0.
+    baselines: controllers to compare with besides the policies, from ``BASELINES``.
+    noise_rate: zero-order-hold rate [Hz] of the measurement noise.
+    noise_substeps: fixed RK4 steps per hold interval when there is noise.
+    blowup: a state component beyond this magnitude counts as blown up.
+    seed: seed of the noise.
+    n_plot: initial states whose closed-loop trajectories are plotted.
+    """
+
+    rtol: float = 1e-10
+    atol: float = 1e-10
+    noises: tuple[float, ...] = (0.0,)
+    baselines: tuple[str, ...] = BASELINES
+    noise_rate: float = 50.0
+    noise_substeps: int = 4
+    blowup: float = 1e6
+    seed: int = 0
+    n_plot: int = 3
+
+    def validate(self) -> "EvalConfig":
+        """Raise ValueError for a setting that cannot work; returns self (noises, baselines as tuples)."""
+        for name in ("rtol", "atol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v < 1):
+                raise ValueError(f"{name} must be a number in (0, 1), got {v}")
+        if self.rtol < 1e-14:
+            raise ValueError(f"rtol must be >= 1e-14 (the integrator cannot do better in float64), got {self.rtol}")
+        self.noises = tuple(float(s) for s in self.noises)
+        if not self.noises:
+            raise ValueError("give at least one noise level (0 for none)")
+        for s in self.noises:
+            if not (math.isfinite(s) and s >= 0):
+                raise ValueError(f"noise levels must be finite and >= 0, got {s}")
+        if len(set(self.noises)) != len(self.noises):
+            raise ValueError(f"noise levels repeat: {list(self.noises)}")
+        self.baselines = tuple(str(b).strip().lower() for b in self.baselines)
+        for b in self.baselines:
+            if b not in BASELINES:
+                raise ValueError(f"unknown baseline {b!r} ({', '.join(BASELINES)})")
+        if len(set(self.baselines)) != len(self.baselines):
+            raise ValueError(f"baselines repeat: {list(self.baselines)}")
+        if not (math.isfinite(self.noise_rate) and 0 < self.noise_rate <= _MAX_NOISE_RATE):
+            raise ValueError(f"noise_rate must be in (0, {_MAX_NOISE_RATE:g}] Hz, got {self.noise_rate}")
+        if not (isinstance(self.noise_substeps, int) and self.noise_substeps >= 1):
+            raise ValueError(f"noise_substeps must be an integer >= 1, got {self.noise_substeps}")
+        if not (math.isfinite(self.blowup) and self.blowup > 0):
+            raise ValueError(f"blowup must be finite and > 0, got {self.blowup}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
+        if not (isinstance(self.n_plot, int) and self.n_plot >= 0):
+            raise ValueError(f"n_plot must be an integer >= 0, got {self.n_plot}")
+        return self
+
+
+def _saturates(controller, problem) -> bool:
+    """Whether ``controller`` applies ``problem``'s control bounds itself: a true ``saturates``
+    attribute and a ``problem`` with the same key (bounds included)."""
+    own = getattr(controller, "problem", None)
+    return bool(getattr(controller, "saturates", False)) and own is not None and own.key() == problem.key()
+
+
+class ClosedLoop(NamedTuple):
+    """Result of :func:`simulate`: J (B,) total costs (inf if blown up); X (B, K, n) states at
+    ``t_eval`` (None without ``t_eval``)."""
+
+    J: np.ndarray
+    X: np.ndarray | None
+
+
+def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, sigma: float = 0.0,
+             config: EvalConfig | None = None, t_eval: np.ndarray | None = None,
+             on_time: Callable[[float], None] | None = None) -> ClosedLoop:
+    """Closed loops from x0 (B, n) on [t0, T] [s] with measurement noise level sigma.
+
+    All states of the batch share t0 (a scalar); use :func:`closed_loop_costs` for mixed t0.
+    ``on_time(t)`` is called as the integration advances (for progress reports).  Torch runs on
+    one intra-op thread meanwhile (restored after): the controller's batches are small, and on a
+    loaded 2-core machine two threads made ``oclearn evaluate`` 5x slower (178 s against 36 s
+    for the spring chain's 300 test states).
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time) -> ClosedLoop:
+    from scipy.integrate import solve_ivp
+
+    cfg = config or EvalConfig()
+    x0 = np.atleast_2d(np.asarray(x0, float))
+    B, n = x0.shape
+    t0 = float(t0)
+    T = problem.T
+    blown = np.zeros(B, bool)
+    fL = _batched_dynamics(problem, B)
+    reported = [-math.inf]
+    sat = (lambda u: u) if _saturates(controller, problem) else problem.saturate  # the bounds, once per call
+
+    def rhs_factory(noise):
+        def rhs(t, y):
+            if on_time is not None and t - reported[0] >= 0.01 * (T - t0):
+                reported[0] = t
+                on_time(t)
+            Y = y.reshape(B, n + 1)
+            x = Y[:, :n]
+            bad = ~np.all(np.isfinite(x), axis=1) | (np.abs(x).max(axis=1) > cfg.blowup)
+            blown[bad] = True
+            xs = np.where(blown[:, None], 0.0, x)
+            u = sat(np.asarray(controller(t, xs + noise if noise is not None else xs), float))
+            out = np.array(fL(xs.T, u.T)).T  # (B, n + 1): f and L
+            out[blown] = 0.0
+            out[~np.isfinite(out)] = 0.0
+            return out.ravel()
+        return rhs
+
+    y = np.concatenate([x0, np.zeros((B, 1))], axis=1).ravel()
+    Xs = [] if t_eval is not None else None
+    if sigma > 0:
+        # zero-order-held noise: classical RK4 with `noise_substeps` steps per hold interval (the
+        # right-hand side is smooth inside each interval; adaptive restarts would dominate)
+        rng = np.random.default_rng(cfg.seed)
+        edges = np.append(np.arange(t0, T, 1.0 / cfg.noise_rate), T)
+        for a, b in zip(edges[:-1], edges[1:]):
+            rhs = rhs_factory(rng.uniform(-sigma, sigma, size=(B, n)))
+            hs = (b - a) / cfg.noise_substeps
+            for i in range(cfg.noise_substeps):
+                t = a + i * hs
+                if Xs is not None:
+                    for te in t_eval[(t_eval >= t) & (t_eval < t + hs)]:
+                        Xs.append(y.reshape(B, n + 1)[:, :n].copy())  # nearest grid value (hs << spacing)
+                k1 = rhs(t, y)
+                k2 = rhs(t + hs / 2, y + hs / 2 * k1)
+                k3 = rhs(t + hs / 2, y + hs / 2 * k2)
+                k4 = rhs(t + hs, y + hs * k3)
+                y = y + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if Xs is not None and len(Xs) < len(t_eval):
+            Xs.append(y.reshape(B, n + 1)[:, :n].copy())
+        Xs = [np.stack(Xs, axis=0)] if Xs else Xs
+    else:
+        # one integration per piece between the controller's breakpoints (times where u(t, x) has
+        # a kink in t, e.g. the LQR head's gain knots): a high-order step across a kink would be
+        # rejected down to the tolerance, a restart at it costs a few function calls
+        edges = _pieces(t0, T, getattr(controller, "breakpoints", None))
+        rhs = rhs_factory(None)
+        for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            last = j == len(edges) - 2
+            te = None if t_eval is None else t_eval[(t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))]
+            dense = te is not None and len(te) > 0
+            r = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=cfg.rtol, atol=cfg.atol, dense_output=dense)
+            if not r.success:  # should not happen with frozen blow-ups
+                blown[:] = True
+                break
+            if dense:  # the DOP853 interpolant, as solve_ivp's own t_eval
+                Xs.append(r.sol(te).T.reshape(len(te), B, n + 1)[:, :, :n])
+            y = r.y[:, -1]
+        if Xs is not None and sum(len(a) for a in Xs) < len(t_eval):
+            Xs = []  # a failed integration: no states (J is inf)
+    Y = y.reshape(B, n + 1)
+    J = Y[:, n] + problem.M(Y[:, :n])
+    J = np.where(blown | ~np.isfinite(J), np.inf, J)
+    X = None
+    if Xs is not None:
+        X = np.concatenate(Xs, axis=0).transpose(1, 0, 2) if Xs else np.zeros((B, 0, n))
+    return ClosedLoop(J, X)
+
+
+def _pieces(t0: float, T: float, breakpoints) -> list[float]:
+    """[t0, the breakpoints strictly inside (t0, T) in order, T]."""
+    if breakpoints is None:
+        return [t0, T]
+    inner = np.unique(np.asarray(breakpoints, float).reshape(-1))
+    return [t0] + [float(b) for b in inner if t0 < b < T] + [T]
+
+
+_FL_CACHE: dict = {}
+
+
+def _batched_dynamics(problem, B: int):
+    """CasADi function (x (n, B), u (m, B)) -> ([f; L] (n + 1, B)), compiled once per size."""
+
+    key = (problem.key(), B)
+    if key not in _FL_CACHE:
+        _FL_CACHE[key] = compiled(problem).fL.map(B)
+    return _FL_CACHE[key]
+
+
+def closed_loop_costs(problem, controller, x0: np.ndarray, t0: np.ndarray | float = 0.0, sigma: float = 0.0,
+                      config: EvalConfig | None = None,
+                      on_time: Callable[[float], None] | None = None) -> np.ndarray:
+    """Closed-loop costs (B,) for initial states x0 (B, n) with (possibly different) start times t0 [s]."""
+    x0 = np.atleast_2d(np.asarray(x0, float))
+    t0 = np.broadcast_to(np.asarray(t0, float), (len(x0),))
+    J = np.empty(len(x0))
+    for tv in np.unique(t0):
+        sel = t0 == tv
+        J[sel] = simulate(problem, controller, x0[sel], float(tv), sigma, config, on_time=on_time).J
+    return J
+
+
+def ratio_stats(ratios: np.ndarray, tol: np.ndarray | float = REFERENCE_TOL) -> dict:
+    """mean, std, max, min, median, p90 of the finite ratios, plus counts: n, n_inf (blown up) and
+    n_ref_not_optimal (ratios below 1 - tol, tol (B,) or a scalar: the reference is not optimal)."""
+    r = np.asarray(ratios, float)
+    fin = r[np.isfinite(r)]
+    out = {"n": int(r.size), "n_inf": int(r.size - fin.size), "n_ref_not_optimal": int(np.sum(r < 1.0 - tol))}
+    if fin.size == 0:
+        return {**out, **{k: math.inf for k in ("mean", "std", "max", "min", "median", "p90")}}
+    rs = np.where(np.isfinite(r), r, np.inf)  # blown-up states count as the worst
+    method = "linear" if out["n_inf"] == 0 else "higher"  # no interpolation towards inf
+    median, p90 = (float(np.percentile(rs, q, method=method)) for q in (50, 90))
+    out.update(mean=float(fin.mean()) if out["n_inf"] == 0 else math.inf, std=float(fin.std()),
+               max=float(rs.max()), min=float(fin.min()), median=median, p90=p90)
+    return out
+
+
+@dataclass
+class References:
+    """Converged reference solutions: initial states x0 (N, n), start times t0 (N,) [s], optimal
+    costs J (N,), their verification defects (N,) (zeros when the file has none), the problem
+    description of an ocfactory file (None for plain state files) and the rows dropped (not
+    converged)."""
+
+    x0: np.ndarray
+    t0: np.ndarray
+    J: np.ndarray
+    defect: np.ndarray
+    description: dict | None
+    dropped: int
+
+
+def load_reference(path: str, reference_costs: str | None = None) -> References:
+    """Initial states, start times and optimal costs of converged reference solutions.
+
+    ``path``: an ocfactory HDF5 file (x0, t0, J, status and, if present, defect; rows with
+    status != 0 are dropped and counted) or, with ``reference_costs``, a .npy/.csv file of
+    initial states (N, n) and a .npy/.csv file of costs (N,).
+    """
+    if reference_costs is None:
+        if not os.path.isfile(path):
+            raise ValueError(f"reference data not found: {path}")
+        try:
+            d = read_dataset(path, fields=["x0", "t0", "J", "status", "defect"])
+            defect = d["defect"]
+        except KeyError:  # a file without recorded defects
+            d = read_dataset(path, fields=["x0", "t0", "J", "status"])
+            defect = np.zeros(len(d["J"]))
+        desc = {"problem": str(d["problem"]["problem"]), "params": d["problem"]["params"] or {}}
+        x0, t0, J, status = d["x0"], d["t0"], d["J"], d["status"]
+        ok = (status == 0) & np.isfinite(J)
+        defect = np.where(np.isfinite(defect), defect, 0.0)
+        return References(x0[ok], t0[ok], J[ok], defect[ok], desc, int((~ok).sum()))
+
+    x0 = read_states(path)
+    J = read_values(reference_costs, "reference costs")
+    if len(J) != len(x0):
+        raise ValueError(f"{len(x0)} initial states but {len(J)} reference costs")
+    ok = np.isfinite(J)
+    return References(x0[ok], np.zeros(int(ok.sum())), J[ok], np.zeros(int(ok.sum())), None, int((~ok).sum()))
+
+
+def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: EvalConfig | None = None,
+                         defect: np.ndarray | None = None, echo: Callable[[str], None] | None = None) -> dict:
+    """Cost ratios J / J_ref of every controller at every noise level of ``config.noises``.
+
+    controllers: name -> callable u(t, x); x0 (B, n), t0 (B,) [s], J_ref (B,) reference costs,
+    defect (B,) their verification defects (ratios below 1 - (1e-6 + defect) count as
+    "reference not optimal"). Progress per controller and noise level goes through
+    :class:`factory.common.progress.Progress` (silent when ``echo`` is None).
+    Returns {"results": [{controller, sigma, stats, J (B,), ratio (B,), seconds}], "config": ...}.
+    """
+    import time
+
+
+    cfg = (config or EvalConfig()).validate()
+    tol = REFERENCE_TOL + (np.zeros(len(J_ref)) if defect is None else np.asarray(defect, float))
+    results = []
+    with Progress("evaluate", total=len(controllers) * len(cfg.noises),
+                  verbosity=0 if echo is None else None) as bar:
+        for name, c in controllers.items():
+            for s in cfg.noises:
+                bar.update(0, controller=name, sigma=s)
+                tic = time.perf_counter()
+                J = closed_loop_costs(problem, c, x0, t0, s, cfg, on_time=lambda t: bar.update(0, t=float(t)))
+                ratio = J / J_ref
+                st = ratio_stats(ratio, tol)
+                res = {"controller": name, "sigma": s, "stats": st, "J": J, "ratio": ratio,
+                       "seconds": time.perf_counter() - tic}
+                results.append(res)
+                bar.message(f"{name:>16} sigma={s:<6g} mean {st['mean']:.4g}  max {st['max']:.4g}  median "
+                            f"{st['median']:.4g}  inf {st['n_inf']}  ref. not optimal {st['n_ref_not_optimal']}"
+                            f"  ({res['seconds']:.1f} s)")
+                bar.update(1)
+    return {"results": results, "config": asdict(cfg)}
+
+
+def _ppo_controller(path: str, problem):
+    """The controller of a PPO model file (needs the ``rl`` extra); ValueError for another problem."""
+    try:
+        from learner.rl.ppo import PPOController
+    except ImportError:
+        raise ValueError(f"{path}: PPO models need the rl extra (pip install -e .[rl])") from None
+    return PPOController(path, problem)
+
+
+def widened_box(problem, reach_box: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(mid (n,), far (n,), blowup): the initial-state box's centre, its half-widths widened by
+    ``reach_box`` half-widths per side (a zero width counts as 1), and a freezing threshold for
+    :class:`EvalConfig` at a few times that box, so that a runaway loop stops costing steps of a
+    shared batch long before it would reach the default 1e6."""
+    lb, ub = np.asarray(problem.x0_lb, float), np.asarray(problem.x0_ub, float)
+    mid, half = (lb + ub) / 2, np.where(ub - lb > 1e-12, (ub - lb) / 2, 0.5)
+    far = (1.0 + float(reach_box)) * half
+    return mid, far, float(np.max(np.abs(mid) + 4 * far))
+
+
+def policy_controller(policy):
+    """Adapter: a learner Policy (evaluated in float64, no grad) as a numpy controller."""
+    import torch
+
+    pi = policy.to(torch.float64).eval()
+    with torch.no_grad():
+        u = pi.fused()  # the folded network (same u to round-off; 1.3-1.6x faster per call)
+
+    def c(t, x):
+        with torch.no_grad():
+            return u(float(t), torch.as_tensor(x, dtype=torch.float64)).numpy()
+
+    c.breakpoints = pi.breakpoints()  # (K,) times [s] of kinks in t, or None (see simulate)
+    return c
+
+
+def policy_labels(policies: Sequence[str], labels: Sequence[str] | None = None) -> list[str]:
+    """One name per policy file: ``labels`` in order if given (as many as policies, unique), else
+    the file stems (made unique with primes)."""
+    if labels:
+        labels = [str(x).strip() for x in labels]
+        if len(labels) != len(policies):
+            raise ValueError(f"{len(labels)} labels for {len(policies)} policies: give one --label per --policy")
+        for x in labels:
+            if not x or "\n" in x or "|" in x:
+                raise ValueError(f"label {x!r} must be non-empty, one line, without '|'")
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"labels repeat: {labels}")
+        return labels
+    names: list[str] = []
+    for path in policies:
+        name = os.path.splitext(os.path.basename(path))[0]
+        while name in names:
+            name += "'"
+        names.append(name)
+    return names
+
+
+def evaluate_policies(policies: Sequence[str], data: str | None, out: str, config: EvalConfig | None = None, *,
+                      labels: Sequence[str] | None = None, initial_states: str | None = None,
+                      reference_costs: str | None = None, problem=None,
+                      echo: Callable[[str], None] | None = print, command: str | None = None) -> dict:
+    """The ``oclearn evaluate`` job: check everything, load policies and references, evaluate,
+    write the report into the folder ``out`` (see :func:`learner.evaluation.report.write_report`).
+
+    Every input is checked before any closed loop runs; nothing is written unless the whole
+    evaluation finishes. Returns :func:`evaluate_controllers`' dict plus "paths" of the files.
+    """
+
+
+    cfg = (config or EvalConfig()).validate()
+    check_output_dir(out, "report folder")
+    names = policy_labels(policies, labels)
+    clash = set(names) & set(cfg.baselines)
+    if clash:
+        raise ValueError(f"policy label {sorted(clash)[0]!r} is also a baseline's name: give another --label")
+    if (data is None) == (initial_states is None):
+        raise ValueError("give either --data FILE.h5 or --initial-states FILE with --reference-costs FILE")
+    if initial_states is not None and reference_costs is None:
+        raise ValueError("--initial-states needs --reference-costs")
+    for p in policies:
+        if not os.path.isfile(p):
+            raise ValueError(f"policy file not found: {p}")
+    ref = load_reference(data or initial_states, reference_costs)
+    import torch
+
+    # .zip: a PPO model (learner.rl.ppo), evaluated through its controller; else an oclearn policy
+    loaded = [None if str(p).endswith(".zip") else Policy.load(p, dtype=torch.float64) for p in policies]
+    if problem is None:
+        if ref.description is not None:
+            problem = from_description(ref.description)
+        elif any(pi is not None for pi in loaded):
+            problem = next(pi for pi in loaded if pi is not None).make_problem()
+        else:
+            raise ValueError("cannot tell the problem: give a policy or an ocfactory data file")
+    elif isinstance(problem, str):
+        problem = get_problem(problem)
+    x0, t0, J_ref = ref.x0, ref.t0, ref.J
+    if x0.ndim != 2 or x0.shape[1] != problem.n:
+        raise ValueError(f"initial states have {x0.shape[-1]} components but problem {problem.name} has n={problem.n}")
+    if len(x0) == 0:
+        raise ValueError("no converged reference solutions to compare against")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("initial states contain NaN or inf")
+    if np.any(t0 >= problem.T):
+        raise ValueError(f"start times must be < T = {problem.T:g}")
+    controllers = {}
+    for name, path, pi in zip(names, policies, loaded):
+        if pi is None:
+            controllers[name] = _ppo_controller(path, problem)
+            continue
+        check_problem(pi.problem_desc, problem)
+        controllers[name] = policy_controller(pi)
+    for b in cfg.baselines:
+        controllers[b] = ZeroController(problem) if b == "zero" else LQRController(problem, t0=float(np.min(t0)))
+    if not controllers:
+        raise ValueError("nothing to evaluate: give --policy or --baselines")
+    if echo:
+        echo(f"evaluating {len(controllers)} controllers at {len(cfg.noises)} noise levels on {len(x0)} states of "
+             f"{problem.name} ({ref.dropped} unconverged references dropped)")
+    try:
+        with handled():  # Ctrl-C and SIGTERM
+            ev = evaluate_controllers(problem, controllers, x0, t0, J_ref, cfg, defect=ref.defect, echo=echo)
+            sel = np.arange(min(cfg.n_plot, len(x0)))
+            traj = None
+            if len(sel) and np.all(t0[sel] == t0[0]):
+                tt = np.linspace(float(t0[0]), problem.T, 101)
+                curves = {name: simulate(problem, c, x0[sel], float(t0[0]), 0.0, cfg, t_eval=tt).X
+                          for name, c in controllers.items()}
+                traj = {"problem": problem, "t": tt, "curves": curves}
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt("interrupted; no report written: rerun the same command to evaluate again") from None
+    meta = {"problem": problem.name, "problem_params": problem.params(), "data": data or initial_states,
+            "policies": list(policies), "labels": names, "noises": list(cfg.noises), "dropped": ref.dropped,
+            "command": command}
+    ev["paths"] = write_report(out, ev, x0, J_ref, meta, traj)
+    return ev

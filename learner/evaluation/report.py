@@ -1,0 +1,172 @@
+"""Evaluation reports: Markdown and JSON tables, per-state CSV, CDF and trajectory plots.
+
+Every file is written atomically (:func:`factory.common.files.atomic_write`): a reader sees the old
+file or the new one, never a part, and a full disk is a one-line :class:`factory.common.files.DiskFull`.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+
+import numpy as np
+
+from factory.common.files import atomic_write, check_output_dir, write_text
+
+COLUMNS = ("mean", "std", "max", "min", "median", "p90")
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float) and not math.isfinite(v):
+        return "inf"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def markdown_table(results: list[dict]) -> str:
+    """One row per (controller, sigma): ratio statistics, blown-up closed loops, states whose
+    reference is not optimal (ratio below 1 - (1e-6 + defect)), states, seconds."""
+    head = ("| controller | sigma | " + " | ".join(COLUMNS)
+            + " | blown up | ref. not optimal | states | seconds |")
+    sep = "|" + "---|" * (len(COLUMNS) + 6)
+    rows = [head, sep]
+    for r in results:
+        st = r["stats"]
+        rows.append(f"| {r['controller']} | {r['sigma']:g} | " + " | ".join(_fmt(st[c]) for c in COLUMNS)
+                    + f" | {st['n_inf']} | {st['n_ref_not_optimal']} | {st['n']} | {r['seconds']:.1f} |")
+    return "\n".join(rows)
+
+
+def _not_optimal_lines(results: list[dict]) -> list[str]:
+    bad = [r for r in results if r["stats"]["n_ref_not_optimal"]]
+    if not bad:
+        return []
+    return ["**Reference not optimal**: a closed loop cost less than the reference optimum by more than "
+            "1e-6 + the reference's verification defect on these states (a local minimum or an inexact "
+            "solve; they are not a better controller):", ""] + [
+        f"- {r['controller']}, sigma {r['sigma']:g}: {r['stats']['n_ref_not_optimal']} states, lowest ratio "
+        f"{_fmt(float(np.min(r['ratio'])))}" for r in bad] + [""]
+
+
+def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarray, meta: dict,
+                 trajectories: dict | None = None) -> dict:
+    """Write report.md, report.json, costs.csv, cdf_sigma*.png (and trajectories.png).
+
+    Returns {name: path} of the files written."""
+    os.makedirs(check_output_dir(out_dir, "report folder"), exist_ok=True)
+    results = evaluation["results"]
+    paths = {}
+    table = markdown_table(results)
+    md = [f"# Closed-loop evaluation: {meta.get('problem', '')}", "",
+          f"Cost ratio J(closed loop) / J*(open-loop optimum) on {len(x0)} initial states "
+          f"({meta.get('dropped', 0)} reference solutions dropped: not converged).", "",
+          f"Integrator: scipy solve_ivp DOP853, rtol={evaluation['config']['rtol']:g}, "
+          f"atol={evaluation['config']['atol']:g} (one adaptive step size for the whole batch); with noise, "
+          f"noise held at {evaluation['config']['noise_rate']:g} Hz and classical RK4 with "
+          f"{evaluation['config']['noise_substeps']} steps per hold interval; noise seed "
+          f"{evaluation['config']['seed']}.", "", table, "", *_not_optimal_lines(results)]
+    if meta.get("command"):
+        md += [f"Made by: `{meta['command']}`", ""]
+    paths["markdown"] = os.path.join(out_dir, "report.md")
+    write_text(paths["markdown"], "\n".join(md), "report")
+    paths["json"] = os.path.join(out_dir, "report.json")
+    write_text(paths["json"], json.dumps(_finite_or_null({
+        "meta": meta, "config": evaluation["config"],
+        "results": [{k: v for k, v in r.items() if k not in ("J", "ratio")} for r in results]}), indent=2,
+        default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)), "report")
+    paths["csv"] = os.path.join(out_dir, "costs.csv")
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["state", *[f"x0_{i}" for i in range(x0.shape[1])], "J_ref", "controller", "sigma", "J", "ratio"])
+    for r in results:
+        for i in range(len(x0)):
+            w.writerow([i, *x0[i], J_ref[i], r["controller"], r["sigma"], r["J"][i], r["ratio"][i]])
+    write_text(paths["csv"], buf.getvalue(), "per-state costs")
+    paths.update(plot_cdfs(out_dir, results))
+    if trajectories:
+        paths["trajectories"] = plot_trajectories(os.path.join(out_dir, "trajectories.png"), **trajectories)
+    return paths
+
+
+def _finite_or_null(v):
+    """JSON-safe copy: inf / NaN floats become null (valid JSON, unlike json's Infinity)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite_or_null(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite_or_null(x) for x in v]
+    return v
+
+
+def _save_figure(fig, path: str, dpi: int) -> None:
+    with atomic_write(path, "plot") as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+
+
+def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
+    """One CDF plot of the cost ratio per noise level.
+
+    The x axis is the excess ratio J / J* - 1 on a log scale (the paper plots J / J* on a log
+    axis, which crowds near-optimal controllers at 1 once a baseline is 100x off); values
+    below 1e-6, including ratios below 1 (a reference that is not the global optimum), are
+    drawn at 1e-6."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = {}
+    for s in sorted({r["sigma"] for r in results}):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in results:
+            if r["sigma"] != s:
+                continue
+            ratio = np.sort(np.asarray(r["ratio"], float))
+            fin = ratio[np.isfinite(ratio)]
+            if fin.size:
+                ax.step(np.maximum(fin - 1.0, 1e-6), np.arange(1, fin.size + 1) / ratio.size, where="post",
+                        label=r["controller"])
+        ax.set_xscale("log")
+        ax.set_xlabel("excess cost ratio J / J* - 1")
+        ax.set_ylabel("fraction of initial states")
+        ax.set_title(f"CDF of the cost ratio, sigma = {s:g}")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+        fig.tight_layout()
+        p = os.path.join(out_dir, f"cdf_sigma{s:g}.png")
+        try:
+            _save_figure(fig, p, 110)
+        finally:
+            plt.close(fig)
+        paths[f"cdf_{s:g}"] = p
+    return paths
+
+
+def plot_trajectories(path: str, problem, t: np.ndarray, curves: dict) -> str:
+    """curves: controller name -> (S, K, n) states of a few initial states."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    S = next(iter(curves.values())).shape[0]
+    fig, axes = plt.subplots(S, 1, figsize=(8, 2.6 * S), sharex=True, squeeze=False)
+    for s in range(S):
+        ax = axes[s, 0]
+        for ci, (name, X) in enumerate(curves.items()):
+            style = ["-", "--", ":", "-."][ci % 4]
+            norm = np.linalg.norm(X[s], axis=1)
+            ax.plot(t, norm, style, label=name)
+        ax.set_ylabel(f"|x(t)|, state {s}")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    try:
+        _save_figure(fig, path, 100)
+    finally:
+        plt.close(fig)
+    return path

@@ -1,0 +1,366 @@
+"""PPO (stable-baselines3) on the batched control environment, and its policy as a controller.
+
+::
+
+    from factory.problems import get_problem
+    from learner.rl.ppo import PPOConfig, PPOController, train_ppo
+
+    sat = get_problem("sat")
+    path = train_ppo(sat, PPOConfig(total_timesteps=2_000_000), "ppo_sat.zip")
+    c = PPOController(path, sat)       # u = c(t, x): t scalar or (B,) [s], x (B, n) -> u (B, m)
+
+The model is SB3's ``MlpPolicy`` (separate actor and critic, 3 x 64 tanh as the paper's
+networks) trained on :class:`~learner.rl.env.BatchedControlEnv` (observation scaled to [-1, 1] on
+the domain box by default, actions in [-1, 1] mapped onto the control box: see
+:mod:`learner.rl.env`). The saved file is SB3's zip, with the problem, the environment settings
+and this configuration stored in it (the model attribute ``ocfactory_meta``), so a controller
+rebuilds exactly the observation and action maps the policy was trained with.
+
+Needs the ``rl`` extra (``pip install -e .[rl]``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3 as sb3
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+
+from factory.common.files import atomic_write, check_output
+from factory.common.interrupt import handled
+from factory.problems import Problem
+from factory.common.progress import Progress
+
+from learner.rl.env import BatchedControlEnv, EnvConfig, control_spec
+from learner.model.policy import ACTIVATIONS, check_net, versions
+from learner.evaluation.closed_loop import EvalConfig, simulate
+
+MODEL_FORMAT = "ocfactory-ppo"
+MODEL_VERSION = 1
+
+
+@dataclass
+class PPOConfig:
+    """Every PPO hyper-parameter (names as stable-baselines3's ``PPO`` arguments).
+
+    The paper's appendix settings: ``gae_lambda=0.98`` and one epoch per batch (``n_epochs=1``).
+    SB3's defaults for the rest: ``learning_rate=3e-4``, ``gamma=0.99``, ``clip_range=0.2``,
+    ``batch_size=64``, ``normalize_advantage=True``, ``ent_coef=0``, ``vf_coef=0.5``,
+    ``max_grad_norm=0.5``, ``target_kl=None``, ``log_std_init=0`` (std 1 in action units, i.e.
+    the half-width of the control box), orthogonal initialisation. ``n_steps=32`` per environment
+    with ``n_envs=64`` makes SB3's default rollout of 2048 transitions per update.
+
+    total_timesteps: environment steps in all (summed over the environments; one step = one hold
+        interval ``env.dt``).
+    n_envs: B, environments stepped at once by :class:`~learner.rl.env.BatchedControlEnv`.
+    width, depth, activation: the actor's and the critic's hidden layers.
+    env: the environment (observation scaled to [-1, 1] by default, the rest as ``EnvConfig()``).
+    env_dtype: "float64" or "float32", the environments' integration precision.
+    seed: seeds SB3 (networks, action noise) and the environments' initial states.
+    threads: torch CPU threads during training (None: torch's default).
+    checkpoint_every: environment steps between saves of ``OUT.last.zip`` (for ``resume``).
+    eval_every: environment steps between validations of the deterministic policy (0: none, and
+        OUT is the last model). A validation runs the closed loops of ``eval_states`` initial
+        states drawn from the problem's box (``eval_seed``) through
+        :func:`learner.evaluation.closed_loop.simulate` (DOP853 at ``eval_rtol``) and scores them by the mean
+        of log J (a blown-up loop scores inf); OUT is the best-scoring model, kept meanwhile as
+        ``OUT.best.zip``. PPO's training cost (stochastic actions) is a poor guide: on the
+        satellite it rose from 8 to 4.7e6 within 5 M steps of a 16 M-step run.
+    eval_states, eval_seed, eval_rtol: the validation's initial states, their seed, its tolerance.
+    """
+
+    total_timesteps: int = 1_000_000
+    n_envs: int = 64
+    n_steps: int = 32
+    batch_size: int = 64
+    n_epochs: int = 1
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.98
+    clip_range: float = 0.2
+    normalize_advantage: bool = True
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None
+    log_std_init: float = 0.0
+    width: int = 64
+    depth: int = 3
+    activation: str = "tanh"
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(normalize_obs=True))
+    env_dtype: str = "float64"
+    seed: int = 0
+    threads: int | None = 1
+    checkpoint_every: int = 200_000
+    eval_every: int = 500_000
+    eval_states: int = 64
+    eval_seed: int = 1
+    eval_rtol: float = 1e-6
+
+    def validate(self) -> "PPOConfig":
+        """Raise ValueError on a bad setting; return self."""
+        for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+                     "eval_every", "eval_states", "eval_seed"):
+            v = getattr(self, name)
+            low = 0 if name in ("eval_every", "eval_seed") else 1
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low):
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        if not (isinstance(self.eval_rtol, (int, float)) and 0 < self.eval_rtol < 1):
+            raise ValueError(f"eval_rtol must be in (0, 1), got {self.eval_rtol!r}")
+        rollout = self.n_steps * self.n_envs
+        if rollout < 2 or rollout % self.batch_size:
+            raise ValueError(f"n_steps * n_envs = {rollout} must be >= 2 and a multiple of batch_size = {self.batch_size}")
+        for name, lo, hi in (("learning_rate", 0.0, np.inf), ("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0),
+                             ("clip_range", 0.0, np.inf), ("max_grad_norm", 0.0, np.inf)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and lo < v <= hi):
+                raise ValueError(f"{name} must be in ({lo}, {hi}], got {v!r}")
+        for name in ("ent_coef", "vf_coef"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise ValueError(f"target_kl must be > 0 or None, got {self.target_kl!r}")
+        if not np.isfinite(self.log_std_init):
+            raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
+        check_net(self.width, self.depth, self.activation)
+        if self.env_dtype not in ("float64", "float32"):
+            raise ValueError(f"env_dtype must be 'float64' or 'float32', got {self.env_dtype!r}")
+        if self.threads is not None and not (isinstance(self.threads, int) and self.threads >= 1):
+            raise ValueError(f"threads must be an integer >= 1 or None, got {self.threads!r}")
+        self.env.validate()
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["env"] = self.env.to_dict()
+        return d
+
+    def sb3_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``stable_baselines3.PPO`` (policy network included)."""
+        layers = [self.width] * self.depth
+        return dict(learning_rate=self.learning_rate, n_steps=self.n_steps, batch_size=self.batch_size,
+                    n_epochs=self.n_epochs, gamma=self.gamma, gae_lambda=self.gae_lambda,
+                    clip_range=self.clip_range, normalize_advantage=self.normalize_advantage,
+                    ent_coef=self.ent_coef, vf_coef=self.vf_coef, max_grad_norm=self.max_grad_norm,
+                    target_kl=self.target_kl, seed=self.seed,
+                    policy_kwargs=dict(net_arch=dict(pi=layers, vf=layers), activation_fn=ACTIVATIONS[self.activation],
+                                       log_std_init=self.log_std_init))
+
+
+def last_path(out: str) -> str:
+    """The resumable checkpoint beside ``out``: ``ppo.zip`` -> ``ppo.last.zip``."""
+    root, ext = os.path.splitext(out)
+    return root + ".last" + (ext or ".zip")
+
+
+def best_path(out: str) -> str:
+    """The best-validation model so far beside ``out``: ``ppo.zip`` -> ``ppo.best.zip``."""
+    root, ext = os.path.splitext(out)
+    return root + ".best" + (ext or ".zip")
+
+
+class _Validation:
+    """The deterministic policy's closed loops from fixed initial states: mean J (inf if any
+    loop blows up), by the same evaluator as every controller."""
+
+    def __init__(self, problem: Problem, cfg: PPOConfig):
+        self.problem = problem
+        self.x0 = problem.sample_x0(cfg.eval_states, cfg.eval_seed)  # (eval_states, n)
+        self.config = EvalConfig(rtol=cfg.eval_rtol, atol=cfg.eval_rtol)
+
+    def __call__(self, model: PPO) -> float:
+        J = simulate(self.problem, PPOController(model, self.problem), self.x0, config=self.config).J
+        return float(np.mean(J)) if np.all(np.isfinite(J)) else float("inf")
+
+
+class _Report(BaseCallback):
+    """Progress (environment steps, mean cost J of the last 100 finished episodes), periodic
+    saves and validations (``validate(model)`` every ``eval_every`` steps, the best model kept
+    by ``keep(model)``; history rows (steps, validation mean J, training J) in ``self.state``)."""
+
+    def __init__(self, bar: Progress, save, every: int, validate=None, eval_every: int = 0, keep=None,
+                 state: dict | None = None):
+        super().__init__()
+        self.bar, self.save, self.every = bar, save, every
+        self.validate, self.eval_every, self.keep = validate, eval_every, keep
+        self.state = state if state is not None else {"best": None, "best_steps": None, "history": []}
+        self.costs: list[float] = []
+        self.next_save = every
+        self.next_eval = eval_every
+
+    def _on_training_start(self) -> None:
+        self.next_save = self.num_timesteps + self.every
+        self.next_eval = self.num_timesteps + self.eval_every
+
+    def check(self, model: PPO) -> None:
+        """Validate ``model`` now; keep it if it is the best so far."""
+        score = self.validate(model)
+        train = float(np.mean(self.costs)) if self.costs else float("nan")
+        self.state["history"].append([int(model.num_timesteps), score, train])
+        best = self.state["best"]
+        model.ocfactory_meta["validation"] = self.state  # saved with every model from here on
+        if best is None or score < best:
+            self.state.update(best=score, best_steps=int(model.num_timesteps))
+            self.keep(model)
+        self.bar.message(f"validation at {model.num_timesteps} steps: mean J {score:.6g} "
+                         f"(best {self.state['best']:.6g} at {self.state['best_steps']})")
+
+    def _on_step(self) -> bool:
+        self.costs.extend(i["J"] for i in self.locals["infos"] if "J" in i)
+        self.costs = self.costs[-100:]
+        fields = {"J": float(np.mean(self.costs))} if self.costs else {}
+        self.bar.update(self.training_env.num_envs, **fields)
+        if self.validate is not None and self.num_timesteps >= self.next_eval:
+            self.check(self.model)
+            self.next_eval = self.num_timesteps + self.eval_every
+        if self.num_timesteps >= self.next_save:
+            self.save(self.model)
+            self.next_save = self.num_timesteps + self.every
+        return True
+
+
+def _save(model: PPO, path: str) -> None:
+    with atomic_write(path, "PPO model") as tmp:
+        with open(tmp, "wb") as fh:
+            model.save(fh)
+
+
+def _same_run(a: dict, b: dict) -> bool:
+    """Equal configurations apart from the run's length, threads and checkpoint spacing."""
+    skip = {"total_timesteps", "threads", "checkpoint_every", "eval_every"}
+    return {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
+
+
+def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo.zip", *,
+              resume: bool = False, verbosity: int | None = None) -> str:
+    """Train SB3 PPO on ``problem`` and save the model to ``out`` (SB3's zip, written atomically).
+
+    ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C or
+    SIGTERM (:func:`factory.common.interrupt.handled`; the KeyboardInterrupt is re-raised after it);
+    ``resume=True`` continues from it up to ``config.total_timesteps`` (refused if it was made
+    with other settings: anything but ``total_timesteps``, ``threads``, ``checkpoint_every`` and
+    ``eval_every``). A resumed run starts fresh episodes and rollouts, so it is not bit-identical
+    to an uninterrupted one. With ``config.eval_every`` the deterministic policy is validated
+    every so many steps and at the end; OUT is the best-validating model (kept meanwhile as
+    ``OUT.best.zip``; the validation history in ``OUT`` with the extension ``.csv`` and in the
+    model's ``ocfactory_meta["validation"]``), otherwise the last one.
+    Returns ``out``. Raises ValueError on a bad configuration or output path.
+    """
+    cfg = (config or PPOConfig()).validate()
+    out = check_output(out, "PPO model")
+    last = check_output(last_path(out), "PPO checkpoint")
+    best = check_output(best_path(out), "PPO best model")
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    env = BatchedControlEnv(problem, cfg.n_envs, cfg.env, dtype=getattr(torch, cfg.env_dtype))
+    env.seed(cfg.seed)
+    meta = {"format": MODEL_FORMAT, "format_version": MODEL_VERSION, "problem": problem.describe(),
+            "problem_key": problem.key(), "env": cfg.env.to_dict(), "ppo": cfg.to_dict(),
+            "versions": {**versions(), "stable_baselines3": sb3.__version__, "gymnasium": gym.__version__}}
+    state = None
+    if resume and os.path.exists(last):
+        model = _load(last)
+        old = model.ocfactory_meta
+        if old.get("problem_key") != meta["problem_key"] or not _same_run(old["ppo"], meta["ppo"]):
+            raise ValueError(f"{last} was trained with other settings or another problem; "
+                             "delete it or train without resume")
+        model.set_env(env)
+        state = old.get("validation")
+        if state is not None and state.get("best_steps") is not None and not os.path.isfile(best):
+            state = None  # the best model's file is gone: validation starts afresh
+        model.ocfactory_meta = meta
+    else:
+        model = PPO("MlpPolicy", env, device="cpu", verbose=0, **cfg.sb3_kwargs())
+        model.ocfactory_meta = meta
+    # SB3's default logger makes an (empty) folder in the system's temp dir at every learn()
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    validate = _Validation(problem, cfg) if cfg.eval_every else None
+    done = int(model.num_timesteps)
+    with handled(), Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
+        report = _Report(bar, lambda m: _save(m, last), cfg.checkpoint_every, validate, cfg.eval_every,
+                         lambda m: _save(m, best), state)
+        if state is not None:
+            model.ocfactory_meta["validation"] = report.state
+        try:
+            if done < cfg.total_timesteps:
+                model.learn(cfg.total_timesteps - done, callback=report, reset_num_timesteps=not done)
+        except KeyboardInterrupt:
+            _save(model, last)
+            bar.message(f"interrupted at {model.num_timesteps} steps; saved {last}; rerun with resume to continue")
+            raise
+        if validate is not None:
+            hist = report.state["history"]
+            if not hist or hist[-1][0] != model.num_timesteps:
+                report.check(model)  # the last model competes too
+            _write_history(os.path.splitext(out)[0] + ".csv", hist)
+            _save(model, last)
+            with atomic_write(out, "PPO model") as tmp:
+                shutil.copyfile(best, tmp)
+        else:
+            _save(model, out)
+            _save(model, last)
+    return out
+
+
+def _write_history(path: str, rows: list) -> None:
+    with atomic_write(path, "PPO validation history") as tmp:
+        with open(tmp, "w") as fh:
+            fh.write("steps,val_mean_J,train_J\n")
+            fh.writelines(f"{s},{v:.9g},{t:.9g}\n" for s, v, t in rows)
+
+
+def _load(path: str) -> PPO:
+    if not os.path.isfile(path):
+        raise ValueError(f"no PPO model at {path}")
+    try:
+        model = PPO.load(path, device="cpu")
+    except Exception as e:  # SB3 raises many kinds on a corrupt or foreign zip
+        raise ValueError(f"cannot read PPO model {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
+    meta = getattr(model, "ocfactory_meta", None)
+    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
+        raise ValueError(f"{path} is not an ocfactory PPO model (no problem and environment settings in it)")
+    return model
+
+
+class PPOController:
+    """A trained PPO policy as a feedback controller ``u = c(t, x)`` (deterministic action).
+
+    ``c(t, x)``: t a scalar or (B,) [s], x (B, n) numpy -> u (B, m) (or x (n,) -> u (m,)): the mean
+    action of the policy on the observation of (t, x), mapped to the control box and saturated to
+    the problem's bounds, as in training (:class:`~learner.rl.env.ControlSpec`). Usable by
+    :func:`learner.evaluation.closed_loop.simulate` like any other controller.
+
+    path_or_model: a file written by :func:`train_ppo` or an SB3 ``PPO`` model from it.
+    problem: must be the problem it was trained on (ValueError otherwise).
+    """
+
+    name = "ppo"
+    saturates = True  # learner.evaluation.closed_loop.simulate need not
+
+    def __init__(self, path_or_model: "str | os.PathLike | PPO", problem: Problem):
+        model = path_or_model if isinstance(path_or_model, PPO) else _load(os.fspath(path_or_model))
+        meta = getattr(model, "ocfactory_meta", None)
+        if not isinstance(meta, dict):
+            raise ValueError("the PPO model has no ocfactory settings (train it with learner.rl.ppo.train_ppo)")
+        if meta["problem_key"] != problem.key():
+            raise ValueError(f"the PPO model was trained on {json.dumps(meta['problem'])}, not on {problem!r}")
+        self.model, self.problem, self.meta = model, problem, meta
+        self.spec = control_spec(problem, EnvConfig.from_dict(meta["env"]))
+
+    def __call__(self, t, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        single = x.ndim == 1
+        X = np.atleast_2d(x)
+        obs = self.spec.observe(t, X).astype(np.float32)
+        a, _ = self.model.predict(obs, deterministic=True)
+        u = self.problem.saturate(self.spec.control(a))
+        return u[0] if single else u

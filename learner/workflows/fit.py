@@ -1,0 +1,453 @@
+"""``oclearn fit``: the whole recipe for a problem, from nothing to an evaluated policy.
+
+The recipe behind the README's best results, as one resumable job (``fit``):
+
+1. Data and training (:func:`learner.workflows.adaptive.adaptive`), by one of two recipes
+   (:data:`RECIPES`): "uniform" (the default without control bounds) solves 1000 uniform
+   initial states with one restart each and feedback gains, pre-trains the LQR-residual head
+   with the gain loss and fine-tunes with the log-J loss plus a regret term on the worst of
+   those states (anchors); "adaptive" (the default with bounds) runs IVP-enhanced rounds on a
+   time grid (the paper's quadrotor proportions 0 < 5T/8 < 7T/8 < T), a polish on all the data
+   and plain log-J fine-tuning.  Both decay the fine-tuning lr on a cosine.
+   Optionally (``mine`` > 0), regret mining (:mod:`learner.workflows.mining`): fresh states solved from
+   the fine-tuned policy's own loops, the highest-regret ones as anchors of more fine-tuning,
+   whose last iterate becomes the final policy (``OUT/mining``).
+2. A fresh test set of ``n_test`` states (seed ``test_seed``) solved with ``test_restarts``
+   restarts, so the reference optima are the best found, at a number of intervals N where J is
+   converged: N is doubled from the problem's default (at most ``max_doublings`` times) until J
+   changes by at most ``ref_rtol`` (relative) between N and 2N on the first three test states.
+   Training data stays at the default N (its discretisation error is far below the policy's
+   fitting error); the references are the ones the ratios depend on.
+3. Closed-loop evaluation of the final policy and the zero / LQR baselines against it
+   (:func:`learner.evaluation.closed_loop.evaluate_policies`), written to ``OUT/report``.
+4. A reference-free sweep: closed loops of the final policy from ``n_sweep`` further fresh
+   states (seed ``sweep_seed``; DOP853 at ``sweep_rtol``); the count of costs above
+   ``sweep_factor`` x their median (or blown up) is the "divergence" figure.
+
+``OUT/fit.json`` records the settings, the stage times, the cost-ratio statistics and the CPU
+time of all processes (this one and its finished workers). Every stage resumes: a rerun of the
+same command skips what is done.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+from learner.training.config import _int, _num
+from factory.common.files import check_output_dir, write_text
+from factory.run.generate import generate, shutdown_workers
+from factory.solver.options import SolverOptions
+from factory.problems import get_problem
+from learner.workflows.adaptive import adaptive, AdaptiveConfig
+from learner.evaluation.closed_loop import evaluate_policies, EvalConfig, closed_loop_costs, policy_controller
+from learner.evaluation.report import markdown_table
+from learner.workflows.mining import mine, MineConfig
+from factory.solver.convergence import convergence_check
+from learner.model.policy import Policy
+from factory.storage.dataset import read_dataset
+from learner.training.config import FinetuneConfig, SLConfig
+
+
+def _end_compile_workers() -> None:
+    """End torch inductor's compile worker processes, if any were started, so that their CPU
+    counts (as :func:`factory.run.generate.shutdown_workers` does for the factory's)."""
+    import sys
+
+    if "torch._inductor.async_compile" in sys.modules:
+        try:
+            sys.modules["torch._inductor.async_compile"].shutdown_compile_workers()
+        except Exception:  # noqa: BLE001 - accounting only
+            pass
+
+
+def cpu_seconds() -> float:
+    """CPU time [s] of this process and of its children that have ended (workers included once
+    their pool is shut down)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+#: The two recipes of ``oclearn fit`` and the defaults each gives the settings left at None.
+#: "uniform": one round of uniform initial states whose data store feedback gains (the gain loss
+#: teaches the network the feedback off the optimal paths, so no IVP rounds are needed), one
+#: restart per solve (the anchors' optima must be the best ones), fine-tuning anchored on them.
+#: "adaptive": the IVP-enhanced rounds, a polish on all the data, plain fine-tuning.
+RECIPES = {
+    "uniform": {"n": 1000, "grid": None, "epochs": 300, "polish_epochs": 0, "finetune_iters": 80,
+                "restarts": 1, "anchors": True},
+    "adaptive": {"n": 500, "grid": None, "epochs": None, "polish_epochs": 200, "finetune_iters": 120,
+                 "restarts": 0, "anchors": False},
+}
+
+
+@dataclass
+class FitConfig:
+    """Every setting of ``oclearn fit`` (None: the recipe's or the problem's own default).
+
+    recipe: "uniform" or "adaptive" (None: "uniform" when the SL stages use the gain loss, i.e. by
+    default for a problem without control bounds, else "adaptive"; :data:`RECIPES` holds what
+    each sets).  n: initial states of the rounds.  grid: the rounds' time grid (None: (0, T) for
+    "uniform", (0, 5T/8, 7T/8, T) for "adaptive").  epochs / later_epochs: SL epochs of round 0 / of
+    later rounds (None: the recipe's, or the problem's SL default / 30 % of it).  polish_epochs:
+    SL epochs on all the data after the rounds (lr 1e-3 halved every quarter).  finetune_iters,
+    finetune_batch, finetune_lr,
+    finetune_lr_final: fine-tuning (log-J loss, cosine decay from lr to lr_final).  n_test,
+    test_seed, test_restarts: the test set and the restarts of its reference solves.  ref_rtol,
+    max_doublings: the convergence in N asked of the test references.  n_sweep, sweep_seed,
+    sweep_rtol, sweep_factor: the reference-free divergence sweep (0 states: none).  jobs:
+    factory worker processes.  seed: sampling and training seed.  head: the policy head
+    ("plain" or "lqr-residual"; None: "lqr-residual" for a problem without control bounds,
+    "plain" with them, see :func:`unbounded`).  gain_weight: the SL gain (Sobolev) loss weight of
+    every SL stage; the rounds' data then store feedback gains (None: 1 without control bounds,
+    0 with them).  restarts: extra solves of round 0's problems from perturbed guesses, the
+    lowest cost kept (:class:`~learner.workflows.adaptive.AdaptiveConfig`): they remove most local minima
+    from the data (spring chain: 14 of the 17 in 500 round-0 solves at 2 restarts, each solve
+    2.75x dearer; benchmarks/results/local_minima.md).  anchors: fine-tune with round 0's
+    initial states and optima as anchors (a regret term on the worst of them,
+    :class:`~learner.training.config.DOConfig`); with restarts, so that the anchors' optima are the best
+    found, this is what brings the worst test states down (benchmarks/results/fit_spring_chain.md).
+    policy_guesses: rounds k > 0 solve from the current policy's closed loops
+        (:attr:`~learner.workflows.adaptive.AdaptiveConfig.guess_from_policy`; off by default).
+    mine, mine_top, mine_iters, mine_seed: regret mining after fine-tuning (:mod:`learner.workflows.mining`;
+        0 states: none, the default): ``mine`` fresh states (seed ``mine_seed``) solved from the
+        policy's loops, the ``mine_top`` of highest regret J_pi / J as anchors of ``mine_iters``
+        more fine-tuning iterations (lr 1e-4 to ``finetune_lr_final``), whose last iterate is the
+        final policy.  On the large quadrotor domain it took the test max from 1.081 to 1.051 at a
+        mean 1.0038 -> 1.006 (seed 0; seeds 1, 2: 1.099 -> 1.063, 1.187 -> 1.157;
+        benchmarks/results/fit_quad_large.md).
+    """
+
+    n: int | None = None
+    grid: tuple | None = None
+    epochs: int | None = None
+    later_epochs: int | None = None
+    polish_epochs: int | None = None
+    finetune_iters: int | None = None
+    finetune_batch: int = 512
+    finetune_lr: float = 3e-4
+    finetune_lr_final: float = 1e-5
+    n_test: int = 300
+    test_seed: int = 12345
+    test_restarts: int = 4
+    ref_rtol: float = 1e-5
+    max_doublings: int = 2
+    n_sweep: int = 4096
+    sweep_seed: int = 54321
+    sweep_rtol: float = 1e-7
+    sweep_factor: float = 10.0
+    jobs: int = 2
+    seed: int = 0
+    head: str | None = None
+    gain_weight: float | None = None
+    restarts: int | None = None
+    anchors: bool | None = None
+    recipe: str | None = None
+    policy_guesses: bool = False
+    mine: int = 0
+    mine_top: int = 256
+    mine_iters: int = 100
+    mine_seed: int = 777
+
+    def recipe_for(self, problem) -> str:
+        """``recipe`` if set, else "uniform" when the SL stages use the gain loss, else "adaptive"."""
+        if self.recipe is not None:
+            return self.recipe
+        return "uniform" if self.gain_weight_for(problem) > 0 else "adaptive"
+
+    def resolved(self, problem) -> "FitConfig":
+        """This configuration with the recipe's defaults filled in for ``problem`` (recipe, head
+        and gain weight too), as ``fit`` runs and records it."""
+        from dataclasses import replace
+
+        rec = self.recipe_for(problem)
+        T = float(problem.T)
+        fill = {k: v for k, v in RECIPES[rec].items() if getattr(self, k) is None}
+        if self.grid is None:
+            fill["grid"] = (0.0, T) if rec == "uniform" else (0.0, 5 * T / 8, 7 * T / 8, T)
+        return replace(self, recipe=rec, head=self.head_for(problem), gain_weight=self.gain_weight_for(problem),
+                       **fill)
+
+    def gain_weight_for(self, problem) -> float:
+        """The SL gain-loss weight for ``problem``: ``gain_weight`` if set, else 1 without control
+        bounds and 0 with them (:func:`unbounded`)."""
+        if self.gain_weight is not None:
+            return float(self.gain_weight)
+        return 1.0 if unbounded(problem) else 0.0
+
+    def head_for(self, problem) -> str:
+        """The policy head for ``problem``: ``head`` if set, else "lqr-residual" without control
+        bounds and "plain" with them (:func:`unbounded`)."""
+        if self.head is not None:
+            return self.head
+        return "lqr-residual" if unbounded(problem) else "plain"
+
+    def validate(self) -> "FitConfig":
+        """ValueError (one line naming the option) on a bad setting; return self."""
+        for name, lo in (("finetune_batch", 1), ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1),
+                         ("seed", 0), ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0), ("mine", 0),
+                         ("mine_top", 1), ("mine_iters", 1), ("mine_seed", 0)):
+            _int(name, getattr(self, name), lo)
+        for name, lo in (("n", 1), ("epochs", 1), ("later_epochs", 1), ("polish_epochs", 0), ("finetune_iters", 0),
+                         ("restarts", 0)):
+            if getattr(self, name) is not None:
+                _int(name, getattr(self, name), lo)
+        if self.recipe is not None and self.recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {self.recipe!r} ({', '.join(RECIPES)})")
+        if self.anchors is not None and not isinstance(self.anchors, bool):
+            raise ValueError(f"anchors must be True or False, got {self.anchors!r}")
+        _num("finetune_lr", self.finetune_lr)
+        _num("finetune_lr_final", self.finetune_lr_final)
+        for name in ("ref_rtol", "sweep_rtol"):
+            _num(name, getattr(self, name), lo=1e-13, hi=1.0, lo_open=False, hi_open=True)
+        _num("sweep_factor", self.sweep_factor, lo=1.0)
+        if self.gain_weight is not None:
+            _num("gain_weight", self.gain_weight, lo=0.0, lo_open=False)
+        if self.mine:
+            if self.mine_seed in (self.test_seed, self.sweep_seed, self.seed):
+                raise ValueError(f"mine_seed {self.mine_seed} is the test, sweep or training seed: the mined states "
+                                 f"must be fresh ones")
+            self.mine_config().validate()
+        else:
+            given = [f"mine_{k}" for k, v in (("top", self.mine_top), ("iters", self.mine_iters), ("seed", self.mine_seed))
+                     if v != getattr(FitConfig, f"mine_{k}")]
+            if given:
+                raise ValueError(f"{', '.join(given)} set without mine (the mining stage's pool size): give --mine N")
+        return self
+
+    def mine_config(self):
+        """The :class:`~learner.workflows.mining.MineConfig` of the mining stage (``mine`` > 0)."""
+
+        return MineConfig(pool=self.mine, top=self.mine_top, iters=self.mine_iters, seed=self.mine_seed,
+                          batch=self.finetune_batch, lr_final=self.finetune_lr_final, train_seed=self.seed + 1,
+                          jobs=self.jobs)
+
+    def adaptive_config(self, problem):
+        """The :class:`~learner.workflows.adaptive.AdaptiveConfig` of step 1 for ``problem`` (validated)."""
+
+        c = self.resolved(problem)
+        sl = SLConfig.for_problem(problem, sampling="adaptive", epochs=c.epochs, seed=c.seed,
+                                  head=c.head, gain_weight=c.gain_weight)
+        later = c.later_epochs if c.later_epochs is not None else max(1, int(0.3 * sl.epochs))
+        ft = (FinetuneConfig.for_problem(problem, iters=c.finetune_iters, batch=c.finetune_batch,
+                                         lr=c.finetune_lr, lr_final=c.finetune_lr_final, loss="log",
+                                         seed=c.seed) if c.finetune_iters else None)
+        cfg = AdaptiveConfig(n=c.n, grid=tuple(c.grid), jobs=c.jobs, seed=c.seed, sl=sl,
+                             later_epochs=later, polish=sl.polish(c.polish_epochs) if c.polish_epochs else None,
+                             finetune=ft, restarts=c.restarts, anchor_round0=bool(c.anchors and ft is not None),
+                             guess_from_policy=c.policy_guesses)
+        return cfg.validate(float(problem.T))
+
+
+def unbounded(problem) -> bool:
+    """Whether ``problem`` has no finite control bound: fit's defaults then use the LQR-residual
+    head and the gain (Sobolev) SL loss on data with feedback gains; with bounds, the plain head
+    and loss.
+
+    Why: both methods are exact only where no bound is active.  The head is the LQR of the
+    linearisation plus a residual; the gains are the neighbouring-extremal ones
+    (:mod:`factory.solver.gains`), exact du*/dx while the set of saturated controls does not change and
+    blind to how the switching times move with x.  Without bounds they pay off (spring chain,
+    benchmarks/results/fit_spring_chain.md: 1.008 / 1.23 mean / max against 1.065 / 2.29 with
+    the plain head and loss; satellite SL, benchmarks/results/beyond_paper.md: 1.0001 / 1.0011
+    against 1.0038 / 1.0164); with bounds active on much of the paths the gain loss misleads the
+    fit (Van der Pol: 1.115 / 1.88 against 1.002 / 1.015) and the head did harm: on the
+    cart-pole its policy lets the pole fall from some states (the 42 flagged states of fit's
+    sweep score 230.8 mean against the plain head's 1.013; fit_cartpole.md), on Van der Pol it
+    gained nothing at 12.6 against 9.5 CPU-minutes (fit_vanderpol.md)."""
+    import numpy as np
+
+    bounds = (getattr(problem, "u_lb", None), getattr(problem, "u_ub", None))
+    return not any(b is not None and np.isfinite(np.asarray(b, float)).any() for b in bounds)
+
+
+def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[str], None] | None = print,
+        quiet: bool = False) -> dict:
+    """Run (or resume) the recipe into ``out_dir``; returns the summary written to ``fit.json``
+    (stage times [s], CPU [s], the final policy's and the baselines' cost-ratio statistics)."""
+
+    import numpy as np
+
+
+    prob = get_problem(problem)
+    cfg = (config or FitConfig()).validate().resolved(prob)
+    acfg = cfg.adaptive_config(prob)  # every stage checked before any work
+    check_output_dir(out_dir, "fit folder")
+    os.makedirs(out_dir, exist_ok=True)
+    say = log or (lambda s: None)
+    cpu0, times, cpu = cpu_seconds(), {}, {}
+
+    tic = time.perf_counter()
+    say(f"[1/{5 if cfg.mine else 4}] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
+    meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
+    times["adaptive"] = time.perf_counter() - tic
+    shutdown_workers()  # so that the workers' CPU counts for this stage
+    _end_compile_workers()  # and torch.compile's (fine-tuning rollouts)
+    cpu["adaptive"] = cpu_seconds() - cpu0
+
+    final, mining = meta["final"], None
+    steps = 5 if cfg.mine else 4
+    if cfg.mine:
+        tic = time.perf_counter()
+        say(f"[2/{steps}] regret mining: {cfg.mine} fresh states solved from the policy's loops, the {cfg.mine_top} "
+            f"of highest regret as anchors of {cfg.mine_iters} more fine-tuning iterations")
+        mining = mine(prob, final, os.path.join(out_dir, "mining"), cfg.mine_config(), quiet=quiet, log=say)
+        final = mining["final"]
+        times["mining"] = time.perf_counter() - tic
+        shutdown_workers()
+        _end_compile_workers()
+        cpu["mining"] = cpu_seconds() - cpu0 - sum(cpu.values())
+    step = iter(range(steps - 2, steps + 1))
+
+    tic = time.perf_counter()
+    test = os.path.join(out_dir, "test.h5")
+    x_test = prob.sample_x0(cfg.n_test, cfg.test_seed)  # the states generate(n=, seed=) draws
+    ref = _reference_intervals(prob, x_test[:3], cfg, os.path.join(out_dir, "reference_N.json"))
+    say(f"[{next(step)}/{steps}] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts at "
+        f"N = {ref['N']} ({ref['note']})")
+    generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test,
+             options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
+    times["test data"] = time.perf_counter() - tic
+    shutdown_workers()
+    cpu["test data"] = cpu_seconds() - cpu0 - sum(cpu.values())
+
+    tic = time.perf_counter()
+    say(f"[{next(step)}/{steps}] closed-loop evaluation")
+    ev = evaluate_policies([final], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
+                           command="oclearn fit")
+    times["evaluate"] = time.perf_counter() - tic
+    cpu["evaluate"] = cpu_seconds() - cpu0 - sum(cpu.values())
+
+    tic = time.perf_counter()
+    sweep = None
+    if cfg.n_sweep:
+        say(f"[{next(step)}/{steps}] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
+        sweep = divergence_sweep(prob, final, cfg)
+        if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
+            sweep["check"] = _check_flagged(prob, final, np.asarray(sweep.pop("flagged_x0")), ref["N"], cfg,
+                                            os.path.join(out_dir, "sweep_check.h5"), median=sweep["median"])
+        else:
+            sweep.pop("flagged_x0")
+        times["sweep"] = time.perf_counter() - tic
+        cpu["sweep"] = cpu_seconds() - cpu0 - sum(cpu.values())
+    summary = {"problem": prob.describe(), "config": asdict(cfg), "final": final, "mining": mining, "times": times,
+               "cpu_seconds_this_run": cpu_seconds() - cpu0, "cpu_seconds_by_stage": cpu, "reference": ref, "sweep": sweep,
+               "results": {r["controller"]: r["stats"] for r in ev["results"]}}
+    write_text(os.path.join(out_dir, "fit.json"), json.dumps(summary, indent=1, default=str))
+
+    say(markdown_table(ev["results"]))
+    if sweep is not None:
+        say(f"sweep: {sweep['diverged']} of {sweep['n']} closed loops above {cfg.sweep_factor:g}x the median cost "
+            f"{sweep['median']:.4g} (max/median {sweep['max_over_median']:.3g}, {sweep['blown_up']} blown up)")
+        if "check" in sweep:
+            c = sweep["check"]
+            say(f"  of these, {c['solved']} solved (with {cfg.test_restarts} restarts): cost ratio mean {c['mean']:.4g}, "
+                f"max {c['max']:.4g}; {c['above_1_1']} above 1.1")
+            say(f"  their optima: {c['optimum_above']} themselves above {cfg.sweep_factor:g}x the median (an expensive "
+                f"part of the box), {c['policy_above']} below it (loops the policy put above it"
+                + (f", ratio max {c['policy_max']:.4g})" if c["policy_max"] is not None else ")"))
+    say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
+    say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
+        + f"; total this run {summary['cpu_seconds_this_run']:.0f} s")
+    return summary
+
+
+def _reference_intervals(prob, states, cfg: FitConfig, path: str) -> dict:
+    """The N of the test references (see the module doc), cached in ``path`` for reruns."""
+    from dataclasses import replace
+
+
+    if os.path.isfile(path):
+        with open(path) as fh:
+            return json.load(fh)
+    opts = SolverOptions()
+    N = opts.intervals(prob)
+    checks = []
+    for k in range(cfg.max_doublings + 1):
+        c = convergence_check(prob, replace(opts, N=N), states)
+        checks.append({"N": N, "change_to_2N": c.change, "states": c.states})
+        if c.change <= cfg.ref_rtol or k == cfg.max_doublings:
+            break
+        N *= 2
+    ok = checks[-1]["change_to_2N"] <= cfg.ref_rtol
+    note = (f"J changes by {checks[-1]['change_to_2N']:.1e} to 2N" if ok else
+            f"NOT converged: J changes by {checks[-1]['change_to_2N']:.1e} to 2N > ref_rtol {cfg.ref_rtol:g}")
+    out = {"N": N, "converged": ok, "checks": checks, "note": note}
+    write_text(path, json.dumps(out, indent=1))
+    return out
+
+
+def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
+    """Closed-loop costs of the policy from ``cfg.n_sweep`` fresh states (no references needed):
+    the count above ``cfg.sweep_factor`` x the median cost (blown-up loops included)."""
+    import numpy as np
+    import torch
+
+
+    x0 = prob.sample_x0(cfg.n_sweep, cfg.sweep_seed)
+    ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
+    ecfg = EvalConfig(rtol=cfg.sweep_rtol, atol=cfg.sweep_rtol)
+    J = np.concatenate([closed_loop_costs(prob, ctrl, x0[i:i + 1024], 0.0, config=ecfg)
+                        for i in range(0, len(x0), 1024)])
+    fin = np.isfinite(J)
+    med = float(np.median(J[fin])) if fin.any() else float("inf")
+    flag = ~fin | (J > cfg.sweep_factor * med)
+    worst = np.argsort(-np.where(fin, J, np.inf))[:int(flag.sum())][:MAX_CHECKED]  # the most expensive first
+    return {"n": int(len(J)), "seed": cfg.sweep_seed, "rtol": cfg.sweep_rtol, "median": med,
+            "max_over_median": float(J[fin].max() / med) if fin.any() else float("inf"),
+            "blown_up": int((~fin).sum()), "diverged": int(flag.sum()), "flagged": int(flag.sum()),
+            "flagged_x0": x0[worst].tolist(), "flagged_J": J[worst].tolist()}
+
+
+#: Flagged sweep states whose optima ``fit`` solves to tell an expensive state from a diverging loop.
+MAX_CHECKED = 64
+
+
+def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str, median: float | None = None) -> dict:
+    """Solve the flagged sweep states (the most expensive first, at most MAX_CHECKED) like the
+    test set and return the policy's cost-ratio statistics on them: a loop that merely starts
+    in an expensive corner has a ratio near 1, a diverging one does not.
+
+    With the sweep's ``median`` closed-loop cost, the solved states are also split by their
+    optimum: ``optimum_above`` counts those whose J* itself exceeds ``cfg.sweep_factor`` x the
+    median (no controller can bring them under the threshold: the box is that expensive there);
+    ``policy_above`` the others, the loops the policy alone put above it (``policy_max``: their
+    largest ratio)."""
+    import numpy as np
+    import torch
+
+
+
+    # a rerun after other polish / fine-tuning flags other states: those replace the file's
+    stale = os.path.isfile(path) and not _holds_states(path, x0)
+    generate(prob, x0, path, options=SolverOptions(restarts=cfg.test_restarts, N=N), jobs=cfg.jobs, quiet=True,
+             overwrite=stale)
+    d = read_dataset(path, ok_only=True, fields=["x0", "J"])
+    ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
+    J = closed_loop_costs(prob, ctrl, d["x0"], 0.0, config=EvalConfig())
+    r = J / d["J"]
+    out = {"solved": int(len(r)), "of": int(len(x0)), "mean": float(np.mean(r)) if len(r) else float("nan"),
+           "max": float(np.max(r)) if len(r) else float("nan"), "above_1_1": int(np.sum(r > 1.1))}
+    if median is not None:
+        expensive = d["J"] > cfg.sweep_factor * median  # (solved,) the optimum itself above the threshold
+        by_policy = ~expensive & ~(J <= cfg.sweep_factor * median)  # the loop above it (or blown up), J* not
+        out.update(optimum_above=int(expensive.sum()), policy_above=int(by_policy.sum()),
+                   policy_max=float(np.max(r[by_policy])) if by_policy.any() else None,
+                   optimum_max_over_median=float(np.max(d["J"]) / median) if len(r) else float("nan"))
+    return out
+
+
+def _holds_states(path: str, x0) -> bool:
+    """Whether the dataset ``path`` was requested for exactly the initial states x0 (B, n)."""
+    import numpy as np
+
+
+    try:
+        req = read_dataset(path, fields=["requested_x0"])["requested_x0"]
+    except Exception:  # noqa: BLE001 - unreadable: let generate say what is wrong
+        return True
+    x0 = np.asarray(x0, float)
+    return req.shape == x0.shape and bool(np.array_equal(req, x0))
