@@ -1,35 +1,71 @@
 """oclearn: neural feedback controllers for optimal control problems (torch).
 
-Deployment API::
+Deployment::
 
     from learner import Policy
     pi = Policy.load("ft.pt")
     u = pi(t, x)          # numpy or torch; t (B,), x (B, n) -> u (B, m); or unbatched
 
-The package face: ``Policy``; the functions ``rollout``, ``rollout_cost``, ``pretrain``,
-``direct``, ``finetune``, ``export_policy``, ``adaptive``, ``run_pipeline_demo``, ``resolve_device``;
-the result ``RolloutResult``; the configurations ``NetConfig``, ``SLConfig``, ``DOConfig``,
-``FinetuneConfig``, ``AdaptiveConfig``, ``DemoConfig``.  ``rollout`` and ``adaptive`` share their
-module's name, so they are bound here at import (a later ``import learner.simulation.rollout`` then leaves
-the function in place); the rest is imported lazily, so that ``import learner`` only needs torch
-and numpy.  The modules themselves: ``sys.modules["learner.simulation.rollout"]``, ``learner.training.train``, ...
+Training and evaluation::
+
+    from learner import pretrain, finetune, evaluate, SLConfig, FinetuneConfig
+    pi = pretrain("data.h5", "sl.pt", SLConfig(epochs=200))
+    ft = finetune("sl.pt", "ft.pt", FinetuneConfig(iters=100))
+    evaluate(["sl.pt", "ft.pt"], "test.h5", "report")
+
+The names below are the public API; the subpackages (``model``, ``simulation``, ``training``,
+``evaluation``, ``workflows``, ``rl``; docs/design.md) are private.  ``Policy`` is bound at
+import; the rest on first use (PEP 562), so that ``import learner`` for deployment needs torch,
+numpy and the problem definitions only, not CasADi, h5py or scipy.
 """
-from learner.workflows.adaptive import AdaptiveConfig, adaptive
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
 from learner.model.policy import Policy
-from learner.simulation.rollout import RolloutResult, rollout, rollout_cost
 
-_EAGER = ["Policy", "rollout", "rollout_cost", "RolloutResult", "adaptive", "AdaptiveConfig"]
-_LAZY = {"pretrain": "train", "direct": "train", "finetune": "train",
-         "NetConfig": "config", "SLConfig": "config", "DOConfig": "config", "FinetuneConfig": "config",
-         "DemoConfig": "pipeline", "run_pipeline_demo": "pipeline",
-         "export_policy": "export", "resolve_device": "device"}
+#: public name -> the module that defines it
+_EXPORTS = {
+    "rollout": "learner.simulation.rollout", "rollout_cost": "learner.simulation.rollout",
+    "RolloutResult": "learner.simulation.rollout",
+    "pretrain": "learner.training.train", "direct": "learner.training.train",
+    "finetune": "learner.training.train",
+    "NetConfig": "learner.training.config", "SLConfig": "learner.training.config",
+    "DOConfig": "learner.training.config", "FinetuneConfig": "learner.training.config",
+    "EvalConfig": "learner.evaluation.closed_loop", "simulate": "learner.evaluation.closed_loop",
+    "evaluate_policies": "learner.evaluation.closed_loop",
+    "evaluate_controllers": "learner.evaluation.closed_loop",
+    "adaptive": "learner.workflows.adaptive", "AdaptiveConfig": "learner.workflows.adaptive",
+    "fit": "learner.workflows.fit", "FitConfig": "learner.workflows.fit",
+    "DemoConfig": "learner.workflows.pipeline", "run_pipeline_demo": "learner.workflows.pipeline",
+    "export_policy": "learner.model.export", "resolve_device": "learner.model.device",
+}
+#: public aliases: name -> (module, name there)
+_ALIASES = {"evaluate": ("learner.evaluation.closed_loop", "evaluate_policies")}
+__all__ = ["Policy", *_EXPORTS, *_ALIASES]
 
-__all__ = [*_EAGER, *_LAZY]
+if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on first use
+    from learner.evaluation.closed_loop import EvalConfig, evaluate_controllers, evaluate_policies, simulate
+    from learner.evaluation.closed_loop import evaluate_policies as evaluate
+    from learner.model.device import resolve_device
+    from learner.model.export import export_policy
+    from learner.simulation.rollout import RolloutResult, rollout, rollout_cost
+    from learner.training.config import DOConfig, FinetuneConfig, NetConfig, SLConfig
+    from learner.training.train import direct, finetune, pretrain
+    from learner.workflows.adaptive import AdaptiveConfig, adaptive
+    from learner.workflows.fit import FitConfig, fit
+    from learner.workflows.pipeline import DemoConfig, run_pipeline_demo
 
 
-def __getattr__(name):
-    if name in _LAZY:
-        import importlib
+def __getattr__(name: str):
+    module, attr = _ALIASES.get(name) or (_EXPORTS.get(name), name)
+    if module is None:
+        raise AttributeError(f"module 'learner' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), attr)
+    globals()[name] = value
+    return value
 
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module 'learner' has no attribute {name!r}")
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

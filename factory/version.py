@@ -1,0 +1,2 @@
+"""The version of ocfactory / oclearn: the one place it is written (pyproject.toml reads it)."""
+__version__ = "0.2.0"
