@@ -23,14 +23,16 @@ better controller.
 Entry points, from the inside out: :func:`simulate` (one batch, one start time),
 :func:`closed_loop_costs` (mixed start times), :func:`evaluate_controllers` (cost ratios of
 several controllers at several noise levels) and :func:`evaluate_policies` (the ``oclearn
-evaluate`` job: files in, report out).
+evaluate`` job: files in, report out).  Policy files other than oclearn checkpoints (a PPO model
+``.zip``) are read by loaders the caller passes by file suffix: this module never imports
+:mod:`learner.rl`, which builds on it.
 """
 from __future__ import annotations
 
 import math
 import os
 from dataclasses import asdict, dataclass
-from typing import Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 from factory.solver.compiled import compiled
@@ -109,7 +111,7 @@ class EvalConfig:
         return self
 
 
-def _saturates(controller, problem) -> bool:
+def saturates(controller, problem) -> bool:
     """Whether ``controller`` applies ``problem``'s control bounds itself: a true ``saturates``
     attribute and a ``problem`` with the same key (bounds included)."""
     own = getattr(controller, "problem", None)
@@ -131,9 +133,8 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
 
     All states of the batch share t0 (a scalar); use :func:`closed_loop_costs` for mixed t0.
     ``on_time(t)`` is called as the integration advances (for progress reports).  Torch runs on
-    one intra-op thread meanwhile (restored after): the controller's batches are small, and on a
-    loaded 2-core machine two threads made ``oclearn evaluate`` 5x slower (178 s against 36 s
-    for the spring chain's 300 test states).
+    one intra-op thread meanwhile (restored after): the controller's batches are small, and
+    thread start-up and synchronisation would dominate each call.
     """
     import torch
 
@@ -145,81 +146,115 @@ def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, 
         torch.set_num_threads(threads)
 
 
-def _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time) -> ClosedLoop:
+class _LoopRhs:
+    """Right-hand side of a batch of B closed loops on the stacked state y (B * (n + 1),): each
+    row x (n,) and its running cost.  A row that blows up (non-finite or beyond ``blowup``) is
+    frozen (zero derivative, ``blown`` set); ``on_time(t)`` hears of every 1% of [t0, T]."""
+
+    def __init__(self, problem, controller, B: int, n: int, t0: float, blowup: float,
+                 on_time: Callable[[float], None] | None):
+        self.controller, self.B, self.n, self.blowup = controller, B, n, blowup
+        self.t0, self.T, self.on_time, self.reported = t0, problem.T, on_time, -math.inf
+        self.blown = np.zeros(B, bool)
+        self.fL = _batched_dynamics(problem, B)
+        self.sat = (lambda u: u) if saturates(controller, problem) else problem.saturate  # the bounds, once per call
+
+    def with_noise(self, noise: np.ndarray | None) -> Callable[[float, np.ndarray], np.ndarray]:
+        """rhs(t, y) -> y' with the controller seeing x + noise (noise (B, n) or None)."""
+        return lambda t, y: self(t, y, noise)
+
+    def __call__(self, t: float, y: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        if self.on_time is not None and t - self.reported >= 0.01 * (self.T - self.t0):
+            self.reported = t
+            self.on_time(t)
+        Y = y.reshape(self.B, self.n + 1)
+        x = Y[:, :self.n]
+        bad = ~np.all(np.isfinite(x), axis=1) | (np.abs(x).max(axis=1) > self.blowup)
+        self.blown[bad] = True
+        xs = np.where(self.blown[:, None], 0.0, x)
+        u = self.sat(np.asarray(self.controller(t, xs + noise if noise is not None else xs), float))
+        out = np.array(self.fL(xs.T, u.T)).T  # (B, n + 1): f and L
+        out[self.blown] = 0.0
+        out[~np.isfinite(out)] = 0.0
+        return out.ravel()
+
+
+def _rk4_step(rhs: Callable[[float, np.ndarray], np.ndarray], t: float, y: np.ndarray, h: float) -> np.ndarray:
+    """One classical RK4 step of size h [s] from (t, y)."""
+    k1 = rhs(t, y)
+    k2 = rhs(t + h / 2, y + h / 2 * k1)
+    k3 = rhs(t + h / 2, y + h / 2 * k2)
+    k4 = rhs(t + h, y + h * k3)
+    return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _integrate_held_noise(loop: _LoopRhs, y: np.ndarray, t0: float, sigma: float, cfg: EvalConfig,
+                          t_eval: np.ndarray | None) -> tuple[np.ndarray, list | None]:
+    """Zero-order-held noise: classical RK4 with ``noise_substeps`` steps per hold interval (the
+    right-hand side is smooth inside each interval; adaptive restarts would dominate).  Returns
+    the final y and, with ``t_eval``, [the states (K, B, n) at the grid values nearest before]."""
+    B, n, T = loop.B, loop.n, loop.T
+    Xs = [] if t_eval is not None else None
+    rng = np.random.default_rng(cfg.seed)
+    edges = np.append(np.arange(t0, T, 1.0 / cfg.noise_rate), T)
+    for a, b in zip(edges[:-1], edges[1:]):
+        rhs = loop.with_noise(rng.uniform(-sigma, sigma, size=(B, n)))
+        hs = (b - a) / cfg.noise_substeps
+        for i in range(cfg.noise_substeps):
+            t = a + i * hs
+            if Xs is not None:
+                for te in t_eval[(t_eval >= t) & (t_eval < t + hs)]:
+                    Xs.append(y.reshape(B, n + 1)[:, :n].copy())  # nearest grid value (hs << spacing)
+            y = _rk4_step(rhs, t, y, hs)
+    if Xs is not None and len(Xs) < len(t_eval):
+        Xs.append(y.reshape(B, n + 1)[:, :n].copy())
+    return y, ([np.stack(Xs, axis=0)] if Xs else Xs)
+
+
+def _integrate_pieces(loop: _LoopRhs, y: np.ndarray, t0: float, breakpoints, cfg: EvalConfig,
+                      t_eval: np.ndarray | None) -> tuple[np.ndarray, list | None]:
+    """Without noise: one DOP853 integration per piece between the controller's breakpoints
+    (times where u(t, x) has a kink in t, e.g. the LQR head's gain knots: a high-order step
+    across a kink would be rejected down to the tolerance, a restart at it costs a few function
+    calls).  Returns the final y and, with ``t_eval``, the states per piece [(K_j, B, n)] ([] if an
+    integration failed: every loop then counts as blown up)."""
     from scipy.integrate import solve_ivp
 
+    B, n = loop.B, loop.n
+    Xs = [] if t_eval is not None else None
+    edges = _pieces(t0, loop.T, breakpoints)
+    rhs = loop.with_noise(None)
+    for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        last = j == len(edges) - 2
+        te = None if t_eval is None else t_eval[(t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))]
+        dense = te is not None and len(te) > 0
+        r = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=cfg.rtol, atol=cfg.atol, dense_output=dense)
+        if not r.success:  # should not happen with frozen blow-ups
+            loop.blown[:] = True
+            break
+        if dense:  # the DOP853 interpolant, as solve_ivp's own t_eval
+            Xs.append(r.sol(te).T.reshape(len(te), B, n + 1)[:, :, :n])
+        y = r.y[:, -1]
+    if Xs is not None and sum(len(a) for a in Xs) < len(t_eval):
+        Xs = []  # a failed integration: no states (J is inf)
+    return y, Xs
+
+
+def _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time) -> ClosedLoop:
+    """:func:`simulate` on any number of torch threads."""
     cfg = config or EvalConfig()
     x0 = np.atleast_2d(np.asarray(x0, float))
     B, n = x0.shape
     t0 = float(t0)
-    T = problem.T
-    blown = np.zeros(B, bool)
-    fL = _batched_dynamics(problem, B)
-    reported = [-math.inf]
-    sat = (lambda u: u) if _saturates(controller, problem) else problem.saturate  # the bounds, once per call
-
-    def rhs_factory(noise):
-        def rhs(t, y):
-            if on_time is not None and t - reported[0] >= 0.01 * (T - t0):
-                reported[0] = t
-                on_time(t)
-            Y = y.reshape(B, n + 1)
-            x = Y[:, :n]
-            bad = ~np.all(np.isfinite(x), axis=1) | (np.abs(x).max(axis=1) > cfg.blowup)
-            blown[bad] = True
-            xs = np.where(blown[:, None], 0.0, x)
-            u = sat(np.asarray(controller(t, xs + noise if noise is not None else xs), float))
-            out = np.array(fL(xs.T, u.T)).T  # (B, n + 1): f and L
-            out[blown] = 0.0
-            out[~np.isfinite(out)] = 0.0
-            return out.ravel()
-        return rhs
-
+    loop = _LoopRhs(problem, controller, B, n, t0, cfg.blowup, on_time)
     y = np.concatenate([x0, np.zeros((B, 1))], axis=1).ravel()
-    Xs = [] if t_eval is not None else None
     if sigma > 0:
-        # zero-order-held noise: classical RK4 with `noise_substeps` steps per hold interval (the
-        # right-hand side is smooth inside each interval; adaptive restarts would dominate)
-        rng = np.random.default_rng(cfg.seed)
-        edges = np.append(np.arange(t0, T, 1.0 / cfg.noise_rate), T)
-        for a, b in zip(edges[:-1], edges[1:]):
-            rhs = rhs_factory(rng.uniform(-sigma, sigma, size=(B, n)))
-            hs = (b - a) / cfg.noise_substeps
-            for i in range(cfg.noise_substeps):
-                t = a + i * hs
-                if Xs is not None:
-                    for te in t_eval[(t_eval >= t) & (t_eval < t + hs)]:
-                        Xs.append(y.reshape(B, n + 1)[:, :n].copy())  # nearest grid value (hs << spacing)
-                k1 = rhs(t, y)
-                k2 = rhs(t + hs / 2, y + hs / 2 * k1)
-                k3 = rhs(t + hs / 2, y + hs / 2 * k2)
-                k4 = rhs(t + hs, y + hs * k3)
-                y = y + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        if Xs is not None and len(Xs) < len(t_eval):
-            Xs.append(y.reshape(B, n + 1)[:, :n].copy())
-        Xs = [np.stack(Xs, axis=0)] if Xs else Xs
+        y, Xs = _integrate_held_noise(loop, y, t0, sigma, cfg, t_eval)
     else:
-        # one integration per piece between the controller's breakpoints (times where u(t, x) has
-        # a kink in t, e.g. the LQR head's gain knots): a high-order step across a kink would be
-        # rejected down to the tolerance, a restart at it costs a few function calls
-        edges = _pieces(t0, T, getattr(controller, "breakpoints", None))
-        rhs = rhs_factory(None)
-        for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
-            last = j == len(edges) - 2
-            te = None if t_eval is None else t_eval[(t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))]
-            dense = te is not None and len(te) > 0
-            r = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=cfg.rtol, atol=cfg.atol, dense_output=dense)
-            if not r.success:  # should not happen with frozen blow-ups
-                blown[:] = True
-                break
-            if dense:  # the DOP853 interpolant, as solve_ivp's own t_eval
-                Xs.append(r.sol(te).T.reshape(len(te), B, n + 1)[:, :, :n])
-            y = r.y[:, -1]
-        if Xs is not None and sum(len(a) for a in Xs) < len(t_eval):
-            Xs = []  # a failed integration: no states (J is inf)
+        y, Xs = _integrate_pieces(loop, y, t0, getattr(controller, "breakpoints", None), cfg, t_eval)
     Y = y.reshape(B, n + 1)
     J = Y[:, n] + problem.M(Y[:, :n])
-    J = np.where(blown | ~np.isfinite(J), np.inf, J)
+    J = np.where(loop.blown | ~np.isfinite(J), np.inf, J)
     X = None
     if Xs is not None:
         X = np.concatenate(Xs, axis=0).transpose(1, 0, 2) if Xs else np.zeros((B, 0, n))
@@ -355,15 +390,6 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
     return {"results": results, "config": asdict(cfg)}
 
 
-def _ppo_controller(path: str, problem):
-    """The controller of a PPO model file (needs the ``rl`` extra); ValueError for another problem."""
-    try:
-        from learner.rl.ppo import PPOController
-    except ImportError:
-        raise ValueError(f"{path}: PPO models need the rl extra (pip install -e .[rl])") from None
-    return PPOController(path, problem)
-
-
 def widened_box(problem, reach_box: float) -> tuple[np.ndarray, np.ndarray, float]:
     """(mid (n,), far (n,), blowup): the initial-state box's centre, its half-widths widened by
     ``reach_box`` half-widths per side (a zero width counts as 1), and a freezing threshold for
@@ -381,7 +407,7 @@ def policy_controller(policy):
 
     pi = policy.to(torch.float64).eval()
     with torch.no_grad():
-        u = pi.fused()  # the folded network (same u to round-off; 1.3-1.6x faster per call)
+        u = pi.fused()  # the folded network (the same u to round-off, fewer operations per call)
 
     def c(t, x):
         with torch.no_grad():
@@ -413,19 +439,41 @@ def policy_labels(policies: Sequence[str], labels: Sequence[str] | None = None) 
     return names
 
 
-def evaluate_policies(policies: Sequence[str], data: str | None, out: str, config: EvalConfig | None = None, *,
-                      labels: Sequence[str] | None = None, initial_states: str | None = None,
-                      reference_costs: str | None = None, problem=None,
-                      echo: Callable[[str], None] | None = print, command: str | None = None) -> dict:
-    """The ``oclearn evaluate`` job: check everything, load policies and references, evaluate,
-    write the report into the folder ``out`` (see :func:`learner.evaluation.report.write_report`).
-
-    Every input is checked before any closed loop runs; nothing is written unless the whole
-    evaluation finishes. Returns :func:`evaluate_controllers`' dict plus "paths" of the files.
-    """
+# loader(path, problem) -> controller: reads a policy file that is not an oclearn checkpoint
+Loader = Callable[[str, Any], Callable]
 
 
-    cfg = (config or EvalConfig()).validate()
+def load_policy_file(path: str, problem) -> Callable:
+    """The controller of an oclearn policy checkpoint (:func:`policy_controller`, float64);
+    ValueError if it was trained for another problem."""
+    import torch
+
+    pi = Policy.load(path, dtype=torch.float64)
+    check_problem(pi.problem_desc, problem)
+    return policy_controller(pi)
+
+
+# file suffix -> why a loader is needed; files of these kinds are evaluated only through a loader
+# that the caller passes (the evaluation never imports learner.rl, which depends on it)
+NEEDS_LOADER = {".zip": "PPO models (.zip) need the rl extra and a loader: install it (pip install -e .[rl]) "
+                        "and pass loaders={'.zip': learner.rl.ppo.PPOController}"}
+
+
+def policy_loader(path: str, loaders: dict[str, Loader] | None = None) -> Loader | None:
+    """The loader of the policy file ``path`` by its suffix: the one ``loaders`` maps it to, else
+    None for an oclearn checkpoint (``.pt``, and any suffix not in :data:`NEEDS_LOADER`: the file
+    is read as a checkpoint); ValueError for a suffix that needs a loader none was given for."""
+    suffix = os.path.splitext(str(path))[1]
+    if loaders and suffix in loaders:
+        return loaders[suffix]
+    if suffix in NEEDS_LOADER:
+        raise ValueError(f"{path}: {NEEDS_LOADER[suffix]}")
+    return None
+
+
+def _check_job(cfg: EvalConfig, out: str, policies: Sequence[str], labels: Sequence[str] | None, data: str | None,
+               initial_states: str | None, reference_costs: str | None) -> list[str]:
+    """ValueError for inconsistent inputs of :func:`evaluate_policies`; returns the policies' labels."""
     check_output_dir(out, "report folder")
     names = policy_labels(policies, labels)
     clash = set(names) & set(cfg.baselines)
@@ -438,21 +486,27 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     for p in policies:
         if not os.path.isfile(p):
             raise ValueError(f"policy file not found: {p}")
-    ref = load_reference(data or initial_states, reference_costs)
-    import torch
+    return names
 
-    # .zip: a PPO model (learner.rl.ppo), evaluated through its controller; else an oclearn policy
-    loaded = [None if str(p).endswith(".zip") else Policy.load(p, dtype=torch.float64) for p in policies]
-    if problem is None:
-        if ref.description is not None:
-            problem = from_description(ref.description)
-        elif any(pi is not None for pi in loaded):
-            problem = next(pi for pi in loaded if pi is not None).make_problem()
-        else:
-            raise ValueError("cannot tell the problem: give a policy or an ocfactory data file")
-    elif isinstance(problem, str):
-        problem = get_problem(problem)
-    x0, t0, J_ref = ref.x0, ref.t0, ref.J
+
+def _job_problem(problem, ref: References, loaded: Sequence[Policy | Loader]):
+    """The problem of the evaluation: ``problem`` (a Problem or a name), else the data file's,
+    else the first oclearn checkpoint's; ValueError if none tells."""
+    if isinstance(problem, str):
+        return get_problem(problem)
+    if problem is not None:
+        return problem
+    if ref.description is not None:
+        return from_description(ref.description)
+    pi = next((pi for pi in loaded if isinstance(pi, Policy)), None)
+    if pi is None:
+        raise ValueError("cannot tell the problem: give a policy or an ocfactory data file")
+    return pi.make_problem()
+
+
+def _check_references(ref: References, problem) -> None:
+    """ValueError unless the reference states fit ``problem`` and can start a closed loop."""
+    x0, t0 = ref.x0, ref.t0
     if x0.ndim != 2 or x0.shape[1] != problem.n:
         raise ValueError(f"initial states have {x0.shape[-1]} components but problem {problem.name} has n={problem.n}")
     if len(x0) == 0:
@@ -461,30 +515,69 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
         raise ValueError("initial states contain NaN or inf")
     if np.any(t0 >= problem.T):
         raise ValueError(f"start times must be < T = {problem.T:g}")
+
+
+def _job_controllers(names: Sequence[str], policies: Sequence[str], loaded: Sequence[Policy | Loader], problem,
+                     baselines: Sequence[str], t0: np.ndarray) -> dict:
+    """label -> controller: the policies (checkpoints checked against ``problem``, other files
+    through their loaders), then the baselines (the LQR from the earliest start time)."""
     controllers = {}
     for name, path, pi in zip(names, policies, loaded):
-        if pi is None:
-            controllers[name] = _ppo_controller(path, problem)
-            continue
-        check_problem(pi.problem_desc, problem)
-        controllers[name] = policy_controller(pi)
-    for b in cfg.baselines:
+        if isinstance(pi, Policy):
+            check_problem(pi.problem_desc, problem)
+            controllers[name] = policy_controller(pi)
+        else:
+            controllers[name] = pi(path, problem)
+    for b in baselines:
         controllers[b] = ZeroController(problem) if b == "zero" else LQRController(problem, t0=float(np.min(t0)))
     if not controllers:
         raise ValueError("nothing to evaluate: give --policy or --baselines")
+    return controllers
+
+
+def _trajectories(problem, controllers: dict, x0: np.ndarray, t0: np.ndarray, cfg: EvalConfig) -> dict | None:
+    """Noise-free closed-loop states on 101 times of [t0, T] from the first ``cfg.n_plot`` states
+    (for the report's plot), or None when there are none or their start times differ."""
+    sel = np.arange(min(cfg.n_plot, len(x0)))
+    if not len(sel) or not np.all(t0[sel] == t0[0]):
+        return None
+    tt = np.linspace(float(t0[0]), problem.T, 101)
+    curves = {name: simulate(problem, c, x0[sel], float(t0[0]), 0.0, cfg, t_eval=tt).X
+              for name, c in controllers.items()}
+    return {"problem": problem, "t": tt, "curves": curves}
+
+
+def evaluate_policies(policies: Sequence[str], data: str | None, out: str, config: EvalConfig | None = None, *,
+                      labels: Sequence[str] | None = None, initial_states: str | None = None,
+                      reference_costs: str | None = None, problem=None,
+                      echo: Callable[[str], None] | None = print, command: str | None = None,
+                      loaders: dict[str, Loader] | None = None) -> dict:
+    """The ``oclearn evaluate`` job: check everything, load policies and references, evaluate,
+    write the report into the folder ``out`` (see :func:`learner.evaluation.report.write_report`).
+
+    ``loaders``: file suffix -> ``loader(path, problem) -> controller`` for policy files that are
+    not oclearn checkpoints (:func:`policy_loader`), e.g. ``{".zip": PPOController}``.  Every input
+    is checked before any closed loop runs; nothing is written unless the whole evaluation
+    finishes. Returns :func:`evaluate_controllers`' dict plus "paths" of the files.
+    """
+    import torch
+
+    cfg = (config or EvalConfig()).validate()
+    names = _check_job(cfg, out, policies, labels, data, initial_states, reference_costs)
+    kinds = [policy_loader(p, loaders) for p in policies]
+    ref = load_reference(data or initial_states, reference_costs)
+    loaded = [Policy.load(p, dtype=torch.float64) if k is None else k for p, k in zip(policies, kinds)]
+    problem = _job_problem(problem, ref, loaded)
+    _check_references(ref, problem)
+    x0, t0, J_ref = ref.x0, ref.t0, ref.J
+    controllers = _job_controllers(names, policies, loaded, problem, cfg.baselines, t0)
     if echo:
         echo(f"evaluating {len(controllers)} controllers at {len(cfg.noises)} noise levels on {len(x0)} states of "
              f"{problem.name} ({ref.dropped} unconverged references dropped)")
     try:
         with handled():  # Ctrl-C and SIGTERM
             ev = evaluate_controllers(problem, controllers, x0, t0, J_ref, cfg, defect=ref.defect, echo=echo)
-            sel = np.arange(min(cfg.n_plot, len(x0)))
-            traj = None
-            if len(sel) and np.all(t0[sel] == t0[0]):
-                tt = np.linspace(float(t0[0]), problem.T, 101)
-                curves = {name: simulate(problem, c, x0[sel], float(t0[0]), 0.0, cfg, t_eval=tt).X
-                          for name, c in controllers.items()}
-                traj = {"problem": problem, "t": tt, "curves": curves}
+            traj = _trajectories(problem, controllers, x0, t0, cfg)
     except KeyboardInterrupt:
         raise KeyboardInterrupt("interrupted; no report written: rerun the same command to evaluate again") from None
     meta = {"problem": problem.name, "problem_params": problem.params(), "data": data or initial_states,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 from factory.solver.collocation import node_times
-from learner.evaluation.closed_loop import EvalConfig, _saturates, policy_controller, simulate, widened_box
+from learner.evaluation.closed_loop import EvalConfig, policy_controller, saturates, simulate, widened_box
 
 __all__ = ["PolicyGuesses"]
 
@@ -42,7 +42,7 @@ class PolicyGuesses:
 
 
         ctrl = policy_controller(self.policy)
-        sat = (lambda u: u) if _saturates(ctrl, problem) else problem.saturate
+        sat = (lambda u: u) if saturates(ctrl, problem) else problem.saturate
         x0s, t0s = np.atleast_2d(np.asarray(x0s, float)), np.asarray(t0s, float).reshape(-1)
         out: list = [None] * len(x0s)
         cfg = EvalConfig(rtol=self.rtol, atol=self.rtol, blowup=widened_box(problem, self.reach_box)[2])
