@@ -85,9 +85,8 @@ def closed_loop_rhs(problem, policy) -> Callable:
 # torch.compile-d steps and right-hand sides by (kind, problem key, method, network shape, ...)
 _COMPILED: dict = {}
 # the batch size from which rollout(compile=None) compiles (float32 CPU training rollouts of a
-# Policy): at batch 2048 the compiled step is ~2x faster per fine-tuning iteration, so its
-# one-off compilation (a minute or two on a 2-core CPU) pays for itself within ~100 iterations;
-# see benchmarks/results/rollout_speed.md
+# Policy): from there on the compiled step's saving per iteration repays its one-off compilation
+# within a fine-tuning run (benchmarks/results/rollout_speed.md)
 AUTO_COMPILE_MIN_BATCH = 512
 _WARNED: list[str] = []
 # torch.compile's backend for the compiled steps ("aot_eager" traces and differentiates the same
@@ -401,6 +400,51 @@ def _compiled_trial(tab: Tableau, meth: str, policy, problem, x0: torch.Tensor, 
     return trial, rhs
 
 
+def _check_rollout(problem, x0: torch.Tensor, t0: float, T: float, tab: Tableau, method: str,
+                   step_size: float | None, n_steps: int | None, norm: str) -> bool:
+    """ValueError for arguments :func:`rollout` cannot integrate with; returns whether the step is fixed."""
+    if not T > t0:
+        raise ValueError(f"need T > t0, got t0={t0}, T={T}")
+    if x0.dim() != 2 or x0.shape[1] != problem.n:
+        raise ValueError(f"x0 must be (B, {problem.n}), got {tuple(x0.shape)}")
+    fixed = step_size is not None or n_steps is not None
+    if not fixed and tab.e is None:
+        raise ValueError(f"method {method!r} has no error estimate: give step_size or n_steps")
+    if step_size is not None and not (math.isfinite(float(step_size)) and float(step_size) > 0):
+        raise ValueError(f"step_size must be a finite number > 0, got {step_size}")
+    if n_steps is not None and int(n_steps) < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    if norm not in NORMS:
+        raise ValueError(f"unknown norm {norm!r} (choose {', '.join(NORMS)})")
+    return fixed
+
+
+def _use_compile(compile: bool | None, policy, problem, x0: torch.Tensor) -> bool:
+    """``rollout``'s ``compile`` resolved: None -> :func:`auto_compile`; True for the LQR-residual
+    head without component functions falls back to eager steps, for anything else that cannot
+    compile it is a ValueError."""
+    if compile is None:
+        return auto_compile(policy, problem, x0)
+    if compile and not compiled_available(policy, problem):
+        if getattr(policy, "head", "plain") != "plain":
+            return False  # the LQR-residual head: eager steps
+        raise ValueError("compile=True needs a learner.Policy and a problem with component functions _f, _L")
+    return bool(compile)
+
+
+def _result(problem, path: _Path, n: int, return_traj: bool) -> RolloutResult:
+    """The costs of a driver's path; RolloutError if they are not finite."""
+    xT = path.y[:, :n]
+    running = path.y[:, n]
+    terminal = problem.M(xT)
+    res = RolloutResult(J=running + terminal, running=running, terminal=terminal, xT=xT, steps=path.steps,
+                        rejected=path.rejected, nfe=path.nfe, t=path.t,
+                        x=torch.stack(path.x) if return_traj else None)
+    if not bool(torch.isfinite(res.J.detach()).all()):
+        raise RolloutError("non-finite cost (the closed loop diverged)")
+    return res
+
+
 def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None = None,
             method: str = "rk23", rtol: float = 1e-5, atol: float = 1e-5, step_size: float | None = None,
             n_steps: int | None = None, h0: float | None = None, noise: float | Sequence[float] = 0.0,
@@ -429,11 +473,10 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
             stage combinations, and the error estimate) as one ``torch.compile``-d graph, the
             step-size control staying in Python (needs a Policy and a problem with component
             functions; compiles once per problem / method / tolerance / network shape / batch
-            size, about a minute on a 2-core CPU, printed at verbosity 2).  None (default):
-            on for float32 CPU training rollouts (gradients on) of batch >=
-            :data:`AUTO_COMPILE_MIN_BATCH`, off otherwise.  Without a working compiler (no C++
-            compiler, an unsupported Python) a warning is given once and the rollout runs
-            eagerly.  See benchmarks/results/rollout_speed.md.
+            size, its time printed at verbosity 2).  None (default): on for float32 CPU
+            training rollouts (gradients on) of batch >= :data:`AUTO_COMPILE_MIN_BATCH`, off
+            otherwise.  Without a working compiler (no C++ compiler, an unsupported Python) a
+            warning is given once and the rollout runs eagerly.
 
     Returns:
         :class:`RolloutResult` with J = running + M(x(T)) differentiable w.r.t. the policy's
@@ -441,54 +484,26 @@ def rollout(policy, problem, x0: torch.Tensor, t0: float = 0.0, T: float | None 
     """
     meth = method_name(method)
     tab = TABLEAUS[meth]
-    T = float(problem.T if T is None else T)
-    t0 = float(t0)
-    if not T > t0:
-        raise ValueError(f"need T > t0, got t0={t0}, T={T}")
-    if x0.dim() != 2 or x0.shape[1] != problem.n:
-        raise ValueError(f"x0 must be (B, {problem.n}), got {tuple(x0.shape)}")
-    fixed = step_size is not None or n_steps is not None
-    if not fixed and tab.e is None:
-        raise ValueError(f"method {method!r} has no error estimate: give step_size or n_steps")
-    if step_size is not None and not (math.isfinite(float(step_size)) and float(step_size) > 0):
-        raise ValueError(f"step_size must be a finite number > 0, got {step_size}")
-    if n_steps is not None and int(n_steps) < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    T, t0 = float(problem.T if T is None else T), float(t0)
+    fixed = _check_rollout(problem, x0, t0, T, tab, method, step_size, n_steps, norm)
     B, n = x0.shape
     rhs = closed_loop_rhs(problem, policy)
     noise_src = _Noise(noise, generator, x0)
-    if norm not in NORMS:
-        raise ValueError(f"unknown norm {norm!r} (choose {', '.join(NORMS)})")
-    if compile is None:
-        compile = auto_compile(policy, problem, x0)
-    elif compile and not compiled_available(policy, problem):
-        if getattr(policy, "head", "plain") != "plain":
-            compile = False  # the LQR-residual head: eager steps
-        else:
-            raise ValueError("compile=True needs a learner.Policy and a problem with component functions _f, _L")
-    if compile:
+    compiled = _use_compile(compile, policy, problem, x0)
+    if compiled:
         step, step_rhs = _compiled_trial(tab, meth, policy, problem, x0, not fixed, rtol, atol, norm)
     else:
         step, step_rhs = _eager_trial(tab, rhs, not fixed, rtol, atol, norm), rhs
     y = torch.cat([x0, x0.new_zeros(B, 1)], dim=1)
-    if compile and torch.is_grad_enabled() and not y.requires_grad:
+    if compiled and torch.is_grad_enabled() and not y.requires_grad:
         y.requires_grad_(True)  # as every later step's y: one compiled graph, not a second for the first step
     if fixed:
-        if n_steps is None:
-            n_steps = max(1, math.ceil((T - t0) / float(step_size) - 1e-9))
+        n_steps = max(1, math.ceil((T - t0) / float(step_size) - 1e-9)) if n_steps is None else n_steps
         path = integrate_fixed(step, step_rhs, tab, t0, T, y, noise_src, int(n_steps), n, return_traj)
     else:
         path = integrate_adaptive(step, step_rhs, tab, t0, T, y, noise_src, n, return_traj, rtol, atol, norm, h0,
                                   max_steps, StepControl(safety, ifactor, dfactor), first_rhs=rhs)
-    xT = path.y[:, :n]
-    running = path.y[:, n]
-    terminal = problem.M(xT)
-    res = RolloutResult(J=running + terminal, running=running, terminal=terminal, xT=xT, steps=path.steps,
-                        rejected=path.rejected, nfe=path.nfe, t=path.t,
-                        x=torch.stack(path.x) if return_traj else None)
-    if not bool(torch.isfinite(res.J.detach()).all()):
-        raise RolloutError("non-finite cost (the closed loop diverged)")
-    return res
+    return _result(problem, path, n, return_traj)
 
 
 def rollout_cost(policy, problem, x0, method: str | None = None, rtol: float = 1e-7, atol: float = 1e-7,
