@@ -114,10 +114,9 @@ def gain_table(problem, tol: float = 1e-4, start: int = 17, max_points: int = 40
     quadratic approximation of L and M at the target, as :func:`linearise`).  The knots start
     uniform (``start`` of them) and every interval whose midpoint is off the interpolant by more
     than ``tol`` x max |K| is halved, until none is or there are ``max_points`` knots: the gain
-    of a large terminal weight has a boundary layer before T (the cart-pole's is thousands of
-    times shorter than T).  The cubic's error falls like the fourth power of the spacing
-    against the second for linear interpolation: the spring chain's table (n = 8) needs 61
-    knots at tol 1e-4 against 464 for linear interpolation.  ``slopes=False``: the table for
+    of a large terminal weight has a boundary layer before T, much shorter than T.  The cubic's
+    error falls like the fourth power of the spacing against the second for linear
+    interpolation, so it needs far fewer knots at the same ``tol``.  ``slopes=False``: the table for
     linear interpolation instead (dK None; the form of checkpoints written before, kept for
     comparisons).  Used by :class:`learner.model.policy.Policy`'s ``"lqr-residual"`` head."""
     if not (int(start) >= 2 and int(max_points) >= int(start)):

@@ -32,9 +32,7 @@ value u_d at u_d, so both identities stay exact at x* but the law is the LQR onl
 bounds are inactive.  Cost: the anchor o(t, x*), J_o(t, x*) is one network row with min(m, n)
 tangents per distinct t: in rollouts, where the whole batch shares t, once per call (the fused
 closure: x* rides along as an extra row, plus a fixed number of small ops for its tangents;
-1.56x a plain policy call and 1.23x a fixed-step RK4 rollout, forward + backward, on the small
-quadrotor at batch 512 on a loaded 2-core machine,
-benchmarks/results/sobolev_cost.md; a cost per call, not per state); in
+a cost per call, not per state: benchmarks/results/sobolev_cost.md); in
 supervised training once per distinct sample time (``torch.unique``: the factory's samples lie
 on a common time grid), plus an (m, n) matrix-vector product and a gather per sample.  The
 rollouts' ``compile=True`` path (folded parameters and the head's constants in one compiled RK
@@ -108,6 +106,16 @@ def check_net(width: int, depth: int, activation: str) -> None:
         raise ValueError("width and depth must be >= 1")
 
 
+def _mlp(d_in: int, width: int, depth: int, activation: str, d_out: int) -> nn.Sequential:
+    """``depth`` hidden layers of ``width`` units of ``activation`` and a linear output layer."""
+    layers: list[nn.Module] = []
+    for _ in range(depth):
+        layers += [nn.Linear(d_in, width), ACTIVATIONS[activation]()]
+        d_in = width
+    layers.append(nn.Linear(d_in, d_out))
+    return nn.Sequential(*layers)
+
+
 class Policy(nn.Module):
     """Feedback controller ``u = pi(t, x)``.
 
@@ -142,6 +150,20 @@ class Policy(nn.Module):
         self.n, self.m, self.T = int(n), int(m), float(T)
         self.width, self.depth, self.activation = int(width), int(depth), activation
         self.problem_desc = problem
+        self._init_scaling(x_lb, x_ub, u_d, u_scale)
+        self._init_bounds(u_lb, u_ub, squash)
+        self.net = _mlp(self.n + 1, self.width, self.depth, activation, self.m)
+        self.history: dict[str, Any] = {}
+        if head not in HEADS:
+            raise ValueError(f"unknown head {head!r} (choose {', '.join(HEADS)})")
+        self.head = head
+        if head == "lqr-residual":
+            self._init_lqr_head(problem, x_target, lqr_times, lqr_gain, lqr_dgain)
+
+    def _init_scaling(self, x_lb, x_ub, u_d, u_scale) -> None:
+        """Buffers of the input and output scalings: x_lb, x_ub (n,) (zero widths widened,
+        :func:`safe_range`), u_d (m,) and u_scale (m,) (non-finite or tiny scales set to 1)."""
+        n, m = self.n, self.m
         lb, ub = safe_range(_vec(x_lb, n, "x_lb").numpy(), _vec(x_ub, n, "x_ub").numpy())
         u_scale = np.asarray(_vec(u_scale, m, "u_scale"))
         u_scale = np.where(np.isfinite(u_scale) & (u_scale > 1e-12), u_scale, 1.0)
@@ -149,65 +171,61 @@ class Policy(nn.Module):
         self.register_buffer("x_ub", torch.as_tensor(ub, dtype=torch.float32))
         self.register_buffer("u_d", _vec(np.zeros(m) if u_d is None else u_d, m, "u_d").float())
         self.register_buffer("u_scale", torch.as_tensor(u_scale, dtype=torch.float32))
+
+    def _init_bounds(self, u_lb, u_ub, squash: str) -> None:
+        """The squash mode and, if a bound is finite, the buffers u_lb, u_ub (m,) (else None);
+        ValueError for bounds the mode cannot squash into."""
+        m = self.m
         if squash not in SQUASH_MODES:
             raise ValueError(f"unknown squash {squash!r} (choose {', '.join(SQUASH_MODES)})")
         self.squash = squash
         ulb = torch.full((m,), -math.inf) if u_lb is None else _vec(u_lb, m, "u_lb").float()
         uub = torch.full((m,), math.inf) if u_ub is None else _vec(u_ub, m, "u_ub").float()
         self.bounded = bool(torch.isfinite(ulb).any() or torch.isfinite(uub).any())
-        if self.bounded:
-            if not bool(torch.all(uub > ulb)):
-                raise ValueError("control bounds need u_ub > u_lb")
-            if squash == "mid" and not bool(torch.isfinite(ulb).all() and torch.isfinite(uub).all()):
-                raise ValueError("squash 'mid' needs two finite bounds per control")
-            if squash == "ud" and not bool(torch.all((self.u_d >= ulb) & (self.u_d <= uub))):
-                raise ValueError("u_d lies outside the control bounds")
-            self.register_buffer("u_lb", ulb)
-            self.register_buffer("u_ub", uub)
-        else:
+        if not self.bounded:
             self.u_lb = self.u_ub = None
-        layers: list[nn.Module] = []
-        d_in = n + 1
-        for _ in range(self.depth):
-            layers += [nn.Linear(d_in, self.width), ACTIVATIONS[activation]()]
-            d_in = self.width
-        layers.append(nn.Linear(d_in, m))
-        self.net = nn.Sequential(*layers)
-        self.history: dict[str, Any] = {}
-        if head not in HEADS:
-            raise ValueError(f"unknown head {head!r} (choose {', '.join(HEADS)})")
-        self.head = head
-        if head == "lqr-residual":
-            if self.bounded and squash != "ud":
-                raise ValueError("head 'lqr-residual' needs squash 'ud'")
-            if x_target is None or lqr_gain is None or lqr_times is None:
-                if not problem:
-                    raise ValueError("head 'lqr-residual' needs the problem (or x_target, lqr_times and lqr_gain)")
+            return
+        if not bool(torch.all(uub > ulb)):
+            raise ValueError("control bounds need u_ub > u_lb")
+        if squash == "mid" and not bool(torch.isfinite(ulb).all() and torch.isfinite(uub).all()):
+            raise ValueError("squash 'mid' needs two finite bounds per control")
+        if squash == "ud" and not bool(torch.all((self.u_d >= ulb) & (self.u_d <= uub))):
+            raise ValueError("u_d lies outside the control bounds")
+        self.register_buffer("u_lb", ulb)
+        self.register_buffer("u_ub", uub)
 
-                prob = from_description(problem)
-                if x_target is None:
-                    x_target = prob.x_target
-                if lqr_gain is None or lqr_times is None:
-                    lqr_times, lqr_gain, lqr_dgain = gain_table(prob)
-            K = torch.as_tensor(np.asarray(lqr_gain, dtype=np.float64))
-            tk = torch.as_tensor(np.asarray(lqr_times, dtype=np.float64)).reshape(-1)
-            if K.dim() != 3 or K.shape[0] < 2 or tuple(K.shape[1:]) != (self.m, self.n):
-                raise ValueError(f"lqr_gain must have shape (G >= 2, {self.m}, {self.n}), got {tuple(K.shape)}")
-            if tk.shape[0] != K.shape[0] or not bool(torch.all(tk[1:] > tk[:-1])):
-                raise ValueError(f"lqr_times must be {K.shape[0]} increasing knots")
-            self.register_buffer("x_target", _vec(x_target, n, "x_target").float())
-            # float64 until the policy is cast, and kept so in checkpoints
-            self.register_buffer("lqr_t", tk)
-            self.register_buffer("lqr_K", K)
-            if lqr_dgain is not None:  # slopes: cubic Hermite in t; without (older checkpoints): linear
-                dK = torch.as_tensor(np.asarray(lqr_dgain, dtype=np.float64))
-                if tuple(dK.shape) != tuple(K.shape):
-                    raise ValueError(f"lqr_dgain must have the shape of lqr_gain {tuple(K.shape)}, got {tuple(dK.shape)}")
-                self.register_buffer("lqr_dK", dK)
-            else:
-                self.lqr_dK = None
-            with torch.no_grad():  # a fresh residual is zero: the policy starts as the (saturated) LQR
-                self.net[-1].weight.zero_()
+    def _init_lqr_head(self, problem: dict | None, x_target, lqr_times, lqr_gain, lqr_dgain) -> None:
+        """The LQR-residual head's buffers x_target (n,), lqr_t (G,), lqr_K (G, m, n) and lqr_dK
+        (G, m, n) or None (missing ones from ``problem``), and a zero last layer."""
+        if self.bounded and self.squash != "ud":
+            raise ValueError("head 'lqr-residual' needs squash 'ud'")
+        if x_target is None or lqr_gain is None or lqr_times is None:
+            if not problem:
+                raise ValueError("head 'lqr-residual' needs the problem (or x_target, lqr_times and lqr_gain)")
+            prob = from_description(problem)
+            if x_target is None:
+                x_target = prob.x_target
+            if lqr_gain is None or lqr_times is None:
+                lqr_times, lqr_gain, lqr_dgain = gain_table(prob)
+        K = torch.as_tensor(np.asarray(lqr_gain, dtype=np.float64))
+        tk = torch.as_tensor(np.asarray(lqr_times, dtype=np.float64)).reshape(-1)
+        if K.dim() != 3 or K.shape[0] < 2 or tuple(K.shape[1:]) != (self.m, self.n):
+            raise ValueError(f"lqr_gain must have shape (G >= 2, {self.m}, {self.n}), got {tuple(K.shape)}")
+        if tk.shape[0] != K.shape[0] or not bool(torch.all(tk[1:] > tk[:-1])):
+            raise ValueError(f"lqr_times must be {K.shape[0]} increasing knots")
+        self.register_buffer("x_target", _vec(x_target, self.n, "x_target").float())
+        # float64 until the policy is cast, and kept so in checkpoints
+        self.register_buffer("lqr_t", tk)
+        self.register_buffer("lqr_K", K)
+        if lqr_dgain is not None:  # slopes: cubic Hermite in t; without (older checkpoints): linear
+            dK = torch.as_tensor(np.asarray(lqr_dgain, dtype=np.float64))
+            if tuple(dK.shape) != tuple(K.shape):
+                raise ValueError(f"lqr_dgain must have the shape of lqr_gain {tuple(K.shape)}, got {tuple(dK.shape)}")
+            self.register_buffer("lqr_dK", dK)
+        else:
+            self.lqr_dK = None
+        with torch.no_grad():  # a fresh residual is zero: the policy starts as the (saturated) LQR
+            self.net[-1].weight.zero_()
 
     # ------------------------------------------------------------------ construction
     @classmethod
