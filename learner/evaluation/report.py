@@ -1,5 +1,9 @@
 """Evaluation reports: Markdown and JSON tables, per-state CSV, CDF and trajectory plots.
 
+The plots are matplotlib Figures (:func:`cdf_figure`, :func:`trajectories_figure`, drawn into a
+given Axes / Figure or a new pyplot one); :func:`plot_cdfs` and :func:`plot_trajectories` write
+them as PNG files through Figures of their own (no pyplot, no GUI backend: headless).
+
 Every file is written atomically (:func:`factory.common.files.atomic_write`): a reader sees the old
 file or the new one, never a part, and a full disk is a one-line :class:`factory.common.files.DiskFull`.
 """
@@ -105,54 +109,68 @@ def _save_figure(fig, path: str, dpi: int) -> None:
         fig.savefig(tmp, dpi=dpi, format="png")
 
 
-def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
-    """One CDF plot of the cost ratio per noise level.
+def _new_figure(figsize: tuple[float, float]):
+    """A Figure outside pyplot (no GUI backend, nothing to close): what the PNG writers draw on."""
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=figsize)
+
+
+def cdf_figure(results: list[dict], sigma: float, ax=None):
+    """The CDF of the cost ratio of every controller of ``results`` at noise level ``sigma``;
+    returns the Figure.
 
     The x axis is the excess ratio J / J* - 1 on a log scale (the paper plots J / J* on a log
-    axis, which crowds near-optimal controllers at 1 once a baseline is 100x off); values
-    below 1e-6, including ratios below 1 (a reference that is not the global optimum), are
-    drawn at 1e-6."""
-    import matplotlib
+    axis, which crowds near-optimal controllers at 1 once a baseline is far off); values below
+    1e-6, including ratios below 1 (a reference that is not the global optimum), are drawn at
+    1e-6.  ax: the matplotlib Axes to draw into (default: a new pyplot figure, laid out tight)."""
+    own = ax is None
+    if own:
+        import matplotlib.pyplot as plt
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        _, ax = plt.subplots(figsize=(6, 4))
+    for r in results:
+        if r["sigma"] != sigma:
+            continue
+        ratio = np.sort(np.asarray(r["ratio"], float))
+        fin = ratio[np.isfinite(ratio)]
+        if fin.size:
+            ax.step(np.maximum(fin - 1.0, 1e-6), np.arange(1, fin.size + 1) / ratio.size, where="post",
+                    label=r["controller"])
+    ax.set_xscale("log")
+    ax.set_xlabel("excess cost ratio J / J* - 1")
+    ax.set_ylabel("fraction of initial states")
+    ax.set_title(f"CDF of the cost ratio, sigma = {sigma:g}")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    if own:
+        ax.figure.tight_layout()
+    return ax.figure
 
+
+def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
+    """Write one CDF plot of the cost ratio per noise level (:func:`cdf_figure`) as
+    ``out_dir/cdf_sigma{sigma}.png``; returns {"cdf_{sigma}": path}."""
     paths = {}
     for s in sorted({r["sigma"] for r in results}):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for r in results:
-            if r["sigma"] != s:
-                continue
-            ratio = np.sort(np.asarray(r["ratio"], float))
-            fin = ratio[np.isfinite(ratio)]
-            if fin.size:
-                ax.step(np.maximum(fin - 1.0, 1e-6), np.arange(1, fin.size + 1) / ratio.size, where="post",
-                        label=r["controller"])
-        ax.set_xscale("log")
-        ax.set_xlabel("excess cost ratio J / J* - 1")
-        ax.set_ylabel("fraction of initial states")
-        ax.set_title(f"CDF of the cost ratio, sigma = {s:g}")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend()
-        fig.tight_layout()
         p = os.path.join(out_dir, f"cdf_sigma{s:g}.png")
-        try:
-            _save_figure(fig, p, 110)
-        finally:
-            plt.close(fig)
+        fig = cdf_figure(results, s, _new_figure((6, 4)).subplots())
+        fig.tight_layout()
+        _save_figure(fig, p, 110)
         paths[f"cdf_{s:g}"] = p
     return paths
 
 
-def plot_trajectories(path: str, problem, t: np.ndarray, curves: dict) -> str:
-    """curves: controller name -> (S, K, n) states of a few initial states."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def trajectories_figure(problem, t: np.ndarray, curves: dict, fig=None):
+    """|x(t)| on a log scale, one panel per initial state, one line per controller; returns the
+    Figure.  t (K,) [s]; curves: controller name -> (S, K, n) states of S initial states.
+    fig: an empty matplotlib Figure to draw into (default: a new pyplot figure)."""
     S = next(iter(curves.values())).shape[0]
-    fig, axes = plt.subplots(S, 1, figsize=(8, 2.6 * S), sharex=True, squeeze=False)
+    if fig is None:
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=(8, 2.6 * S))
+    axes = fig.subplots(S, 1, sharex=True, squeeze=False)
     for s in range(S):
         ax = axes[s, 0]
         for ci, (name, X) in enumerate(curves.items()):
@@ -165,8 +183,11 @@ def plot_trajectories(path: str, problem, t: np.ndarray, curves: dict) -> str:
     axes[0, 0].legend(fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
-    try:
-        _save_figure(fig, path, 100)
-    finally:
-        plt.close(fig)
+    return fig
+
+
+def plot_trajectories(path: str, problem, t: np.ndarray, curves: dict) -> str:
+    """Write :func:`trajectories_figure` to the PNG file ``path``; returns ``path``."""
+    S = next(iter(curves.values())).shape[0]
+    _save_figure(trajectories_figure(problem, t, curves, _new_figure((8, 2.6 * S))), path, 100)
     return path
