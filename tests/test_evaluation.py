@@ -332,3 +332,74 @@ def test_report_folder_must_be_a_folder(tmp_path):
         r = CliRunner().invoke(learn_app, ["evaluate", *args, "--out", out])
         assert r.exit_code == 2 and "error:" in r.output, r.output
     assert (tmp_path / "file").read_text() == "keep" and not (tmp_path / "missing").exists()
+
+
+def test_policy_files_without_a_built_in_loader_need_one(tmp_path):
+    """The evaluation reads oclearn checkpoints itself; other kinds (a PPO model .zip) only
+    through a loader the caller passes by suffix, and without one it refuses before any work."""
+    p = LinearQuadratic()
+    x0 = p.sample_x0(2, 0)
+    np.save(tmp_path / "x0.npy", x0)
+    np.save(tmp_path / "J.npy", np.array([p.optimal_cost(x) for x in x0]))
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"not read by the evaluation")
+    kw = dict(initial_states=str(tmp_path / "x0.npy"), reference_costs=str(tmp_path / "J.npy"), problem="lq",
+              echo=None)
+    cfg = EvalConfig(rtol=1e-7, atol=1e-7, baselines=())
+    with pytest.raises(ValueError, match=r"model\.zip: PPO models \(\.zip\) need the rl extra and a loader"):
+        evaluate_policies([str(model)], None, str(tmp_path / "r"), cfg, **kw)
+    assert not (tmp_path / "r").exists()
+    seen = []
+
+    def loader(path, problem):
+        seen.append((path, problem.name))
+        return ZeroController(problem)
+
+    ev = evaluate_policies([str(model)], None, str(tmp_path / "r"), cfg, loaders={".zip": loader}, **kw)
+    assert seen == [(str(model), p.name)]
+    assert [r["controller"] for r in ev["results"]] == ["model"]
+    J_zero = closed_loop_costs(p, ZeroController(p), x0, config=cfg)
+    np.testing.assert_array_equal(ev["results"][0]["J"], J_zero)
+
+
+def test_plot_functions_return_figures_and_draw_into_given_axes(tmp_path):
+    """The plots are Figures drawn into the caller's Axes / Figure; the PNG writers use Figures
+    of their own (nothing left open in pyplot, no backend chosen for the caller)."""
+    from types import SimpleNamespace
+
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from factory.solver.plotting import plot_solution, solution_figure
+    from learner.evaluation.report import cdf_figure, plot_cdfs, plot_trajectories, trajectories_figure
+
+    backend = matplotlib.rcParams["backend"]
+    results = [{"controller": "a", "sigma": 0.0, "ratio": np.array([1.0, 1.5, np.inf])},
+               {"controller": "b", "sigma": 0.1, "ratio": np.array([2.0, 3.0, 4.0])}]
+    fig = Figure()
+    ax = fig.subplots()
+    assert cdf_figure(results, 0.0, ax) is fig
+    assert len(ax.lines) == 1 and ax.get_xscale() == "log"
+    t = np.linspace(0.0, 1.0, 5)
+    curves = {"a": np.ones((2, 5, 3)), "b": 2 * np.ones((2, 5, 3))}
+    fig = Figure()
+    assert trajectories_figure(None, t, curves, fig) is fig
+    assert len(fig.axes) == 2 and all(len(a.lines) == 2 for a in fig.axes)
+    p = get_problem("sat")
+    sol = SimpleNamespace(problem=p, t=t, x=np.zeros((5, p.n)), u=np.zeros((5, p.m)), J=1.0, status="ok")
+    fig = Figure()
+    axes = fig.subplots(2, 1)
+    assert solution_figure(sol, axes) is fig
+    assert len(axes[0].lines) == p.n and len(axes[1].lines) == p.m
+
+    import matplotlib.pyplot as plt
+
+    open_before = plt.get_fignums()
+    paths = plot_cdfs(str(tmp_path), results)
+    assert sorted(paths) == ["cdf_0", "cdf_0.1"]
+    plot_trajectories(str(tmp_path / "traj.png"), None, t, curves)
+    plot_solution(sol, str(tmp_path / "sol.png"))
+    for f in [*paths.values(), tmp_path / "traj.png", tmp_path / "sol.png"]:
+        assert open(f, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert plt.get_fignums() == open_before
+    assert matplotlib.rcParams["backend"] == backend
