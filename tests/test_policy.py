@@ -91,10 +91,14 @@ def test_save_load_roundtrip_refuses_wrong_problem(tmp_path, quad_policy):
 
 
 def test_import_learner_is_light():
+    """Deploying a policy needs torch, numpy and the problem definitions: no CasADi, h5py or scipy,
+    and of the factory only its problems and common files."""
     code = ("import sys, learner; from learner import Policy; "
-            "print(any(m.split('.')[0] in ('casadi', 'factory', 'h5py', 'scipy') for m in sys.modules))")
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'casadi', 'h5py', 'scipy'})); "
+            "print(sorted(m for m in sys.modules if m.startswith('factory.') "
+            "and not m.startswith(('factory.problems', 'factory.common', 'factory.version'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.split() == ["[]", "[]"]
 
 
 def test_export_onnx_and_torchscript_match(tmp_path, quad_policy):

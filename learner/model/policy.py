@@ -51,7 +51,6 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 from torch import nn
-from learner.model.lqr import gain_table
 from factory.problems import canonical_name, problem_key, from_description
 from factory.common.files import atomic_write
 
@@ -206,7 +205,7 @@ class Policy(nn.Module):
             if x_target is None:
                 x_target = prob.x_target
             if lqr_gain is None or lqr_times is None:
-                lqr_times, lqr_gain, lqr_dgain = gain_table(prob)
+                lqr_times, lqr_gain, lqr_dgain = _lqr_table(prob)
         K = torch.as_tensor(np.asarray(lqr_gain, dtype=np.float64))
         tk = torch.as_tensor(np.asarray(lqr_times, dtype=np.float64)).reshape(-1)
         if K.dim() != 3 or K.shape[0] < 2 or tuple(K.shape[1:]) != (self.m, self.n):
@@ -516,6 +515,13 @@ class Policy(nn.Module):
         return f"problem={name}, n={self.n}, m={self.m}, T={self.T}, bounded={self.bounded}, head={self.head}"
 
 
+def _lqr_table(problem):
+    """:func:`learner.model.lqr.gain_table` of ``problem``: (times (G,), gains (G, m, n), slopes)."""
+    from learner.model.lqr import gain_table  # lazy: CasADi and scipy, which deploying a policy does not need
+
+    return gain_table(problem)
+
+
 def head_kwargs(problem, head: str) -> dict[str, Any]:
     """Constructor arguments of ``head`` for a Problem: {} for "plain", its x_target and LQR gain
     table (:func:`learner.model.lqr.gain_table`) for "lqr-residual"."""
@@ -523,8 +529,7 @@ def head_kwargs(problem, head: str) -> dict[str, Any]:
         raise ValueError(f"unknown head {head!r} (choose {', '.join(HEADS)})")
     if head == "plain":
         return {}
-
-    times, gains, slopes = gain_table(problem)
+    times, gains, slopes = _lqr_table(problem)
     return {"head": head, "x_target": np.asarray(problem.x_target, float), "lqr_times": times, "lqr_gain": gains,
             "lqr_dgain": slopes}
 
