@@ -266,7 +266,11 @@ def test_round_with_no_state_left_is_skipped(tmp_path):
 
 
 def test_settings_of_an_earlier_version_agree_only_on_the_listed_added_options():
-    from learner.workflows.adaptive import _same
+    from factory.common.stage import same_settings
+    from learner.workflows.adaptive import ADDED_SETTINGS
+
+    def _same(a, b):
+        return same_settings(a, b, ADDED_SETTINGS)
 
     assert _same({"a": 1}, {"a": 1, "chunk": None})  # an option added since, at its old value
     assert _same({"ft": {"a": 1}}, {"ft": {"a": 1, "chunk": None}})

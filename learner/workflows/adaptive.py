@@ -8,9 +8,11 @@ from the previous policy.  The number of initial states is n, as for a uniform d
 
 Everything lives in one directory::
 
-    DIR/adaptive.json        the settings (a rerun with other settings is refused, except
-                             other polish / fine-tuning settings: then the rounds are kept and
-                             only those stages are redone)
+    DIR/adaptive.json        the record of the stages (:mod:`factory.common.stage`): the
+                             settings and what each stage did; a rerun with other settings
+                             is refused, except other polish / fine-tuning settings: then the
+                             rounds are kept and the first changed stage and those after it
+                             are redone
     DIR/data_round{k}.h5     the trajectories solved in round k (round = k, origin = index of
                              the initial state they continue)
     DIR/train_round{k}.h5    rounds 0..k merged: the training set of round k
@@ -20,12 +22,12 @@ Everything lives in one directory::
     DIR/finetuned.pt         optional: the (polished) last round's policy fine-tuned
     DIR/final.pt             the last policy of the above
 
-A run killed at any point resumes: generation resumes inside each data file, training from
-its last checkpoint, and finished stages are skipped.
+The stages are round0, ..., round{K-1}, polish, finetune and final (the copy).  A run killed
+at any point resumes: generation resumes inside each data file, training from its last
+checkpoint, and finished stages are skipped.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -37,7 +39,8 @@ import numpy as np
 from learner.training.config import FinetuneConfig, SLConfig, _int, _num, to_dict
 from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate, widened_box
 from factory.problems import get_problem
-from factory.common.files import check_output_dir, atomic_write, write_text
+from factory.common.files import check_output_dir, atomic_write
+from factory.common.stage import OTHERS, Stage, Workflow
 from factory.common.interrupt import handled
 from learner.training.callbacks import TrainingInterrupted
 from factory.storage.dataset import merge, read_dataset
@@ -143,6 +146,7 @@ class AdaptiveConfig:
 
 
 def _settings(problem, cfg: AdaptiveConfig) -> dict:
+    """The settings recorded in ``adaptive.json`` and compared with a rerun's."""
     return {"problem": problem.describe(), "n": cfg.n, "grid": list(cfg.grid), "seed": cfg.seed,
             "points": cfg.points, "sl": to_dict(cfg.sl), "later_epochs": cfg.later_epochs,
             "polish": to_dict(cfg.polish) if cfg.polish else None,
@@ -154,6 +158,11 @@ def _settings(problem, cfg: AdaptiveConfig) -> dict:
 _POST = ("polish", "finetune")  # stages after the rounds, in order; each works on the one before
 _STAGE_FILE = {"polish": "polished", "finetune": "finetuned"}
 
+#: Settings added after runs were recorded, with the value that behaves as the versions before
+#: them did: a record without the key counts as holding that value
+#: (:func:`factory.common.stage.same_settings`).
+ADDED_SETTINGS = {"chunk": None}
+
 
 def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: float = 10.0) -> np.ndarray:
     """States (B, n) at t_end of the policy's closed loops from x0 at t = 0; NaN rows for loops
@@ -161,7 +170,7 @@ def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: flo
     merely run away: see :class:`AdaptiveConfig`)."""
 
     mid, far, blowup = widened_box(problem, reach_box)
-    sim = problem if t_end >= problem.T else _horizon(problem, t_end)
+    sim = problem if t_end >= problem.T else get_problem(problem, T=t_end)  # only its dynamics are used
     J, X = simulate(sim, policy_controller(policy), x0, 0.0, 0.0, EvalConfig(rtol=1e-8, atol=1e-8, blowup=blowup),
                     t_eval=np.array([t_end]))
     x = X[:, -1, :].copy()
@@ -169,54 +178,33 @@ def reached_states(problem, policy, x0: np.ndarray, t_end: float, reach_box: flo
     return x
 
 
-def _horizon(problem, t_end: float):
-    """The same problem on [0, t_end] (only its dynamics are used for the simulation)."""
-
-    return get_problem(problem, T=t_end)
-
-
 def adaptive(problem, out_dir: str, config: AdaptiveConfig | None = None, options=None, quiet: bool = False,
              log=print) -> dict:
-    """Run (or resume) the adaptive loop into ``out_dir``. Returns a summary with timings.
+    """Run (or resume) the adaptive loop into ``out_dir``. Returns the record of ``adaptive.json``
+    (settings, per-stage timings) with ``final``, the final policy's path.
 
     Every stage's settings (``config``, the solver ``options``) and the output folder are checked
     before round 0.  Ctrl-C / SIGTERM: :class:`learner.training.callbacks.TrainingInterrupted` saying how to
     resume (the finished stages and the last checkpoints are kept)."""
-
-
-    prob = _problem(problem)
+    prob = get_problem(problem)
     cfg = (config or AdaptiveConfig()).validate(prob.T)
     if options is not None:
         options.validate()
     check_output_dir(out_dir, "adaptive run folder")
     try:
         with handled():  # also between the stages
-            return _run(prob, out_dir, cfg, options, quiet, log or (lambda s: None))
+            return _Loop(prob, out_dir, cfg, options, quiet, log or (lambda s: None)).run()
     except KeyboardInterrupt:
         raise TrainingInterrupted(f"interrupted; rerun the same command (same output folder {out_dir}) to "
                                   "resume: finished stages and the last checkpoints are kept") from None
 
 
-def _problem(problem):
-    return get_problem(problem)
-
-
-#: Settings added after runs were recorded, with the value that behaves as the versions before
-#: them did: a record without the key counts as holding that value.
-_ADDED = {"chunk": None}
-
-
-def _same(a, b) -> bool:
-    """Whether two recorded settings agree, a key of :data:`_ADDED` that only one of them has
-    counting as its old value: a run of an earlier version is not redone for an option it
-    predates, at that option's off value."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        return all(_same(a[k] if k in a else _ADDED.get(k, _MISSING), b[k] if k in b else _ADDED.get(k, _MISSING))
-                   for k in set(a) | set(b))
-    return a == b
-
-
-_MISSING = object()  # a key absent from one record and not in _ADDED: never equal
+def check_folder(problem, out_dir: str, config: AdaptiveConfig) -> None:
+    """:class:`factory.common.stage.SettingsChanged` (a ValueError) if ``out_dir`` holds an
+    adaptive run whose rounds had other settings, so that a caller can refuse before any work;
+    reads only (an absent folder is fine)."""
+    prob = get_problem(problem)
+    _Loop(prob, out_dir, config.validate(prob.T), None, True, None)
 
 
 def _copy(src: str, dst: str) -> None:
@@ -226,127 +214,145 @@ def _copy(src: str, dst: str) -> None:
         shutil.copyfile(src, tmp)
 
 
-def _run(prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log) -> dict:
+def upgrade_record(record: dict) -> dict:
+    """``adaptive.json`` of a version before the stage layer, in its format: a round was done
+    once ``trained``, the final policy once the record named it."""
+    timings = record.setdefault("timings", {})
+    for name, entry in timings.items():
+        if name.startswith("round") and entry.get("trained"):
+            entry.setdefault("done", True)
+    if record.pop("final", None) is not None:
+        timings.setdefault("final", {"done": True})
+    return record
 
 
-    os.makedirs(out_dir, exist_ok=True)
-    options0 = options  # round 0's solver settings
-    if cfg.restarts is not None:
-        options0 = replace(options or SolverOptions(), restarts=cfg.restarts)
-    meta_path = os.path.join(out_dir, "adaptive.json")
-    settings = _settings(prob, cfg)
-    if os.path.exists(meta_path):
-        with open(meta_path) as f:
-            old = json.load(f)
-        new = json.loads(json.dumps(settings))
-        prev = old.get("settings") or {}
-        if not _same({k: v for k, v in prev.items() if k not in _POST}, {k: v for k, v in new.items() if k not in _POST}):
-            raise ValueError(f"{out_dir} holds an adaptive run with other settings; use another --out")
-        meta = old
-        changed = [k for k in _POST if not _same(prev.get(k), new.get(k))]
-        if changed:  # keep the rounds; redo the first changed stage and every stage after it
-            redo = _POST[_POST.index(changed[0]):]
-            log(f"{' / '.join(changed)} settings changed: the rounds are kept, {' and '.join(redo)} redone")
-            meta.pop("final", None)
-            for stage in redo:
-                meta["timings"].pop(stage, None)
-                for suffix in (".pt", ".last.pt", ".csv"):
-                    f = os.path.join(out_dir, _STAGE_FILE[stage] + suffix)
-                    if os.path.exists(f):
-                        os.remove(f)
-    else:
-        meta = {"settings": settings, "timings": {}}
-    meta["settings"] = settings
+class _Loop:
+    """One adaptive run: its stages (rounds, polish, fine-tuning, final copy) over ``out_dir``."""
 
-    def save_meta():
-        write_text(meta_path, json.dumps(meta, indent=2), "adaptive run settings")
+    def __init__(self, prob, out_dir: str, cfg: AdaptiveConfig, options, quiet: bool, log):
+        self.prob, self.out_dir, self.cfg, self.quiet, self.log = prob, out_dir, cfg, quiet, log
+        self.options = options  # later rounds' solver settings
+        self.options0 = options  # round 0's
+        if cfg.restarts is not None:
+            self.options0 = replace(options or SolverOptions(), restarts=cfg.restarts)
+        self.rounds = len(cfg.grid) - 1
+        self.policy = None  # the last round's policy
+        self.x0 = prob.sample_x0(cfg.n, cfg.seed)  # (n, n_x) the initial states of every round
+        self.wf = Workflow(self.path("adaptive.json"), _settings(prob, cfg), self.stages(), what="an adaptive run",
+                           added=ADDED_SETTINGS, upgrade=upgrade_record, log=log)
 
-    save_meta()
-    x0 = prob.sample_x0(cfg.n, cfg.seed)  # (n, n_x)
-    policy = None
-    for k, tk in enumerate(cfg.grid[:-1]):
-        data_k = os.path.join(out_dir, f"data_round{k}.h5")
-        train_k = os.path.join(out_dir, f"train_round{k}.h5")
-        pol_k = os.path.join(out_dir, f"policy_round{k}.pt")
-        done_k = meta["timings"].get(f"round{k}", {})
-        if done_k.get("trained"):
-            policy = Policy.load(pol_k, problem=prob)
-            log(f"round {k}: done (kept {pol_k})")
-            continue
-        # -- data of round k
-        log(f"round {k} of {len(cfg.grid) - 1} (t_k={tk:g}): solving, then training -> {pol_k}")
+    def path(self, name: str) -> str:
+        return os.path.join(self.out_dir, name)
+
+    def stages(self) -> list[Stage]:
+        """The rounds (other settings refuse the run), then polish, fine-tuning and the final copy
+        (other settings redo them on the kept rounds)."""
+        rounds = [Stage(f"round{k}", outputs=(self.path(f"policy_round{k}.pt"),), keys=(OTHERS,), refuse=True)
+                  for k in range(self.rounds)]
+        post = [Stage(s, outputs=(self.path(_STAGE_FILE[s] + ".pt"),), keys=(s,),
+                      resume_files=tuple(self.path(_STAGE_FILE[s] + x) for x in (".last.pt", ".csv"))) for s in _POST]
+        return rounds + post + [Stage("final", outputs=(self.path("final.pt"),))]
+
+    def run(self) -> dict:
+        wf = self.wf
+        if wf.changed:
+            redo = [s for s in wf.redo if s in _POST]
+            self.log(f"{' / '.join(wf.changed)} settings changed: the rounds are kept, {' and '.join(redo)} redone")
+        wf.begin()
+        for k, tk in enumerate(self.cfg.grid[:-1]):
+            pol_k = self.path(f"policy_round{k}.pt")
+            if wf.done(f"round{k}"):
+                self.policy = Policy.load(pol_k, problem=self.prob)
+            wf.run(f"round{k}", lambda: self.round(k, tk), skip=f"round {k}: done (kept {pol_k})",
+                   start=f"round {k} of {self.rounds} (t_k={tk:g}): solving, then training -> {pol_k}")
+        current = self.path(f"policy_round{self.rounds - 1}.pt")
+        for stage in _POST:
+            if getattr(self.cfg, stage) is not None:
+                out = self.path(_STAGE_FILE[stage] + ".pt")
+                wf.run(stage, lambda: self.post(stage, current, out), start=f"{stage}: {current} -> {out}")
+                current = out
+        final = self.path("final.pt")
+        wf.run("final", lambda: _copy(current, final))
+        return {**wf.record, "final": final}
+
+    # ------------------------------------------------------------------ a round
+    def round(self, k: int, tk: float) -> dict:
+        """Round k: the states to solve from (closed loops to t_k), their solves, the merged
+        data and the training; returns the round's record."""
         tic = time.perf_counter()
-        if k == 0:
-            states, origin = x0, np.arange(cfg.n)
-        else:
-            reached = reached_states(prob, policy, x0, tk, cfg.reach_box)
-            keep = np.all(np.isfinite(reached), axis=1)
-            states, origin = reached[keep], np.arange(cfg.n)[keep]
-            if (~keep).any():
-                log(f"round {k}: {(~keep).sum()} closed loops left the box widened by {cfg.reach_box:g} half-widths "
-                    f"before t={tk:g}; not continued")
+        states, origin = self.states(k, tk)
         sim_time = time.perf_counter() - tic
         if len(states) == 0:  # every loop ran away: nothing to solve from; keep the last policy
-            _copy(os.path.join(out_dir, f"policy_round{k - 1}.pt"), pol_k)
-            meta["timings"][f"round{k}"] = {"t_k": tk, "states": 0, "ok": 0, "simulate_s": sim_time,
-                                            "generate_s": 0.0, "train_s": 0.0, "trained": True, "skipped": True}
-            save_meta()
-            log(f"round {k}: no closed loop left to continue from; round skipped (round {k - 1}'s policy kept)")
-            continue
+            _copy(self.path(f"policy_round{k - 1}.pt"), self.path(f"policy_round{k}.pt"))
+            self.log(f"round {k}: no closed loop left to continue from; round skipped (round {k - 1}'s policy kept)")
+            return {"t_k": tk, "states": 0, "ok": 0, "simulate_s": sim_time, "generate_s": 0.0, "train_s": 0.0,
+                    "trained": True, "skipped": True}
         tic = time.perf_counter()
+        data_k = self.solve(k, tk, states, origin)
+        gen_time = time.perf_counter() - tic
+        self.merge(k)
+        tic = time.perf_counter()
+        self.train(k)
+        train_time = time.perf_counter() - tic
+        ok = int((read_dataset(data_k, fields=["status"])["status"] == 0).sum())
+        self.log(f"round {k}: t_k={tk:g}, {len(states)} states solved ({ok} ok) in {gen_time:.1f} s, "
+                 f"trained in {train_time:.1f} s -> {self.path(f'policy_round{k}.pt')}")
+        return {"t_k": tk, "states": int(len(states)), "ok": ok, "simulate_s": sim_time, "generate_s": gen_time,
+                "train_s": train_time, "trained": True}
+
+    def states(self, k: int, tk: float) -> tuple[np.ndarray, np.ndarray]:
+        """Round k's initial states (S, n) and the indices (S,) of the initial states they continue:
+        all of them for round 0, else the closed loops' states at t_k that stayed in the box."""
+        if k == 0:
+            return self.x0, np.arange(self.cfg.n)
+        reached = reached_states(self.prob, self.policy, self.x0, tk, self.cfg.reach_box)
+        keep = np.all(np.isfinite(reached), axis=1)
+        if (~keep).any():
+            self.log(f"round {k}: {(~keep).sum()} closed loops left the box widened by {self.cfg.reach_box:g} "
+                     f"half-widths before t={tk:g}; not continued")
+        return reached[keep], np.arange(self.cfg.n)[keep]
+
+    def solve(self, k: int, tk: float, states: np.ndarray, origin: np.ndarray) -> str:
+        """Solve round k's states (S, n) into data_round{k}.h5 (resumes inside it); returns its path."""
+        cfg, data_k = self.cfg, self.path(f"data_round{k}.h5")
         guesses = None
         if k > 0 and cfg.guess_from_policy:
-            guesses = PolicyGuesses(policy, label=f"policy_round{k - 1}.pt")
-        generate(prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs,
-                 options=options0 if k == 0 else options, seed=cfg.seed, quiet=quiet, round=k, origin=origin,
-                 gains=cfg.gains(), guesses=guesses)
-        gen_time = time.perf_counter() - tic
-        parts = [os.path.join(out_dir, f"data_round{j}.h5") for j in range(k + 1)
-                 if not meta["timings"].get(f"round{j}", {}).get("skipped")]
+            guesses = PolicyGuesses(self.policy, label=f"policy_round{k - 1}.pt")
+        generate(self.prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs,
+                 options=self.options0 if k == 0 else self.options, seed=cfg.seed, quiet=self.quiet, round=k,
+                 origin=origin, gains=cfg.gains(), guesses=guesses)
+        return data_k
+
+    def merge(self, k: int) -> None:
+        """Rounds 0..k's data (those not skipped) merged into train_round{k}.h5."""
+        data_k, train_k = self.path(f"data_round{k}.h5"), self.path(f"train_round{k}.h5")
         if k == 0:
             _copy(data_k, train_k)
         else:
+            parts = [self.path(f"data_round{j}.h5") for j in range(k + 1)
+                     if not self.wf.entry(f"round{j}").get("skipped")]
             merge(parts, train_k, overwrite=True)
-        # -- training of round k (warm start from round k-1)
-        tic = time.perf_counter()
-        sl = cfg.sl
-        if k > 0 and cfg.later_epochs is not None:
-            sl = replace(sl, epochs=cfg.later_epochs)
-        last = pol_k[:-3] + ".last.pt"
-        policy = pretrain(train_k, pol_k, sl, resume=os.path.exists(last), init=policy if k > 0 else None,
-                          log=None if quiet else log, progress=not quiet)
-        train_time = time.perf_counter() - tic
-        ok = read_dataset(data_k, fields=["status"])["status"]
-        meta["timings"][f"round{k}"] = {"t_k": tk, "states": int(len(states)), "ok": int((ok == 0).sum()),
-                                        "simulate_s": sim_time, "generate_s": gen_time, "train_s": train_time,
-                                        "trained": True}
-        save_meta()
-        log(f"round {k}: t_k={tk:g}, {len(states)} states solved ({int((ok == 0).sum())} ok) in {gen_time:.1f} s, "
-            f"trained in {train_time:.1f} s -> {pol_k}")
-    final = os.path.join(out_dir, "final.pt")
-    current = os.path.join(out_dir, f"policy_round{len(cfg.grid) - 2}.pt")
-    for stage in _POST:
-        stage_cfg = getattr(cfg, stage)
-        if stage_cfg is None:
-            continue
-        out = os.path.join(out_dir, _STAGE_FILE[stage] + ".pt")
-        if not (meta["timings"].get(stage, {}).get("done") and os.path.exists(out)):
-            tic = time.perf_counter()
-            resume = os.path.exists(out[:-3] + ".last.pt")
-            log(f"{stage}: {current} -> {out}")
-            if stage == "polish":
-                merged = os.path.join(out_dir, f"train_round{len(cfg.grid) - 2}.h5")
-                pretrain(merged, out, stage_cfg, resume=resume, init=current, log=None if quiet else log,
-                         progress=not quiet)
-            else:
-                if cfg.anchor_round0 and stage_cfg.anchors is None:
-                    stage_cfg = replace(stage_cfg, anchors=os.path.join(out_dir, "data_round0.h5"))
-                finetune(current, out, stage_cfg, problem=prob, resume=resume, log=None if quiet else log,
-                         progress=not quiet)
-            meta["timings"][stage] = {"seconds": time.perf_counter() - tic, "done": True}
-            save_meta()
-        current = out
-    _copy(current, final)
-    meta["final"] = final
-    save_meta()
-    return meta
+
+    def train(self, k: int) -> None:
+        """Train round k's policy on train_round{k}.h5 (warm start from round k-1's)."""
+        sl = self.cfg.sl
+        if k > 0 and self.cfg.later_epochs is not None:
+            sl = replace(sl, epochs=self.cfg.later_epochs)
+        pol_k = self.path(f"policy_round{k}.pt")
+        self.policy = pretrain(self.path(f"train_round{k}.h5"), pol_k, sl, resume=os.path.exists(pol_k[:-3] + ".last.pt"),
+                               init=self.policy if k > 0 else None, log=None if self.quiet else self.log,
+                               progress=not self.quiet)
+
+    # ------------------------------------------------------------------ after the rounds
+    def post(self, stage: str, current: str, out: str) -> None:
+        """Polish (SL on all the data) or fine-tune ``current`` into ``out``."""
+        stage_cfg = getattr(self.cfg, stage)
+        resume = os.path.exists(out[:-3] + ".last.pt")
+        log = None if self.quiet else self.log
+        if stage == "polish":
+            merged = self.path(f"train_round{self.rounds - 1}.h5")
+            pretrain(merged, out, stage_cfg, resume=resume, init=current, log=log, progress=not self.quiet)
+            return
+        if self.cfg.anchor_round0 and stage_cfg.anchors is None:
+            stage_cfg = replace(stage_cfg, anchors=self.path("data_round0.h5"))
+        finetune(current, out, stage_cfg, problem=self.prob, resume=resume, log=log, progress=not self.quiet)

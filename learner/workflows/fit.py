@@ -24,25 +24,32 @@ The recipe behind the README's best results, as one resumable job (``fit``):
    states (seed ``sweep_seed``; DOP853 at ``sweep_rtol``); the count of costs above
    ``sweep_factor`` x their median (or blown up) is the "divergence" figure.
 
-``OUT/fit.json`` records the settings, the stage times, the cost-ratio statistics and the CPU
-time of all processes (this one and its finished workers). Every stage resumes: a rerun of the
-same command skips what is done.
+``OUT/fit.json`` is the record of the stages adaptive, mining, test data, evaluate and sweep
+(:mod:`factory.common.stage`: the settings and what each stage did) and the summary: the stage
+times, the cost-ratio statistics and the CPU time of all processes (this one and its finished
+workers; the times and CPU of a stage are those of the run that did it).  Every stage resumes:
+a rerun of the same command skips what is done, and one with other settings redoes the stages
+that depend on them (the test set is kept when only the training changed).
 """
 from __future__ import annotations
 
 import json
 import os
 import resource
-import time
-from dataclasses import asdict, dataclass
+import sys
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
+
+import numpy as np
+import torch
 
 from learner.training.config import _int, _num
 from factory.common.files import check_output_dir, write_text
+from factory.common.stage import OTHERS, Stage, Workflow
 from factory.run.generate import generate, shutdown_workers
 from factory.solver.options import SolverOptions
 from factory.problems import get_problem
-from learner.workflows.adaptive import adaptive, AdaptiveConfig
+from learner.workflows.adaptive import adaptive, check_folder, AdaptiveConfig
 from learner.evaluation.closed_loop import evaluate_policies, EvalConfig, closed_loop_costs, policy_controller
 from learner.evaluation.report import markdown_table
 from learner.workflows.mining import mine, MineConfig
@@ -55,8 +62,6 @@ from learner.training.config import FinetuneConfig, SLConfig
 def _end_compile_workers() -> None:
     """End torch inductor's compile worker processes, if any were started, so that their CPU
     counts (as :func:`factory.run.generate.shutdown_workers` does for the factory's)."""
-    import sys
-
     if "torch._inductor.async_compile" in sys.modules:
         try:
             sys.modules["torch._inductor.async_compile"].shutdown_compile_workers()
@@ -250,16 +255,11 @@ def unbounded(problem) -> bool:
     Why: both methods are exact only where no bound is active.  The head is the LQR of the
     linearisation plus a residual; the gains are the neighbouring-extremal ones
     (:mod:`factory.solver.gains`), exact du*/dx while the set of saturated controls does not change and
-    blind to how the switching times move with x.  Without bounds they pay off (spring chain,
-    benchmarks/results/fit_spring_chain.md: 1.008 / 1.23 mean / max against 1.065 / 2.29 with
-    the plain head and loss; satellite SL, benchmarks/results/beyond_paper.md: 1.0001 / 1.0011
-    against 1.0038 / 1.0164); with bounds active on much of the paths the gain loss misleads the
-    fit (Van der Pol: 1.115 / 1.88 against 1.002 / 1.015) and the head did harm: on the
-    cart-pole its policy lets the pole fall from some states (the 42 flagged states of fit's
-    sweep score 230.8 mean against the plain head's 1.013; fit_cartpole.md), on Van der Pol it
-    gained nothing at 12.6 against 9.5 CPU-minutes (fit_vanderpol.md)."""
-    import numpy as np
-
+    blind to how the switching times move with x.  Without bounds they pay off; with bounds
+    active on much of the paths the gain loss misleads the fit, and the head can let a closed
+    loop leave the region its linearisation describes (the cart-pole's pole falls from some
+    states).  The comparisons are in benchmarks/results (fit_spring_chain.md, beyond_paper.md,
+    fit_vanderpol.md, fit_cartpole.md)."""
     bounds = (getattr(problem, "u_lb", None), getattr(problem, "u_ub", None))
     return not any(b is not None and np.isfinite(np.asarray(b, float)).any() for b in bounds)
 
@@ -268,98 +268,156 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
         quiet: bool = False) -> dict:
     """Run (or resume) the recipe into ``out_dir``; returns the summary written to ``fit.json``
     (stage times [s], CPU [s], the final policy's and the baselines' cost-ratio statistics)."""
-
-    import numpy as np
-
-
     prob = get_problem(problem)
     cfg = (config or FitConfig()).validate().resolved(prob)
     acfg = cfg.adaptive_config(prob)  # every stage checked before any work
     check_output_dir(out_dir, "fit folder")
-    os.makedirs(out_dir, exist_ok=True)
-    say = log or (lambda s: None)
-    cpu0, times, cpu = cpu_seconds(), {}, {}
+    check_folder(prob, os.path.join(out_dir, "adaptive"), acfg)  # a folder of other rounds: refused now
+    return _Fit(prob, out_dir, cfg, acfg, log or (lambda s: None), quiet).run()
 
-    tic = time.perf_counter()
-    say(f"[1/{5 if cfg.mine else 4}] adaptive sampling, pre-training and fine-tuning of {prob.name} into {out_dir}/adaptive")
-    meta = adaptive(prob, os.path.join(out_dir, "adaptive"), acfg, quiet=quiet, log=say)
-    times["adaptive"] = time.perf_counter() - tic
-    shutdown_workers()  # so that the workers' CPU counts for this stage
-    _end_compile_workers()  # and torch.compile's (fine-tuning rollouts)
-    cpu["adaptive"] = cpu_seconds() - cpu0
 
-    final, mining = meta["final"], None
-    steps = 5 if cfg.mine else 4
-    if cfg.mine:
-        tic = time.perf_counter()
-        say(f"[2/{steps}] regret mining: {cfg.mine} fresh states solved from the policy's loops, the {cfg.mine_top} "
-            f"of highest regret as anchors of {cfg.mine_iters} more fine-tuning iterations")
-        mining = mine(prob, final, os.path.join(out_dir, "mining"), cfg.mine_config(), quiet=quiet, log=say)
-        final = mining["final"]
-        times["mining"] = time.perf_counter() - tic
+#: The settings of fit's stages that only they depend on (beyond those of the stages they need);
+#: "adaptive" depends on the problem and on every setting no stage names.
+_MINE_KEYS = ("mine", "mine_top", "mine_iters", "mine_seed")
+_TEST_KEYS = ("problem", "n_test", "test_seed", "test_restarts", "ref_rtol", "max_doublings")
+_SWEEP_KEYS = ("n_sweep", "sweep_seed", "sweep_rtol", "sweep_factor")
+
+
+class _Fit:
+    """One ``oclearn fit`` run: its stages over ``out_dir``, recorded in ``fit.json``."""
+
+    STAGES = ("adaptive", "mining", "test data", "evaluate", "sweep")
+
+    def __init__(self, prob, out_dir: str, cfg: FitConfig, acfg: AdaptiveConfig, say, quiet: bool):
+        self.prob, self.out_dir, self.cfg, self.acfg, self.say, self.quiet = prob, out_dir, cfg, acfg, say, quiet
+        self.steps = 5 if cfg.mine else 4  # the numbers of the progress lines
+        self.cpu0 = cpu_seconds()
+
+    def path(self, name: str) -> str:
+        return os.path.join(self.out_dir, name)
+
+    def stages(self) -> list[Stage]:
+        """adaptive -> mining -> evaluate / sweep; the test data need no policy."""
+        def data(name):  # a dataset file and what its writer leaves beside it
+            return (self.path(name + ".parts"), self.path(name + ".lock"))
+
+        both = ("mining", "test data")
+        return [Stage("adaptive", keys=("problem", OTHERS)),
+                Stage("mining", keys=_MINE_KEYS),
+                Stage("test data", outputs=(self.path("test.h5"), self.path("reference_N.json")),
+                      resume_files=data("test.h5"), keys=_TEST_KEYS, needs=()),
+                Stage("evaluate", outputs=(self.path("report"),), needs=both),
+                Stage("sweep", resume_files=(self.path("sweep_check.h5"),) + data("sweep_check.h5"), keys=_SWEEP_KEYS,
+                      needs=both)]
+
+    def settings(self) -> dict:
+        return {"problem": self.prob.describe(), **{k: v for k, v in asdict(self.cfg).items() if k != "jobs"}}
+
+    def run(self) -> dict:
+        cfg, steps = self.cfg, self.steps
+        wf = Workflow(self.path("fit.json"), self.settings(), self.stages(), what="a fit", log=self.say)
+        if wf.redo:
+            self.say(f"{', '.join(wf.changed)} changed since {self.out_dir} was made: redoing {', '.join(wf.redo)}")
+        wf.begin()
+        final = wf.run("adaptive", lambda: self.timed(self.train), skip=f"[1/{steps}] adaptive: done (kept)",
+                       start=f"[1/{steps}] adaptive sampling, pre-training and fine-tuning of {self.prob.name} into "
+                             f"{self.path('adaptive')}")["final"]
+        mining = None
+        if cfg.mine:
+            mining = wf.run("mining", lambda: self.timed(lambda: {"summary": self.mine(final)}),
+                            skip=f"[2/{steps}] regret mining: done (kept)",
+                            start=f"[2/{steps}] regret mining: {cfg.mine} fresh states solved from the policy's loops, "
+                                  f"the {cfg.mine_top} of highest regret as anchors of {cfg.mine_iters} more "
+                                  f"fine-tuning iterations")["summary"]
+            final = mining["final"]
+        ref = wf.run("test data", lambda: self.timed(self.test_data),
+                     skip=f"[{steps - 2}/{steps}] test data: done (kept {self.path('test.h5')})")["reference"]
+        ev = wf.run("evaluate", lambda: self.timed(lambda: self.evaluate(final)),
+                    start=f"[{steps - 1}/{steps}] closed-loop evaluation",
+                    skip=f"[{steps - 1}/{steps}] closed-loop evaluation: done (kept {self.path('report')})")
+        sweep = None
+        if cfg.n_sweep:
+            sweep = wf.run("sweep", lambda: self.timed(lambda: self.sweep(final, ref["N"])),
+                           start=f"[{steps}/{steps}] reference-free sweep: closed loops from {cfg.n_sweep} fresh "
+                                 f"states (seed {cfg.sweep_seed})",
+                           skip=f"[{steps}/{steps}] reference-free sweep: done (kept)")["sweep"]
+        summary = self.summary(wf, final, mining, ref, sweep, ev["results"])
+        wf.note(**summary)
+        self.report(summary, ev["table"])
+        return summary
+
+    # ------------------------------------------------------------------ the stages
+    def timed(self, fn: Callable[[], dict]) -> dict:
+        """``fn()``'s record with the CPU seconds of this process and of its workers while it ran
+        (the factory's and torch.compile's worker pools are ended, so that theirs count)."""
+        c0 = cpu_seconds()
+        out = fn()
         shutdown_workers()
         _end_compile_workers()
-        cpu["mining"] = cpu_seconds() - cpu0 - sum(cpu.values())
-    step = iter(range(steps - 2, steps + 1))
+        return {**out, "cpu_seconds": cpu_seconds() - c0}
 
-    tic = time.perf_counter()
-    test = os.path.join(out_dir, "test.h5")
-    x_test = prob.sample_x0(cfg.n_test, cfg.test_seed)  # the states generate(n=, seed=) draws
-    ref = _reference_intervals(prob, x_test[:3], cfg, os.path.join(out_dir, "reference_N.json"))
-    say(f"[{next(step)}/{steps}] {cfg.n_test} test states (seed {cfg.test_seed}) solved with {cfg.test_restarts} restarts at "
-        f"N = {ref['N']} ({ref['note']})")
-    generate(prob, n=cfg.n_test, seed=cfg.test_seed, out=test,
-             options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
-    times["test data"] = time.perf_counter() - tic
-    shutdown_workers()
-    cpu["test data"] = cpu_seconds() - cpu0 - sum(cpu.values())
+    def train(self) -> dict:
+        meta = adaptive(self.prob, self.path("adaptive"), self.acfg, quiet=self.quiet, log=self.say)
+        return {"final": meta["final"]}
 
-    tic = time.perf_counter()
-    say(f"[{next(step)}/{steps}] closed-loop evaluation")
-    ev = evaluate_policies([final], test, os.path.join(out_dir, "report"), labels=["fit"], echo=None,
-                           command="oclearn fit")
-    times["evaluate"] = time.perf_counter() - tic
-    cpu["evaluate"] = cpu_seconds() - cpu0 - sum(cpu.values())
+    def mine(self, policy: str) -> dict:
+        return mine(self.prob, policy, self.path("mining"), self.cfg.mine_config(), quiet=self.quiet, log=self.say)
 
-    tic = time.perf_counter()
-    sweep = None
-    if cfg.n_sweep:
-        say(f"[{next(step)}/{steps}] reference-free sweep: closed loops from {cfg.n_sweep} fresh states (seed {cfg.sweep_seed})")
-        sweep = divergence_sweep(prob, final, cfg)
+    def test_data(self) -> dict:
+        """The test set solved with restarts at an N where J is converged (module docstring)."""
+        cfg = self.cfg
+        x_test = self.prob.sample_x0(cfg.n_test, cfg.test_seed)  # the states generate(n=, seed=) draws
+        ref = _reference_intervals(self.prob, x_test[:3], cfg, self.path("reference_N.json"))
+        self.say(f"[{self.steps - 2}/{self.steps}] {cfg.n_test} test states (seed {cfg.test_seed}) solved with "
+                 f"{cfg.test_restarts} restarts at N = {ref['N']} ({ref['note']})")
+        generate(self.prob, n=cfg.n_test, seed=cfg.test_seed, out=self.path("test.h5"),
+                 options=SolverOptions(restarts=cfg.test_restarts, N=ref["N"]), jobs=cfg.jobs, quiet=True)
+        return {"reference": ref}
+
+    def evaluate(self, final: str) -> dict:
+        ev = evaluate_policies([final], self.path("test.h5"), self.path("report"), labels=["fit"], echo=None,
+                               command="oclearn fit")
+        return {"results": {r["controller"]: r["stats"] for r in ev["results"]}, "table": markdown_table(ev["results"])}
+
+    def sweep(self, final: str, N: int) -> dict:
+        """The divergence sweep; its flagged states (if any) solved and scored (:func:`_check_flagged`)."""
+        sweep = divergence_sweep(self.prob, final, self.cfg)
+        flagged_x0 = np.asarray(sweep.pop("flagged_x0"))
         if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
-            sweep["check"] = _check_flagged(prob, final, np.asarray(sweep.pop("flagged_x0")), ref["N"], cfg,
-                                            os.path.join(out_dir, "sweep_check.h5"), median=sweep["median"])
-        else:
-            sweep.pop("flagged_x0")
-        times["sweep"] = time.perf_counter() - tic
-        cpu["sweep"] = cpu_seconds() - cpu0 - sum(cpu.values())
-    summary = {"problem": prob.describe(), "config": asdict(cfg), "final": final, "mining": mining, "times": times,
-               "cpu_seconds_this_run": cpu_seconds() - cpu0, "cpu_seconds_by_stage": cpu, "reference": ref, "sweep": sweep,
-               "results": {r["controller"]: r["stats"] for r in ev["results"]}}
-    write_text(os.path.join(out_dir, "fit.json"), json.dumps(summary, indent=1, default=str))
+            sweep["check"] = _check_flagged(self.prob, final, flagged_x0, N, self.cfg,
+                                            self.path("sweep_check.h5"), median=sweep["median"])
+        return {"sweep": sweep}
 
-    say(markdown_table(ev["results"]))
-    if sweep is not None:
-        say(f"sweep: {sweep['diverged']} of {sweep['n']} closed loops above {cfg.sweep_factor:g}x the median cost "
-            f"{sweep['median']:.4g} (max/median {sweep['max_over_median']:.3g}, {sweep['blown_up']} blown up)")
-        if "check" in sweep:
-            c = sweep["check"]
-            say(f"  of these, {c['solved']} solved (with {cfg.test_restarts} restarts): cost ratio mean {c['mean']:.4g}, "
-                f"max {c['max']:.4g}; {c['above_1_1']} above 1.1")
-            say(f"  their optima: {c['optimum_above']} themselves above {cfg.sweep_factor:g}x the median (an expensive "
-                f"part of the box), {c['policy_above']} below it (loops the policy put above it"
-                + (f", ratio max {c['policy_max']:.4g})" if c["policy_max"] is not None else ")"))
-    say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
-    say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
-        + f"; total this run {summary['cpu_seconds_this_run']:.0f} s")
-    return summary
+    # ------------------------------------------------------------------ the summary
+    def summary(self, wf: Workflow, final: str, mining, ref: dict, sweep, results: dict) -> dict:
+        entries = {n: wf.entry(n) for n in self.STAGES if wf.entry(n)}
+        return {"problem": self.prob.describe(), "config": asdict(self.cfg), "final": final, "mining": mining,
+                "times": {n: e["seconds"] for n, e in entries.items()},
+                "cpu_seconds_this_run": cpu_seconds() - self.cpu0,
+                "cpu_seconds_by_stage": {n: e["cpu_seconds"] for n, e in entries.items()},
+                "reference": ref, "sweep": sweep, "results": results}
+
+    def report(self, s: dict, table: str) -> None:
+        """The cost-ratio table, the sweep's counts, the wall and CPU times."""
+        cfg, say, sweep = self.cfg, self.say, s["sweep"]
+        say(table)
+        if sweep is not None:
+            say(f"sweep: {sweep['diverged']} of {sweep['n']} closed loops above {cfg.sweep_factor:g}x the median cost "
+                f"{sweep['median']:.4g} (max/median {sweep['max_over_median']:.3g}, {sweep['blown_up']} blown up)")
+            if "check" in sweep:
+                c = sweep["check"]
+                say(f"  of these, {c['solved']} solved (with {cfg.test_restarts} restarts): cost ratio mean "
+                    f"{c['mean']:.4g}, max {c['max']:.4g}; {c['above_1_1']} above 1.1")
+                say(f"  their optima: {c['optimum_above']} themselves above {cfg.sweep_factor:g}x the median (an "
+                    f"expensive part of the box), {c['policy_above']} below it (loops the policy put above it"
+                    + (f", ratio max {c['policy_max']:.4g})" if c["policy_max"] is not None else ")"))
+        say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in s["times"].items()))
+        say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in s["cpu_seconds_by_stage"].items())
+            + f"; total this run {s['cpu_seconds_this_run']:.0f} s")
 
 
 def _reference_intervals(prob, states, cfg: FitConfig, path: str) -> dict:
     """The N of the test references (see the module doc), cached in ``path`` for reruns."""
-    from dataclasses import replace
-
-
     if os.path.isfile(path):
         with open(path) as fh:
             return json.load(fh)
@@ -383,10 +441,6 @@ def _reference_intervals(prob, states, cfg: FitConfig, path: str) -> dict:
 def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
     """Closed-loop costs of the policy from ``cfg.n_sweep`` fresh states (no references needed):
     the count above ``cfg.sweep_factor`` x the median cost (blown-up loops included)."""
-    import numpy as np
-    import torch
-
-
     x0 = prob.sample_x0(cfg.n_sweep, cfg.sweep_seed)
     ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
     ecfg = EvalConfig(rtol=cfg.sweep_rtol, atol=cfg.sweep_rtol)
@@ -416,11 +470,6 @@ def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str
     median (no controller can bring them under the threshold: the box is that expensive there);
     ``policy_above`` the others, the loops the policy alone put above it (``policy_max``: their
     largest ratio)."""
-    import numpy as np
-    import torch
-
-
-
     # a rerun after other polish / fine-tuning flags other states: those replace the file's
     stale = os.path.isfile(path) and not _holds_states(path, x0)
     generate(prob, x0, path, options=SolverOptions(restarts=cfg.test_restarts, N=N), jobs=cfg.jobs, quiet=True,
@@ -442,9 +491,6 @@ def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str
 
 def _holds_states(path: str, x0) -> bool:
     """Whether the dataset ``path`` was requested for exactly the initial states x0 (B, n)."""
-    import numpy as np
-
-
     try:
         req = read_dataset(path, fields=["requested_x0"])["requested_x0"]
     except Exception:  # noqa: BLE001 - unreadable: let generate say what is wrong

@@ -19,10 +19,12 @@ a few such states, which neither more uniform data nor fine-tuning on uniform ba
    the result, since the validation set's mean log J, by which fine-tuning otherwise keeps its
    best policy, does not see the tail this stage trades a little of the mean for.
 
-Files in the stage's folder: ``stage.json`` (the policy's sha256 and the settings: a rerun
-from another policy or with other settings redoes what depends on them), ``pool.h5``, ``regret.npy`` ((2, P): J_pi and J of the pool's ok
-rows), ``anchors.h5``, ``mined.pt`` / ``mined.last.pt`` (fine-tuning), ``final.pt`` and
-``mining.json``.  Every step resumes.
+Files in the stage's folder: ``stage.json`` (the record of its steps pool, regret, anchors,
+mined and final, :mod:`factory.common.stage`: the settings with the policy's sha256, and what
+is done; a rerun from another policy or with other settings redoes what depends on them),
+``pool.h5``, ``regret.npy`` ((2, P): J_pi and J of the pool's ok rows), ``anchors.h5``,
+``mined.pt`` / ``mined.last.pt`` (fine-tuning), ``final.pt`` and ``mining.json``.  Every step
+resumes.
 """
 from __future__ import annotations
 
@@ -32,10 +34,12 @@ from dataclasses import asdict, dataclass
 from typing import Callable
 
 import numpy as np
+import torch
 
 from learner.training.config import _int, _num
 from factory.storage.dataset import read_dataset
 from factory.common.files import atomic_write, sha256_of, write_text
+from factory.common.stage import Stage, Workflow
 from factory.run.generate import generate
 from learner.evaluation.closed_loop import EvalConfig, closed_loop_costs, policy_controller
 from learner.workflows.guesses import PolicyGuesses
@@ -96,27 +100,6 @@ class MineConfig:
                                           anchor_tail=self.anchor_tail, anchor_weight=self.anchor_weight).validate()
 
 
-#: The stage's files, in the order they are made, and the settings each one depends on (beyond
-#: the policy, on which all depend): a rerun whose settings differ redoes the first file that
-#: depends on a changed one and every file after it (as ``oclearn adaptive`` redoes its stages).
-_FILES = (("pool.h5", ("pool", "seed")), ("regret.npy", ("rtol",)), ("anchors.h5", ("top",)),
-          ("mined.pt", ("iters", "batch", "lr", "lr_final", "anchor_batch", "anchor_tail", "anchor_weight",
-                        "train_seed")), ("mined.last.pt", ()), ("mined.csv", ()), ("final.pt", ()),
-          ("mining.json", ()))
-
-
-def _stale(out_dir: str, old: dict, digest: str, settings: dict) -> list[str]:
-    """The stage's files to remove before a rerun with ``settings`` from the policy ``digest``."""
-    if old.get("policy_sha256") != digest:
-        first = 0
-    else:
-        prev = old.get("settings", {})
-        changed = {k for k in settings if prev.get(k) != settings[k]}
-        first = next((i for i, (_, deps) in enumerate(_FILES) if changed & set(deps)), len(_FILES))
-    return [f for f, _ in _FILES[first:]
-            if any(os.path.exists(os.path.join(out_dir, f) + x) for x in ("", ".parts", ".lock"))]
-
-
 def _finite(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
@@ -141,82 +124,144 @@ def mine(problem, policy_path: str, out_dir: str, config: MineConfig | None = No
     another policy, or with other settings, redoes what depends on them (logged).
     RuntimeError if the fine-tuning stopped early (its divergence guard gave up).
     """
-    import shutil
-
-    import torch
-
+    return _Mining(problem, policy_path, out_dir, (config or MineConfig()).validate(), quiet,
+                   log or (lambda s: None)).run()
 
 
-    cfg = (config or MineConfig()).validate()
-    say = log or (lambda s: None)
-    os.makedirs(out_dir, exist_ok=True)
-    summary_path, final = os.path.join(out_dir, "mining.json"), os.path.join(out_dir, "final.pt")
-    digest = sha256_of(policy_path)
-    settings = {k: v for k, v in asdict(cfg).items() if k != "jobs"}  # what the stage's files depend on
-    stamp = os.path.join(out_dir, "stage.json")
-    record = {"policy": os.path.abspath(policy_path), "policy_sha256": digest, "settings": settings}
-    old = None
-    if os.path.exists(stamp):
-        with open(stamp) as fh:
-            old = json.load(fh)
-        stale = _stale(out_dir, old, digest, settings)
-        if stale:
-            say(f"mining: the policy or the settings changed since {out_dir} was made: redoing {', '.join(stale)}")
-            for f in stale:
-                for path in (os.path.join(out_dir, f + x) for x in ("", ".parts", ".lock")):  # a dataset's shards, lock
-                    if os.path.isdir(path):
-                        shutil.rmtree(path)
-                    elif os.path.exists(path):
-                        os.remove(path)
-    if old != record:
-        write_text(stamp, json.dumps(record, indent=1))
-    if os.path.exists(summary_path) and os.path.exists(final):
-        with open(summary_path) as fh:
-            return {**json.load(fh), "final": final}  # this folder's, wherever it was made
-    policy = Policy.load(policy_path, problem=problem, dtype=torch.float64)
-    guesses = PolicyGuesses(policy, label=f"policy {os.path.basename(policy_path)}")
-    pool = os.path.join(out_dir, "pool.h5")
-    say(f"mining: {cfg.pool} fresh states (seed {cfg.seed}) solved from the policy's closed loops -> {pool}")
-    generate(problem, n=cfg.pool, seed=cfg.seed, out=pool, guesses=guesses, jobs=cfg.jobs, quiet=quiet)
-    d = read_dataset(pool, ok_only=True, fields=["x0", "J"])
-    if not len(d["J"]):
-        raise RuntimeError(f"mining: no state of the pool {pool} was solved")
-    regret_path = os.path.join(out_dir, "regret.npy")
-    cached = np.load(regret_path) if os.path.exists(regret_path) else None
-    if cached is not None and cached.shape == (2, len(d["J"])) and np.array_equal(cached[1], d["J"]):
-        J_pi = cached[0]
-    else:
-        J_pi = closed_loop_costs(problem, policy_controller(policy), d["x0"], 0.0,
-                                 config=EvalConfig(rtol=cfg.rtol, atol=cfg.rtol))  # (P,)
-        with atomic_write(regret_path, "regret file") as tmp:
+class _Mining:
+    """One mining run: the stages pool, regret, anchors, mined (fine-tuning) and final over
+    ``out_dir``, recorded in ``stage.json``; every stage reads its inputs from the files of the
+    stages before it."""
+
+    def __init__(self, problem, policy_path: str, out_dir: str, cfg: MineConfig, quiet: bool, say):
+        self.problem, self.policy_path, self.out_dir, self.cfg = problem, policy_path, out_dir, cfg
+        self.quiet, self.say = quiet, say
+        self.final = self.path("final.pt")
+        self._policy = None
+
+    def path(self, name: str) -> str:
+        return os.path.join(self.out_dir, name)
+
+    def stages(self) -> list[Stage]:
+        """The stages in order and the settings each depends on (all of them on the policy's
+        sha256): a rerun whose settings differ redoes the first stage that depends on a changed
+        one and every stage after it (as ``oclearn adaptive`` redoes its stages)."""
+        def data(name):  # a dataset file and what its writer leaves beside it
+            return {"outputs": (self.path(name),), "resume_files": (self.path(name + ".parts"), self.path(name + ".lock"))}
+
+        return [Stage("pool", keys=("policy_sha256", "pool", "seed"), **data("pool.h5")),
+                Stage("regret", outputs=(self.path("regret.npy"),), keys=("rtol",)),
+                Stage("anchors", keys=("top",), **data("anchors.h5")),
+                Stage("mined", outputs=(self.path("mined.pt"),),
+                      resume_files=(self.path("mined.last.pt"), self.path("mined.csv")),
+                      keys=("iters", "batch", "lr", "lr_final", "anchor_batch", "anchor_tail", "anchor_weight",
+                            "train_seed")),
+                Stage("final", outputs=(self.final, self.path("mining.json")))]
+
+    def upgrade(self, record: dict) -> dict:
+        """``stage.json`` of the version before the stage layer ({"policy", "policy_sha256",
+        "settings"}, no stage entries) in this format: a stage is done once a later one made a
+        file (they run in order, each after the one before finished), the last once its outputs
+        exist."""
+        if "policy_sha256" not in record or "timings" in record:
+            return record
+        record.setdefault("settings", {})["policy_sha256"] = record.pop("policy_sha256")
+        stages = self.stages()
+        made = [any(os.path.exists(p) for p in s.files()) for s in stages]
+        done = [any(made[i + 1:]) for i in range(len(stages) - 1)] + [all(map(os.path.exists, stages[-1].outputs))]
+        record["timings"] = {s.name: {"done": True} for s, d in zip(stages, done) if d or done[-1]}
+        return record
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        settings = {k: v for k, v in asdict(cfg).items() if k != "jobs"}  # what the stage's files depend on
+        settings["policy_sha256"] = self.digest = sha256_of(self.policy_path)
+        wf = Workflow(self.path("stage.json"), settings, self.stages(), what="a mining stage", upgrade=self.upgrade,
+                      log=self.say)
+        if wf.stale_files:
+            self.say(f"mining: the policy or the settings changed since {self.out_dir} was made: redoing "
+                     f"{', '.join(os.path.basename(p) for p in wf.stale_files)}")
+        wf.begin(policy=os.path.abspath(self.policy_path))
+        wf.run("pool", self.solve_pool, start=f"mining: {cfg.pool} fresh states (seed {cfg.seed}) solved from the "
+                                              f"policy's closed loops -> {self.path('pool.h5')}")
+        wf.run("regret", self.score)
+        wf.run("anchors", self.solve_anchors)
+        wf.run("mined", self.finetune, start=f"mining: {cfg.iters} fine-tuning iterations with the anchors -> "
+                                             f"{self.path('mined.pt')} (the last iterate is kept)")
+        wf.run("final", self.summarize)
+        with open(self.path("mining.json")) as fh:
+            return {**json.load(fh), "final": self.final}  # this folder's, wherever it was made
+
+    # ------------------------------------------------------------------ inputs
+    def policy(self) -> Policy:
+        if self._policy is None:
+            self._policy = Policy.load(self.policy_path, problem=self.problem, dtype=torch.float64)
+        return self._policy
+
+    def guesses(self) -> PolicyGuesses:
+        return PolicyGuesses(self.policy(), label=f"policy {os.path.basename(self.policy_path)}")
+
+    def pool(self) -> dict:
+        """The pool's ok rows: x0 (P, n) and J (P,)."""
+        return read_dataset(self.path("pool.h5"), ok_only=True, fields=["x0", "J"])
+
+    def regret(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pool's regret J_pi / J (P,; inf for a loop that blew up) and the anchors' indices in
+        it (the highest first, at most ``top``)."""
+        J_pi, J = np.load(self.path("regret.npy"))
+        regret = np.where(np.isnan(J_pi), np.inf, J_pi) / J  # (P,)
+        return regret, np.argsort(-regret, kind="stable")[:self.cfg.top]
+
+    # ------------------------------------------------------------------ the stages
+    def solve_pool(self) -> dict:
+        out = generate(self.problem, n=self.cfg.pool, seed=self.cfg.seed, out=self.path("pool.h5"),
+                       guesses=self.guesses(), jobs=self.cfg.jobs, quiet=self.quiet)
+        if not len(self.pool()["J"]):
+            raise RuntimeError(f"mining: no state of the pool {self.path('pool.h5')} was solved")
+        return {"solved": out["solved"], "ok": out["file_ok"]}
+
+    def score(self) -> None:
+        """regret.npy (2, P): the policy's closed-loop costs J_pi (DOP853 at ``rtol``) and the
+        pool's optima J."""
+        d = self.pool()
+        J_pi = closed_loop_costs(self.problem, policy_controller(self.policy()), d["x0"], 0.0,
+                                 config=EvalConfig(rtol=self.cfg.rtol, atol=self.cfg.rtol))  # (P,)
+        with atomic_write(self.path("regret.npy"), "regret file") as tmp:
             with open(tmp, "wb") as fh:
                 np.save(fh, np.stack([J_pi, d["J"]]))
-    regret = np.where(np.isnan(J_pi), np.inf, J_pi) / d["J"]  # (P,); inf for a loop that blew up
-    top = np.argsort(-regret, kind="stable")[:cfg.top]
-    if len(top) < cfg.top:
-        say(f"mining: only {len(top)} of the pool's states were solved: all of them are anchors")
-    anchors = os.path.join(out_dir, "anchors.h5")
-    st = _quantiles(regret)
-    say(f"mining: regret of the pool median {st['median']:.4g}, p99 {st['p99']:.4g}, max {st['max']:.4g}"
-        if st else "mining: every loop of the pool blew up")
-    say(f"mining: the {len(top)} highest ({regret[top].min():.4g}-{regret[top].max():.4g}) -> {anchors}")
-    generate(problem, d["x0"][top], out=anchors, guesses=guesses, jobs=cfg.jobs, quiet=quiet)
-    out = os.path.join(out_dir, "mined.pt")
-    last = out[:-3] + ".last.pt"
-    ft = cfg.finetune_config(problem, anchors)
-    say(f"mining: {cfg.iters} fine-tuning iterations with the anchors -> {out} (the last iterate is kept)")
-    finetune(policy_path, out, ft, problem=problem, resume=os.path.exists(last), log=None if quiet else log,
-             progress=not quiet)
-    done = Policy.read_checkpoint(last).get("train_state", {}).get("iter")
-    if done != cfg.iters:
-        raise RuntimeError(f"mining: the fine-tuning stopped at iteration {done} of {cfg.iters} (its divergence "
-                           f"guard gave up; {out[:-3]}.csv has the curve): no final policy")
-    Policy.load(last, problem=problem).save(final)  # the last iterate, without the resume state
-    summary = {"config": asdict(cfg), "policy": os.path.abspath(policy_path), "policy_sha256": digest,
-               "pool_ok": int(len(regret)), "regret": st, "blown_up": int(np.isinf(regret).sum()),
-               "anchors_regret": [_finite(regret[top].min()), _finite(regret[top].max())], "final": final}
-    write_text(summary_path, json.dumps(summary, indent=1))
-    return summary
+
+    def solve_anchors(self) -> None:
+        regret, top = self.regret()
+        if len(top) < self.cfg.top:
+            self.say(f"mining: only {len(top)} of the pool's states were solved: all of them are anchors")
+        st = _quantiles(regret)
+        self.say(f"mining: regret of the pool median {st['median']:.4g}, p99 {st['p99']:.4g}, max {st['max']:.4g}"
+                 if st else "mining: every loop of the pool blew up")
+        anchors = self.path("anchors.h5")
+        self.say(f"mining: the {len(top)} highest ({regret[top].min():.4g}-{regret[top].max():.4g}) -> {anchors}")
+        generate(self.problem, self.pool()["x0"][top], out=anchors, guesses=self.guesses(), jobs=self.cfg.jobs,
+                 quiet=self.quiet)
+
+    def finetune(self) -> None:
+        out = self.path("mined.pt")
+        last = out[:-3] + ".last.pt"
+        ft = self.cfg.finetune_config(self.problem, self.path("anchors.h5"))
+        finetune(self.policy_path, out, ft, problem=self.problem, resume=os.path.exists(last),
+                 log=None if self.quiet else self.say, progress=not self.quiet)
+        done = Policy.read_checkpoint(last).get("train_state", {}).get("iter")
+        if done != self.cfg.iters:
+            raise RuntimeError(f"mining: the fine-tuning stopped at iteration {done} of {self.cfg.iters} (its "
+                               f"divergence guard gave up; {out[:-3]}.csv has the curve): no final policy")
+
+    def summarize(self) -> None:
+        """final.pt (the last iterate, without the resume state) and mining.json."""
+        Policy.load(self.path("mined.last.pt"), problem=self.problem).save(self.final)
+        regret, top = self.regret()
+        summary = {"config": asdict(self.cfg), "policy": os.path.abspath(self.policy_path),
+                   "policy_sha256": self.digest, "pool_ok": int(len(regret)), "regret": _quantiles(regret),
+                   "blown_up": int(np.isinf(regret).sum()),
+                   "anchors_regret": [_finite(regret[top].min()), _finite(regret[top].max())], "final": self.final}
+        write_text(self.path("mining.json"), json.dumps(summary, indent=1))
 
 
 __all__ = ["MineConfig", "mine"]
