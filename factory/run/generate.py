@@ -146,57 +146,83 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     states are used, so the rows do not depend on the worker count.  Failed solves give rows
     with NaN trajectories and their status."""
     _limit_threads()
-    prob = _problem_from(spec.problem)
-    opts = SolverOptions(**spec.options)
-    K = int(spec.points)
-    lb, sc = domain_scale(prob)
-    solved: list[tuple[np.ndarray, Solution]] = []
-    rows = []
-    accepted: list[tuple[int, int]] = []  # guarded: (row position, solved position) warm-accepted since a checkpoint
+    chunk = _Chunk(spec)
     for pos, task in enumerate(tasks):
+        chunk.solve_task(pos, task)
+    return chunk.rows
+
+
+class _Chunk:
+    """The rows of one chunk and the solved states its later states start from."""
+
+    #: solved states kept as warm-start candidates (the most recent)
+    NEIGHBOURS = 32
+
+    def __init__(self, spec: ChunkSpec):
+        self.spec = spec
+        self.prob = _problem_from(spec.problem)
+        self.opts = SolverOptions(**spec.options)
+        self.K = int(spec.points)
+        self.lb, self.sc = domain_scale(self.prob)
+        self.solved: list[tuple[np.ndarray, Solution]] = []  # (scaled state (n,), its solution)
+        self.rows: list[dict] = []
+        self.accepted: list[tuple[int, int]] = []  # guarded: (row position, solved position) warm-accepted since a checkpoint
+
+    def solve_task(self, pos: int, task) -> None:
+        """Solve the chunk's ``pos``-th task and append its row (a failure is recorded, never raised)."""
         idx, x0, t0 = task[:3]
         guess = task[3] if len(task) > 3 else None
         tstart = time.perf_counter()
         x0 = np.asarray(x0, float)
-        z = (x0 - lb) / sc
-        near = None
-        if spec.warm != "off" and solved:
-            d = [float(np.linalg.norm(z - zz)) for zz, _ in solved]
-            j = int(np.argmin(d))
-            if d[j] <= spec.warm_radius:
-                near = solved[j][1]
+        z = (x0 - self.lb) / self.sc
+        near = self._nearest(z)
         try:
-            if guess is not None:
-                sol = solve_guessed(prob, x0, guess, t0=float(t0), options=opts, max_iter=spec.warm_max_iter,
-                                    guard=float(spec.guess_guard))
-            elif spec.warm == "guarded":
-                check = pos % int(spec.warm_checkpoint) == 0
-                sol = solve_guarded(prob, x0, near, t0=float(t0), options=opts, warm_max_iter=spec.warm_max_iter,
-                                    guard=float(spec.warm_guard), check=check)
-                if not np.isnan(sol.rival_J):  # warm and cold compared
-                    if _cold_won(sol):
-                        _backfill(prob, opts, K, rows, solved, accepted, spec.gains)
-                    accepted = []
-            else:
-                guesses = [] if near is None else [near.shifted(x0, spec.warm_max_iter)]
-                sol = solve(prob, x0, t0=float(t0), options=opts, guesses=guesses,
-                            guess_mode="fallback" if spec.warm == "off" else spec.warm)
-            row = _row(idx, x0, t0, K, prob, sol)
-            if sol.success and spec.gains:
-                _add_gain(row, prob, sol)
+            sol = self._solve(pos, x0, float(t0), guess, near)
+            row = _row(idx, x0, t0, self.K, self.prob, sol)
+            if sol.success and self.spec.gains:
+                _add_gain(row, self.prob, sol)
             if sol.success:
-                solved.append((z, sol))
-                if spec.warm == "guarded" and guess is None and sol.method.startswith("warm"):
-                    accepted.append((len(rows), len(solved) - 1))
-                if len(solved) > 32:
-                    solved.pop(0)
-                    accepted = [(r, q - 1) for r, q in accepted if q > 0]
+                self._remember(z, sol, guess)
         except Exception as e:  # noqa: BLE001 - a row is never lost: record the failure
-            row = {"index": int(idx), "x0": x0, "t0": float(t0), "t": np.linspace(float(t0), prob.T, K),
+            row = {"index": int(idx), "x0": x0, "t0": float(t0), "t": np.linspace(float(t0), self.prob.T, self.K),
                    "status": "error", "error": f"{type(e).__name__}: {e}"}
         row["solve_time"] = time.perf_counter() - tstart
-        rows.append(row)
-    return rows
+        self.rows.append(row)
+
+    def _nearest(self, z: np.ndarray) -> Solution | None:
+        """The solution of the nearest solved state within ``warm_radius`` (None: none, or warm off)."""
+        if self.spec.warm == "off" or not self.solved:
+            return None
+        d = [float(np.linalg.norm(z - zz)) for zz, _ in self.solved]
+        j = int(np.argmin(d))
+        return self.solved[j][1] if d[j] <= self.spec.warm_radius else None
+
+    def _solve(self, pos: int, x0: np.ndarray, t0: float, guess, near: Solution | None) -> Solution:
+        spec, prob, opts = self.spec, self.prob, self.opts
+        if guess is not None:
+            return solve_guessed(prob, x0, guess, t0=t0, options=opts, max_iter=spec.warm_max_iter,
+                                 guard=float(spec.guess_guard))
+        if spec.warm == "guarded":
+            check = pos % int(spec.warm_checkpoint) == 0
+            sol = solve_guarded(prob, x0, near, t0=t0, options=opts, warm_max_iter=spec.warm_max_iter,
+                                guard=float(spec.warm_guard), check=check)
+            if not np.isnan(sol.rival_J):  # warm and cold compared
+                if _cold_won(sol):
+                    _backfill(prob, opts, self.K, self.rows, self.solved, self.accepted, spec.gains)
+                self.accepted = []
+            return sol
+        guesses = [] if near is None else [near.shifted(x0, spec.warm_max_iter)]
+        return solve(prob, x0, t0=t0, options=opts, guesses=guesses,
+                     guess_mode="fallback" if spec.warm == "off" else spec.warm)
+
+    def _remember(self, z: np.ndarray, sol: Solution, guess) -> None:
+        """Keep a solved state as a warm-start candidate (and, guarded, a warm-accepted one for back-fill)."""
+        self.solved.append((z, sol))
+        if self.spec.warm == "guarded" and guess is None and sol.method.startswith("warm"):
+            self.accepted.append((len(self.rows), len(self.solved) - 1))
+        if len(self.solved) > self.NEIGHBOURS:
+            self.solved.pop(0)
+            self.accepted = [(r, q - 1) for r, q in self.accepted if q > 0]
 
 
 def _cold_won(sol: Solution) -> bool:
