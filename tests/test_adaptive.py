@@ -53,6 +53,16 @@ def test_tiny_adaptive_run(tmp_path):
     r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
     assert r.exit_code == 0 and r.output.count("done (kept") == 3
     assert (out / "final.pt").read_bytes() == before
+    # a record of the version before the stage layer (rounds "trained", the final policy named at
+    # the top) resumes the same way
+    meta = json.loads((out / "adaptive.json").read_text())
+    legacy = {"settings": meta["settings"], "final": str(out / "final.pt"),
+              "timings": {k: {f: v for f, v in e.items() if f not in ("done", "seconds")}
+                          for k, e in meta["timings"].items() if k != "final"}}
+    (out / "adaptive.json").write_text(json.dumps(legacy, indent=2))
+    r = CliRunner().invoke(learn_app, ARGS + ["--out", str(out)])
+    assert r.exit_code == 0 and r.output.count("done (kept") == 3, r.output
+    assert (out / "final.pt").read_bytes() == before
     # fine-tuning added afterwards: the rounds are kept, only the fine-tuning runs; changing the
     # fine-tuning settings redoes only the fine-tuning
     ft = ["--finetune-iters", "2", "--finetune-batch", "8"]
@@ -175,6 +185,14 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     r = CliRunner().invoke(learn_app, args)
     assert r.exit_code == 0, r.output
     assert (out / "test.h5").stat().st_mtime_ns == mtime  # the finished test set is not solved again
+    assert "closed-loop evaluation: done (kept" in r.output  # fit.json records its stages
+    # a fit.json of the version before the stage layer (the summary only): every stage resumes from its files
+    legacy = {k: v for k, v in json.loads((out / "fit.json").read_text()).items() if k not in ("settings", "timings")}
+    (out / "fit.json").write_text(json.dumps(legacy))
+    r = CliRunner().invoke(learn_app, args)
+    assert r.exit_code == 0 and "round 0: done (kept" in r.output, r.output
+    assert (out / "test.h5").stat().st_mtime_ns == mtime
+    assert json.loads((out / "fit.json").read_text())["results"] == s["results"]
 
 
 def test_fit_head_and_gain_weight_follow_the_control_bounds():

@@ -91,6 +91,19 @@ def test_mine_ranks_by_the_policy_s_own_regret_and_redoes_what_changed(tmp_path)
         assert len(f["x0"]) == 2
     assert s2["anchors_regret"][0] == pytest.approx(np.sort(regret)[-2], rel=1e-6)
     assert mine(p, str(a), str(m), replace(cfg, top=2, jobs=2), log=None) == s2  # jobs: nothing to redo
+    # a folder of the version before the stage layer (stage.json: the policy, its sha256 and the
+    # settings, no stage entries) resumes: done, or only the summary left to write
+    rec = json.loads((m / "stage.json").read_text())
+    digest = rec["settings"].pop("policy_sha256")
+    legacy = json.dumps({"policy": rec["policy"], "policy_sha256": digest, "settings": rec["settings"]})
+    made = {f.name: f.stat().st_mtime_ns for f in m.iterdir() if f.name != "stage.json"}
+    (m / "stage.json").write_text(legacy)
+    assert mine(p, str(a), str(m), replace(cfg, top=2), log=None) == s2
+    assert {f.name: f.stat().st_mtime_ns for f in m.iterdir() if f.name != "stage.json"} == made
+    (m / "stage.json").write_text(legacy)
+    (m / "mining.json").unlink()
+    assert mine(p, str(a), str(m), replace(cfg, top=2), log=None) == s2
+    assert all((m / f).stat().st_mtime_ns == made[f] for f in ("pool.h5", "regret.npy", "anchors.h5", "mined.pt"))
     said = []
     s3 = mine(p, str(b), str(m), cfg, log=said.append)  # another policy: all of it
     assert any("redoing pool.h5" in line for line in said) and s3["policy_sha256"] != s["policy_sha256"]
