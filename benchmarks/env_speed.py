@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from factory.problems import get_problem
-from learner.rl.env import BatchedControlEnv, ControlEnv
+from learner.rl.env import ControlEnv
+from learner.rl.sb3_env import BatchedControlEnv
 from learner.rl.ppo import PPOConfig, train_ppo
 
 

@@ -87,7 +87,7 @@ def _ship_ppo(name, model, command, note, extra, models) -> dict:
     """A PPO model (stable-baselines3 zip from ``oclearn ppo``), copied as it is."""
     import shutil
 
-    from learner.rl.ppo import _load
+    from learner.rl.ppo import load_model as _load
 
     meta = _load(model).ocfactory_meta  # a loadable ocfactory PPO model, or an error first
     os.makedirs(models, exist_ok=True)

@@ -12,7 +12,8 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from examples.vanderpol import VanDerPol  # noqa: E402
 from factory.problems import LinearQuadratic, get_problem  # noqa: E402
-from learner.rl.env import BatchedControlEnv, ControlEnv, EnvConfig, control_spec  # noqa: E402
+from learner.rl.env import ControlEnv, EnvConfig, control_spec  # noqa: E402
+from learner.rl.sb3_env import BatchedControlEnv  # noqa: E402
 from learner.evaluation.closed_loop import simulate  # noqa: E402
 from learner.rl.ppo import PPOConfig, PPOController, last_path, train_ppo  # noqa: E402
 

@@ -1,12 +1,12 @@
 """Reinforcement-learning environments for every :class:`~factory.problems.Problem`.
 
-:class:`ControlEnv` is a gymnasium environment of one closed loop; :class:`BatchedControlEnv`
-steps B of them at once with torch tensor operations and is a stable-baselines3 ``VecEnv``, the
-type SB3's ``PPO`` consumes directly (SB3 wraps anything else, gymnasium's own ``VectorEnv``
-included, into a ``DummyVecEnv`` that loops over single environments in Python, which is what
-the batched version exists to avoid). Both need the ``rl`` extra (``pip install -e .[rl]``:
-gymnasium, stable-baselines3). Only the public problem API is used: ``f``, ``L``, ``M`` (numpy in
-the single environment, torch in the batched one), the domain box, ``u_d``, the bounds, ``T``.
+:class:`ControlEnv` is a gymnasium environment of one closed loop (numpy). The batched versions
+step B loops at once in torch on the same conventions: :class:`~learner.rl.vector.ControlVectorEnv`
+(a ``gymnasium.vector.VectorEnv``) and :class:`~learner.rl.sb3_env.BatchedControlEnv` (a
+stable-baselines3 ``VecEnv``), both over :class:`~learner.rl.loops.TorchLoops`. This module needs
+gymnasium (the ``rl`` extra, ``pip install -e .[rl]``); only the public problem API is used:
+``f``, ``L``, ``M`` (numpy here, torch in the batched loops), the domain box, ``u_d``, the
+bounds, ``T``.
 
 Conventions (:class:`EnvConfig` holds the choices):
 
@@ -14,13 +14,13 @@ Conventions (:class:`EnvConfig` holds the choices):
   of ``dt`` seconds (default 0.1 s; the last one is shorter when dt does not divide T). The action
   taken at t_k = k dt is held constant on [t_k, t_{k+1}] (zero-order hold). An episode is N steps
   and ends with ``terminated=True`` at t = T (a fixed horizon is part of the problem, not a time
-  limit: nothing is bootstrapped past T).
+  limit: nothing is bootstrapped past T, and ``truncated`` is always False).
 * **Observation** (n + 1,) float64: (t [s], x) in the box [0, T] x [-blowup, blowup]^n (a state
   beyond ``blowup`` ends the episode, so every observation lies in it). With
   ``normalize_obs`` it is (2 t / T - 1, 2 (x - lb) / (ub - lb) - 1), lb, ub the domain box (a
   zero-width component, e.g. the quadrotor's initial body rates, widened to lb +- 0.5), the same
   input scaling as the learner's :class:`~learner.model.policy.Policy`.
-* **Action** a in [-1, 1]^m, mapped affinely to the control u = c + s a and held:
+* **Action** a in [-1, 1]^m (float32), mapped affinely to the control u = c + s a and held:
   where the problem sets control bounds, c and s are the centre and half-width of [u_lb, u_ub]
   (the action box *is* the control-bounds box, normalised, as SB3 advises for its Gaussian
   policies, which start at std 1 and clip to the box); elsewhere c = u_d (a zero action is the
@@ -30,16 +30,13 @@ Conventions (:class:`EnvConfig` holds the choices):
   e.g. a running cost without a positive-definite control term). Actions outside [-1, 1] are
   clipped, so u always lies in the box [c - s, c + s].
 * **Reward** of step k: -int_{t_k}^{t_{k+1}} L(x, u_k) dt, integrated with ``substeps`` classical
-  RK4 steps (default 4: 25 ms at dt = 0.1) on the augmented state (x, c), c' = L(x, u_k), so the
-  cost and the state come from the same integrator; the last step also adds -M(x(T)). The
-  episode return is -J of the piecewise-constant closed loop, to the accuracy of RK4 at dt /
-  substeps: against DOP853 at 1e-12 on the same held random actions, 9e-10 relative on the LQ
-  toy and 1.1e-7 on the satellite at the defaults (3.8e-7 / 1.3e-5 with one sub-step).
+  RK4 steps (default 4) on the augmented state (x, c), c' = L(x, u_k), so the cost and the
+  state come from the same integrator; the last step also adds -M(x(T)). The episode return is
+  -J of the piecewise-constant closed loop, to the accuracy of RK4 at a step of dt / substeps.
 * **Divergence guard**: a step that leaves a non-finite state or cost, or a state component
   beyond ``blowup`` (default 1e6, as the evaluator's), terminates the episode with reward
   ``-divergence_penalty`` (default 1e6) in place of the step's cost, ``info["diverged"] = True``,
-  and the
-  observation of the last finite state (its time shown as T: the episode is over).
+  and the observation of the last finite state (its time shown as T: the episode is over).
 * **Initial states** uniform in the domain box from the environment's ``np_random`` (seeded by
   ``reset(seed=...)``); ``reset(options={"x0": x0})`` starts from a given (n,) state instead.
 """
@@ -51,10 +48,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium import spaces
-from gymnasium.utils import seeding
-from stable_baselines3.common.vec_env import VecEnv
 
 from factory.problems import Problem
 
@@ -294,113 +288,3 @@ class ControlEnv(gym.Env):
         if last:
             info["J"] = self._J
         return self._obs(), -cost, last, False, info
-
-
-class BatchedControlEnv(VecEnv):
-    """B closed loops of ``problem`` stepped at once in torch: a stable-baselines3 ``VecEnv``.
-
-    The same environment as :class:`ControlEnv` (same spaces, rewards, seeding: environment i
-    seeded with ``seed + i`` by :meth:`seed` draws the initial states of a ``ControlEnv``
-    reset with that seed), with SB3's conventions: ``step`` returns (obs (B, n + 1), rewards (B,),
-    dones (B,), infos); a finished environment is reset at once, its last observation in
-    ``infos[i]["terminal_observation"]`` and its episode cost in ``infos[i]["J"]``. ``set_options``
-    ({"x0": (n,)} per environment, or a list) applies to the next :meth:`reset`.
-
-    dtype: torch dtype of the integration (float64 default; float32 is faster, less exact).
-    """
-
-    def __init__(self, problem: Problem, num_envs: int, config: EnvConfig | None = None,
-                 dtype: torch.dtype = torch.float64):
-        if not (isinstance(num_envs, int) and num_envs >= 1):
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs}")
-        self.problem = problem
-        self.config = config or EnvConfig()
-        self.control_spec = control_spec(problem, self.config)
-        self.dtype = dtype
-        self.render_mode = None
-        super().__init__(num_envs, self.control_spec.observation_space(problem, self.config.blowup),
-                         self.control_spec.action_space())
-        self._rngs = [seeding.np_random(None)[0] for _ in range(num_envs)]
-        self._x = torch.zeros(num_envs, problem.n, dtype=dtype)
-        self._k = np.zeros(num_envs, dtype=np.int64)
-        self._J = np.zeros(num_envs)
-        self._times = torch.as_tensor(self.control_spec.times, dtype=dtype)
-        self._u_center = torch.as_tensor(self.control_spec.u_center, dtype=dtype)
-        self._u_half = torch.as_tensor(self.control_spec.u_half, dtype=dtype)
-        self._actions: np.ndarray | None = None
-
-    # ---- core -----------------------------------------------------------------------------
-    def _draw(self, i: int, options: dict | None) -> np.ndarray:
-        return initial_state(self.problem, options, self._rngs[i], self.config.blowup)
-
-    def _observe(self) -> np.ndarray:
-        return self.control_spec.observe(self.control_spec.times[self._k], self._x.numpy())
-
-    def reset(self) -> np.ndarray:
-        """Reset every environment (seeds and options set since the last reset apply)."""
-        for i in range(self.num_envs):
-            if self._seeds[i] is not None:
-                self._rngs[i] = seeding.np_random(self._seeds[i])[0]
-            self._x[i] = torch.as_tensor(self._draw(i, self._options[i]), dtype=self.dtype)
-        self._k[:] = 0
-        self._J[:] = 0.0
-        self._reset_seeds()
-        self._reset_options()
-        return self._observe()
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions).reshape(self.num_envs, -1)
-
-    def step_wait(self):
-        if self._actions is None:
-            raise RuntimeError("step_async() first")
-        a = torch.as_tensor(self._actions, dtype=self.dtype).clamp(-1.0, 1.0)
-        self._actions = None
-        cfg, k = self.config, torch.as_tensor(self._k)
-        u = self._u_center + self._u_half * a
-        h = self._times[k + 1] - self._times[k]
-        x, c = hold_step(self.problem, self._x, u, h, cfg.substeps)
-        last = self._k + 1 == self.control_spec.steps
-        if last.any():
-            c = c + torch.where(torch.as_tensor(last), self.problem.M(x), 0.0)
-        c, xn = c.numpy(), x.numpy()
-        with np.errstate(invalid="ignore"):
-            diverged = ~(np.isfinite(xn).all(axis=1) & np.isfinite(c) & (np.abs(xn).max(axis=1) <= cfg.blowup))
-        rewards = np.where(diverged, -cfg.divergence_penalty, -c)
-        ok = torch.as_tensor(~diverged)
-        self._x = torch.where(ok[:, None], x, self._x)  # a diverged loop keeps its last finite state
-        self._k = np.where(diverged, self.control_spec.steps, self._k + 1)
-        self._J += -rewards
-        dones = self._k >= self.control_spec.steps
-        obs = self._observe()
-        infos: list[dict] = [{"diverged": bool(d)} for d in diverged]
-        for i in np.flatnonzero(dones):
-            infos[i].update({"terminal_observation": obs[i].copy(), "J": float(self._J[i]),
-                             "TimeLimit.truncated": False})
-            self._x[i] = torch.as_tensor(self._draw(int(i), None), dtype=self.dtype)
-            self._k[i], self._J[i] = 0, 0.0
-        if dones.any():
-            obs = self._observe()
-        return obs, rewards, dones, infos
-
-    # ---- VecEnv bookkeeping (one batched object: attributes are shared by all environments) ----
-    def close(self) -> None:
-        pass
-
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
-
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        out = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [out] * len(list(self._get_indices(indices)))
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False] * len(list(self._get_indices(indices)))
-
-    def states(self) -> np.ndarray:
-        """The current states x (B, n)."""
-        return self._x.numpy().copy()
-

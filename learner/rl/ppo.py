@@ -6,11 +6,11 @@
     from learner.rl.ppo import PPOConfig, PPOController, train_ppo
 
     sat = get_problem("sat")
-    path = train_ppo(sat, PPOConfig(total_timesteps=2_000_000), "ppo_sat.zip")
+    path = train_ppo(sat, PPOConfig(total_timesteps=2_000_000), "ppo_sat.zip", device="cpu")
     c = PPOController(path, sat)       # u = c(t, x): t scalar or (B,) [s], x (B, n) -> u (B, m)
 
 The model is SB3's ``MlpPolicy`` (separate actor and critic, 3 x 64 tanh as the paper's
-networks) trained on :class:`~learner.rl.env.BatchedControlEnv` (observation scaled to [-1, 1] on
+networks, on the chosen torch device) trained on :class:`~learner.rl.sb3_env.BatchedControlEnv` (observation scaled to [-1, 1] on
 the domain box by default, actions in [-1, 1] mapped onto the control box: see
 :mod:`learner.rl.env`). The saved file is SB3's zip, with the problem, the environment settings
 and this configuration stored in it (the model attribute ``ocfactory_meta``), so a controller
@@ -32,15 +32,18 @@ import stable_baselines3 as sb3
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 
 from factory.common.files import atomic_write, check_output
 from factory.common.interrupt import handled
 from factory.problems import Problem
 from factory.common.progress import Progress
 
-from learner.rl.env import BatchedControlEnv, EnvConfig, control_spec
-from learner.model.policy import ACTIVATIONS, check_net, versions
 from learner.evaluation.closed_loop import EvalConfig, simulate
+from learner.model.device import resolve_device
+from learner.model.policy import ACTIVATIONS, check_net, versions
+from learner.rl.env import EnvConfig, control_spec
+from learner.rl.sb3_env import BatchedControlEnv
 
 MODEL_FORMAT = "ocfactory-ppo"
 MODEL_VERSION = 1
@@ -70,9 +73,9 @@ class PPOConfig:
         OUT is the last model). A validation runs the closed loops of ``eval_states`` initial
         states drawn from the problem's box (``eval_seed``) through
         :func:`learner.evaluation.closed_loop.simulate` (DOP853 at ``eval_rtol``) and scores them by the mean
-        of log J (a blown-up loop scores inf); OUT is the best-scoring model, kept meanwhile as
-        ``OUT.best.zip``. PPO's training cost (stochastic actions) is a poor guide: on the
-        satellite it rose from 8 to 4.7e6 within 5 M steps of a 16 M-step run.
+        of J (a blown-up loop scores inf); OUT is the best-scoring model, kept meanwhile as
+        ``OUT.best.zip``. PPO's training cost (stochastic actions) is a poor guide to the
+        deterministic policy's closed-loop cost.
     eval_states, eval_seed, eval_rtol: the validation's initial states, their seed, its tolerance.
     """
 
@@ -166,6 +169,24 @@ def best_path(out: str) -> str:
     return root + ".best" + (ext or ".zip")
 
 
+@dataclass(frozen=True)
+class RunFiles:
+    """The files of one training run: the model ``out``, its resumable checkpoint ``last``, the
+    best-validating model so far ``best`` and the validation history ``history`` (.csv)."""
+
+    out: str
+    last: str
+    best: str
+    history: str
+
+    @classmethod
+    def beside(cls, out: str) -> "RunFiles":
+        """The files of a run writing ``out`` (ValueError for a path that cannot be written)."""
+        out = check_output(out, "PPO model")
+        return cls(out, check_output(last_path(out), "PPO checkpoint"), check_output(best_path(out), "PPO best model"),
+                   os.path.splitext(out)[0] + ".csv")
+
+
 class _Validation:
     """The deterministic policy's closed loops from fixed initial states: mean J (inf if any
     loop blows up), by the same evaluator as every controller."""
@@ -226,10 +247,37 @@ class _Report(BaseCallback):
         return True
 
 
-def _save(model: PPO, path: str) -> None:
+def save_model(model: PPO, path: str) -> None:
+    """Write ``model`` to ``path`` (SB3's zip, atomically)."""
     with atomic_write(path, "PPO model") as tmp:
         with open(tmp, "wb") as fh:
             model.save(fh)
+
+
+def load_model(path: str, device: "str | torch.device" = "cpu") -> PPO:
+    """The SB3 PPO model of a file written by :func:`train_ppo`, its policy on ``device``.
+
+    Raises ValueError for a missing, unreadable or foreign file (no ocfactory settings in it).
+    """
+    if not os.path.isfile(path):
+        raise ValueError(f"no PPO model at {path}")
+    dev = resolve_device(device)
+    try:
+        model = PPO.load(path, device=dev)
+    except Exception as e:  # SB3 raises many kinds on a corrupt or foreign zip
+        raise ValueError(f"cannot read PPO model {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
+    meta = getattr(model, "ocfactory_meta", None)
+    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
+        raise ValueError(f"{path} is not an ocfactory PPO model (no problem and environment settings in it)")
+    return model
+
+
+def model_metadata(problem: Problem, cfg: PPOConfig) -> dict[str, Any]:
+    """What a model file records (``model.ocfactory_meta``): its format, the problem, the
+    environment and PPO settings, the package versions."""
+    return {"format": MODEL_FORMAT, "format_version": MODEL_VERSION, "problem": problem.describe(),
+            "problem_key": problem.key(), "env": cfg.env.to_dict(), "ppo": cfg.to_dict(),
+            "versions": {**versions(), "stable_baselines3": sb3.__version__, "gymnasium": gym.__version__}}
 
 
 def _same_run(a: dict, b: dict) -> bool:
@@ -238,8 +286,62 @@ def _same_run(a: dict, b: dict) -> bool:
     return {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
 
 
+def new_model(env: BatchedControlEnv, cfg: PPOConfig, meta: dict[str, Any], device: torch.device) -> PPO:
+    """A fresh SB3 PPO model of ``cfg`` on ``env``, its networks on ``device``."""
+    model = PPO("MlpPolicy", env, device=device, verbose=0, **cfg.sb3_kwargs())
+    model.ocfactory_meta = meta
+    return model
+
+
+def resumed_model(files: RunFiles, env: BatchedControlEnv, meta: dict[str, Any],
+                  device: torch.device) -> tuple[PPO, dict | None]:
+    """The checkpoint ``files.last`` continued on ``env`` with ``meta``, and its validation state
+    (None if it has none or the best model's file is gone). ValueError when it was trained with
+    other settings (see :func:`train_ppo`) or on another problem."""
+    model = load_model(files.last, device)
+    old = model.ocfactory_meta
+    if old.get("problem_key") != meta["problem_key"] or not _same_run(old["ppo"], meta["ppo"]):
+        raise ValueError(f"{files.last} was trained with other settings or another problem; "
+                         "delete it or train without resume")
+    model.set_env(env)
+    state = old.get("validation")
+    if state is not None and state.get("best_steps") is not None and not os.path.isfile(files.best):
+        state = None  # the best model's file is gone: validation starts afresh
+    model.ocfactory_meta = meta
+    return model, state
+
+
+def _learn(model: PPO, total: int, report: _Report, files: RunFiles, bar: Progress) -> None:
+    """Train ``model`` up to ``total`` environment steps; on Ctrl-C / SIGTERM save
+    ``files.last`` and re-raise the KeyboardInterrupt."""
+    done = int(model.num_timesteps)
+    try:
+        if done < total:
+            model.learn(total - done, callback=report, reset_num_timesteps=not done)
+    except KeyboardInterrupt:
+        save_model(model, files.last)
+        bar.message(f"interrupted at {model.num_timesteps} steps; saved {files.last}; rerun with resume to continue")
+        raise
+
+
+def _write_outputs(model: PPO, report: _Report, files: RunFiles) -> None:
+    """The end of a run: ``files.last`` and ``files.out`` (the best-validating model, after a last
+    validation of the final one, with the history written, or the final model without validation)."""
+    if report.validate is not None:
+        hist = report.state["history"]
+        if not hist or hist[-1][0] != model.num_timesteps:
+            report.check(model)  # the last model competes too
+        _write_history(files.history, hist)
+        save_model(model, files.last)
+        with atomic_write(files.out, "PPO model") as tmp:
+            shutil.copyfile(files.best, tmp)
+    else:
+        save_model(model, files.out)
+        save_model(model, files.last)
+
+
 def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo.zip", *,
-              resume: bool = False, verbosity: int | None = None) -> str:
+              resume: bool = False, verbosity: int | None = None, device: "str | torch.device" = "cpu") -> str:
     """Train SB3 PPO on ``problem`` and save the model to ``out`` (SB3's zip, written atomically).
 
     ``OUT.last.zip`` is saved every ``config.checkpoint_every`` environment steps and on Ctrl-C or
@@ -250,65 +352,33 @@ def train_ppo(problem: Problem, config: PPOConfig | None = None, out: str = "ppo
     to an uninterrupted one. With ``config.eval_every`` the deterministic policy is validated
     every so many steps and at the end; OUT is the best-validating model (kept meanwhile as
     ``OUT.best.zip``; the validation history in ``OUT`` with the extension ``.csv`` and in the
-    model's ``ocfactory_meta["validation"]``), otherwise the last one.
-    Returns ``out``. Raises ValueError on a bad configuration or output path.
+    model's ``ocfactory_meta["validation"]``), otherwise the last one. ``device``: where the
+    policy and value networks train (:func:`learner.model.device.resolve_device`; the
+    environments integrate on the CPU). Returns ``out``. Raises ValueError on a bad
+    configuration, output path or device.
     """
     cfg = (config or PPOConfig()).validate()
-    out = check_output(out, "PPO model")
-    last = check_output(last_path(out), "PPO checkpoint")
-    best = check_output(best_path(out), "PPO best model")
+    files = RunFiles.beside(out)
+    dev = resolve_device(device)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     env = BatchedControlEnv(problem, cfg.n_envs, cfg.env, dtype=getattr(torch, cfg.env_dtype))
     env.seed(cfg.seed)
-    meta = {"format": MODEL_FORMAT, "format_version": MODEL_VERSION, "problem": problem.describe(),
-            "problem_key": problem.key(), "env": cfg.env.to_dict(), "ppo": cfg.to_dict(),
-            "versions": {**versions(), "stable_baselines3": sb3.__version__, "gymnasium": gym.__version__}}
-    state = None
-    if resume and os.path.exists(last):
-        model = _load(last)
-        old = model.ocfactory_meta
-        if old.get("problem_key") != meta["problem_key"] or not _same_run(old["ppo"], meta["ppo"]):
-            raise ValueError(f"{last} was trained with other settings or another problem; "
-                             "delete it or train without resume")
-        model.set_env(env)
-        state = old.get("validation")
-        if state is not None and state.get("best_steps") is not None and not os.path.isfile(best):
-            state = None  # the best model's file is gone: validation starts afresh
-        model.ocfactory_meta = meta
+    meta = model_metadata(problem, cfg)
+    if resume and os.path.exists(files.last):
+        model, state = resumed_model(files, env, meta, dev)
     else:
-        model = PPO("MlpPolicy", env, device="cpu", verbose=0, **cfg.sb3_kwargs())
-        model.ocfactory_meta = meta
-    # SB3's default logger makes an (empty) folder in the system's temp dir at every learn()
-    from stable_baselines3.common.logger import Logger
-
-    model.set_logger(Logger(folder=None, output_formats=[]))
+        model, state = new_model(env, cfg, meta, dev), None
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default makes a folder at every learn()
     validate = _Validation(problem, cfg) if cfg.eval_every else None
-    done = int(model.num_timesteps)
-    with handled(), Progress("ppo", cfg.total_timesteps, done, verbosity=verbosity) as bar:
-        report = _Report(bar, lambda m: _save(m, last), cfg.checkpoint_every, validate, cfg.eval_every,
-                         lambda m: _save(m, best), state)
+    with handled(), Progress("ppo", cfg.total_timesteps, int(model.num_timesteps), verbosity=verbosity) as bar:
+        report = _Report(bar, lambda m: save_model(m, files.last), cfg.checkpoint_every, validate, cfg.eval_every,
+                         lambda m: save_model(m, files.best), state)
         if state is not None:
             model.ocfactory_meta["validation"] = report.state
-        try:
-            if done < cfg.total_timesteps:
-                model.learn(cfg.total_timesteps - done, callback=report, reset_num_timesteps=not done)
-        except KeyboardInterrupt:
-            _save(model, last)
-            bar.message(f"interrupted at {model.num_timesteps} steps; saved {last}; rerun with resume to continue")
-            raise
-        if validate is not None:
-            hist = report.state["history"]
-            if not hist or hist[-1][0] != model.num_timesteps:
-                report.check(model)  # the last model competes too
-            _write_history(os.path.splitext(out)[0] + ".csv", hist)
-            _save(model, last)
-            with atomic_write(out, "PPO model") as tmp:
-                shutil.copyfile(best, tmp)
-        else:
-            _save(model, out)
-            _save(model, last)
-    return out
+        _learn(model, cfg.total_timesteps, report, files, bar)
+        _write_outputs(model, report, files)
+    return files.out
 
 
 def _write_history(path: str, rows: list) -> None:
@@ -318,36 +388,26 @@ def _write_history(path: str, rows: list) -> None:
             fh.writelines(f"{s},{v:.9g},{t:.9g}\n" for s, v, t in rows)
 
 
-def _load(path: str) -> PPO:
-    if not os.path.isfile(path):
-        raise ValueError(f"no PPO model at {path}")
-    try:
-        model = PPO.load(path, device="cpu")
-    except Exception as e:  # SB3 raises many kinds on a corrupt or foreign zip
-        raise ValueError(f"cannot read PPO model {path}: {type(e).__name__}: {e}".splitlines()[0]) from None
-    meta = getattr(model, "ocfactory_meta", None)
-    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{path} is not an ocfactory PPO model (no problem and environment settings in it)")
-    return model
-
-
 class PPOController:
     """A trained PPO policy as a feedback controller ``u = c(t, x)`` (deterministic action).
 
     ``c(t, x)``: t a scalar or (B,) [s], x (B, n) numpy -> u (B, m) (or x (n,) -> u (m,)): the mean
     action of the policy on the observation of (t, x), mapped to the control box and saturated to
     the problem's bounds, as in training (:class:`~learner.rl.env.ControlSpec`). Usable by
-    :func:`learner.evaluation.closed_loop.simulate` like any other controller.
+    :func:`learner.evaluation.closed_loop.simulate` like any other controller;
+    ``PPOController(path, problem)`` is the loader of PPO model files for the evaluator.
 
     path_or_model: a file written by :func:`train_ppo` or an SB3 ``PPO`` model from it.
     problem: must be the problem it was trained on (ValueError otherwise).
+    device: where a model read from a file runs (a given model stays where it is).
     """
 
     name = "ppo"
     saturates = True  # learner.evaluation.closed_loop.simulate need not
 
-    def __init__(self, path_or_model: "str | os.PathLike | PPO", problem: Problem):
-        model = path_or_model if isinstance(path_or_model, PPO) else _load(os.fspath(path_or_model))
+    def __init__(self, path_or_model: "str | os.PathLike | PPO", problem: Problem,
+                 device: "str | torch.device" = "cpu"):
+        model = path_or_model if isinstance(path_or_model, PPO) else load_model(os.fspath(path_or_model), device)
         meta = getattr(model, "ocfactory_meta", None)
         if not isinstance(meta, dict):
             raise ValueError("the PPO model has no ocfactory settings (train it with learner.rl.ppo.train_ppo)")
