@@ -219,7 +219,7 @@ def test_tiny_ppo_trains_saves_loads_and_controls(tmp_path):
     out = str(tmp_path / "ppo_lq.zip")
     assert train_ppo(p, PPOConfig(**TINY), out, verbosity=0) == out
     c = PPOController(out, p)
-    assert c.model.num_timesteps == 512
+    assert c.model.num_timesteps == 512 and c.model.policy.device.type == "cpu"
     x = np.random.default_rng(0).uniform(-3, 3, size=(7, 2))
     u = c(np.linspace(0, p.T, 7), x)
     assert u.shape == (7, 1) and np.all(np.isfinite(u))
@@ -236,6 +236,29 @@ def test_tiny_ppo_trains_saves_loads_and_controls(tmp_path):
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     with pytest.raises(ValueError):
         PPOController(str(tmp_path / "junk.zip"), p)
+
+
+def test_ppo_device(tmp_path):
+    """PPO trains on the chosen torch device (learner.model.device.resolve_device); an unavailable
+    device is a ValueError before anything is written."""
+    import torch
+
+    p = get_problem("lq")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            train_ppo(p, PPOConfig(**TINY), str(tmp_path / "gpu.zip"), verbosity=0, device="cuda")
+        assert list(tmp_path.iterdir()) == []
+        with pytest.raises(ValueError, match="unknown device"):
+            train_ppo(p, PPOConfig(**TINY), str(tmp_path / "x.zip"), verbosity=0, device="abacus")
+        pytest.skip("no CUDA device: the GPU run is not checked here")
+    out = str(tmp_path / "gpu.zip")
+    train_ppo(p, PPOConfig(**TINY), out, verbosity=0, device="cuda")
+    c = PPOController(out, p, device="cuda")
+    assert c.model.policy.device.type == "cuda"
+    x = np.random.default_rng(0).uniform(-3, 3, size=(5, 2))
+    np.testing.assert_allclose(c(0.5, x), PPOController(out, p)(0.5, x), rtol=1e-5, atol=1e-6)
+    train_ppo(p, PPOConfig(**{**TINY, "total_timesteps": 1024}), out, resume=True, verbosity=0, device="cuda")
+    assert PPOController(out, p).model.num_timesteps == 1024
 
 
 def test_ppo_controller_saturates_to_bounds(tmp_path):

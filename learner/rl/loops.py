@@ -123,7 +123,7 @@ class TorchLoops:
         last = kk + 1 == sp.steps
         if last.any():
             c = c + torch.where(torch.as_tensor(last, device=self.device), self.problem.M(x), 0.0)
-        c, xn = c.cpu().numpy(), x.cpu().numpy()
+        c, xn = c.cpu().numpy().astype(np.float64), x.cpu().numpy()  # rewards are float64 in any dtype
         with np.errstate(invalid="ignore"):
             finite = np.isfinite(xn).all(axis=1) & np.isfinite(c) & (np.abs(xn).max(axis=1) <= cfg.blowup)
         diverged = on & ~finite
