@@ -1,0 +1,336 @@
+"""The collocation NLP of one problem: direct collocation (Legendre or Radau, degree d, N intervals) for IPOPT.
+
+The NLP is built once per (problem, N, d, scheme) with the initial state x0 and the start time
+t0 as parameters and re-solved for many x0 (:func:`transcription` caches it per process).
+Per interval k of length h = (T - t0) / N the state is a degree-d polynomial through X_k
+(at tau=0) and X_kj (at the collocation points tau_j), the control a degree-(d-1) polynomial
+through U_kj (values at the collocation points, never piecewise constant; docs/conventions.md).
+
+Costate: with IPOPT's Lagrangian J + lam_g^T g and the collocation defect written as
+g_kj = h f(X_kj, U_kj) - sum_r C_rj X_kr, the costate at a collocation point is
+lambda_kj = lam_g[kj] / w_j (w_j the quadrature weights), and at an interval boundary
+lambda_k = -lam_g[continuity_k] (the sensitivity dJ*/dx(t_k)); so lambda = dV/dx and
+u* satisfies dH/du = L_u + lambda^T f_u = 0 with H = L + lambda^T f.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from factory.common import interrupt
+from factory.solver.compiled import compiled
+from factory.solver.lagrange import LagrangeBasis, collocation_nodes
+from factory.solver.options import SolverOptions
+from factory.problems import Problem
+
+__all__ = ["NLPResult", "Transcription", "transcription", "node_times", "grid_of", "CALLBACK_STEP"]
+
+#: IPOPT iterations between two calls of the interrupt check (the check converts the iterate to
+#: arrays, so it is not run at every iteration; a stop still comes within a few iterations).
+CALLBACK_STEP = 5
+
+
+@dataclass(frozen=True)
+class NLPResult:
+    """One IPOPT solve: primal w (nw,), multipliers lam_x (nw,) and lam_g (ng,), cost J,
+    converged (IPOPT success and finite w), IPOPT's return status, its iterations."""
+
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    J: float
+    converged: bool
+    status: str
+    iterations: int
+
+
+class Transcription:
+    """The collocation NLP of one (problem, N, d, scheme), built once, solvable many times.
+
+    Decision vector w, per interval k: X_k (n), then for j = 1..d: X_kj (n), U_kj (m); then X_N
+    (index arrays ix_bound (N+1, n), ix_x (N, d, n), ix_u (N, d, m)).  Constraints g: x(t0) = x0
+    (n), then per interval d defects (n each) and the continuity (n) (ig_bound, ig_coll)."""
+
+    def __init__(self, problem: Problem, N: int, degree: int, scheme: str):
+        self.problem, self.N, self.d, self.scheme = problem, N, degree, scheme
+        n, m, d = problem.n, problem.m, degree
+        tau = collocation_nodes(d, scheme)
+        self.tau = tau
+        self.state_basis = LagrangeBasis(tau)  # all d+1 points (state)
+        self.control_basis = LagrangeBasis(tau[1:])  # the d collocation points (control, running cost)
+        # C[r, j]: derivative of the r-th state basis polynomial at tau_j; D[r]: its value at 1;
+        # w[j]: quadrature weights of the d collocation points
+        self.C = self.state_basis.derivatives(tau)
+        self.D = self.state_basis.values([1.0])[0]
+        self.w = self.control_basis.integrals([1.0])[:, 0]
+        self.cbasis_coef = self.control_basis.coefficients()  # [p, j]: coefficient of s^p
+        self.frac_bound = np.linspace(0.0, 1.0, N + 1)  # normalised times of the boundaries (N+1,)
+        self.frac_coll = (np.arange(N)[:, None] + tau[None, 1:]) / N  # and of the collocation points (N, d)
+        self._layout()
+        self.fns = compiled(problem)
+
+        P = ca.SX.sym("p", n + 1)  # (x0, t0)
+        h = (problem.T - P[n]) / N
+        W = ca.SX.sym("w", self.nw)
+        f, L = self.fns.f, self.fns.L
+        g, J = [W[self.ix_bound[0]] - P[0:n]], 0
+        for k in range(N):
+            Xk = W[self.ix_bound[k]]
+            Xc = [W[self.ix_x[k, j]] for j in range(d)]
+            Uc = [W[self.ix_u[k, j]] for j in range(d)]
+            Xend = self.D[0] * Xk
+            for j in range(1, d + 1):
+                xp = self.C[0, j] * Xk
+                for r in range(1, d + 1):
+                    xp = xp + self.C[r, j] * Xc[r - 1]
+                g.append(h * f(Xc[j - 1], Uc[j - 1]) - xp)
+                J = J + self.w[j - 1] * h * L(Xc[j - 1], Uc[j - 1])
+                Xend = Xend + self.D[j] * Xc[j - 1]
+            g.append(W[self.ix_bound[k + 1]] - Xend)
+        J = J + self.fns.M(W[self.ix_bound[N]])
+        self.nlp = {"x": W, "p": P, "f": J, "g": ca.vertcat(*g)}
+        self.lbx = np.full(self.nw, -np.inf)
+        self.ubx = np.full(self.nw, np.inf)
+        if problem.u_lb is not None or problem.u_ub is not None:
+            self.lbx[self.ix_u] = -np.inf * np.ones(m) if problem.u_lb is None else problem.u_lb
+            self.ubx[self.ix_u] = np.inf * np.ones(m) if problem.u_ub is None else problem.u_ub
+        self._solvers: dict[tuple, Any] = {}
+        self._Lmap = self.fns.L.map(N * d)
+        self._interior = [j for j in range(d) if tau[j + 1] < 1 - 1e-12]
+        # integrals of the control basis up to the interior nodes (I, d)
+        self._Aint = self.control_basis.integrals(tau[1:][self._interior]).T
+
+    # -- the layout of w and g, spelled once ---------------------------------------------------
+    def _layout(self):
+        n, m, d, N = self.problem.n, self.problem.m, self.d, self.N
+        s = n + d * (n + m)  # stride of one interval in w
+        self.nw = N * s + n
+        self.ix_bound = np.arange(N + 1)[:, None] * s + np.arange(n)[None, :]  # (N+1, n)
+        first = np.arange(N)[:, None] * s + n + np.arange(d)[None, :] * (n + m)  # (N, d): start of X_kj
+        self.ix_x = first[:, :, None] + np.arange(n)  # (N, d, n)
+        self.ix_u = first[:, :, None] + n + np.arange(m)  # (N, d, m)
+        per = d * n + n  # constraints per interval
+        self.ng = n + N * per
+        self.ig_bound = np.concatenate([np.arange(n)[None, :], n + np.arange(N)[:, None] * per + d * n
+                                        + np.arange(n)[None, :]])  # (N+1, n)
+        self.ig_coll = (n + np.arange(N)[:, None, None] * per + np.arange(d)[None, :, None] * n
+                        + np.arange(n)[None, None, :])  # (N, d, n)
+
+    def solver(self, kind: str, opts: SolverOptions):
+        """The IPOPT solver of ``kind`` with the tolerance, iteration limit and extra IPOPT
+        options of ``opts``: "cold", "warm" (primal-dual warm start) or "restart" (cold, at most
+        100 iterations: a restart that does not converge fast is not worth it)."""
+        key = (kind, float(opts.tol), int(opts.max_iter), json.dumps(opts.ipopt, sort_keys=True))
+        if key not in self._solvers:
+            # exact Hessian; MUMPS with the QAMD ordering (pivot order 6, chosen over IPOPT's
+            # automatic choice for speed per iteration); output silenced
+            ipopt = {"print_level": 0, "sb": "yes", "linear_solver": "mumps", "hessian_approximation": "exact",
+                     "mu_strategy": "adaptive", "mumps_pivot_order": 6, "tol": opts.tol, "max_iter": opts.max_iter,
+                     **opts.ipopt}
+            if kind == "restart":
+                ipopt["max_iter"] = min(int(ipopt["max_iter"]), 100)
+            if kind == "warm":
+                ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
+                              "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
+                              "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                              "mu_init": 1e-6})
+            stop = interrupt.stop_callback(self.nw, self.ng, self.problem.n + 1)
+            S = ca.nlpsol("colloc", "ipopt", self.nlp, {"ipopt": ipopt, "print_time": False, "expand": True,
+                                                        "iteration_callback": stop, "iteration_callback_step": CALLBACK_STEP})
+            self._solvers[key] = (S, stop)  # the callback must live as long as the solver
+        return self._solvers[key][0]
+
+    def nlp_solve(self, x0, t0, w0, opts: SolverOptions, kind: str = "cold", lam_x0=None, lam_g0=None) -> NLPResult:
+        """One IPOPT solve from w0 (and multipliers for kind "warm"); SIGINT/SIGTERM stop it
+        (:mod:`factory.common.interrupt`)."""
+        S = self.solver(kind, opts)
+        args = dict(x0=w0, p=np.concatenate([x0, [t0]]), lbg=0.0, ubg=0.0, lbx=self.lbx, ubx=self.ubx)
+        if kind == "warm":
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+        with interrupt.native():
+            res = S(**args)
+        st = S.stats()
+        w = np.asarray(res["x"]).ravel()
+        return NLPResult(w, np.asarray(res["lam_x"]).ravel(), np.asarray(res["lam_g"]).ravel(), float(res["f"]),
+                         bool(st["success"]) and bool(np.all(np.isfinite(w))), st["return_status"],
+                         int(st["iter_count"]))
+
+    def sim_step(self, rtol: float):
+        """CasADi function (y (n+1), p (m*d + 1)) -> y(end): CVODES integration of the state and
+        the running cost over one interval under its control polynomial (p = its control values
+        at the collocation points, then h)."""
+        key = ("step", rtol)
+        if key not in self._solvers:
+            n, m, d = self.problem.n, self.problem.m, self.d
+            s, y, U, h = ca.SX.sym("s"), ca.SX.sym("y", n + 1), ca.SX.sym("U", m, d), ca.SX.sym("h")
+            u = 0
+            for j, b in enumerate(self.control_basis.at(s)):
+                u = u + b * U[:, j]
+            ode = h * self.fns.fL(y[:n], u)
+            F = ca.integrator("sim", "cvodes", {"x": y, "t": s, "p": ca.vertcat(ca.vec(U), h), "ode": ode}, 0.0, 1.0,
+                              {"abstol": rtol, "reltol": rtol, "max_num_steps": 100000,
+                               "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional",
+                               # a diverging open-loop re-simulation is a result (inf), not a message
+                               "show_eval_warnings": False, "disable_internal_warnings": True})
+            yk, pk = ca.MX.sym("y", n + 1), ca.MX.sym("p", m * d + 1)
+            self._solvers[key] = ca.Function("step", [yk, pk], [F(x0=yk, p=pk)["xf"]])
+        return self._solvers[key]
+
+    def sim_chain(self, rtol: float):
+        """(y0 (n+1), P (m*d + 1, N)) -> Y (n+1, N): the intervals in turn, each from the end of
+        the previous one (the open-loop re-simulation of the whole horizon)."""
+        key = ("chain", rtol)
+        if key not in self._solvers:
+            self._solvers[key] = self.sim_step(rtol).mapaccum("chain", self.N)
+        return self._solvers[key]
+
+    def sim_local(self, rtol: float):
+        """(Y0 (n+1, N), P (m*d + 1, N)) -> Y (n+1, N): every interval from its own start."""
+        key = ("local", rtol)
+        if key not in self._solvers:
+            self._solvers[key] = self.sim_step(rtol).map(self.N)
+        return self._solvers[key]
+
+    # -- grids ------------------------------------------------------------------------------
+    def node_times(self, t0: float) -> np.ndarray:
+        """Node grid: each interval's start and its interior collocation points, and T."""
+        h = (self.problem.T - t0) / self.N
+        taus = [0.0] + [t for t in self.tau[1:] if t < 1 - 1e-12]
+        t = [t0 + (k + tk) * h for k in range(self.N) for tk in taus] + [self.problem.T]
+        return np.array(t)
+
+    def initial_guess(self, x0: np.ndarray, t0: float, shape: str = "linear") -> np.ndarray:
+        """Cold-start guess: states from x0 to the target (``linear`` or ``hold``), u = u_d."""
+        p = self.problem
+        w = np.zeros(self.nw)
+        xt = p.x_target
+        prof = (lambda s: 1 - s) if shape == "linear" else (lambda s: np.where(s < 0.5, 1.0, 2 * (1 - s)))
+        w[self.ix_bound] = xt + prof(self.frac_bound)[:, None] * (x0 - xt)
+        w[self.ix_x] = xt + prof(self.frac_coll)[:, :, None] * (x0 - xt)
+        ud = p.u_d
+        if p.u_lb is not None:
+            ud = np.maximum(ud, p.u_lb)
+        if p.u_ub is not None:
+            ud = np.minimum(ud, p.u_ub)
+        w[self.ix_u] = ud
+        return w
+
+    def _grid_times(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """(tb (N+1,), tc (N*d,)): the interval boundaries and the collocation points on [t0, T]."""
+        h = (self.problem.T - t0) / self.N
+        return (t0 + np.arange(self.N + 1) * h,
+                (t0 + (np.arange(self.N)[:, None] + self.tau[None, 1:]) * h).ravel())
+
+    def guess_from(self, other: "Transcription", w_other: np.ndarray, t0: float) -> np.ndarray:
+        """An initial guess on this grid from another transcription's solution polynomials."""
+        n, m, N, d = self.problem.n, self.problem.m, self.N, self.d
+        tb, tc = self._grid_times(t0)
+        w = np.zeros(self.nw)
+        w[self.ix_bound] = other.state_at(w_other, t0, tb)
+        w[self.ix_bound[N]] = w_other[other.ix_bound[other.N]]
+        w[self.ix_x] = other.state_at(w_other, t0, tc).reshape(N, d, n)
+        w[self.ix_u] = other.control_at(w_other, t0, tc).reshape(N, d, m)
+        return w
+
+    def guess_from_samples(self, t0: float, t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """An initial guess on this grid from a sampled trajectory (e.g. a closed loop): t (K,)
+        increasing times [s] covering [t0, T], x (K, n) states, u (K, m) controls, linearly
+        interpolated onto the nodes (exact where t holds :meth:`node_times`, except, for the
+        Radau scheme, the control at an interval's last point, which shares its time with the
+        next interval's start: the guess takes the value sampled there)."""
+        n, m, N = self.problem.n, self.problem.m, self.N
+        tb, tc = self._grid_times(t0)
+        t, x, u = np.asarray(t, float), np.asarray(x, float), np.asarray(u, float)
+
+        def at(ts, v):  # (len(ts), cols)
+            return np.stack([np.interp(ts, t, v[:, j]) for j in range(v.shape[1])], axis=1)
+
+        w = np.zeros(self.nw)
+        w[self.ix_bound] = at(tb, x)
+        w[self.ix_x] = at(tc, x).reshape(N, self.d, n)
+        w[self.ix_u] = at(tc, u).reshape(N, self.d, m)
+        return w
+
+    # -- evaluation of the polynomials --------------------------------------------------------
+    def _locate(self, t0, t):
+        h = (self.problem.T - t0) / self.N
+        s = (np.asarray(t, float) - t0) / h
+        k = np.clip(np.floor(s).astype(int), 0, self.N - 1)
+        return k, s - k
+
+    def control_at(self, w, t0, t):
+        """Control polynomials at times t (K,) -> (K, m), clipped to the control bounds (bounds
+        hold exactly at the collocation points; between them the polynomial may overshoot)."""
+        k, tau = self._locate(t0, t)
+        U = w[self.ix_u[k]]  # (K, d, m)
+        u = np.einsum("kd,kdm->km", self.control_basis.values(tau), U)
+        if self.problem.u_lb is not None or self.problem.u_ub is not None:
+            u = np.clip(u, self.problem.u_lb, self.problem.u_ub)
+        return u
+
+    def state_at(self, w, t0, t):
+        """State polynomials at times t (K,) -> (K, n)."""
+        k, tau = self._locate(t0, t)
+        X = np.concatenate([w[self.ix_bound[k]][:, None, :], w[self.ix_x[k]]], axis=1)  # (K, d+1, n)
+        return np.einsum("kd,kdn->kn", self.state_basis.at(tau), X)
+
+    # -- unpack a primal-dual solution onto the node grid ---------------------------------------
+    def unpack(self, w, lam_g, x0, t0):
+        """(t, x, u, lam, V) on the node grid from a primal-dual NLP solution."""
+        p, N = self.problem, self.N
+        h = (p.T - t0) / N
+        t = self.node_times(t0)
+        x = self.state_at(w, t0, t)
+        x[-1] = w[self.ix_bound[N]]
+        u = self.control_at(w, t0, t)
+        u[-1] = self.control_at(w, t0, np.array([p.T - 1e-14]))[0]
+        # costate: boundaries from continuity multipliers, collocation points from defect multipliers
+        lam_b = -lam_g[self.ig_bound]  # (N+1, n)
+        lam_c = lam_g[self.ig_coll] / self.w[None, :, None]  # (N, d, n)
+        lam = []
+        for k in range(N):
+            lam.append(lam_b[k])
+            lam.extend(lam_c[k, j] for j in self._interior)
+        lam.append(np.asarray(self.fns.Mx(w[self.ix_bound[N]])).ravel())
+        lam = np.array(lam)
+        # cost-to-go: V(t_k) from the quadrature; inside intervals the integral of L's interpolant
+        Lc = np.array(self._Lmap(w[self.ix_x].reshape(-1, p.n).T, w[self.ix_u].reshape(-1, p.m).T)).reshape(N, self.d)
+        Mval = float(self.fns.M(w[self.ix_bound[N]]))
+        int_k = h * Lc @ self.w  # (N,)
+        Vb = Mval + np.concatenate([np.cumsum(int_k[::-1])[::-1], [0.0]])  # (N+1,)
+        V = []
+        for k in range(N):
+            V.append(Vb[k])
+            V.extend(Vb[k] - h * (self._Aint @ Lc[k]))
+        V.append(Mval)
+        return t, x, u, lam, np.array(V)
+
+
+_CACHE: dict[tuple, Transcription] = {}
+
+
+def transcription(problem: Problem, N: int, degree: int, scheme: str) -> Transcription:
+    """The cached transcription of (problem, N, degree, scheme), built on first use in this
+    process (keyed by :meth:`Problem.key`)."""
+    key = (problem.key(), int(N), int(degree), str(scheme))
+    if key not in _CACHE:
+        _CACHE[key] = Transcription(problem, int(N), int(degree), str(scheme))
+    return _CACHE[key]
+
+
+def node_times(problem: Problem, options: SolverOptions | None = None, t0: float = 0.0) -> np.ndarray:
+    """The node times [s] of ``options``' grid on [t0, T] (interval starts, interior collocation
+    points, T): where a sampled guess for :func:`factory.solver.collocation.solve_guessed` is
+    interpolated exactly."""
+    opts = (options or SolverOptions()).validate()
+    return transcription(problem, *grid_of(problem, opts)).node_times(float(t0))
+
+
+def grid_of(problem: Problem, opts: SolverOptions) -> tuple:
+    """(N, degree, scheme) of ``opts`` for ``problem``."""
+    return (opts.intervals(problem), opts.degree, opts.scheme)
+
