@@ -64,15 +64,12 @@ def test_solve_ctrl_c_mid_ipopt_exits_130():
     import os
     import signal
 
-    from factory.common import interrupt
+    from hooks import at_stop_checks
 
     def hook():
         os.kill(os.getpid(), signal.SIGINT)
 
-    interrupt.ITERATION_HOOKS.append(hook)
-    try:
+    with at_stop_checks(hook):
         r = runner.invoke(factory_app, ["solve", "--problem", "quad", "--x0", "1,2,3,0,0,0,0.1,0.1,0.1,0,0,0"])
-    finally:
-        interrupt.ITERATION_HOOKS.remove(hook)
     assert r.exit_code == 130, r.output
     assert "interrupted" in r.output

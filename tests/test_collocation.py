@@ -239,6 +239,7 @@ def test_sigint_stops_ipopt_mid_solve():
     import signal
 
     from factory.common import interrupt
+    from hooks import at_stop_checks
 
     x0 = QUAD_L.sample_x0(1, 14)[0]
     calls = []
@@ -248,12 +249,8 @@ def test_sigint_stops_ipopt_mid_solve():
         if len(calls) == 3:
             os.kill(os.getpid(), signal.SIGINT)
 
-    interrupt.ITERATION_HOOKS.append(hook)
-    try:
-        with pytest.raises(interrupt.Interrupted, match="SIGINT"):
-            solve(QUAD_L, x0, marching="none", max_iter=3000)
-    finally:
-        interrupt.ITERATION_HOOKS.remove(hook)
+    with at_stop_checks(hook), pytest.raises(interrupt.Interrupted, match="SIGINT"):
+        solve(QUAD_L, x0, marching="none", max_iter=3000)
     assert len(calls) == 3  # IPOPT stopped at the iteration that saw the signal
     assert solve(QUAD_L, x0).success  # the flag does not outlive the interrupted call
 

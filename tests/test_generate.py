@@ -16,6 +16,7 @@ from cli import factory_app
 from factory import SolverOptions
 from factory.run.generate import chain_order, generate
 from factory.storage.statefiles import read_states
+from hooks import AFTER_COMMIT_CLI
 
 runner = CliRunner()
 BIN = os.path.join(os.path.dirname(sys.executable), "ocfactory")
@@ -221,11 +222,12 @@ def test_kill_and_resume(tmp_path):
     and the same command resumes it."""
     out = tmp_path / "k.h5"
     n = 12
-    cmd = [BIN, "generate", "-p", "quad", "--domain", "small", "--points", "11", "--n", str(n), "--jobs", "2",
-           "--out", str(out), "--chunk-size", "1", "-q"]
+    args = ["generate", "-p", "quad", "--domain", "small", "--points", "11", "--n", str(n), "--jobs", "2",
+            "--out", str(out), "--chunk-size", "1", "-q"]
     marker = tmp_path / "paused"
-    env = dict(os.environ, OMP_NUM_THREADS="1", OCFACTORY_AFTER_COMMIT=str(marker))
-    proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([*AFTER_COMMIT_CLI, str(marker), *args], env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         _wait_for(marker, proc)
         os.killpg(proc.pid, signal.SIGKILL)  # the whole run: main process and its workers
@@ -236,8 +238,7 @@ def test_kill_and_resume(tmp_path):
     with h5py.File(out, "r") as f:  # readable after SIGKILL
         partial = f["index"][()]
     assert len(partial) == 1  # the first chunk, committed before the pause
-    env.pop("OCFACTORY_AFTER_COMMIT")
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run([BIN, *args], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     with h5py.File(out, "r") as f:
         idx = f["index"][()]
@@ -250,15 +251,15 @@ def test_kill_and_resume(tmp_path):
 @pytest.mark.parametrize("jobs, sig", [(1, "INT"), (2, "INT"), (1, "TERM")])
 def test_interrupt_keeps_rows_and_exits_130(tmp_path, jobs, sig):
     out = tmp_path / "i.h5"
-    cmd = [sys.executable, "-c", "from cli import factory_app; factory_app()", "generate", *SAT, "--n", "6",
-           "--jobs", str(jobs), "--chunk-size", "2", "--out", str(out), "-q"]
-    env = dict(os.environ, OCFACTORY_AFTER_COMMIT=f"signal:{sig}")
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    args = ["generate", *SAT, "--n", "6", "--jobs", str(jobs), "--chunk-size", "2", "--out", str(out), "-q"]
+    cli = [sys.executable, "-c", "from cli import factory_app; factory_app()"]
+    env = dict(os.environ)
+    r = subprocess.run([*AFTER_COMMIT_CLI, f"signal:{sig}", *args], env=env, capture_output=True, text=True,
+                       timeout=300)
     assert r.returncode == 130, r.stderr
     assert "rerun the same command to resume" in r.stderr and "Traceback" not in r.stderr
     assert _rows(out) == 2  # the first chunk
-    env.pop("OCFACTORY_AFTER_COMMIT")
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run([*cli, *args], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert sorted(h5py.File(out, "r")["index"][()].tolist()) == list(range(6))
 
@@ -266,7 +267,7 @@ def test_interrupt_keeps_rows_and_exits_130(tmp_path, jobs, sig):
 def test_sigint_mid_solve_at_jobs_1(tmp_path):
     """An interrupt inside IPOPT (the default --jobs 1 runs in this process) stops the run;
     the chunks committed before are kept."""
-    from factory.common import interrupt
+    from hooks import at_stop_checks
 
     out = tmp_path / "m.h5"
     calls = []
@@ -276,12 +277,8 @@ def test_sigint_mid_solve_at_jobs_1(tmp_path):
         if len(calls) == 8:  # in the third solve (each takes ~15 iterations, a check every 5)
             os.kill(os.getpid(), signal.SIGINT)
 
-    interrupt.ITERATION_HOOKS.append(hook)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            generate("sat", n=6, out=out, points=11, chunk_size=1, flush_interval=0.0, quiet=True)
-    finally:
-        interrupt.ITERATION_HOOKS.remove(hook)
+    with at_stop_checks(hook), pytest.raises(KeyboardInterrupt):
+        generate("sat", n=6, out=out, points=11, chunk_size=1, flush_interval=0.0, quiet=True)
     assert len(calls) == 8
     assert 1 <= _rows(out) < 6
     assert generate("sat", n=6, out=out, points=11, quiet=True)["file_ok"] == 6

@@ -8,18 +8,19 @@ import time
 import h5py
 import numpy as np
 
-from factory.storage import dataset as ds
+from hooks import AFTER_COMMIT_CLI
 
 BIN = [sys.executable, "-c", "from cli import factory_app; factory_app()"]
 
 
 def test_sigkill_at_a_commit_then_resume(tmp_path):
     out, flag = tmp_path / "k.h5", tmp_path / "paused"
-    cmd = BIN + ["generate", "-p", "sat", "--points", "11", "--n", "6", "--jobs", "1", "--chunk-size", "1",
-                 "--out", str(out), "-q"]
-    env = dict(os.environ, OMP_NUM_THREADS="1", **{ds.AFTER_COMMIT: str(flag)})
+    args = ["generate", "-p", "sat", "--points", "11", "--n", "6", "--jobs", "1", "--chunk-size", "1",
+            "--out", str(out), "-q"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
     env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), env.get("PYTHONPATH", "")])
-    proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([*AFTER_COMMIT_CLI, str(flag), *args], env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 300  # a safety net only: the test waits for the writer's signal
         while not flag.exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -36,9 +37,8 @@ def test_sigkill_at_a_commit_then_resume(tmp_path):
         assert "parts" in f.attrs and f["x"].is_virtual
         partial = f["index"][()].tolist()
     assert len(partial) == committed == len(set(partial))
-    env.pop(ds.AFTER_COMMIT)
     flag.unlink()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(BIN + args, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     with h5py.File(out, "r") as f:
         idx = f["index"][()]

@@ -11,13 +11,11 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from typing import Callable, Iterator
+from typing import Iterator
 
 import casadi as ca
 
 _state = {"signal": None, "native": 0, "installed": 0}
-#: Test hooks, called once per IPOPT iteration (e.g. to send a signal mid-solve).
-ITERATION_HOOKS: list[Callable[[], None]] = []
 
 
 class Interrupted(KeyboardInterrupt):
@@ -76,7 +74,8 @@ def native() -> Iterator[None]:
 
 
 class _StopCallback(ca.Callback):
-    """IPOPT iteration callback: returns 1 (stop the solve) once a stop signal arrived."""
+    """IPOPT iteration callback: returns 1 (stop the solve) once a stop signal arrived
+    (:func:`requested`, looked up at every call)."""
 
     def __init__(self, name: str, nx: int, ng: int, np_: int):
         ca.Callback.__init__(self)
@@ -99,8 +98,6 @@ class _StopCallback(ca.Callback):
         return ca.Sparsity.dense(self._sizes.get(ca.nlpsol_out(i), 0), 1)
 
     def eval(self, arg):
-        for hook in ITERATION_HOOKS:
-            hook()
         return [1 if requested() else 0]
 
 

@@ -29,7 +29,6 @@ import hashlib
 import json
 import os
 import shutil
-import signal
 import time
 from dataclasses import dataclass
 from typing import Iterable
@@ -37,7 +36,7 @@ from typing import Iterable
 import numpy as np
 
 from factory.storage import commit as _commit
-from factory.common.files import check_output, write_text
+from factory.common.files import check_output
 from factory.storage.layout import (ALL_FIELDS, FORMAT, FORMAT_VERSION, OPTIONAL_FIELDS, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION,
                      Dims, is_row_field)
 from factory.solver.options import GenerateOptions, SolverOptions
@@ -443,22 +442,6 @@ class _Lock:
             self.fd = None
 
 
-# Test hook: commit every batch, then "PATH": write the committed row count to PATH and wait
-# until PATH is removed (a test kills the run there); "signal:INT" / "signal:TERM": send that
-# signal to this process (a test of Ctrl-C / SIGTERM right after a commit).
-AFTER_COMMIT = "OCFACTORY_AFTER_COMMIT"
-
-
-def _after_commit_hook(value: str, rows: int) -> None:
-    """The test hook (see AFTER_COMMIT)."""
-    if value.startswith("signal:"):
-        os.kill(os.getpid(), getattr(signal, f"SIG{value[len('signal:'):]}"))
-        return
-    write_text(value, f"{rows}\n")
-    while os.path.exists(value):
-        time.sleep(0.01)
-
-
 class TrajectoryWriter:
     """The only writer of one trajectory file; every commit is atomic and checked.
 
@@ -563,6 +546,11 @@ class TrajectoryWriter:
         return self._rows + sum(len(b["index"]) for b in self._pending)
 
     @property
+    def committed_rows(self) -> int:
+        """Rows committed (safe in the file even if the process is killed now)."""
+        return self._rows
+
+    @property
     def indices(self) -> set:
         return self._indices
 
@@ -639,11 +627,8 @@ class TrajectoryWriter:
 
     def maybe_flush(self) -> bool:
         """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
-        the CPU time the last commit took (commits then cost at most ~5 % of the writer's CPU)."""
+        the CPU time the last commit took (so commits take at most 1/20 of the writer's CPU time)."""
         now = time.monotonic()
-        if self._pending and os.environ.get(AFTER_COMMIT):
-            self.flush()
-            return True
         if self._dirty() and now - self._last_commit >= max(self.min_interval, 20 * self._commit_cost):
             self.flush()
             return True
@@ -685,8 +670,6 @@ class TrajectoryWriter:
         self.commits += 1
         self._last_commit = time.monotonic()
         self._commit_cost = time.process_time() - cpu_start
-        if B and os.environ.get(AFTER_COMMIT):
-            _after_commit_hook(os.environ[AFTER_COMMIT], self._rows)
 
     def _merge_tail(self, parts: list) -> list:
         """Tiered merging: while the last FANOUT shards have one level, write them as one shard
