@@ -3,6 +3,6 @@ from factory.problems import Problem, get_problem
 from factory.solver.options import GenerateOptions, SolverOptions
 from factory.solver.collocation import Guess, Solution, solve
 
-__version__ = "0.1.0"
+from factory.version import __version__
 __all__ = ["Problem", "get_problem", "solve", "Solution", "Guess", "SolverOptions", "GenerateOptions",
            "__version__"]

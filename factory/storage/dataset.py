@@ -41,6 +41,7 @@ from factory.storage.layout import (ALL_FIELDS, FORMAT, FORMAT_VERSION, OPTIONAL
                      Dims, is_row_field)
 from factory.solver.options import GenerateOptions, SolverOptions
 from factory.problems import from_description
+from factory.version import __version__
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -89,10 +90,7 @@ def _created() -> str:
 
 
 def software_version() -> str:
-    try:
-        from factory import __version__
-    except ImportError:  # pragma: no cover
-        __version__ = "unknown"
+    """The versions of this software and of the libraries that shape a file's content."""
     import casadi
     import h5py
 
