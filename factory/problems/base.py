@@ -115,63 +115,11 @@ class Problem(ABC):
         if self.__dict__.get("_checked"):
             return self
         name = f"problem {self.name} ({type(self).__name__})"
-        for attr in ("n", "m"):
-            v = getattr(self, attr, None)
-            if not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name}: {attr} must be a positive integer, got {v!r}")
-        T = getattr(self, "T", None)
-        if not isinstance(T, (int, float, np.floating)) or not np.isfinite(T) or not T > 0:
-            raise ValueError(f"{name}: T must be finite and > 0, got {T!r}")
-        n, m = int(self.n), int(self.m)
-        vecs = {}
-        for attr, size in (("x0_lb", n), ("x0_ub", n), ("u_d", m), ("u_lb", m), ("u_ub", m)):
-            v = getattr(self, attr, None)
-            if v is None and attr in ("u_lb", "u_ub"):
-                continue
-            try:
-                arr = np.asarray(v, dtype=float).reshape(-1)
-            except (TypeError, ValueError):
-                raise ValueError(f"{name}: {attr} must be {size} numbers, got {v!r}") from None
-            if arr.shape != (size,):
-                raise ValueError(f"{name}: {attr} has {arr.size} components, expected {size}")
-            if attr in ("x0_lb", "x0_ub", "u_d") and not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name}: {attr} must be finite")
-            vecs[attr] = arr
-        if np.any(vecs["x0_lb"] > vecs["x0_ub"]):
-            raise ValueError(f"{name}: x0_lb > x0_ub in component {int(np.argmax(vecs['x0_lb'] > vecs['x0_ub']))}")
-        lo = vecs.get("u_lb", np.full(m, -np.inf))
-        hi = vecs.get("u_ub", np.full(m, np.inf))
-        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
-            raise ValueError(f"{name}: control bounds must satisfy u_lb <= u_ub (NaN not allowed)")
-        if np.any(vecs["u_d"] < lo) or np.any(vecs["u_d"] > hi):
-            raise ValueError(f"{name}: u_d lies outside the control bounds")
-        lb, ub = vecs["x0_lb"], vecs["x0_ub"]
-        k = min(n, 6)  # corners in the first k components (the others at their bounds' middle)
-        corners = np.array([[lb[i] if (c >> i) & 1 else ub[i] for i in range(k)] for c in range(2 ** k)])
-        xs = np.tile(0.5 * (lb + ub), (len(corners), 1))
-        xs[:, :k] = corners
-        xs = np.vstack([xs, 0.5 * (lb + ub), np.random.default_rng(0).uniform(lb, ub, size=(8, n))])  # (B, n)
-        us = np.tile(vecs["u_d"], (len(xs), 1))  # (B, m)
-        with np.errstate(all="ignore"):
-            try:
-                f = np.asarray(self.f(xs, us), dtype=float)
-                L = np.asarray(self.L(xs, us), dtype=float)
-                M = np.asarray(self.M(xs), dtype=float)
-            except Exception as e:  # noqa: BLE001 - a user's code: say where it failed, in one line
-                raise ValueError(f"{name}: evaluating f, L or M failed: {type(e).__name__}: {e}".splitlines()[0]) \
-                    from None
-        if f.shape != xs.shape:
-            comps = f.shape[-1] if f.ndim == 2 else f.size // max(len(xs), 1)
-            raise ValueError(f"{name}: f returns {comps} components per state, expected n = {n}")
-        for what, v in (("L", L), ("M", M)):
-            if v.size not in (1, len(xs)) or (v.ndim > 1 and v.shape[-1] != 1):
-                raise ValueError(f"{name}: {what} must be one number per state, got shape {v.shape}")
-        per_state = lambda v: np.broadcast_to(v.reshape(-1), (len(xs),))  # noqa: E731 - (1,) or (B,) -> (B,)
-        for what, v in (("f", f), ("L", per_state(L)), ("M", per_state(M))):
-            bad = ~np.isfinite(v.reshape(len(xs), -1))
-            if bad.any():
-                row = int(np.argwhere(bad.any(axis=1))[0, 0])
-                raise ValueError(f"{name}: {what} is not finite at x = {np.round(xs[row], 6).tolist()}, u = u_d")
+        _check_sizes(self, name)
+        vecs = _checked_vectors(self, name)
+        _check_control_bounds(name, vecs, int(self.m))
+        xs = _probe_states(vecs["x0_lb"], vecs["x0_ub"])  # (B, n)
+        _check_evaluations(self, name, xs, np.tile(vecs["u_d"], (len(xs), 1)))
         self.__dict__["_checked"] = True
         return self
 
@@ -206,6 +154,83 @@ class Problem(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.params().items())})"
+
+
+def _check_sizes(problem: Problem, name: str) -> None:
+    """n and m positive integers, T finite and > 0."""
+    for attr in ("n", "m"):
+        v = getattr(problem, attr, None)
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name}: {attr} must be a positive integer, got {v!r}")
+    T = getattr(problem, "T", None)
+    if not isinstance(T, (int, float, np.floating)) or not np.isfinite(T) or not T > 0:
+        raise ValueError(f"{name}: T must be finite and > 0, got {T!r}")
+
+def _checked_vectors(problem: Problem, name: str) -> dict[str, np.ndarray]:
+    """x0_lb, x0_ub (n,), u_d and the bounds that are set (m,) as float arrays of the right
+    size (the box and u_d finite, the box ordered)."""
+    n, m = int(problem.n), int(problem.m)
+    vecs = {}
+    for attr, size in (("x0_lb", n), ("x0_ub", n), ("u_d", m), ("u_lb", m), ("u_ub", m)):
+        v = getattr(problem, attr, None)
+        if v is None and attr in ("u_lb", "u_ub"):
+            continue
+        try:
+            arr = np.asarray(v, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}: {attr} must be {size} numbers, got {v!r}") from None
+        if arr.shape != (size,):
+            raise ValueError(f"{name}: {attr} has {arr.size} components, expected {size}")
+        if attr in ("x0_lb", "x0_ub", "u_d") and not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name}: {attr} must be finite")
+        vecs[attr] = arr
+    if np.any(vecs["x0_lb"] > vecs["x0_ub"]):
+        raise ValueError(f"{name}: x0_lb > x0_ub in component {int(np.argmax(vecs['x0_lb'] > vecs['x0_ub']))}")
+    return vecs
+
+def _check_evaluations(problem: Problem, name: str, xs: np.ndarray, us: np.ndarray) -> None:
+    """f (B, n), L and M (one number per state) evaluate and are finite at xs (B, n), us (B, m)."""
+    with np.errstate(all="ignore"):
+        try:
+            f = np.asarray(problem.f(xs, us), dtype=float)
+            L = np.asarray(problem.L(xs, us), dtype=float)
+            M = np.asarray(problem.M(xs), dtype=float)
+        except Exception as e:  # noqa: BLE001 - a user's code: say where it failed, in one line
+            raise ValueError(f"{name}: evaluating f, L or M failed: {type(e).__name__}: {e}".splitlines()[0]) \
+                from None
+    if f.shape != xs.shape:
+        comps = f.shape[-1] if f.ndim == 2 else f.size // max(len(xs), 1)
+        raise ValueError(f"{name}: f returns {comps} components per state, expected n = {problem.n}")
+    for what, v in (("L", L), ("M", M)):
+        if v.size not in (1, len(xs)) or (v.ndim > 1 and v.shape[-1] != 1):
+            raise ValueError(f"{name}: {what} must be one number per state, got shape {v.shape}")
+    per_state = lambda v: np.broadcast_to(v.reshape(-1), (len(xs),))  # noqa: E731 - (1,) or (B,) -> (B,)
+    for what, v in (("f", f), ("L", per_state(L)), ("M", per_state(M))):
+        bad = ~np.isfinite(v.reshape(len(xs), -1))
+        if bad.any():
+            row = int(np.argwhere(bad.any(axis=1))[0, 0])
+            raise ValueError(f"{name}: {what} is not finite at x = {np.round(xs[row], 6).tolist()}, u = u_d")
+
+
+def _check_control_bounds(name: str, vecs: dict, m: int) -> None:
+    """u_lb <= u_ub (no NaN; an absent bound is infinite) and u_d between them."""
+    lo = vecs.get("u_lb", np.full(m, -np.inf))
+    hi = vecs.get("u_ub", np.full(m, np.inf))
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
+        raise ValueError(f"{name}: control bounds must satisfy u_lb <= u_ub (NaN not allowed)")
+    if np.any(vecs["u_d"] < lo) or np.any(vecs["u_d"] > hi):
+        raise ValueError(f"{name}: u_d lies outside the control bounds")
+
+
+def _probe_states(lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    """States (B, n) where :meth:`Problem.check` evaluates f, L and M: the box's corners in its
+    first min(n, 6) components (the others at their middle), its centre and 8 seeded random states."""
+    n = len(lb)
+    k = min(n, 6)
+    corners = np.array([[lb[i] if (c >> i) & 1 else ub[i] for i in range(k)] for c in range(2 ** k)])
+    xs = np.tile(0.5 * (lb + ub), (len(corners), 1))
+    xs[:, :k] = corners
+    return np.vstack([xs, 0.5 * (lb + ub), np.random.default_rng(0).uniform(lb, ub, size=(8, n))])
 
 
 CANONICAL_NAMES = {"sat": "satellite", "quad": "quadrotor"}  # the one alias table (short -> registry name)

@@ -33,7 +33,7 @@ times between samples, P comes from one more Magnus step from the next grid poin
 derivative matrices from the same spline.  ``generate --gains``
 passes the solution's node grid (where lambda is the collocation's own costate estimate) and
 asks for the K output times: the stored ``lam`` samples are linearly interpolated between nodes,
-so gains computed from a file's samples are less accurate (up to ~2e-4 relative on the quadrotor).
+so gains computed from a file's samples are less accurate than from the node grid.
 """
 from __future__ import annotations
 
@@ -138,7 +138,7 @@ def _hamiltonian(fx, fu, Hxx, Hux, W) -> np.ndarray:
     return np.block([[A, -G], [-Qm, -A.transpose(0, 2, 1)]])
 
 
-#: Pade [6/6] coefficients of exp (with scaling to 1-norm <= 1/2: relative error ~1e-17)
+#: Pade [6/6] coefficients of exp (used after scaling to 1-norm <= 1/2, where [6/6] is exact to double precision)
 _PADE6 = [math.factorial(12 - k) * math.factorial(6) / (math.factorial(12) * math.factorial(k) * math.factorial(6 - k))
           for k in range(7)]
 
@@ -223,38 +223,58 @@ def feedback_gains(problem: Problem, t, x, u, lam, t_final: float, at=None, *,
 def _gains(problem: Problem, fns: _Functions, t, x, u, lam, at, span: float, bound_tol: float) -> np.ndarray:
     """The body of :func:`feedback_gains` (inputs checked)."""
     n, m = fns.n, fns.m
-    K0 = len(t)
-    z = np.hstack([x, u, lam])  # (K0, q)
+    z = np.hstack([x, u, lam])  # (G, q)
     mask = free_mask(problem, u, bound_tol)
-    near = np.abs(at[:, None] - t[None, :]) <= span  # (A, K0)
-    G = K0
     nz = _nonzeros(fns, z)  # (G, nnz) the derivative matrices at the samples
-    spline = CubicSpline(t, nz, axis=0)
-    # where the free set changes between two samples, the switch time of each component
-    # (tsw (G-1, m); the middle where nothing changes) becomes a grid point of its own
-    tsw = np.repeat((0.5 * (t[:-1] + t[1:]))[:, None], m, axis=1)
-    changed = mask[:-1] != mask[1:]  # (G-1, m)
-    if changed.any():
-        tsw = _switch_times(problem, fns, t, z, mask, changed, tsw)
-    tf = np.union1d(t, tsw[changed])  # (F,) the integration grid
-    F = len(tf)
+    tsw, changed = _switch_times(problem, fns, t, z, mask)
+    tf = np.union1d(t, tsw[changed])  # (F,) the integration grid: the samples and the switches
+    magnus = _Magnus(fns, t, mask, tsw, CubicSpline(t, nz, axis=0))
+    Pf = _riccati_backward(magnus(tf[:-1], tf[1:]), np.asarray(fns.Mxx(x[-1])), n)  # (F, n, n)
+    Kg = _gain(fns, nz, mask, Pf[np.searchsorted(tf, t)])  # (G, m, n) at the samples
+    out = np.empty((len(at), m, n))
+    near = np.abs(at[:, None] - t[None, :]) <= span  # (A, G)
+    on = near.any(axis=1)
+    out[on] = Kg[near[on].argmax(axis=1)]
+    if not on.all():  # output times between samples: the derivative matrices from the spline
+        te = at[~on]
+        out[~on] = _gain(fns, magnus.spline(te), magnus.free_at(te), _riccati_between(magnus, tf, Pf, te))
+    if not np.all(np.isfinite(out)):
+        raise RuntimeError("the Riccati integration broke down (non-finite gains)")
+    return out
 
-    def transitions(tl, tr):
-        """Backward transition matrices (B, 2n, 2n) over [tl, tr] (no switch inside): one 4th-order
-        Magnus step, the Hamiltonian at the two Gauss points from the spline of the derivative
-        matrices, with the free set of the side of the switch it lies on."""
+
+class _Magnus:
+    """Backward transition matrices of the Riccati equation's Hamiltonian system along one
+    trajectory: the derivative matrices from ``spline`` (a cubic spline through the samples t
+    (G,)), the free set at a time by the switch rule (``tsw`` (G-1, m): before a component's
+    switch the left sample's set, after it the right one's)."""
+
+    def __init__(self, fns: _Functions, t: np.ndarray, mask: np.ndarray, tsw: np.ndarray, spline: CubicSpline):
+        self.fns, self.t, self.mask, self.tsw, self.spline = fns, t, mask, tsw, spline
+
+    def free_at(self, ts: np.ndarray) -> np.ndarray:
+        """Free masks (len(ts), m) at times ts."""
+        k = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 2)
+        return np.where(ts[:, None] < self.tsw[k], self.mask[k], self.mask[k + 1])
+
+    def __call__(self, tl: np.ndarray, tr: np.ndarray) -> np.ndarray:
+        """Transition matrices (B, 2n, 2n) over [tl, tr] (B,) (no switch inside), [X; Y](tl) =
+        Phi [X; Y](tr): one 4th-order Magnus step with the Hamiltonian at the two Gauss points."""
+        n = self.fns.n
         h = tr - tl
         c = np.array([0.5 - np.sqrt(3.0) / 6.0, 0.5 + np.sqrt(3.0) / 6.0])
         tq = (tl[:, None] + h[:, None] * c[None, :]).reshape(-1)
-        kq = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, G - 2)
-        mq = np.where(tq[:, None] < tsw[kq], mask[kq], mask[kq + 1])
-        Z = _hamiltonian(*_matrices(fns, spline(tq), mq)).reshape(len(h), 2, 2 * n, 2 * n)
+        Z = _hamiltonian(*_matrices(self.fns, self.spline(tq), self.free_at(tq))).reshape(len(h), 2, 2 * n, 2 * n)
         Z1, Z2 = Z[:, 0], Z[:, 1]
         hh = h[:, None, None]
         return _expm(-(0.5 * hh * (Z1 + Z2) + (np.sqrt(3.0) / 12.0) * hh * hh * (Z2 @ Z1 - Z1 @ Z2)))
 
-    Phi = transitions(tf[:-1], tf[1:])  # [X; Y](tf_k) = Phi_k [X; Y](tf_k+1)
-    P = np.asarray(fns.Mxx(x[-1]))
+
+def _riccati_backward(Phi: np.ndarray, P_T: np.ndarray, n: int) -> np.ndarray:
+    """P (F, n, n) on the integration grid from P(T) = P_T (n, n) and the transitions Phi
+    (F-1, 2n, 2n) between consecutive grid points (P = Y X^{-1}, symmetrised at every step)."""
+    F = len(Phi) + 1
+    P = P_T
     Pf = np.empty((F, n, n))
     Pf[-1] = P
     P11, P12, P21, P22 = Phi[:, :n, :n], Phi[:, :n, n:], Phi[:, n:, :n], Phi[:, n:, n:]
@@ -270,47 +290,48 @@ def _gains(problem: Problem, fns: _Functions, t, x, u, lam, at, span: float, bou
             Pf[k] = P
     if not np.all(np.isfinite(Pf)):
         raise RuntimeError("the Riccati integration broke down (non-finite P)")
+    return Pf
+
+
+def _riccati_between(magnus: _Magnus, tf: np.ndarray, Pf: np.ndarray, te: np.ndarray) -> np.ndarray:
+    """P (E, n, n) at times te between grid points: one Magnus step back from the next grid point."""
+    n = magnus.fns.n
+    j = np.clip(np.searchsorted(tf, te, side="right") - 1, 0, len(tf) - 2)
+    Fe = magnus(te, tf[j + 1])
+    Pn = Pf[j + 1]
+    X = Fe[:, :n, :n] + Fe[:, :n, n:] @ Pn
+    Y = Fe[:, n:, :n] + Fe[:, n:, n:] @ Pn
+    Pe = np.linalg.solve(X.transpose(0, 2, 1), Y.transpose(0, 2, 1)).transpose(0, 2, 1)
+    return 0.5 * (Pe + Pe.transpose(0, 2, 1))
+
+
+def _gain(fns: _Functions, nz: np.ndarray, mask: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """K = -H_uu^{-1} (H_ux + f_u^T P) (Q, m, n) from nonzeros (Q, nnz), free masks (Q, m) and
+    P (Q, n, n); rows of saturated components exactly 0."""
     fx, fu, Hxx, Hux, W = _matrices(fns, nz, mask)
-    Ps = Pf[np.searchsorted(tf, t)]  # (G, n, n) at the samples
-    Kg = -W @ (Hux + fu.transpose(0, 2, 1) @ Ps)  # (G, m, n)
-    Kg = np.where(mask[:, :, None] > 0, Kg, 0.0)  # saturated rows exactly 0
-    out = np.empty((len(at), m, n))
-    on = near.any(axis=1)
-    out[on] = Kg[near[on].argmax(axis=1)]
-    if not on.all():  # output times between samples: one Magnus step from the next grid point; the
-        te = at[~on]  # derivative matrices there from the spline, the free set by the switch rule
-        ke = np.clip(np.searchsorted(t, te, side="right") - 1, 0, G - 2)
-        me = np.where(te[:, None] < tsw[ke], mask[ke], mask[ke + 1])
-        j = np.clip(np.searchsorted(tf, te, side="right") - 1, 0, F - 2)
-        Fe = transitions(te, tf[j + 1])
-        Pn = Pf[j + 1]
-        X = Fe[:, :n, :n] + Fe[:, :n, n:] @ Pn
-        Y = Fe[:, n:, :n] + Fe[:, n:, n:] @ Pn
-        Pe = np.linalg.solve(X.transpose(0, 2, 1), Y.transpose(0, 2, 1)).transpose(0, 2, 1)
-        Pe = 0.5 * (Pe + Pe.transpose(0, 2, 1))
-        fx, fu, Hxx, Hux, W = _matrices(fns, spline(te), me)
-        Ke = -W @ (Hux + fu.transpose(0, 2, 1) @ Pe)
-        out[~on] = np.where(me[:, :, None] > 0, Ke, 0.0)
-    if not np.all(np.isfinite(out)):
-        raise RuntimeError("the Riccati integration broke down (non-finite gains)")
-    return out
+    K = -W @ (Hux + fu.transpose(0, 2, 1) @ P)
+    return np.where(mask[:, :, None] > 0, K, 0.0)
 
 
-def _switch_times(problem: Problem, fns: _Functions, tg, z, mask, changed, tsw) -> np.ndarray:
-    """Switch times (G-1, m) of the components whose free set changes on an interval: where the
-    unconstrained minimiser of H (u - H_uu^{-1} H_u, exact for H quadratic in u), interpolated
+def _switch_times(problem: Problem, fns: _Functions, tg, z, mask) -> tuple[np.ndarray, np.ndarray]:
+    """Where the free set changes between two samples: (tsw (G-1, m), changed (G-1, m)), the
+    switch time of each component whose set changes on an interval (the middle elsewhere): where
+    the unconstrained minimiser of H (u - H_uu^{-1} H_u, exact for H quadratic in u), interpolated
     linearly between the two samples, crosses the bound the saturated sample sits at (the middle
     if it does not); strictly inside the interval."""
     n, m = fns.n, fns.m
+    tsw = np.repeat((0.5 * (tg[:-1] + tg[1:]))[:, None], m, axis=1)
+    changed = mask[:-1] != mask[1:]
+    if not changed.any():
+        return tsw, changed
     unc = np.asarray(_mapped(fns, "point", len(z))(z[:, :n].T, z[:, n:n + m].T, z[:, n + m:].T)).T
     lb = np.full(m, -np.inf) if problem.u_lb is None else np.asarray(problem.u_lb, float)
     ub = np.full(m, np.inf) if problem.u_ub is None else np.asarray(problem.u_ub, float)
     u = z[:, n:n + m]
-    tsw = tsw.copy()
     for k, i in zip(*np.nonzero(changed)):
         ks = k if mask[k, i] == 0 else k + 1  # the saturated sample
         b = lb[i] if abs(u[ks, i] - lb[i]) <= abs(u[ks, i] - ub[i]) else ub[i]
         gL, gR = unc[k, i] - b, unc[k + 1, i] - b
         s = gL / (gL - gR) if np.isfinite(gL) and np.isfinite(gR) and gL * gR < 0 else 0.5
         tsw[k, i] = tg[k] + float(np.clip(s, 0.01, 0.99)) * (tg[k + 1] - tg[k])
-    return tsw
+    return tsw, changed

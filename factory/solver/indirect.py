@@ -151,6 +151,107 @@ def _cost(fns: PMPFunctions, sol, mesh: np.ndarray, n: int) -> float:
     return integral + float(fns.M(sol(mesh[-1:])[:n]))
 
 
+class _BoundaryValueProblem:
+    """solve_bvp's view of the PMP problem: the right-hand side and its Jacobian on mesh columns,
+    the boundary conditions x(t0) = xs, lam(T) = dM/dx(x(T)) and their Jacobians; raises
+    _Timeout from the right-hand side once ``deadline`` (perf_counter s, or None) has passed."""
+
+    CODES = {1: "failed:max_nodes", 2: "failed:singular", 3: "failed:bc_tol"}
+
+    def __init__(self, fns: PMPFunctions, n: int, deadline: float | None):
+        self.fns, self.n, self.deadline = fns, n, deadline
+        eye, zero = np.eye(n), np.zeros((n, n))
+        self._eye, self._zero = eye, zero
+        self._dya = np.block([[eye, zero], [zero, zero]])
+
+    def fun(self, t, y):  # y (2n, k) -> (2n, k)
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise _Timeout
+        return np.asarray(self.fns.rhs(y))
+
+    def fun_jac(self, t, y):  # y (2n, k) -> (2n, 2n, k)
+        k = y.shape[1]
+        return np.asarray(self.fns.jac(y)).reshape(2 * self.n, k, 2 * self.n).transpose(0, 2, 1)
+
+    def conditions(self, xs: np.ndarray) -> tuple:
+        """(bc, bc_jac) for the initial state xs."""
+        n, fns, eye, zero = self.n, self.fns, self._eye, self._zero
+
+        def bc(ya, yb):
+            return np.concatenate([ya[:n] - xs, yb[n:] - np.asarray(fns.Mx(yb[:n])).ravel()])
+
+        def bc_jac(ya, yb):
+            return self._dya, np.block([[zero, zero], [-np.asarray(fns.Mxx(yb[:n])), eye]])
+        return bc, bc_jac
+
+    def solve(self, xs: np.ndarray, mesh: np.ndarray, guess: np.ndarray, tol: float, max_nodes: int) -> tuple:
+        """One solve_bvp call from x(t0) = xs -> (scipy's result, status "ok" or "failed:<reason>")."""
+        with np.errstate(all="ignore"), warnings.catch_warnings():  # diverging Newton steps overflow
+            warnings.simplefilter("ignore", RuntimeWarning)
+            bc, bc_jac = self.conditions(xs)
+            r = solve_bvp(self.fun, bc, mesh, guess, fun_jac=self.fun_jac, bc_jac=bc_jac, tol=tol, max_nodes=max_nodes)
+        ok = r.status == 0 and bool(np.all(np.isfinite(r.y)))
+        return r, STATUS_OK if ok else self.CODES.get(r.status, "failed:not_converged")
+
+
+@dataclass
+class _Progress:
+    """What the solve has done so far: the current mesh (K,) [s], solve_bvp calls and their
+    iterations, successful marching steps, the last status and the last converged result."""
+
+    mesh: np.ndarray
+    calls: int = 0
+    iterations: int = 0
+    steps: int = 0
+    status: str = "failed:not_converged"
+    last: Any = None
+
+    def count(self, r) -> None:
+        self.calls += 1
+        self.iterations += int(r.niter)
+
+
+def _predict(prev: list, s_new: float, mesh: np.ndarray, x0: np.ndarray, xt: np.ndarray, T: float,
+             t0: float) -> np.ndarray:
+    """The initial guess (2n, K) of the step to ``s_new`` on ``mesh``: a secant prediction from
+    the two previous solutions ``prev`` [(s, dense solution)], or, on the first step, the trivial
+    solution with a linear state profile from x0_s to the target."""
+    if len(prev) >= 2:
+        (s0, f0), (s1, f1) = prev[-2], prev[-1]
+        y1 = f1(mesh)
+        return y1 + (s_new - s1) / (s1 - s0) * (y1 - f0(mesh))
+    guess = prev[-1][1](mesh)
+    guess[:len(x0)] += np.outer(x0 - xt, s_new * (T - mesh) / (T - t0))
+    return guess
+
+
+def _march(bvp: _BoundaryValueProblem, prob: Problem, x0: np.ndarray, t0: float, pr: _Progress, steps: int,
+           max_bvp_calls: int, tol: float, max_nodes: int, march_nodes: int) -> bool:
+    """Space-march x0_s = x_target + s (x0 - x_target) from s = 0 to 1 at ``tol`` (the step
+    grows by 1.5 after a success, halves after a failure; it stops below 1/(64 steps) or at
+    ``max_bvp_calls``), recording in ``pr``.  Returns whether it reached s = 1."""
+    xt = prob.x_target
+    y_t = np.concatenate([xt, np.asarray(bvp.fns.Mx(xt)).ravel()])  # the trivial solution at the target
+    prev = [(0.0, lambda tt: np.repeat(y_t[:, None], np.size(tt), axis=1))]
+    s, ds = 0.0, 1.0 / steps
+    while s < 1.0 - 1e-12:
+        if ds < 1.0 / (64 * steps) or pr.calls >= max_bvp_calls:
+            return False
+        s_new = min(1.0, s + ds)
+        guess = _predict(prev, s_new, pr.mesh, x0, xt, prob.T, t0)
+        r, pr.status = bvp.solve(xt + s_new * (x0 - xt), pr.mesh, guess, tol,
+                                 min(max_nodes, max(march_nodes, 3 * len(pr.mesh))))
+        pr.count(r)
+        if pr.status == STATUS_OK:
+            s, pr.mesh, pr.last = s_new, r.x, r
+            prev = [prev[-1], (s_new, r.sol)]
+            pr.steps += 1
+            ds *= 1.5
+        else:
+            ds *= 0.5
+    return True
+
+
 def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0, tol: float = 1e-6,
                    max_nodes: int = 10000, steps: int = 4, nodes: int = 41, max_bvp_calls: int = 200,
                    time_limit: float | None = None, march_tol: float = 1e-3,
@@ -178,87 +279,36 @@ def solve_indirect(problem: "str | Problem", x0, T: float | None = None, t0: flo
     if not (tol > 0 and march_tol > 0 and steps >= 1 and 2 <= nodes <= max_nodes):
         raise ValueError("need tol, march_tol > 0, steps >= 1 and 2 <= nodes <= max_nodes")
     fns = pmp_functions(prob)
-    n = prob.n
-    deadline = None if time_limit is None else tstart + float(time_limit)
-
-    def fun(t, y):
-        if deadline is not None and time.perf_counter() > deadline:
-            raise _Timeout
-        return np.asarray(fns.rhs(y))
-
-    def fun_jac(t, y):
-        k = y.shape[1]
-        return np.asarray(fns.jac(y)).reshape(2 * n, k, 2 * n).transpose(0, 2, 1)
-
-    eye, zero = np.eye(n), np.zeros((n, n))
-    dya = np.block([[eye, zero], [zero, zero]])
-
-    def make_bc(xs):
-        def bc(ya, yb):
-            return np.concatenate([ya[:n] - xs, yb[n:] - np.asarray(fns.Mx(yb[:n])).ravel()])
-
-        def bc_jac(ya, yb):
-            return dya, np.block([[zero, zero], [-np.asarray(fns.Mxx(yb[:n])), eye]])
-        return bc, bc_jac
-
-    xt = prob.x_target
-    mesh = np.linspace(t0, prob.T, nodes)
-    # trivial solution at the target, as a "dense solution" callable
-    y_t = np.concatenate([xt, np.asarray(fns.Mx(xt)).ravel()])
-    prev = [(0.0, lambda tt: np.repeat(y_t[:, None], np.size(tt), axis=1))]
-    s, ds, calls, iters, nsteps, status, last = 0.0, 1.0 / steps, 0, 0, 0, "failed:not_converged", None
-    codes = {1: "failed:max_nodes", 2: "failed:singular", 3: "failed:bc_tol"}
+    bvp = _BoundaryValueProblem(fns, prob.n, None if time_limit is None else tstart + float(time_limit))
+    pr = _Progress(np.linspace(t0, prob.T, nodes))
     polish = march_tol > tol
-
-    def bvp(xs, mesh, guess, tol_, max_nodes_):
-        with np.errstate(all="ignore"), warnings.catch_warnings():  # diverging Newton steps overflow
-            warnings.simplefilter("ignore", RuntimeWarning)
-            bc, bc_jac = make_bc(xs)
-            r = solve_bvp(fun, bc, mesh, guess, fun_jac=fun_jac, bc_jac=bc_jac, tol=tol_, max_nodes=max_nodes_)
-        ok = r.status == 0 and bool(np.all(np.isfinite(r.y)))
-        return r, ok, STATUS_OK if ok else codes.get(r.status, "failed:not_converged")
-
     try:
-        while s < 1.0 - 1e-12:
-            if ds < 1.0 / (64 * steps) or calls >= max_bvp_calls:
-                break
-            s_new = min(1.0, s + ds)
-            if len(prev) >= 2:  # secant predictor on the last mesh
-                (s0, f0), (s1, f1) = prev[-2], prev[-1]
-                y1 = f1(mesh)
-                guess = y1 + (s_new - s1) / (s1 - s0) * (y1 - f0(mesh))
-            else:  # first step: linear state profile from x0_s to the target, lam = lam_target
-                guess = prev[-1][1](mesh)
-                guess[:n] += np.outer(x0 - xt, s_new * (prob.T - mesh) / (prob.T - t0))
-            r, ok, status = bvp(xt + s_new * (x0 - xt), mesh, guess, march_tol if polish else tol,
-                                min(max_nodes, max(march_nodes, 3 * len(mesh))))
-            calls += 1
-            iters += int(r.niter)
-            if ok:
-                s, mesh, last = s_new, r.x, r
-                prev = [prev[-1], (s_new, r.sol)]
-                nsteps += 1
-                ds *= 1.5
-            else:
-                ds *= 0.5
-        if s < 1.0 - 1e-12:  # march stopped: step too small (last failure's reason) or call limit
-            status = "failed:max_bvp_calls" if status == STATUS_OK else status
+        if not _march(bvp, prob, x0, t0, pr, steps, max_bvp_calls, march_tol if polish else tol, max_nodes,
+                      march_nodes):  # stopped: step too small (last failure's reason) or call limit
+            pr.status = "failed:max_bvp_calls" if pr.status == STATUS_OK else pr.status
         elif polish:  # converged at march_tol: refine the mesh to tol
-            r, ok, status = bvp(x0, last.x, last.y, tol, max_nodes)
-            calls += 1
-            iters += int(r.niter)
-            last = r
+            r, pr.status = bvp.solve(x0, pr.last.x, pr.last.y, tol, max_nodes)
+            pr.count(r)
+            pr.last = r
         else:
-            status = STATUS_OK
+            pr.status = STATUS_OK
     except _Timeout:
-        status = "failed:timeout"
-    elapsed = time.perf_counter() - tstart
-    if status != STATUS_OK:
-        K = len(mesh)
+        pr.status = "failed:timeout"
+    return _result(prob, x0, t0, fns, pr, tstart)
+
+
+def _result(prob: Problem, x0: np.ndarray, t0: float, fns: PMPFunctions, pr: _Progress,
+            tstart: float) -> IndirectSolution:
+    """The IndirectSolution of a finished solve (NaN arrays on the current mesh if it failed)."""
+    n = prob.n
+    if pr.status != STATUS_OK:
+        K = len(pr.mesh)
         nan = np.full((K, n), np.nan)
-        return IndirectSolution(prob, x0, t0, mesh, nan, np.full((K, prob.m), np.nan), nan.copy(), float("nan"),
-                                status, nsteps, calls, iters, elapsed)
+        return IndirectSolution(prob, x0, t0, pr.mesh, nan, np.full((K, prob.m), np.nan), nan.copy(), float("nan"),
+                                pr.status, pr.steps, pr.calls, pr.iterations, time.perf_counter() - tstart)
+    last = pr.last
     y = last.y
     J = _cost(fns, last.sol, last.x, n)
     return IndirectSolution(prob, x0, t0, last.x, y[:n].T.copy(), np.asarray(fns.u(y)).T.copy(), y[n:].T.copy(),
-                            J, STATUS_OK, nsteps, calls, iters, time.perf_counter() - tstart, sol=last.sol)
+                            J, STATUS_OK, pr.steps, pr.calls, pr.iterations, time.perf_counter() - tstart,
+                            sol=last.sol)

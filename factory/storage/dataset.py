@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import hashlib
+import inspect
 import json
 import os
 import shutil
@@ -121,8 +122,6 @@ def problem_attrs(problem) -> dict:
     states and controls, the initial-state box, u_d, the control bounds (JSON; null where
     unbounded), T, the class as ``module:Class`` and a sha256 of its module's source (so a file
     made with a user's problem says which code made it)."""
-    import inspect
-
     cls = type(problem)
     try:
         source = inspect.getsource(inspect.getmodule(cls))
@@ -886,6 +885,28 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
     out = check_output(out, "merge output")
+    _check_merge_paths(inputs, out, overwrite)
+    metas = []
+    for p in inputs:
+        with open_dataset(p) as f:
+            metas.append({k: _py(v) for k, v in f.attrs.items()})
+    attrs = _merged_attrs(inputs, metas)
+    with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
+        optional = tuple(k for k in OPTIONAL_FIELDS if k in f)
+    w = TrajectoryWriter(out, attrs=attrs, K=int(attrs["points"]), n=int(attrs["n"]), m=int(attrs["m"]),
+                         min_interval=float("inf"), optional=optional)
+    try:
+        seen: dict[str, int] = {}  # request hash -> start in the output
+        for p, a in zip(inputs, metas):
+            _append_input(w, p, a, seen)
+        w.close()
+    except BaseException:
+        w.abort()
+        raise
+    return summarize(out)
+
+
+def _check_merge_paths(inputs: list[str], out: str, overwrite: bool) -> None:
     if len(inputs) < 1:
         raise ValueError("merge needs at least one input file")
     for p in inputs:
@@ -893,15 +914,17 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
             raise ValueError(f"the output {out} is also an input")
     if os.path.exists(out) and not overwrite:
         raise ValueError(f"{out} exists (use --overwrite to replace it)")
-    metas = []
-    for p in inputs:
-        with open_dataset(p) as f:
-            metas.append({k: _py(v) for k, v in f.attrs.items()})
+
+
+def _merged_attrs(inputs: list[str], metas: list[dict]) -> dict:
+    """The root attributes of a merge of files with root attributes ``metas`` (ValueError when
+    their settings differ beyond SEARCH_SETTINGS): the first input's, finished (no ``parts``),
+    with the seed (-1 when they differ), ``merged_from``, the united code tables and no requests
+    yet."""
     for p, a in zip(inputs[1:], metas[1:]):
         bad = settings_mismatch(metas[0], a, ignore_solver=SEARCH_SETTINGS)
         if bad:
             raise ValueError(f"cannot merge {p} with {inputs[0]}: different {'; '.join(bad)}")
-    K, n, m = int(metas[0]["points"]), int(metas[0]["n"]), int(metas[0]["m"])
     attrs = {k: v for k, v in metas[0].items() if k != "parts"}  # the output is finished, self-contained
     seeds = sorted({int(a.get("seed", -1)) for a in metas})
     attrs["seed"] = seeds[0] if len(seeds) == 1 else -1
@@ -913,44 +936,36 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
     attrs["method_codes"] = method_codes_json(*metas)
     attrs["requests"] = "[]"
-    with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
-        optional = tuple(k for k in OPTIONAL_FIELDS if k in f)
-    w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"), optional=optional)
-    try:
-        seen: dict[str, int] = {}  # request hash -> start in the output
-        for p, a in zip(inputs, metas):
-            with open_dataset(p) as f:
-                reqs = json.loads(a.get("requests", "[]"))
-                rx, rt = f["requested_x0"][()], f["requested_t0"][()]
-                remap = np.full(len(rx), -1, dtype=np.int64)
-                for seg in reqs:
-                    s, c = int(seg["start"]), int(seg["count"])
-                    if seg["sha256"] in seen:
-                        start = seen[seg["sha256"]]
-                    else:
-                        info = {k: v for k, v in seg.items() if k not in ("start", "count", "sha256")}
-                        start = w.add_request(rx[s:s + c], rt[s:s + c], info)
-                        seen[seg["sha256"]] = start
-                    remap[s:s + c] = start + np.arange(c)
-                idx = f["index"][()]
-                valid = (idx >= 0) & (idx < len(remap))
-                new_idx = np.full(len(idx), -1, dtype=np.int64)
-                new_idx[valid] = remap[idx[valid]]
-                keep = np.array([(i < 0) or (int(i) not in w.indices) for i in new_idx], dtype=bool)
-                # drop duplicates inside this file too
-                first = {}
-                for r, i in enumerate(new_idx):
-                    if i >= 0 and keep[r]:
-                        if int(i) in first:
-                            keep[r] = False
-                        else:
-                            first[int(i)] = r
-                if keep.any():
-                    rows = {k: f[k][()][keep] for k in w.dims.row_fields if k in f}
-                    rows["index"] = new_idx[keep]
-                    w.add_rows(rows)
-        w.close()
-    except BaseException:
-        w.abort()
-        raise
-    return summarize(out)
+    return attrs
+
+
+def _append_input(w: TrajectoryWriter, path: str, meta: dict, seen: dict[str, int]) -> None:
+    """Add one input's requests (those in ``seen``, request hash -> start in the output, once)
+    and its rows, renumbered, to the merge writer ``w``; rows of an index already there (from an
+    earlier input or earlier in this one) are left out."""
+    with open_dataset(path) as f:
+        reqs = json.loads(meta.get("requests", "[]"))
+        rx, rt = f["requested_x0"][()], f["requested_t0"][()]
+        remap = np.full(len(rx), -1, dtype=np.int64)  # input index -> output index
+        for seg in reqs:
+            s, c = int(seg["start"]), int(seg["count"])
+            if seg["sha256"] not in seen:
+                info = {k: v for k, v in seg.items() if k not in ("start", "count", "sha256")}
+                seen[seg["sha256"]] = w.add_request(rx[s:s + c], rt[s:s + c], info)
+            remap[s:s + c] = seen[seg["sha256"]] + np.arange(c)
+        idx = f["index"][()]
+        valid = (idx >= 0) & (idx < len(remap))
+        new_idx = np.full(len(idx), -1, dtype=np.int64)
+        new_idx[valid] = remap[idx[valid]]
+        keep = np.array([(i < 0) or (int(i) not in w.indices) for i in new_idx], dtype=bool)
+        first = {}  # drop duplicates inside this file too
+        for r, i in enumerate(new_idx):
+            if i >= 0 and keep[r]:
+                if int(i) in first:
+                    keep[r] = False
+                else:
+                    first[int(i)] = r
+        if keep.any():
+            rows = {k: f[k][()][keep] for k in w.dims.row_fields if k in f}
+            rows["index"] = new_idx[keep]
+            w.add_rows(rows)
