@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import stat
 from typing import Iterator
@@ -143,8 +144,6 @@ def write_text(path: str | os.PathLike, text: str, what: str | None = None) -> N
 
 def sha256_of(path: str | os.PathLike) -> str:
     """The hex sha256 of a file's bytes (read in 1 MiB blocks)."""
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):

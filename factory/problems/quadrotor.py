@@ -52,7 +52,7 @@ class Quadrotor(Problem):
         self.u_ub = None if u_ub is None else np.asarray(u_ub, dtype=float)
 
     def defaults(self, section: str) -> dict:
-        """The paper's settings (appendix C, "Experimental Settings"); h: J converged to < 1e-7 in N."""
+        """The paper's settings (appendix C, "Experimental Settings"); h: the collocation interval length [s]."""
         small = self.domain == "small"
         table = {
             "solver": {"h": 0.5},

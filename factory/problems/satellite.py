@@ -44,7 +44,7 @@ class Satellite(Problem):
             self.u_ub = np.full(3, float(u_max))
             self.u_lb = -self.u_ub
 
-    # The paper's settings (appendix C, "Experimental Settings"); h: J converged to < 1e-7 in N.
+    # The paper's settings (appendix C, "Experimental Settings"); h: the collocation interval length [s].
     _DEFAULTS = {
         "solver": {"h": 0.5},
         "sl": {"epochs": 100, "lr": 1e-2, "batch": 1024},

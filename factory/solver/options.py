@@ -31,8 +31,8 @@ DEFAULT_WARM_CHECKPOINT = 4
 #: Per-state guesses (e.g. a policy's closed loops, ``ocfactory generate --guess-policy``): a
 #: solution from the guess is accepted without a cold solve when the guess's own cost (the closed
 #: loop's) and the solution's differ by at most this fraction of the solution's; otherwise the
-#: state is also solved cold, the better kept.  (Large-domain quadrotor: a near-optimal policy's loops lie 0.1-0.8 % above the
-#: optimum; a loop that follows another local minimum lay 3-4 % above.)
+#: state is also solved cold, the better kept (a closed loop well above its solution's cost
+#: may follow another local minimum).
 DEFAULT_GUESS_GUARD = 0.02
 #: Seconds between commits of the dataset writer (at least; longer when the file is large).
 DEFAULT_FLUSH_INTERVAL = 1.0
@@ -47,8 +47,8 @@ SCHEMES = ("legendre", "radau")
 MARCHING = ("auto", "none", "space", "time")
 VERIFY_METHODS = ("cvodes", "scipy")
 #: Warm-start modes (the nearest solved neighbour of the chunk, its trajectory shifted):
-#: "fallback" (default) after a failed cold solve; "first" before the cold solve (16-34 % less
-#: CPU, but ~3-4 % of quad-large states then land in another local minimum, better or worse);
+#: "fallback" (default) after a failed cold solve; "first" before the cold solve (less CPU, but
+#: some states then land in another local minimum, better or worse);
 #: "best": both, the lower cost kept; "guarded": a primal-dual warm start from the neighbour's
 #: solution, accepted unless its cost exceeds the neighbour's prediction or the state is a
 #: checkpoint (then also a cold solve, the better kept; :func:`factory.solver.collocation.solve_guarded`;

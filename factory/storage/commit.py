@@ -250,8 +250,8 @@ def write_master(path: str, attrs: dict, dims: Dims, parts: list[Part]) -> None:
 
 
 def _virtual_dataset(f, name: str, dims: Dims, parts: list[Part]) -> None:
-    """Dataset ``name`` as the concatenation of the shards' (low-level API: h5py's VirtualLayout
-    is about 10x slower per source)."""
+    """Dataset ``name`` as the concatenation of the shards' (with HDF5's low-level API, which
+    maps each source faster than h5py's VirtualLayout)."""
     h5py = _h5()
     tail, dtype = dims.tail(name), dims.dtype(name)
     total = sum(p.count(name) for p in parts)
