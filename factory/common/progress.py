@@ -11,6 +11,8 @@ failed counts); with ``verbosity=0`` it prints nothing.
 
 The process-wide verbosity (0 quiet, 1 normal, 2 verbose) is set once by the command line
 (``-q`` / ``-v``) with :func:`set_verbosity` and read by every reporter that is not given one.
+The environment variable ``OCFACTORY_PROGRESS_INTERVAL`` (seconds, default 30; a user setting
+for batch jobs, documented in the README) sets the default ``interval``, read once at import.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import time
 from typing import Any, TextIO
 
 _VERBOSITY = 1
-# seconds between plain lines when the output is not a terminal (environment override for batch jobs)
+#: Seconds between plain lines when the output is not a terminal (``OCFACTORY_PROGRESS_INTERVAL``).
 DEFAULT_INTERVAL = float(os.environ.get("OCFACTORY_PROGRESS_INTERVAL", "30"))
 
 
