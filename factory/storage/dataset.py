@@ -26,10 +26,10 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import hashlib
+import inspect
 import json
 import os
 import shutil
-import signal
 import time
 from dataclasses import dataclass
 from typing import Iterable
@@ -37,11 +37,12 @@ from typing import Iterable
 import numpy as np
 
 from factory.storage import commit as _commit
-from factory.common.files import check_output, write_text
+from factory.common.files import check_output
 from factory.storage.layout import (ALL_FIELDS, FORMAT, FORMAT_VERSION, OPTIONAL_FIELDS, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION,
                      Dims, is_row_field)
 from factory.solver.options import GenerateOptions, SolverOptions
 from factory.problems import from_description
+from factory.version import __version__
 
 #: Fixed status codes (int8 in the file); unknown reasons get the next free code.
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
@@ -90,10 +91,7 @@ def _created() -> str:
 
 
 def software_version() -> str:
-    try:
-        from factory import __version__
-    except ImportError:  # pragma: no cover
-        __version__ = "unknown"
+    """The versions of this software and of the libraries that shape a file's content."""
     import casadi
     import h5py
 
@@ -124,8 +122,6 @@ def problem_attrs(problem) -> dict:
     states and controls, the initial-state box, u_d, the control bounds (JSON; null where
     unbounded), T, the class as ``module:Class`` and a sha256 of its module's source (so a file
     made with a user's problem says which code made it)."""
-    import inspect
-
     cls = type(problem)
     try:
         source = inspect.getsource(inspect.getmodule(cls))
@@ -443,22 +439,6 @@ class _Lock:
             self.fd = None
 
 
-# Test hook: commit every batch, then "PATH": write the committed row count to PATH and wait
-# until PATH is removed (a test kills the run there); "signal:INT" / "signal:TERM": send that
-# signal to this process (a test of Ctrl-C / SIGTERM right after a commit).
-AFTER_COMMIT = "OCFACTORY_AFTER_COMMIT"
-
-
-def _after_commit_hook(value: str, rows: int) -> None:
-    """The test hook (see AFTER_COMMIT)."""
-    if value.startswith("signal:"):
-        os.kill(os.getpid(), getattr(signal, f"SIG{value[len('signal:'):]}"))
-        return
-    write_text(value, f"{rows}\n")
-    while os.path.exists(value):
-        time.sleep(0.01)
-
-
 class TrajectoryWriter:
     """The only writer of one trajectory file; every commit is atomic and checked.
 
@@ -563,6 +543,11 @@ class TrajectoryWriter:
         return self._rows + sum(len(b["index"]) for b in self._pending)
 
     @property
+    def committed_rows(self) -> int:
+        """Rows committed (safe in the file even if the process is killed now)."""
+        return self._rows
+
+    @property
     def indices(self) -> set:
         return self._indices
 
@@ -639,11 +624,8 @@ class TrajectoryWriter:
 
     def maybe_flush(self) -> bool:
         """Commit if ``min_interval`` seconds have passed since the last commit, and at least 20x
-        the CPU time the last commit took (commits then cost at most ~5 % of the writer's CPU)."""
+        the CPU time the last commit took (so commits take at most 1/20 of the writer's CPU time)."""
         now = time.monotonic()
-        if self._pending and os.environ.get(AFTER_COMMIT):
-            self.flush()
-            return True
         if self._dirty() and now - self._last_commit >= max(self.min_interval, 20 * self._commit_cost):
             self.flush()
             return True
@@ -685,8 +667,6 @@ class TrajectoryWriter:
         self.commits += 1
         self._last_commit = time.monotonic()
         self._commit_cost = time.process_time() - cpu_start
-        if B and os.environ.get(AFTER_COMMIT):
-            _after_commit_hook(os.environ[AFTER_COMMIT], self._rows)
 
     def _merge_tail(self, parts: list) -> list:
         """Tiered merging: while the last FANOUT shards have one level, write them as one shard
@@ -905,6 +885,28 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     _h5()  # a clear error if h5py is missing
     inputs = [os.fspath(p) for p in inputs]
     out = check_output(out, "merge output")
+    _check_merge_paths(inputs, out, overwrite)
+    metas = []
+    for p in inputs:
+        with open_dataset(p) as f:
+            metas.append({k: _py(v) for k, v in f.attrs.items()})
+    attrs = _merged_attrs(inputs, metas)
+    with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
+        optional = tuple(k for k in OPTIONAL_FIELDS if k in f)
+    w = TrajectoryWriter(out, attrs=attrs, K=int(attrs["points"]), n=int(attrs["n"]), m=int(attrs["m"]),
+                         min_interval=float("inf"), optional=optional)
+    try:
+        seen: dict[str, int] = {}  # request hash -> start in the output
+        for p, a in zip(inputs, metas):
+            _append_input(w, p, a, seen)
+        w.close()
+    except BaseException:
+        w.abort()
+        raise
+    return summarize(out)
+
+
+def _check_merge_paths(inputs: list[str], out: str, overwrite: bool) -> None:
     if len(inputs) < 1:
         raise ValueError("merge needs at least one input file")
     for p in inputs:
@@ -912,15 +914,17 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
             raise ValueError(f"the output {out} is also an input")
     if os.path.exists(out) and not overwrite:
         raise ValueError(f"{out} exists (use --overwrite to replace it)")
-    metas = []
-    for p in inputs:
-        with open_dataset(p) as f:
-            metas.append({k: _py(v) for k, v in f.attrs.items()})
+
+
+def _merged_attrs(inputs: list[str], metas: list[dict]) -> dict:
+    """The root attributes of a merge of files with root attributes ``metas`` (ValueError when
+    their settings differ beyond SEARCH_SETTINGS): the first input's, finished (no ``parts``),
+    with the seed (-1 when they differ), ``merged_from``, the united code tables and no requests
+    yet."""
     for p, a in zip(inputs[1:], metas[1:]):
         bad = settings_mismatch(metas[0], a, ignore_solver=SEARCH_SETTINGS)
         if bad:
             raise ValueError(f"cannot merge {p} with {inputs[0]}: different {'; '.join(bad)}")
-    K, n, m = int(metas[0]["points"]), int(metas[0]["n"]), int(metas[0]["m"])
     attrs = {k: v for k, v in metas[0].items() if k != "parts"}  # the output is finished, self-contained
     seeds = sorted({int(a.get("seed", -1)) for a in metas})
     attrs["seed"] = seeds[0] if len(seeds) == 1 else -1
@@ -932,44 +936,36 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     attrs["status_codes"] = canonical_json(_union_of_codes(inputs, metas))
     attrs["method_codes"] = method_codes_json(*metas)
     attrs["requests"] = "[]"
-    with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
-        optional = tuple(k for k in OPTIONAL_FIELDS if k in f)
-    w = TrajectoryWriter(out, attrs=attrs, K=K, n=n, m=m, min_interval=float("inf"), optional=optional)
-    try:
-        seen: dict[str, int] = {}  # request hash -> start in the output
-        for p, a in zip(inputs, metas):
-            with open_dataset(p) as f:
-                reqs = json.loads(a.get("requests", "[]"))
-                rx, rt = f["requested_x0"][()], f["requested_t0"][()]
-                remap = np.full(len(rx), -1, dtype=np.int64)
-                for seg in reqs:
-                    s, c = int(seg["start"]), int(seg["count"])
-                    if seg["sha256"] in seen:
-                        start = seen[seg["sha256"]]
-                    else:
-                        info = {k: v for k, v in seg.items() if k not in ("start", "count", "sha256")}
-                        start = w.add_request(rx[s:s + c], rt[s:s + c], info)
-                        seen[seg["sha256"]] = start
-                    remap[s:s + c] = start + np.arange(c)
-                idx = f["index"][()]
-                valid = (idx >= 0) & (idx < len(remap))
-                new_idx = np.full(len(idx), -1, dtype=np.int64)
-                new_idx[valid] = remap[idx[valid]]
-                keep = np.array([(i < 0) or (int(i) not in w.indices) for i in new_idx], dtype=bool)
-                # drop duplicates inside this file too
-                first = {}
-                for r, i in enumerate(new_idx):
-                    if i >= 0 and keep[r]:
-                        if int(i) in first:
-                            keep[r] = False
-                        else:
-                            first[int(i)] = r
-                if keep.any():
-                    rows = {k: f[k][()][keep] for k in w.dims.row_fields if k in f}
-                    rows["index"] = new_idx[keep]
-                    w.add_rows(rows)
-        w.close()
-    except BaseException:
-        w.abort()
-        raise
-    return summarize(out)
+    return attrs
+
+
+def _append_input(w: TrajectoryWriter, path: str, meta: dict, seen: dict[str, int]) -> None:
+    """Add one input's requests (those in ``seen``, request hash -> start in the output, once)
+    and its rows, renumbered, to the merge writer ``w``; rows of an index already there (from an
+    earlier input or earlier in this one) are left out."""
+    with open_dataset(path) as f:
+        reqs = json.loads(meta.get("requests", "[]"))
+        rx, rt = f["requested_x0"][()], f["requested_t0"][()]
+        remap = np.full(len(rx), -1, dtype=np.int64)  # input index -> output index
+        for seg in reqs:
+            s, c = int(seg["start"]), int(seg["count"])
+            if seg["sha256"] not in seen:
+                info = {k: v for k, v in seg.items() if k not in ("start", "count", "sha256")}
+                seen[seg["sha256"]] = w.add_request(rx[s:s + c], rt[s:s + c], info)
+            remap[s:s + c] = seen[seg["sha256"]] + np.arange(c)
+        idx = f["index"][()]
+        valid = (idx >= 0) & (idx < len(remap))
+        new_idx = np.full(len(idx), -1, dtype=np.int64)
+        new_idx[valid] = remap[idx[valid]]
+        keep = np.array([(i < 0) or (int(i) not in w.indices) for i in new_idx], dtype=bool)
+        first = {}  # drop duplicates inside this file too
+        for r, i in enumerate(new_idx):
+            if i >= 0 and keep[r]:
+                if int(i) in first:
+                    keep[r] = False
+                else:
+                    first[int(i)] = r
+        if keep.any():
+            rows = {k: f[k][()][keep] for k in w.dims.row_fields if k in f}
+            rows["index"] = new_idx[keep]
+            w.add_rows(rows)
