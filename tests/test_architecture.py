@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("factory", "learner")
 MAX_LINES = 60
 # which top-level part may import which (a layer never imports one to its right)
-LAYERS = ["factory.problems", "factory.common", "factory.solver", "factory.storage", "factory.run",
+LAYERS = ["factory.version", "factory.problems", "factory.common", "factory.solver", "factory.storage", "factory.run",
           "factory", "learner.model", "learner.simulation", "learner.training", "learner.evaluation",
           "learner.workflows", "learner.rl", "learner", "cli"]
 # parts of the same level that must not import each other
