@@ -115,7 +115,7 @@ ft = finetune(str(out / "sl.pt"), str(out / "ft.pt"), FinetuneConfig(iters=20, b
 report = evaluate([str(out / "sl.pt"), str(out / "ft.pt")], str(out / "val.h5"), str(out / "report"),
                   labels=["SL", "SL + FT"], echo=None)
 for r in report["results"]:
-    print(f"{r['controller']:>10} (sigma {r['sigma']}): mean {r["stats"]["mean"]:.5f}, max {r["stats"]["max"]:.5f}")
+    print(f"{r['controller']:>10} (sigma {r['sigma']}): mean {r['stats']['mean']:.5f}, max {r['stats']['max']:.5f}")
 
 # %% [markdown]
 # ## 7. Deployment
