@@ -1,13 +1,29 @@
-"""The problem interface: dynamics, costs and domain, written once for every backend."""
+"""The problem interface: dynamics, costs and domain, written once for every backend.
+
+:class:`Problem` is the base class of every problem; :class:`FunctionProblem` is what
+:meth:`Problem.from_functions` makes of three plain functions.
+"""
 from __future__ import annotations
 
+import copy
+import inspect
+import itertools
 import json
+import sys
+import weakref
 from abc import ABC, abstractmethod
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from factory.problems.build import constructor_params, instantiate
+from factory.problems.checks import announce, check_definition
+from factory.problems.identity import CANONICAL_NAMES, canonical_name, problem_key
+from factory.problems.nominal import nominal_control
 from factory.problems.ops import Ops, ops_for
+
+__all__ = ["Problem", "FunctionProblem", "quadratic", "unreferenced_problem", "is_placeholder", "UNREFERENCED_HINT",
+           "CANONICAL_NAMES", "canonical_name", "problem_key"]
 
 
 class Problem(ABC):
@@ -15,17 +31,19 @@ class Problem(ABC):
 
         minimise  J = M(x(T)) + int_{t0}^{T} L(x, u) dt   s.t.  x' = f(x, u),  x(t0) = x0.
 
-    Subclasses set the class attributes and implement :meth:`_f`, :meth:`_L` and :meth:`_M` on
-    lists of components with the operations of :class:`~factory.problems.ops.Ops` only, so that
-    the same code runs on CasADi symbols (the solver), numpy arrays (verification) and batched
-    torch tensors (the learner).
+    Subclasses set the attributes (on the class, or in a constructor) and implement :meth:`_f`,
+    :meth:`_L` and :meth:`_M` on lists of components with the operations of
+    :class:`~factory.problems.ops.Ops` only, so that the same code runs on CasADi symbols (the
+    solver), numpy arrays (verification) and batched torch tensors (the learner).
+    :meth:`from_functions` makes one from three functions instead.
 
     Attributes (all arrays float64):
-        name: registry name, e.g. ``"quadrotor"``.
+        name: registry name, e.g. ``"quadrotor"`` (default: the class name in lower case).
         n, m: state and control dimensions.
         T: final time [s].
         x0_lb, x0_ub: (n,) box of initial states of interest (the training/evaluation domain).
-        u_d: (m,) nominal control (the policy network outputs ``u - u_d``).
+        u_d: (m,) nominal control at the target (the policy network outputs ``u - u_d``); when
+            not set, the control that holds the target (``f(x_target, u_d) = 0``), with a note.
         u_lb, u_ub: (m,) optional control bounds (``None``: unbounded, as in the paper).
         state_names, control_names, state_units, control_units: labels for plots and files.
     """
@@ -43,6 +61,11 @@ class Problem(ABC):
     control_names: Sequence[str] = ()
     state_units: Sequence[str] = ()
     control_units: Sequence[str] = ()
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "name" not in vars(cls) and cls.name == "problem":
+            cls.name = cls.__name__.lower()
 
     # ---- to implement -------------------------------------------------------------------
     @abstractmethod
@@ -69,9 +92,24 @@ class Problem(ABC):
         return {}
 
     def params(self) -> dict:
-        """JSON-serialisable constructor keyword arguments that rebuild this instance
-        (``type(self)(**self.params())``): domain, T, weights..."""
-        return {"T": float(self.T)}
+        """JSON keyword arguments that rebuild this instance (files, checkpoints and workers
+        rebuild it from them): the constructor's parameters, each read from the attribute of the
+        same name, plus ``T`` (set on the new instance when the constructor does not take it).
+        A class without a constructor gets ``{"T": T}``.  Override it when the constructor's
+        parameters are not stored under their own names."""
+        out = constructor_params(self)
+        out.setdefault("T", float(self.T))
+        return out
+
+    def replace(self, **changes) -> "Problem":
+        """A new instance with some parameters changed (``T``, ``domain``, weights...): built
+        from this class with ``params()`` updated by ``changes`` (not checked yet)."""
+        return instantiate(type(self), {**self.params(), **changes}, self.describe()["problem"])
+
+    def rebuilt(self) -> "Problem":
+        """A new instance from :meth:`describe`'s parameters, as a worker or a file rebuilds
+        this one (not checked yet)."""
+        return self.replace()
 
     # ---- public, backend-dispatched -----------------------------------------------------
     def f(self, x, u):
@@ -107,21 +145,30 @@ class Problem(ABC):
             raise ValueError("x0 contains NaN or inf")
         return arr
 
+    def label(self) -> str:
+        """How messages name this problem: ``problem <name> (<class>)``."""
+        return f"problem {self.name} ({type(self).__name__})"
+
     def check(self) -> "Problem":
-        """Check the definition once, before any work: one-line ValueError naming the problem and
-        the member at fault (dimensions of the box, u_d and the bounds; f with n components, L and
-        M scalar per state; finite f, L and M on the box's corners, its centre and random states,
-        at u_d). Returns self; a problem that passed is not checked again."""
+        """Check the definition once, before any work: one-line ValueError naming the problem, the
+        member at fault and what would fix it (n, m, T and the box set; the three methods; the
+        sizes of the box, u_d, the bounds, names and units; f with n components, L and M one
+        number per state, all finite on the box's corners, its centre and random states at u_d;
+        a user's class rebuilt from :meth:`params` the same problem).  A missing u_d is filled
+        in (see :mod:`factory.problems.nominal`), noted in :attr:`definition_notes`.  Returns
+        self; a problem that passed is not checked again."""
         if self.__dict__.get("_checked"):
             return self
-        name = f"problem {self.name} ({type(self).__name__})"
-        _check_sizes(self, name)
-        vecs = _checked_vectors(self, name)
-        _check_control_bounds(name, vecs, int(self.m))
-        xs = _probe_states(vecs["x0_lb"], vecs["x0_ub"])  # (B, n)
-        _check_evaluations(self, name, xs, np.tile(vecs["u_d"], (len(xs), 1)))
+        builtin = type(self).__module__.startswith("factory.problems.")
+        notes = check_definition(self, self.label(), None if builtin else self.rebuilt)
+        self.__dict__["definition_notes"] = notes
         self.__dict__["_checked"] = True
         return self
+
+    @property
+    def definition_notes(self) -> list[str]:
+        """The defaults :meth:`check` filled in, one line each (``[]`` before the check)."""
+        return list(self.__dict__.get("definition_notes", []))
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """Controls u (B, m) or (m,) (numpy) clipped to the control bounds ``u_lb`` / ``u_ub`` where
@@ -137,11 +184,17 @@ class Problem(ABC):
         return np.zeros(self.n)
 
     def describe(self) -> dict:
-        """Everything needed to rebuild this instance: ``{"problem": ..., "params": ...}``."""
+        """Everything needed to rebuild this instance: ``{"problem": ..., "params": ...}``, the
+        registry name of a built-in problem or ``module:Class``."""
         cls = type(self)
         builtin = cls.__module__.startswith("factory.problems.")
         ref = self.name if builtin else f"{cls.__module__}:{cls.__qualname__}"
         return {"problem": ref, "params": self.params()}
+
+    def definition_source(self) -> str:
+        """The source text of the module that defines this problem ("" where it cannot be read),
+        whose hash a file records to say which code made it."""
+        return module_source(type(self))
 
     def key(self) -> str:
         """The identity of this problem instance: equal keys mean the same dynamics, costs, horizon,
@@ -153,113 +206,185 @@ class Problem(ABC):
         return json.dumps(self.params(), sort_keys=True)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.params().items())})"
-
-
-def _check_sizes(problem: Problem, name: str) -> None:
-    """n and m positive integers, T finite and > 0."""
-    for attr in ("n", "m"):
-        v = getattr(problem, attr, None)
-        if not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{name}: {attr} must be a positive integer, got {v!r}")
-    T = getattr(problem, "T", None)
-    if not isinstance(T, (int, float, np.floating)) or not np.isfinite(T) or not T > 0:
-        raise ValueError(f"{name}: T must be finite and > 0, got {T!r}")
-
-def _checked_vectors(problem: Problem, name: str) -> dict[str, np.ndarray]:
-    """x0_lb, x0_ub (n,), u_d and the bounds that are set (m,) as float arrays of the right
-    size (the box and u_d finite, the box ordered)."""
-    n, m = int(problem.n), int(problem.m)
-    vecs = {}
-    for attr, size in (("x0_lb", n), ("x0_ub", n), ("u_d", m), ("u_lb", m), ("u_ub", m)):
-        v = getattr(problem, attr, None)
-        if v is None and attr in ("u_lb", "u_ub"):
-            continue
         try:
-            arr = np.asarray(v, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            raise ValueError(f"{name}: {attr} must be {size} numbers, got {v!r}") from None
-        if arr.shape != (size,):
-            raise ValueError(f"{name}: {attr} has {arr.size} components, expected {size}")
-        if attr in ("x0_lb", "x0_ub", "u_d") and not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name}: {attr} must be finite")
-        vecs[attr] = arr
-    if np.any(vecs["x0_lb"] > vecs["x0_ub"]):
-        raise ValueError(f"{name}: x0_lb > x0_ub in component {int(np.argmax(vecs['x0_lb'] > vecs['x0_ub']))}")
-    return vecs
+            shown = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
+        except (AttributeError, ValueError):  # an incomplete definition: check() names what is missing
+            shown = "..."
+        return f"{type(self).__name__}({shown})"
 
-def _check_evaluations(problem: Problem, name: str, xs: np.ndarray, us: np.ndarray) -> None:
-    """f (B, n), L and M (one number per state) evaluate and are finite at xs (B, n), us (B, m)."""
-    with np.errstate(all="ignore"):
-        try:
-            f = np.asarray(problem.f(xs, us), dtype=float)
-            L = np.asarray(problem.L(xs, us), dtype=float)
-            M = np.asarray(problem.M(xs), dtype=float)
-        except Exception as e:  # noqa: BLE001 - a user's code: say where it failed, in one line
-            raise ValueError(f"{name}: evaluating f, L or M failed: {type(e).__name__}: {e}".splitlines()[0]) \
-                from None
-    if f.shape != xs.shape:
-        comps = f.shape[-1] if f.ndim == 2 else f.size // max(len(xs), 1)
-        raise ValueError(f"{name}: f returns {comps} components per state, expected n = {problem.n}")
-    for what, v in (("L", L), ("M", M)):
-        if v.size not in (1, len(xs)) or (v.ndim > 1 and v.shape[-1] != 1):
-            raise ValueError(f"{name}: {what} must be one number per state, got shape {v.shape}")
-    per_state = lambda v: np.broadcast_to(v.reshape(-1), (len(xs),))  # noqa: E731 - (1,) or (B,) -> (B,)
-    for what, v in (("f", f), ("L", per_state(L)), ("M", per_state(M))):
-        bad = ~np.isfinite(v.reshape(len(xs), -1))
-        if bad.any():
-            row = int(np.argwhere(bad.any(axis=1))[0, 0])
-            raise ValueError(f"{name}: {what} is not finite at x = {np.round(xs[row], 6).tolist()}, u = u_d")
+    def __getattr__(self, attr: str):
+        # Called only when the usual lookup fails: a u_d that neither the class nor the instance
+        # sets, asked for before check() filled it in.
+        if attr == "u_d":
+            u_d, note = nominal_control(self, self.label())
+            self.__dict__["u_d"] = u_d
+            announce([note])
+            return u_d
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {attr!r}")
 
+    @staticmethod
+    def from_functions(f: Callable, L: Callable, M: Callable, *, n: int, m: int, T: float, x0_box,
+                       u_bounds=None, u_d=None, x_target=None, name: str = "problem", state_names=(),
+                       control_names=(), state_units=(), control_units=(),
+                       defaults: dict[str, dict] | None = None, reference: str | None = None) -> "Problem":
+        """A checked problem made of three functions, ``f(x, u, ops)`` (n components),
+        ``L(x, u, ops)`` and ``M(x, ops)`` (one number per state; ``ops`` may be left out of
+        their signatures), written on lists of components as :meth:`_f`, :meth:`_L`, :meth:`_M`.
 
-def _check_control_bounds(name: str, vecs: dict, m: int) -> None:
-    """u_lb <= u_ub (no NaN; an absent bound is infinite) and u_d between them."""
-    lo = vecs.get("u_lb", np.full(m, -np.inf))
-    hi = vecs.get("u_ub", np.full(m, np.inf))
-    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
-        raise ValueError(f"{name}: control bounds must satisfy u_lb <= u_ub (NaN not allowed)")
-    if np.any(vecs["u_d"] < lo) or np.any(vecs["u_d"] > hi):
-        raise ValueError(f"{name}: u_d lies outside the control bounds")
+        ``x0_box = (lb, ub)``: the box of initial states; ``u_bounds = (lb, ub)``: optional
+        control bounds; ``u_d`` and ``x_target`` as the attributes (default: the control that
+        holds the target, and 0); ``defaults``: ``{section: {field: value}}`` for
+        :meth:`defaults`.  Workers and files rebuild it by importing ``reference``
+        (``"module:attribute"``, an instance or a zero-argument function that returns one);
+        without it, the module-level name that holds it in the module that called this (or that
+        defines ``f``), or the name it was loaded by (``--problem module:attribute``)."""
+        caller = inspect.currentframe().f_back
+        home = caller.f_globals.get("__name__") if caller is not None else None
+        return FunctionProblem(
+            (f, L, M), n=n, m=m, T=T, x0_box=x0_box, u_bounds=u_bounds, u_d=u_d, x_target=x_target, name=name,
+            labels=(state_names, control_names, state_units, control_units), defaults=defaults,
+            reference=reference, home=home).check()
 
 
-def _probe_states(lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
-    """States (B, n) where :meth:`Problem.check` evaluates f, L and M: the box's corners in its
-    first min(n, 6) components (the others at their middle), its centre and 8 seeded random states."""
-    n = len(lb)
-    k = min(n, 6)
-    corners = np.array([[lb[i] if (c >> i) & 1 else ub[i] for i in range(k)] for c in range(2 ** k)])
-    xs = np.tile(0.5 * (lb + ub), (len(corners), 1))
-    xs[:, :k] = corners
-    return np.vstack([xs, 0.5 * (lb + ub), np.random.default_rng(0).uniform(lb, ub, size=(8, n))])
+# ------------------------------------------------------------------------------------------ functions
+_SERIALS = itertools.count(1)
+_UNREFERENCED: "weakref.WeakValueDictionary[str, FunctionProblem]" = weakref.WeakValueDictionary()
+_PLACEHOLDER = "<from_functions {name} #{serial}>"  # the reference of one no module-level name holds
+#: how to make a problem of functions rebuildable in other processes and from files
+UNREFERENCED_HINT = ("assign it to a module-level name and give that (--problem module:attribute), or pass "
+                     "reference='module:attribute' to from_functions")
 
 
-CANONICAL_NAMES = {"sat": "satellite", "quad": "quadrotor"}  # the one alias table (short -> registry name)
+def is_placeholder(ref: str) -> bool:
+    """Whether a problem reference is the placeholder of a :class:`FunctionProblem` that no
+    module-level name holds (only the process that made it resolves it)."""
+    return ref.startswith("<from_functions ")
 
 
-def canonical_name(name: str) -> str:
-    """The registry name of a built-in problem alias (``"sat"`` -> ``"satellite"``); others unchanged."""
-    return CANONICAL_NAMES.get(name, name)
+def unreferenced_problem(ref: str) -> "FunctionProblem | None":
+    """The :class:`FunctionProblem` of this process that describes itself as ``ref`` (a
+    placeholder: no module-level name holds it), or None."""
+    return _UNREFERENCED.get(ref)
 
 
-def _norm(v):
-    if isinstance(v, (float, np.floating)):
-        return float(f"{float(v):.12g}")
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return [_norm(i) for i in (v.tolist() if isinstance(v, np.ndarray) else v)]
-    if isinstance(v, dict):
-        return {str(k): _norm(i) for k, i in sorted(v.items())}
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    return v
+def _pair(value, what: str) -> tuple[Any, Any]:
+    try:
+        lb, ub = value
+    except (TypeError, ValueError):
+        raise ValueError(f"from_functions: {what} must be a pair (lower, upper), got {value!r}") from None
+    return lb, ub
 
 
-def problem_key(desc: dict, u_lb=None, u_ub=None) -> str:
-    """Canonical identity string of a problem description ``{"problem": ..., "params": ...}``
-    (as stored in files and checkpoints), aliases resolved, floats rounded to 12 digits."""
-    body = {"problem": canonical_name(str(desc.get("problem"))), "params": _norm(desc.get("params", {}))}
-    if u_lb is not None or u_ub is not None:
-        body["bounds"] = [_norm(u_lb), _norm(u_ub)]
-    return json.dumps(body, sort_keys=True, separators=(",", ":"))
+def _takes_ops(fn: Callable, args: int) -> bool:
+    """Whether ``fn`` takes ``ops`` after its ``args`` positional arguments."""
+    try:
+        params = list(inspect.signature(fn).parameters.values())
+    except (TypeError, ValueError):
+        return True
+    if any(p.kind == p.VAR_POSITIONAL for p in params):
+        return True
+    return len([p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]) > args
+
+
+class FunctionProblem(Problem):
+    """A problem made of three functions by :meth:`Problem.from_functions`.
+
+    Its description is ``{"problem": reference, "params": {"T": T}}``: a worker or a file
+    rebuilds it by importing the reference (``module:attribute``) and setting T.
+    """
+
+    def __init__(self, functions: tuple[Callable, Callable, Callable], *, n, m, T, x0_box, u_bounds=None, u_d=None,
+                 x_target=None, name: str = "problem", labels=((), (), (), ()), defaults=None,
+                 reference: str | None = None, home: str | None = None):
+        for what, fn in zip(("f", "L", "M"), functions):
+            if not callable(fn):
+                raise ValueError(f"from_functions: {what} must be a function, got {fn!r}")
+        self.functions = tuple(functions)
+        self.calls_with_ops = tuple(_takes_ops(fn, k) for fn, k in zip(functions, (2, 2, 1)))
+        self.name, self.n, self.m, self.T = str(name), n, m, T
+        self.x0_lb, self.x0_ub = _pair(x0_box, "x0_box")
+        if u_bounds is not None:
+            self.u_lb, self.u_ub = (None if v is None else np.asarray(v, dtype=float)
+                                    for v in _pair(u_bounds, "u_bounds"))
+        if u_d is not None:
+            self.u_d = u_d
+        self.target = None if x_target is None else np.asarray(x_target, dtype=float)
+        self.state_names, self.control_names, self.state_units, self.control_units = (tuple(v) for v in labels)
+        self.section_defaults = {k: dict(v) for k, v in (defaults or {}).items()}
+        self.reference, self.home, self.serial = reference, home, next(_SERIALS)
+
+    def _call(self, which: int, args: tuple, ops: Ops):
+        fn = self.functions[which]
+        return fn(*args, ops) if self.calls_with_ops[which] else fn(*args)
+
+    def _f(self, x, u, ops):
+        return self._call(0, (x, u), ops)
+
+    def _L(self, x, u, ops):
+        return self._call(1, (x, u), ops)
+
+    def _M(self, x, ops):
+        return self._call(2, (x,), ops)
+
+    def defaults(self, section: str) -> dict[str, Any]:
+        return dict(self.section_defaults.get(section, {}))
+
+    def label(self) -> str:
+        return f"problem {self.name} (from_functions)"
+
+    @property
+    def x_target(self) -> np.ndarray:
+        return np.zeros(self.n) if self.target is None else self.target
+
+    def params(self) -> dict:
+        return {"T": float(self.T)}
+
+    def replace(self, **changes) -> "FunctionProblem":
+        """A copy with ``T`` changed (the only parameter of a problem made of functions)."""
+        unknown = [k for k in changes if k != "T"]
+        if unknown:
+            raise ValueError(f"{self.label()} has no parameter {unknown[0]!r} (only T can be given)")
+        new = copy.copy(self)
+        for k in ("_checked", "definition_notes"):
+            new.__dict__.pop(k, None)
+        if "T" in changes:
+            new.T = changes["T"]
+        return new
+
+    def source(self) -> str:
+        """Where workers and files find this problem: its ``module:attribute`` reference (found
+        once among the module-level names of the module that made it or defines ``f``), or a
+        placeholder that only this process resolves."""
+        if self.reference is None:
+            self.reference = self._module_name()
+        if self.reference is not None:
+            return self.reference
+        ref = _PLACEHOLDER.format(name=self.name, serial=self.serial)
+        _UNREFERENCED[ref] = self
+        return ref
+
+    def _module_name(self) -> str | None:
+        homes = [self.home, *(getattr(fn, "__module__", None) for fn in self.functions)]
+        for mod_name in dict.fromkeys(h for h in homes if h):
+            for attr, value in list(getattr(sys.modules.get(mod_name), "__dict__", {}).items()):
+                if value is self and not attr.startswith("_"):
+                    return f"{mod_name}:{attr}"
+        return None
+
+    def describe(self) -> dict:
+        return {"problem": self.source(), "params": self.params()}
+
+    def definition_source(self) -> str:
+        """The source text of the module that defines ``f``."""
+        return module_source(self.functions[0])
+
+
+def module_source(obj: Any) -> str:
+    """The source text of the module that defines ``obj`` ("" where it cannot be read)."""
+    try:
+        return inspect.getsource(inspect.getmodule(obj))
+    except (OSError, TypeError):
+        return ""
 
 
 def quadratic(ops: Ops, v: list, w) -> Any:

@@ -40,7 +40,7 @@ from factory.solver.convergence import CHECK_STATES, warn_if_unconverged
 from factory.common.files import check_output
 from factory.solver.options import (CHUNK_DIVISOR, DEFAULT_GUESS_GUARD, DEFAULT_WARM_CHECKPOINT, DEFAULT_WARM_GUARD, MAX_CHUNK,
                       GenerateOptions, SolverOptions)
-from factory.problems import Problem, from_description, get_problem
+from factory.problems import Problem, from_description, get_problem, require_rebuildable
 from factory.common.progress import Progress, verbosity
 from factory.solver.gains import feedback_gains
 
@@ -589,6 +589,8 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
         raise ValueError("an output file (out=...) is required")
     out = check_output(out, "output file")
     prob = get_problem(problem, domain=domain, T=T)
+    if gen.backend == "dask" or gen.jobs > 1:
+        require_rebuildable(prob, "the workers")
     p = plan(prob, out, x0s, n, seed, t0, origin, round, opts, gen)
     if guesses is not None:
         if not callable(guesses):

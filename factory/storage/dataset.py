@@ -26,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import hashlib
-import inspect
 import json
 import os
 import shutil
@@ -123,10 +122,7 @@ def problem_attrs(problem) -> dict:
     unbounded), T, the class as ``module:Class`` and a sha256 of its module's source (so a file
     made with a user's problem says which code made it)."""
     cls = type(problem)
-    try:
-        source = inspect.getsource(inspect.getmodule(cls))
-    except (OSError, TypeError):
-        source = ""
+    source = problem.definition_source()
     return {
         "state_names": canonical_json(list(getattr(problem, "state_names", ()))),
         "control_names": canonical_json(list(getattr(problem, "control_names", ()))),
