@@ -1,9 +1,12 @@
 """Supervised pre-training, direct policy optimisation and fine-tuning.
 
-Each is a short set-up followed by the shared loop of :mod:`learner.training.callbacks` (CSV log,
-progress, periodic checkpoint) and, for direct optimisation, :mod:`learner.training.guard`'s divergence
-guard.  Files for an output path ``out.pt`` (:mod:`learner.training.checkpoint`): ``out.pt`` the best
-policy, ``out.last.pt`` the last resumable state, ``out.csv`` the learning curve.
+Each reads as: set up the data, the policy and the optimiser (a :class:`SupervisedSteps` or a
+:class:`DirectSteps`, the work of one epoch / iteration), build the callbacks
+(:mod:`learner.training.callbacks`: learning curve, progress, best and last checkpoints,
+Ctrl-C / SIGTERM; for direct optimisation also :mod:`learner.training.guard`'s divergence
+guard) and run :class:`learner.training.trainer.Trainer`.  Files for an output path ``out.pt``
+(:mod:`learner.training.checkpoint`): ``out.pt`` the best policy, ``out.last.pt`` the last
+resumable state, ``out.csv`` the learning curve.
 """
 from __future__ import annotations
 
@@ -11,28 +14,35 @@ import copy
 import math
 import os
 import time
-from dataclasses import asdict
-from typing import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
 
 from factory.common.progress import verbosity
+from factory.problems import from_description
+from factory.storage.dataset import read_dataset
 
-from learner.training.callbacks import BestModel, Callback, CSVLog, PeriodicCheckpoint, ProgressReport, StepRecord, learn
-from learner.training.checkpoint import Checkpointer, checked_paths, read_resume
-from learner.training.config import DOConfig, FinetuneConfig, SLConfig
 from learner.model.device import resolve_device
-from learner.training.guard import DivergenceGuard
 from learner.model.policy import Policy, check_problem, head_kwargs
 from learner.simulation.rollout import RolloutError, rollout
-from factory.problems import from_description
-from learner.training.data import load_samples
-from factory.storage.dataset import read_dataset
+from learner.training.callbacks import BestModel, CSVLog, Interruption, LastCheckpoint, ProgressReport
+from learner.training.checkpoint import Checkpointer, RunPaths, checked_paths, read_resume
+from learner.training.config import DOConfig, FinetuneConfig, SLConfig
+from learner.training.data import Samples, load_samples
+from learner.training.guard import DivergenceGuard
+from learner.training.trainer import Callback, StepRecord, Trainer
 
 Log = Callable[[str], None]
 
-__all__ = ["pretrain", "direct", "finetune", "validation_x0", "sobolev_terms"]
+__all__ = ["pretrain", "direct", "finetune", "validation_x0", "sobolev_terms", "load_anchors", "anchor_regret",
+           "SupervisedSteps", "DirectSteps", "SL_COLUMNS", "DO_COLUMNS"]
+
+#: Learning-curve columns of pre-training (then ``gain_loss`` when gain_weight > 0).
+SL_COLUMNS = ["epoch", "train_loss", "val_loss", "lr", "seconds"]
+#: Learning-curve columns of direct optimisation and fine-tuning.
+DO_COLUMNS = ["iter", "loss", "val_cost", "lr", "grad_norm", "steps", "rejected_steps", "seconds", "event"]
 
 
 def _say(log: Log | None) -> Log:
@@ -53,14 +63,6 @@ def _runtime(cfg) -> tuple[torch.dtype, torch.device]:
     return _dtype(cfg.dtype), device
 
 
-def _hint(paths, saved: int, unit: str) -> str:
-    """How to go on after an interruption, ``saved`` the step count of the newest last checkpoint."""
-    if not saved:
-        return "no checkpoint saved yet: rerun to start over"
-    return (f"rerun with --resume (Python: resume=True) to continue from the last checkpoint at {unit} {saved} "
-            f"({paths.last})")
-
-
 # =========================================================================== supervised
 def sobolev_terms(policy: Policy, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
                   K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,7 +81,114 @@ def sobolev_terms(policy: Policy, t: torch.Tensor, x: torch.Tensor, u: torch.Ten
     return (((up - u) / sc) ** 2).mean(), (((J - K) * gsc) ** 2).mean()
 
 
-def _sl_start(tr, problem, cfg: SLConfig, paths, resume: bool, init) -> tuple[Policy, dict | None]:
+@dataclass
+class SampleTensors:
+    """The samples of one file as tensors: t (S,) [s], x (S, n), u (S, m), gain (S, m, n) or None."""
+
+    t: torch.Tensor
+    x: torch.Tensor
+    u: torch.Tensor
+    gain: torch.Tensor | None
+
+    @classmethod
+    def of(cls, smp: Samples, dtype: torch.dtype, device: torch.device, gains: bool) -> "SampleTensors":
+        """``smp`` as tensors, with its gains when ``gains``."""
+        def tens(a):
+            return torch.as_tensor(a, dtype=dtype, device=device)
+        return cls(tens(smp.t), tens(smp.x), tens(smp.u), tens(smp.gain) if gains else None)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+
+class SupervisedSteps:
+    """Supervised pre-training, one epoch per step: Adam over shuffled batches of the samples,
+    then StepLR; the validation loss (when there is validation data) every ``val_every`` epochs
+    and after the last.  ``state``: the saved training state of a resumed run, or None."""
+
+    def __init__(self, policy: Policy, cfg: SLConfig, train: Samples, val: Samples | None,
+                 dtype: torch.dtype, device: torch.device, state: dict | None):
+        self.policy, self.cfg, self.device, self.gw = policy, cfg, device, float(cfg.gain_weight)
+        self.train = SampleTensors.of(train, dtype, device, self.gw > 0)
+        self.val = None if val is None else SampleTensors.of(val, dtype, device, self.gw > 0 and val.gain is not None)
+        self.sc = policy.u_scale.to(dtype)
+        self.opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.start, self.best0, self.curve = 0, math.inf, []
+        if state is not None:
+            self.opt.load_state_dict(state["optimizer"])
+            self.sched.load_state_dict(state["scheduler"])
+            self.gen.set_state(state["generator"])
+            self.start, self.best0, self.curve = int(state["epoch"]), float(state["best"]), list(state["curve"])
+        self.t_start = time.perf_counter()
+
+    def mse(self, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The plain SL loss of a batch: mean(((pi(t, x) - u) / s_u) ** 2)."""
+        return (((self.policy(t, x) - u) / self.sc) ** 2).mean()
+
+    def val_loss(self) -> float:
+        """The loss on the validation samples (with the gain term when they have gains)."""
+        v = self.val
+        with torch.no_grad():
+            if v.gain is not None:
+                tot = 0.0
+                for i in range(0, len(v), 8192):
+                    lu, lg = sobolev_terms(self.policy, v.t[i:i + 8192], v.x[i:i + 8192], v.u[i:i + 8192],
+                                           v.gain[i:i + 8192])
+                    tot += float(lu + self.gw * lg) * len(v.t[i:i + 8192])
+                return tot / len(v)
+            return float(sum(self.mse(v.t[i:i + 65536], v.x[i:i + 65536], v.u[i:i + 65536]) * len(v.t[i:i + 65536])
+                             for i in range(0, len(v), 65536)) / len(v))
+
+    def epoch(self) -> tuple[float, float]:
+        """One pass over the shuffled samples; the mean training loss and mean gain term."""
+        tr, S = self.train, len(self.train)
+        perm = torch.randperm(S, generator=self.gen).to(self.device)
+        tot = gtot = 0.0
+        for j in range(0, S, self.cfg.batch):
+            idx = perm[j:j + self.cfg.batch]
+            if self.gw > 0:
+                lu, lg = sobolev_terms(self.policy, tr.t[idx], tr.x[idx], tr.u[idx], tr.gain[idx])
+                loss = lu + self.gw * lg
+                gtot += float(lg.detach()) * len(idx)
+            else:
+                loss = self.mse(tr.t[idx], tr.x[idx], tr.u[idx])
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            tot += float(loss.detach()) * len(idx)
+        return tot / S, gtot / S
+
+    def validate(self, done: int) -> None:
+        return None  # after the epoch, in its record
+
+    def step(self, i: int) -> StepRecord:
+        """Epoch ``i`` (0-based); its record counts it as epoch i + 1."""
+        train_loss, gain_loss = self.epoch()
+        lr_now = self.opt.param_groups[0]["lr"]
+        self.sched.step()
+        e = i + 1
+        vl = self.val_loss() if self.val is not None and (e % self.cfg.val_every == 0 or e == self.cfg.epochs) else None
+        self.curve.append([e, train_loss, vl])
+        row = [e, train_loss, vl, lr_now, time.perf_counter() - self.t_start] + ([gain_loss] if self.gw > 0 else [])
+        return StepRecord(e, row, {"loss": train_loss, "val": vl},
+                          validation=vl if self.val is not None else train_loss)
+
+    def final(self, done: int) -> None:
+        return None
+
+    def summary(self, done: int, best: float) -> dict[str, Any]:
+        """The run's entry in the policy's history after ``done`` epochs."""
+        return {"epochs_done": done, "best_loss": best, "curve": self.curve}
+
+    def state(self, done: int, best: float) -> dict[str, Any]:
+        """The resumable training state after ``done`` epochs."""
+        return {"epoch": done, "best": best, "curve": self.curve, "optimizer": self.opt.state_dict(),
+                "scheduler": self.sched.state_dict(), "generator": self.gen.get_state()}
+
+
+def _sl_start(tr: Samples, problem, cfg: SLConfig, paths: RunPaths, resume: bool, init) -> tuple[Policy, dict | None]:
     """The policy a pre-training run starts from and its saved state (None unless resumed):
     the last checkpoint (``resume``), a copy of ``init``, or a fresh network scaled to the data."""
     if resume and os.path.exists(paths.last):
@@ -99,6 +208,24 @@ def _sl_start(tr, problem, cfg: SLConfig, paths, resume: bool, init) -> tuple[Po
                   **head_kwargs(problem, cfg.net.head)), None
 
 
+def _sl_data(data, val_data, cfg: SLConfig) -> tuple[Samples, Samples | None, Any]:
+    """The training and validation samples and their problem; ValueError for files of two
+    problems, or without (finite) gains when gain_weight > 0."""
+    tr = load_samples(data)
+    problem = from_description(tr.problem)
+    va = load_samples(val_data) if val_data is not None else None
+    if va is not None:
+        check_problem(tr.problem, va.problem)
+    if cfg.gain_weight > 0:
+        if tr.gain is None:
+            raise ValueError(f"{os.fspath(data)} has no gain dataset (needed by gain_weight > 0): "
+                             "generate it with `ocfactory generate --gains`")
+        for smp in (tr, va):
+            if smp is not None and smp.gain is not None and not np.isfinite(smp.gain).all():
+                raise ValueError(f"{smp.path}: dataset 'gain' is not finite at some samples")
+    return tr, va, problem
+
+
 def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: bool = False,
              progress: bool = True, log: Log | None = print, init: "Policy | str | None" = None,
              callbacks: Sequence[Callback] = ()) -> Policy:
@@ -115,110 +242,27 @@ def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: b
     factory.common.progress.  ``callbacks``: more :class:`learner.training.callbacks.Callback` s.  Settings and
     output paths are checked before anything is read or written.  Returns the best policy.
     """
-
-
     cfg = (config or SLConfig()).validate()
     say = _say(log)
     paths = checked_paths(out)
-    tr = load_samples(data)
-    problem = from_description(tr.problem)
-    va = load_samples(val_data) if val_data is not None else None
-    if va is not None:
-        check_problem(tr.problem, va.problem)
-    gw = float(cfg.gain_weight)
-    if gw > 0:
-        if tr.gain is None:
-            raise ValueError(f"{os.fspath(data)} has no gain dataset (needed by gain_weight > 0): "
-                             "generate it with `ocfactory generate --gains`")
-        for smp in (tr, va):
-            if smp is not None and smp.gain is not None and not np.isfinite(smp.gain).all():
-                raise ValueError(f"{smp.path}: dataset 'gain' is not finite at some samples")
+    tr, va, problem = _sl_data(data, val_data, cfg)
     dtype, device = _runtime(cfg)
-
     policy, state = _sl_start(tr, problem, cfg, paths, resume, init)
-    policy = policy.to(device=device, dtype=dtype).train()
-
-    def tens(a):
-        return torch.as_tensor(a, dtype=dtype, device=device)
-
-    T_, X_, U_ = tens(tr.t), tens(tr.x), tens(tr.u)
-    K_ = tens(tr.gain) if gw > 0 else None
-    sc = policy.u_scale.to(dtype)
-    S = T_.shape[0]
-    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    epoch0, best0, curve = 0, math.inf, []
+    steps = SupervisedSteps(policy.to(device=device, dtype=dtype).train(), cfg, tr, va, dtype, device, state)
     if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        gen.set_state(state["generator"])
-        epoch0, best0, curve = int(state["epoch"]), float(state["best"]), list(state["curve"])
-        say(f"resuming pre-training at epoch {epoch0} (best loss {best0:.4g})")
-
-    def mse(t, x, u):
-        return (((policy(t, x) - u) / sc) ** 2).mean()
-
-    def sobolev(t, x, u, K):
-        return sobolev_terms(policy, t, x, u, K)
-
-    val_gains = gw > 0 and va is not None and va.gain is not None
-
-    def val_loss():
-        with torch.no_grad():
-            tv, xv, uv = tens(va.t), tens(va.x), tens(va.u)
-            if val_gains:
-                gv = tens(va.gain)
-                tot = 0.0
-                for i in range(0, len(tv), 8192):
-                    lu, lg = sobolev(tv[i:i + 8192], xv[i:i + 8192], uv[i:i + 8192], gv[i:i + 8192])
-                    tot += float(lu + gw * lg) * len(tv[i:i + 8192])
-                return tot / len(tv)
-            return float(sum(mse(tv[i:i + 65536], xv[i:i + 65536], uv[i:i + 65536]) * len(tv[i:i + 65536])
-                             for i in range(0, len(tv), 65536)) / len(tv))
-
+        say(f"resuming pre-training at epoch {steps.start} (best loss {steps.best0:.4g})")
     record = {"kind": "pretrain", "data": os.fspath(data), "val_data": None if val_data is None else os.fspath(val_data),
-              "samples": S, "trajectories": tr.n_trajectories, "config": asdict(cfg)}
-    ckpt = Checkpointer(
-        policy, paths, "pretrain", record,
-        summary=lambda e: {"epochs_done": e, "best_loss": best.value, "curve": curve},
-        state=lambda e: {"epoch": e, "best": best.value, "curve": curve, "optimizer": opt.state_dict(),
-                         "scheduler": sched.state_dict(), "generator": gen.get_state()})
-    best = BestModel(lambda e: ckpt.save("best", e), best0)
-    say(f"pre-training on {tr.n_trajectories} trajectories ({S} samples) of {problem.name}; "
+              "samples": len(tr), "trajectories": tr.n_trajectories, "config": asdict(cfg)}
+    ckpt = Checkpointer(steps.policy, paths, "pretrain", record, summary=lambda e: steps.summary(e, best.value),
+                        state=lambda e: steps.state(e, best.value))
+    best = BestModel(ckpt, steps.best0)
+    say(f"pre-training on {tr.n_trajectories} trajectories ({len(tr)} samples) of {problem.name}; "
         f"{cfg.epochs} epochs, batch {cfg.batch}, lr {cfg.lr}")
-    t_start = time.perf_counter()
-
-    def epoch(i: int) -> StepRecord:
-        perm = torch.randperm(S, generator=gen).to(device)
-        tot = gtot = 0.0
-        for j in range(0, S, cfg.batch):
-            idx = perm[j:j + cfg.batch]
-            if gw > 0:
-                lu, lg = sobolev(T_[idx], X_[idx], U_[idx], K_[idx])
-                loss = lu + gw * lg
-                gtot += float(lg.detach()) * len(idx)
-            else:
-                loss = mse(T_[idx], X_[idx], U_[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            tot += float(loss.detach()) * len(idx)
-        train_loss = tot / S
-        lr_now = opt.param_groups[0]["lr"]
-        sched.step()
-        e = i + 1
-        vl = val_loss() if va is not None and (e % cfg.val_every == 0 or e == cfg.epochs) else None
-        curve.append([e, train_loss, vl])
-        best.offer(vl if va is not None else train_loss, e)
-        row = [e, train_loss, vl, lr_now, time.perf_counter() - t_start] + ([gtot / S] if gw > 0 else [])
-        return StepRecord(e, row, {"loss": train_loss, "val": vl})
-
-    with CSVLog(paths.csv, ["epoch", "train_loss", "val_loss", "lr", "seconds"] + (["gain_loss"] if gw > 0 else []),
-                resume_at=epoch0 + 1 if state is not None else None) as csvw:
-        last = PeriodicCheckpoint(lambda e: ckpt.save("last", e), cfg.val_every, cfg.epochs, start=epoch0)
-        learn(epoch, epoch0, cfg.epochs, [csvw, last, ProgressReport("pretrain", cfg.epochs, epoch0, progress),
-                                          *callbacks], lambda: _hint(paths, last.saved, "epoch"))
+    last = LastCheckpoint(ckpt, cfg.val_every)
+    csv_log = CSVLog(paths.csv, SL_COLUMNS + (["gain_loss"] if cfg.gain_weight > 0 else []),
+                     resume_at=steps.start + 1 if state is not None else None)
+    cbs = [Interruption(last, "epoch"), csv_log, best, last, ProgressReport("pretrain", progress), *callbacks]
+    Trainer(steps, cfg.epochs, cbs, start=steps.start).run()
     say(f"done: best {'validation' if va is not None else 'training'} loss {best.value:.4g}; "
         f"best -> {paths.best}, last -> {paths.last}, curve -> {paths.csv}")
     return Policy.load(paths.best, device=device, dtype=dtype)
@@ -270,7 +314,7 @@ def anchor_regret(J: torch.Tensor, J_star: torch.Tensor, tail: float) -> torch.T
     return torch.topk(r, k).values.mean()
 
 
-def _do_start(problem, cfg: DOConfig, paths, resume: bool, policy: Policy | None,
+def _do_start(problem, cfg: DOConfig, paths: RunPaths, resume: bool, policy: Policy | None,
               kind: str) -> tuple[Policy, dict | None]:
     """The policy a direct / fine-tuning run starts from and its saved state (None unless
     resumed): the last checkpoint (``resume``), a copy of ``policy``, or a fresh network."""
@@ -291,6 +335,215 @@ def _training_box(problem, margin: float, dtype: torch.dtype) -> tuple[torch.Ten
     return lb - margin * (ub - lb), ub + margin * (ub - lb)
 
 
+class RandomStreams:
+    """The random streams of a direct / fine-tuning run, each its own generator: the training
+    batches' x0 (seed), the measurement noise (seed + 1) and the anchors drawn (seed + 2, so
+    that the batches stay those of a run without anchors)."""
+
+    def __init__(self, seed: int):
+        self.batch = torch.Generator().manual_seed(seed)
+        self.noise = torch.Generator().manual_seed(seed + 1)
+        self.anchors = torch.Generator().manual_seed(seed + 2)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """The generators' states under their checkpoint keys."""
+        return {"generator": self.batch.get_state(), "noise_generator": self.noise.get_state(),
+                "anchor_generator": self.anchors.get_state()}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Set the generators from a checkpoint's training state."""
+        self.batch.set_state(state["generator"])
+        if "noise_generator" in state:  # absent from checkpoints written before it was saved
+            self.noise.set_state(state["noise_generator"])
+        if "anchor_generator" in state:
+            self.anchors.set_state(state["anchor_generator"])
+
+
+class Trial(NamedTuple):
+    """The loss and gradient of one step, before the update.  event: "" or why the step is
+    rejected; loss: the fresh batch's loss; grad_norm: before clipping (None if not computed);
+    steps, rejected: the rollout's accepted / rejected integrator steps (None if it failed)."""
+
+    event: str
+    loss: float
+    grad_norm: float | None
+    steps: int | None
+    rejected: int | None
+
+
+class DirectSteps:
+    """Direct policy optimisation, one Adam step per step: a fresh uniform batch of x0 (with the
+    anchors), the closed-loop rollout (in chunks when ``chunk`` is set), the batch loss,
+    back-propagation, the divergence guard's judgement, the update.  The validation cost on the
+    fixed states every ``val_every`` iterations (before that iteration's step) and after the last.
+    ``state``: the saved training state of a resumed run, or None.  ``log``: the guard's reports."""
+
+    def __init__(self, policy: Policy, problem, cfg: DOConfig, dtype: torch.dtype, device: torch.device,
+                 state: dict | None, log: Log):
+        self.policy, self.problem, self.cfg, self.device = policy, problem, cfg, device
+        self.batch_loss, cost_scale = _LOSSES[cfg.loss]
+        self.params = list(policy.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.streams = RandomStreams(cfg.seed)
+        self.lb, self.ub = _training_box(problem, cfg.margin, dtype)
+        self.xv = torch.as_tensor(validation_x0(problem, cfg.n_val, cfg.seed), dtype=dtype, device=device)
+        self.xa, self.Ja = (load_anchors(cfg.anchors, problem, dtype, device) if cfg.anchors is not None
+                            else (None, None))  # (D, n), (D,)
+        self.start, self.best0, self.curve, recent, lr, rejects = 0, math.inf, [], [], cfg.lr, 0
+        if state is not None:
+            self.opt.load_state_dict(state["optimizer"])
+            self.streams.restore(state)
+            self.start, self.best0, self.curve = int(state["iter"]), float(state["best"]), list(state["curve"])
+            recent, lr, rejects = list(state["recent"]), float(state["lr"]), int(state["rejects"])
+        self.guard = DivergenceGuard(policy, self.opt, cfg.explode_factor, cfg.lr_backoff, cfg.max_rejects, cost_scale,
+                                     recent, rejects, lr=lr, log=log)
+        self.ro = dict(method=cfg.method, rtol=cfg.rtol, atol=cfg.atol, norm=cfg.norm, step_size=cfg.step_size,
+                       max_steps=cfg.max_steps)
+        self.lr_ratio = cfg.lr_final / cfg.lr if cfg.lr_final else 1.0
+        self.val: float | None = None  # the validation cost before the current step
+        self.t_start = time.perf_counter()
+
+    def validation_cost(self) -> float:
+        """The batch loss on the fixed validation states (inf for a failed or non-finite one)."""
+        # under the training noise, with the same draws every time (common random numbers), so
+        # that the best validation policy is the best under noise, not the noise-free start
+        cfg = self.cfg
+        nz = {"noise": cfg.noise, "generator": torch.Generator().manual_seed(cfg.seed + 3)} if cfg.noise else {}
+        with torch.no_grad():
+            try:
+                r = rollout(self.policy, self.problem, self.xv, method=cfg.method, rtol=cfg.val_rtol, atol=cfg.val_rtol,
+                            norm=cfg.norm, step_size=cfg.step_size, max_steps=cfg.max_steps, **nz)
+                v = float(self.batch_loss(r.J))
+            except RolloutError:
+                v = math.inf
+        return v if math.isfinite(v) else math.inf
+
+    def validate(self, done: int) -> float | None:
+        self.val = self.validation_cost() if done % self.cfg.val_every == 0 else None
+        return self.val
+
+    def draw(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The step's x0 (batch + anchor_batch, n), the anchors riding after the fresh batch, and
+        the anchors' indices (None without anchors)."""
+        cfg, s = self.cfg, self.streams
+        x0 = (self.lb + (self.ub - self.lb) * torch.rand(cfg.batch, self.problem.n, generator=s.batch,
+                                                         dtype=self.lb.dtype)).to(self.device)
+        if self.xa is None:
+            return x0, None
+        ia = torch.randint(self.xa.shape[0], (cfg.anchor_batch,), generator=s.anchors).to(self.device)
+        return torch.cat([x0, self.xa[ia]]), ia
+
+    def step(self, it: int) -> StepRecord:
+        for g in self.opt.param_groups:  # lr (the guard's back-offs) x the cosine schedule
+            g["lr"] = self.guard.lr * _cosine(it, self.cfg.iters, self.lr_ratio)
+        x0, ia = self.draw()
+        chunk = self.cfg.chunk
+        trial = self.chunked(x0, ia) if chunk is not None and x0.shape[0] > chunk else self.whole(x0, ia)
+        return self.rejected(it, trial) if trial.event else self.update(it, trial)
+
+    def grad_norm(self) -> tuple[float, str]:
+        """The gradient's norm (clipped to clip_grad if set) and "nan-grad" if it is not finite."""
+        gn = float(torch.nn.utils.clip_grad_norm_(self.params, self.cfg.clip_grad if self.cfg.clip_grad else math.inf))
+        return gn, "" if math.isfinite(gn) else "nan-grad"
+
+    def whole(self, x0: torch.Tensor, ia: torch.Tensor | None) -> Trial:
+        """The loss and gradient of the batch rolled out at once."""
+        cfg, B = self.cfg, self.cfg.batch
+        event, gn, loss_v, res = "", None, math.nan, None
+        try:
+            res = rollout(self.policy, self.problem, x0, noise=cfg.noise, generator=self.streams.noise,
+                          compile=cfg.use_compile(), **self.ro)
+            loss = self.batch_loss(res.J[:B])
+            loss_v = float(loss.detach())  # the guard and the curve see the fresh batch's loss
+            event = self.guard.loss_event(loss_v)
+            if ia is not None and not event:
+                reg = anchor_regret(res.J[B:], self.Ja[ia], cfg.anchor_tail)
+                event = "" if math.isfinite(float(reg.detach())) else "nan-anchor"
+                loss = loss + cfg.anchor_weight * reg
+            if not event:
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gn, event = self.grad_norm()
+            del loss
+        except RolloutError as e:
+            event = f"rollout-failed({e})"
+        steps, rejected = (res.steps, res.rejected) if res is not None else (None, None)
+        del res
+        return Trial(event, loss_v, gn, steps, rejected)
+
+    def chunked(self, x0: torch.Tensor, ia: torch.Tensor | None) -> Trial:
+        """The same trial with the batch rolled out ``chunk`` states at a time, each chunk's
+        share of the loss back-propagated at once (gradients accumulate; memory ~ chunk x steps).
+        The batch losses are means, so the sum of the shares is the whole batch's loss."""
+        cfg, B = self.cfg, self.cfg.batch
+        event, gn, loss_v, steps, rejected = "", None, 0.0, 0, 0
+        self.opt.zero_grad(set_to_none=True)
+        try:
+            for a in range(0, B, cfg.chunk):
+                res = rollout(self.policy, self.problem, x0[a:min(a + cfg.chunk, B)], noise=cfg.noise,
+                              generator=self.streams.noise, compile=cfg.use_compile(), **self.ro)
+                part = self.batch_loss(res.J) * (res.J.shape[0] / B)
+                loss_v += float(part.detach())
+                steps, rejected = max(steps, res.steps), max(rejected, res.rejected)
+                del res
+                if not math.isfinite(loss_v):
+                    break
+                part.backward()
+                del part
+            event = self.guard.loss_event(loss_v)
+            if ia is not None and not event:
+                event = self.anchor_chunk(x0[B:], ia)
+            if not event:
+                gn, event = self.grad_norm()
+        except RolloutError as e:
+            event = f"rollout-failed({e})"
+        return Trial(event, loss_v, gn, steps, rejected)
+
+    def anchor_chunk(self, xa: torch.Tensor, ia: torch.Tensor) -> str:
+        """The anchors' term of a chunked step, a chunk of its own, back-propagated; "nan-anchor"
+        if it is not finite, else ""."""
+        res = rollout(self.policy, self.problem, xa, noise=self.cfg.noise, generator=self.streams.noise, **self.ro)
+        reg = anchor_regret(res.J, self.Ja[ia], self.cfg.anchor_tail)
+        del res
+        if not math.isfinite(float(reg.detach())):
+            return "nan-anchor"
+        (self.cfg.anchor_weight * reg).backward()
+        return ""
+
+    def row(self, it: int, trial: Trial, lr: float, event: str) -> list:
+        """The learning-curve row of step ``it`` (DO_COLUMNS)."""
+        return [it, trial.loss, self.val, lr, trial.grad_norm, trial.steps, trial.rejected,
+                time.perf_counter() - self.t_start, event]
+
+    def rejected(self, it: int, trial: Trial) -> StepRecord:
+        lr = self.guard.reject()  # applied at the top of the next step
+        return StepRecord(it, self.row(it, trial, lr, trial.event.split("(")[0]), accepted=False, event=trial.event)
+
+    def update(self, it: int, trial: Trial) -> StepRecord:
+        self.guard.accept()  # parameters that produced a sane loss
+        self.opt.step()
+        self.guard.record(trial.loss)
+        self.curve.append([it, trial.loss, self.val])
+        return StepRecord(it + 1, self.row(it, trial, self.opt.param_groups[0]["lr"], ""),
+                          {"J": trial.loss, "val": self.val, "steps": trial.steps})
+
+    def final(self, it: int) -> StepRecord:
+        """The last validation, after every step ran."""
+        vc = self.validation_cost()
+        self.curve.append([it, None, vc])
+        return StepRecord(it, [it, None, vc, self.guard.lr, None, None, None, time.perf_counter() - self.t_start,
+                               "final"], validation=vc)
+
+    def summary(self, it: int, best: float) -> dict[str, Any]:
+        """The run's entry in the policy's history after ``it`` iterations."""
+        return {"iters_done": it, "best_val": best, "rejects": self.guard.rejects, "curve": self.curve}
+
+    def state(self, it: int, best: float) -> dict[str, Any]:
+        """The resumable training state after ``it`` iterations."""
+        return {"iter": it, "best": best, "curve": self.curve, "recent": list(self.guard.recent), "lr": self.guard.lr,
+                "rejects": self.guard.rejects, "optimizer": self.opt.state_dict(), **self.streams.state()}
+
+
 def direct(problem, out, config: DOConfig | None = None, policy: Policy | None = None, resume: bool = False,
            progress: bool = True, log: Log | None = print, kind: str = "direct",
            callbacks: Sequence[Callback] = ()) -> Policy:
@@ -306,167 +559,26 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     Settings and output paths are checked before any work.  Returns the best policy.
     """
     cfg = (config or DOConfig()).validate()
-    batch_loss, cost_scale = _LOSSES[cfg.loss]
     say = _say(log)
     paths = checked_paths(out)
     dtype, device = _runtime(cfg)
-
     policy, state = _do_start(problem, cfg, paths, resume, policy, kind)
-    policy = policy.to(device=device, dtype=dtype).train()
-    params = [p for p in policy.parameters()]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    noise_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    lb, ub = _training_box(problem, cfg.margin, dtype)
-    xv = torch.as_tensor(validation_x0(problem, cfg.n_val, cfg.seed), dtype=dtype, device=device)
-    xa, Ja = load_anchors(cfg.anchors, problem, dtype, device) if cfg.anchors is not None else (None, None)
-    agen = torch.Generator().manual_seed(cfg.seed + 2)  # its own stream: the fresh batches stay those of a run without
-    it0, best0, curve, recent, lr_now, rejects = 0, math.inf, [], [], cfg.lr, 0
+    steps = DirectSteps(policy.to(device=device, dtype=dtype).train(), problem, cfg, dtype, device, state, say)
     if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        gen.set_state(state["generator"])
-        if "noise_generator" in state:  # absent from checkpoints written before it was saved
-            noise_gen.set_state(state["noise_generator"])
-        if "anchor_generator" in state:
-            agen.set_state(state["anchor_generator"])
-        it0, best0, curve = int(state["iter"]), float(state["best"]), list(state["curve"])
-        recent, lr_now, rejects = list(state["recent"]), float(state["lr"]), int(state["rejects"])
-        say(f"resuming {kind} at iteration {it0} (best validation cost {best0:.6g}, lr {lr_now:.3g})")
-    guard = DivergenceGuard(policy, opt, cfg.explode_factor, cfg.lr_backoff, cfg.max_rejects, cost_scale,
-                            recent, rejects)
-    ro = dict(method=cfg.method, rtol=cfg.rtol, atol=cfg.atol, norm=cfg.norm, step_size=cfg.step_size,
-              max_steps=cfg.max_steps)
+        say(f"resuming {kind} at iteration {steps.start} (best validation cost {steps.best0:.6g}, "
+            f"lr {steps.guard.lr:.3g})")
     record = {"kind": kind, "problem": problem.describe(), "config": asdict(cfg)}
-    ckpt = Checkpointer(
-        policy, paths, kind, record,
-        summary=lambda it: {"iters_done": it, "best_val": best.value, "rejects": guard.rejects, "curve": curve},
-        state=lambda it: {"iter": it, "best": best.value, "curve": curve, "recent": list(guard.recent),
-                          "lr": lr_now, "rejects": guard.rejects, "optimizer": opt.state_dict(),
-                          "generator": gen.get_state(), "noise_generator": noise_gen.get_state(),
-                          "anchor_generator": agen.get_state()})
-    best = BestModel(lambda it: ckpt.save("best", it), best0)
-
-    def validate() -> float:
-        # under the training noise, with the same draws every time (common random numbers), so
-        # that the best validation policy is the best under noise, not the noise-free start
-        nz = {"noise": cfg.noise, "generator": torch.Generator().manual_seed(cfg.seed + 3)} if cfg.noise else {}
-        with torch.no_grad():
-            try:
-                r = rollout(policy, problem, xv, method=cfg.method, rtol=cfg.val_rtol, atol=cfg.val_rtol,
-                            norm=cfg.norm, step_size=cfg.step_size, max_steps=cfg.max_steps, **nz)
-                v = float(batch_loss(r.J))
-            except RolloutError:
-                v = math.inf
-        return v if math.isfinite(v) else math.inf
-
+    ckpt = Checkpointer(steps.policy, paths, kind, record, summary=lambda it: steps.summary(it, best.value),
+                        state=lambda it: steps.state(it, best.value))
+    best = BestModel(ckpt, steps.best0, first=steps.start if state is None else None)
     say(f"{kind}: {problem.name} {problem.params_json()}; {cfg.iters} iterations, batch {cfg.batch}, "
         f"lr {cfg.lr}, loss {cfg.loss}, {cfg.method} rtol {cfg.rtol} atol {cfg.atol}")
-    t_start = time.perf_counter()
-    lr_ratio = cfg.lr_final / cfg.lr if cfg.lr_final else 1.0
-
-    def iteration(it: int) -> StepRecord:
-        nonlocal lr_now
-        vc = None
-        if it % cfg.val_every == 0:
-            vc = validate()
-            if not best.offer(vc, it) and state is None and it == it0:
-                ckpt.save("best", it)  # a fresh run never leaves a stale best file behind
-        for g in opt.param_groups:  # lr_now (the guard's back-offs) x the cosine schedule
-            g["lr"] = lr_now * _cosine(it, cfg.iters, lr_ratio)
-        x0 = (lb + (ub - lb) * torch.rand(cfg.batch, problem.n, generator=gen, dtype=dtype)).to(device)
-        if xa is not None:  # (batch + anchor_batch, n): the anchors ride in the same rollout
-            ia = torch.randint(xa.shape[0], (cfg.anchor_batch,), generator=agen).to(device)
-            x0 = torch.cat([x0, xa[ia]])
-        event, gn, loss_v, res = "", None, math.nan, None
-        if cfg.chunk is not None and x0.shape[0] > cfg.chunk:
-            return chunked(it, x0, ia if xa is not None else None, vc)
-        try:
-            res = rollout(policy, problem, x0, noise=cfg.noise, generator=noise_gen, compile=cfg.use_compile(), **ro)
-            loss = batch_loss(res.J[:cfg.batch])
-            loss_v = float(loss.detach())  # the guard and the curve see the fresh batch's loss
-            event = guard.loss_event(loss_v)
-            if xa is not None and not event:
-                reg = anchor_regret(res.J[cfg.batch:], Ja[ia], cfg.anchor_tail)
-                event = "" if math.isfinite(float(reg.detach())) else "nan-anchor"
-                loss = loss + cfg.anchor_weight * reg
-            if not event:
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                gn = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad if cfg.clip_grad else math.inf))
-                if not math.isfinite(gn):
-                    event = "nan-grad"
-            del loss
-        except RolloutError as e:
-            event = f"rollout-failed({e})"
-        steps, rejected = (res.steps, res.rejected) if res is not None else (None, None)
-        del res
-        return finish_step(it, event, loss_v, vc, gn, steps, rejected)
-
-    def finish_step(it, event, loss_v, vc, gn, steps, rejected) -> StepRecord:
-        nonlocal lr_now
-        if event:
-            lr_now = guard.reject(lr_now)  # applied at the top of the next iteration
-            say(f"iteration {it}: {event}; step rejected, parameters restored, lr -> {lr_now:.3g}")
-            if guard.gave_up:
-                say(f"giving up after {guard.consecutive} consecutive rejected steps")
-            return StepRecord(it, [it, loss_v, vc, lr_now, gn, steps, rejected, time.perf_counter() - t_start,
-                                   event.split("(")[0]], accepted=False, stop=guard.gave_up)
-        guard.accept()  # parameters that produced a sane loss
-        opt.step()
-        guard.record(loss_v)
-        curve.append([it, loss_v, vc])
-        return StepRecord(it + 1, [it, loss_v, vc, opt.param_groups[0]["lr"], gn, steps, rejected,
-                                   time.perf_counter() - t_start, ""], {"J": loss_v, "val": vc, "steps": steps})
-
-    def chunked(it, x0, ia, vc) -> StepRecord:
-        """The same step with the batch rolled out ``cfg.chunk`` states at a time, each chunk's
-        share of the loss back-propagated at once (gradients accumulate; memory ~ chunk x steps).
-        The batch losses are means, so the sum of the shares is the whole batch's loss."""
-        B = cfg.batch
-        event, gn, loss_v, steps, rejected = "", None, 0.0, 0, 0
-        opt.zero_grad(set_to_none=True)
-        try:
-            for a in range(0, B, cfg.chunk):
-                res = rollout(policy, problem, x0[a:min(a + cfg.chunk, B)], noise=cfg.noise, generator=noise_gen,
-                              compile=cfg.use_compile(), **ro)
-                part = batch_loss(res.J) * (res.J.shape[0] / B)
-                loss_v += float(part.detach())
-                steps, rejected = max(steps, res.steps), max(rejected, res.rejected)
-                del res
-                if not math.isfinite(loss_v):
-                    break
-                part.backward()
-                del part
-            event = guard.loss_event(loss_v)
-            if ia is not None and not event:  # the anchors: a chunk of their own
-                res = rollout(policy, problem, x0[B:], noise=cfg.noise, generator=noise_gen, **ro)
-                reg = anchor_regret(res.J, Ja[ia], cfg.anchor_tail)
-                del res
-                if math.isfinite(float(reg.detach())):
-                    (cfg.anchor_weight * reg).backward()
-                else:
-                    event = "nan-anchor"
-            if not event:
-                gn = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad if cfg.clip_grad else math.inf))
-                if not math.isfinite(gn):
-                    event = "nan-grad"
-        except RolloutError as e:
-            event = f"rollout-failed({e})"
-        return finish_step(it, event, loss_v, vc, gn, steps, rejected)
-
-    with CSVLog(paths.csv, ["iter", "loss", "val_cost", "lr", "grad_norm", "steps", "rejected_steps", "seconds",
-                            "event"], resume_at=it0 if state is not None else None) as csvw:
-        def finish(it: int) -> None:  # after the last iteration: final validation, then the last checkpoint
-            vc = validate()
-            curve.append([it, None, vc])
-            csvw.row([it, None, vc, lr_now, None, None, None, time.perf_counter() - t_start, "final"])
-            best.offer(vc, it)
-            last.save(it)
-
-        last = PeriodicCheckpoint(lambda i: ckpt.save("last", i), cfg.val_every, cfg.iters, start=it0, final=False)
-        it = learn(iteration, it0, cfg.iters, [csvw, last, ProgressReport(kind, cfg.iters, it0, progress), *callbacks],
-                   lambda: _hint(paths, last.saved, "iteration"), finish=finish)
-    say(f"done: {it} iterations, best validation cost {best.value:.6g}, {guard.rejects} rejected steps; "
+    last = LastCheckpoint(ckpt, cfg.val_every)
+    csv_log = CSVLog(paths.csv, DO_COLUMNS, resume_at=steps.start if state is not None else None)
+    cbs = [Interruption(last, "iteration"), steps.guard, csv_log, best, last, ProgressReport(kind, progress),
+           *callbacks]
+    it = Trainer(steps, cfg.iters, cbs, start=steps.start).run()
+    say(f"done: {it} iterations, best validation cost {best.value:.6g}, {steps.guard.rejects} rejected steps; "
         f"best -> {paths.best}, last -> {paths.last}, curve -> {paths.csv}")
     return Policy.load(paths.best, device=device, dtype=dtype)
 
