@@ -12,7 +12,9 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+
 from factory.storage.dataset import read_dataset
+
 
 @dataclass
 class Samples:
@@ -45,7 +47,6 @@ def load_samples(path) -> Samples:
     """Read the ok rows of a trajectory file (one open, rows in ``index`` order, so the samples
     do not depend on the order the solves finished in) and flatten them into samples (ValueError
     if none)."""
-
     path = os.fspath(path)
     try:
         d = read_dataset(path, ok_only=True, fields=["t", "x", "u", "status"], optional=["x0", "J", "gain"])
