@@ -538,16 +538,20 @@ def test_progress_plain_lines_and_quiet(lq_data, tmp_path, capsys):
 
 
 def test_package_face_exports_functions():
+    """The package top binds the public functions, not the modules of the same name."""
     import importlib
 
     importlib.import_module("learner.simulation.rollout")
     importlib.import_module("learner.workflows.adaptive")
-    from learner import rollout_cost, run_pipeline_demo
-    from learner.workflows import adaptive
-    from learner.simulation import rollout
+    from learner import adaptive, evaluate, finetune, pretrain, rollout, rollout_cost, run_pipeline_demo
 
     assert callable(rollout) and rollout.__name__ == "rollout" and adaptive.__name__ == "adaptive"
     assert callable(rollout_cost) and run_pipeline_demo.__module__ == "learner.workflows.pipeline"
+    assert evaluate.__name__ == "evaluate_policies" and callable(pretrain) and callable(finetune)
+    from factory import Problem, generate, solve
+
+    assert callable(generate) and generate.__module__ == "factory.run.generate" and callable(solve)
+    assert isinstance(Problem, type)
 
 
 def test_cli_interrupt_prints_how_to_resume(lq_data, tmp_path, monkeypatch):
