@@ -153,3 +153,22 @@ def test_a_fresh_run_writes_its_first_validation_even_without_improvement(tmp_pa
     ck.saves.clear()
     Trainer(Toy(), 2, [BestModel(ck, best=1.0)]).run()  # resumed (no first): only the improvement
     assert ck.saves == [("best", 2)]
+
+
+def test_tensorboard_log_mirrors_the_curve(tmp_path):
+    """The TensorBoard callback writes the progress fields, the CSV columns and the validations,
+    read back with TensorBoard's own event reader."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from learner.training.callbacks import TensorBoardLog
+
+    Trainer(Toy(), 4, [TensorBoardLog(str(tmp_path / "tb"), header=["step", "loss", "event"])], 0).run()
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"train/loss", "curve/step", "curve/loss", "validation"} <= tags and "curve/event" not in tags
+    loss = acc.Scalars("train/loss")
+    assert [e.step for e in loss] == [1, 2, 3, 4]
+    assert [e.value for e in loss] == pytest.approx([1.0, 0.5, 1 / 3, 0.25], rel=1e-6)  # float32 in the file
+    assert [(e.step, e.value) for e in acc.Scalars("validation")][0] == (0, pytest.approx(10.0))

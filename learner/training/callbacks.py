@@ -196,3 +196,48 @@ class Interruption(Callback):
 
     def on_end(self) -> None:
         self.signals.close()
+
+
+class TensorBoardLog(Callback):
+    """The learning curve in TensorBoard's format besides the CSV (needs the ``tensorboard``
+    package: ``pip install -e .[tensorboard]``): after each step, every numeric progress field
+    (``train/loss``, ``train/val``, ...) and, with ``header`` (the CSV's columns, e.g.
+    ``learner.training.train.SL_COLUMNS``), every numeric column of the step's row
+    (``curve/<column>``); each validation as ``validation``; the step is the epoch / iteration
+    count.  ``tensorboard --logdir DIR`` shows them."""
+
+    def __init__(self, logdir: str, header: list[str] | None = None):
+        try:
+            from torch.utils.tensorboard import SummaryWriter  # optional heavy dependency (tensorboard)
+        except ImportError:
+            raise ValueError("TensorBoard logs need the tensorboard package (pip install -e .[tensorboard])") from None
+        self.logdir, self.header = os.fspath(logdir), header
+        self._writer_class = SummaryWriter
+        self.writer = None
+
+    def on_start(self) -> None:
+        self.writer = self._writer_class(log_dir=self.logdir)
+
+    @staticmethod
+    def _number(v) -> float | None:
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            return None
+        return f if math.isfinite(f) else None
+
+    def on_step_end(self, rec: StepRecord) -> None:
+        for k, v in rec.fields.items():
+            if (f := self._number(v)) is not None:
+                self.writer.add_scalar(f"train/{k}", f, rec.done)
+        for k, v in zip(self.header or (), rec.row):
+            if (f := self._number(v)) is not None:
+                self.writer.add_scalar(f"curve/{k}", f, rec.done)
+
+    def on_validation(self, done: int, value: float) -> None:
+        if (f := self._number(value)) is not None:
+            self.writer.add_scalar("validation", f, done)
+
+    def on_end(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
