@@ -13,11 +13,16 @@ command line itself (an unknown option, ``--n abc``) are one ``error:`` line and
 from __future__ import annotations
 
 import functools
+import importlib
+import inspect
 import math
 import os
 import sys
 import traceback
-from typing import Any, List, NoReturn, Optional, Sequence
+import types
+import typing
+from dataclasses import dataclass
+from typing import Any, Callable, List, NoReturn, Optional, Sequence
 
 import typer
 from typer.core import TyperGroup
@@ -25,6 +30,8 @@ from typer.core import TyperGroup
 from factory import __version__
 from factory.common.files import DiskFull, OutputError
 from factory.common.progress import set_verbosity, verbosity
+from factory.common.settings import REQUIRED, Declared, check, declared, default_text, setting
+from factory.solver.options import GenerateOptions, SolverOptions
 
 INTERRUPTED = "interrupted; rerun the same command to resume"
 # click's base of usage errors, as typer raises them (recent typer versions vendor click)
@@ -55,9 +62,10 @@ class _OneLineErrors(TyperGroup):
         sys.exit(code if isinstance(code, int) else 0)
 
 
-factory_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors,
+# rich markup off: it would swallow the units of the help texts ("[s]")
+factory_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors, rich_markup_mode=None,
                           help="ocfactory: solve open-loop optimal control problems and build HDF5 datasets.")
-learn_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors,
+learn_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors, rich_markup_mode=None,
                         help="oclearn: train, fine-tune and evaluate neural feedback controllers.")
 
 
@@ -145,32 +153,323 @@ def _command_line(prog: str, command: str) -> str:
     return " ".join([prog, *argv]) if command in argv else f"{prog} {command}"
 
 
-def make_problem(problem: str, domain: Optional[str], T: Optional[float]):
-    """The problem named on the command line (an alias, ``module:Class`` or an entry point);
-    ``--T`` must be finite and > 0."""
+def make_problem(target: "ProblemArgs"):
+    """The problem named on the command line (an alias, ``module:Class`` or an entry point)."""
     from factory.problems import get_problem
 
-    if T is not None and not (math.isfinite(T) and T > 0):
-        raise ValueError(f"T must be > 0 and finite, got {T}")
-    return get_problem(problem, domain=domain, T=T)
+    return get_problem(target.problem, domain=target.domain, T=target.T)
 
 
-# --------------------------------------------------------------------------- ocfactory demo
-from factory.solver.options import GenerateOptions as _GenOpts, SolverOptions as _SolverOpts  # noqa: E402
+# --------------------------------------------------------------------------- options from declarations
+# Every option of a command is generated from a settings declaration
+# (factory.common.settings.setting): its name, type, help, unit and default.  An option is None
+# (not given) unless typed, so that the dataclass's default, or the problem's own
+# (Problem.defaults), applies; the help shows the dataclass's default.
+@dataclass(frozen=True)
+class Group:
+    """The options a command takes from one settings dataclass.
 
-_SO, _GO = _SolverOpts(), _GenOpts()  # the defaults of the factory's commands
-# the solver options of `solve` and `generate` (defaults from SolverOptions)
-_SOLVER_OPTS = dict(
-    N=typer.Option(_SO.N, "--N", help="collocation intervals (default: T / the problem's step)"),
-    degree=typer.Option(_SO.degree, help="collocation degree"),
-    scheme=typer.Option(_SO.scheme, help="legendre|radau"),
-    tol=typer.Option(_SO.tol, help="IPOPT tolerance"),
-    max_iter=typer.Option(_SO.max_iter, "--max-iter", help="IPOPT iterations per NLP"),
-    marching=typer.Option(_SO.marching, help="auto|none|space|time"),
-    restarts=typer.Option(_SO.restarts, help="extra solves from perturbed guesses (best kept)"),
-    defect_tol=typer.Option(_SO.defect_tol, "--defect-tol", help="largest accepted (local) verification defect"),
-    refine=typer.Option(_SO.refine, help="re-solves with doubled N after a failed verification"),
-)
+    cls: the dataclass, or ``"module:Name"`` (imported when the command is first built, so that
+    ``ocfactory`` never imports the learner).  only: the fields offered (None: every field that
+    has a command-line form).  prefix: option names ``--PREFIX-NAME`` (no short flags).  build:
+    hand the command an instance (the given values over the declared defaults, checked) instead
+    of the dict of the given values.  extra: the optional dependency that ``cls`` needs; without
+    it the command has none of these options and refuses to run, naming the extra.
+    """
+
+    cls: Any
+    only: tuple[str, ...] | None = None
+    prefix: str = ""
+    build: bool = False
+    extra: str | None = None
+
+    def resolve(self) -> type | None:
+        """The dataclass (None: its optional dependency is missing)."""
+        if not isinstance(self.cls, str):
+            return self.cls
+        module, name = self.cls.split(":")
+        try:
+            return getattr(importlib.import_module(module), name)
+        except ImportError:
+            if self.extra is None:
+                raise
+            return None
+
+
+def given(cls: Any, *only: str, prefix: str = "", extra: str | None = None) -> Group:
+    """The options of ``only`` (all: none named) fields of ``cls``, handed over as a dict of the given ones."""
+    return Group(cls, only or None, prefix, build=False, extra=extra)
+
+
+def built(cls: Any) -> Group:
+    """The options of every field of ``cls``, handed over as a checked instance."""
+    return Group(cls, None, build=True)
+
+
+@dataclass(frozen=True)
+class Option:
+    """One generated command-line option (or argument): where its value goes and how it is spelled."""
+
+    group: str  # the command's keyword that receives the value
+    field: Declared
+    param: str  # the Python parameter name
+    decls: tuple[str, ...]  # the long name first, then the short flag
+    old: tuple[str, ...]  # deprecated spellings
+    annotation: Any
+    parse: Callable[[Any], Any] | None = None
+
+    @property
+    def name(self) -> str:
+        """The option as typed (``--max-iter``), or the argument's name in capitals."""
+        return self.param.upper() if self.field.setting.argument else self.decls[0].split("/")[0]
+
+    def help(self) -> str:
+        """The help line: the declaration's help, its unit and its default."""
+        s = self.field.setting
+        text = s.help + (f" [{s.unit}]" if s.unit else "")
+        return text if self.field.default is REQUIRED else f"{text} (default: {default_text(self.field)})"
+
+    def parameter(self) -> inspect.Parameter:
+        """The signature's parameter (a typer Option or Argument with its help)."""
+        required = self.field.default is REQUIRED
+        kind = typer.Argument if self.field.setting.argument else typer.Option
+        decls = () if self.field.setting.argument else self.decls
+        info = kind(... if required else None, *decls, help=self.help(), show_default=False, metavar=_metavar(self))
+        return inspect.Parameter(self.param, inspect.Parameter.KEYWORD_ONLY, default=info,
+                                 annotation=self.annotation if required else Optional[self.annotation])
+
+    def deprecated(self) -> list[inspect.Parameter]:
+        """Hidden parameters of the old spellings."""
+        return [inspect.Parameter(f"{self.param}__old{i}", inspect.Parameter.KEYWORD_ONLY,
+                                  default=typer.Option(None, o, hidden=True), annotation=Optional[self.annotation])
+                for i, o in enumerate(self.old)]
+
+
+def _metavar(o: Option) -> str | None:
+    d = o.field
+    if d.setting.choices is not None:
+        return "|".join(map(str, d.setting.choices))
+    if o.parse is not None:
+        return "X,Y,..." if o.parse is _parse_floats else "A,B,..."
+    if o.field.setting.argument:
+        return o.param.upper() + ("..." if o.annotation is List[str] else "")
+    return {bool: None, int: "INT", float: "FLOAT"}.get(d.base, "TEXT")
+
+
+def _parse_floats(text: str, name: str) -> tuple[float, ...]:
+    return tuple(parse_floats(text, name))
+
+
+def _parse_words(text: str, name: str) -> tuple[str, ...]:
+    return tuple(w.strip() for w in text.split(",") if w.strip())
+
+
+def _cli_form(d: Declared) -> tuple[Any, Callable | None]:
+    """The annotation typer reads for ``d`` and the parser of its text (None: typer converts)."""
+    if d.kind is not None:
+        return d.base, None
+    if d.base is Any:
+        return str, None
+    members = typing.get_args(d.base) if typing.get_origin(d.base) in (typing.Union, types.UnionType) else (d.base,)
+    for tp in members:
+        args = typing.get_args(tp)
+        if typing.get_origin(tp) is list and args == (str,):
+            return List[str], None
+        if typing.get_origin(tp) is tuple and args in ((float, ...), (str, ...)):
+            return str, _parse_floats if args[0] is float else _parse_words
+    raise TypeError(f"setting {d.name} ({d.type}) has no command-line form")
+
+
+def _options(key: str, group: Group, cls: type) -> list[Option]:
+    """The options of one group, in declaration order."""
+    names = {d.name: d for d in declared(cls)}
+    wanted = group.only if group.only is not None else [n for n, d in names.items() if _has_cli_form(d)]
+    out = []
+    for name in wanted:
+        d = names[name]
+        base = (d.setting.cli or "--" + d.name.replace("_", "-"))[2:]
+        long = f"--{group.prefix}-{base}" if group.prefix else "--" + base
+        old = tuple(f"--{group.prefix}-{o[2:]}" if group.prefix else o for o in d.setting.old)
+        short = () if group.prefix or not d.setting.short else (d.setting.short,)
+        annotation, parse = _cli_form(d)
+        flag = f"{long}/--no-{long[2:]}" if annotation is bool else long
+        out.append(Option(key, d, long[2:].replace("-", "_"), (flag, *short), old, annotation, parse))
+    return out
+
+
+def _has_cli_form(d: Declared) -> bool:
+    try:
+        _cli_form(d)
+    except TypeError:
+        return False
+    return True
+
+
+class Command:
+    """A command function whose options come from settings declarations (see :func:`takes`).
+
+    Typer reads ``__signature__``; it is built when the app is first run (so that each app
+    imports only the dataclasses of its own commands).  Calling it with the parsed values calls
+    the function with one argument per group: an instance or a dict of the given values.
+    """
+
+    def __init__(self, fn: Callable, groups: dict[str, Group]):
+        functools.update_wrapper(self, fn)
+        self.__annotations__ = {}  # typer takes the types from the signature
+        self.groups = groups
+        self._options: list[Option] | None = None
+        self.missing: dict[str, str] = {}  # group -> its missing extra
+
+    @property
+    def options(self) -> list[Option]:
+        """Every generated option of the command (resolved once)."""
+        if self._options is None:
+            opts = []
+            for key, group in self.groups.items():
+                cls = group.resolve()
+                if cls is None:
+                    self.missing[key] = group.extra
+                    continue
+                opts += _options(key, group, cls)
+            dup = {o.param for o in opts if [p.param for p in opts].count(o.param) > 1}
+            if dup:
+                raise TypeError(f"{self.__name__}: options declared twice: {', '.join(sorted(dup))}")
+            self._options = opts
+        return self._options
+
+    @property
+    def __signature__(self) -> inspect.Signature:
+        params = [o.parameter() for o in self.options]
+        return inspect.Signature(params + [p for o in self.options for p in o.deprecated()])
+
+    def __call__(self, **values: Any) -> Any:
+        if self.missing:
+            extra = next(iter(self.missing.values()))
+            raise ValueError(f"{self.__name__} needs the {extra} extra: pip install -e .[{extra}]")
+        values = _take_deprecated(self.options, values)
+        args = {}
+        for key, group in self.groups.items():
+            got = {o.field.name: _value(o, values[o.param]) for o in self.options
+                   if o.group == key and values[o.param] not in (None, [], ())}
+            cls = group.resolve()
+            args[key] = check(cls(**got), f"{group.prefix} " if group.prefix else "") if group.build else got
+        return self.__wrapped__(**args)
+
+
+def _value(o: Option, raw: Any) -> Any:
+    return o.parse(raw, o.name) if o.parse is not None else raw
+
+
+def _take_deprecated(options: list[Option], values: dict[str, Any]) -> dict[str, Any]:
+    """The values with those given under an old spelling moved to the new one (a warning on stderr)."""
+    values = dict(values)
+    for o in options:
+        for i, old in enumerate(o.old):
+            v = values.pop(f"{o.param}__old{i}", None)
+            if v is None:
+                continue
+            typer.echo(f"warning: {old} is deprecated, use {o.name}", err=True)
+            if values[o.param] is None:
+                values[o.param] = v
+    return values
+
+
+def takes(**groups: "Group | type") -> Callable[[Callable], Command]:
+    """Decorator of a command: its options from settings dataclasses, one keyword per group.
+
+    ``@takes(run=SolveArgs, solver=given(SolverOptions, "N", "tol"))`` gives the command
+    ``def solve(run: SolveArgs, solver: dict)``: a bare dataclass is built (:func:`built`), a
+    :func:`given` group arrives as the dict of the options typed.
+    """
+    groups = {k: built(g) if isinstance(g, type) else g for k, g in groups.items()}
+    return lambda fn: Command(fn, groups)
+
+
+def command_options(callback: Callable) -> list[Option]:
+    """The generated options of a registered command's callback (for the reference docs)."""
+    while not isinstance(callback, Command):
+        callback = getattr(callback, "__wrapped__", None)
+        if callback is None:
+            return []
+    return callback.options
+
+
+# --------------------------------------------------------------------------- the commands' own settings
+# Settings of the commands that belong to no library dataclass (the problem, the files), declared
+# as the library's are; shared ones once, in a base class.
+PROBLEM_HELP = "sat|satellite|quad|quadrotor|lq, module:Class or an entry point"
+
+
+@dataclass(kw_only=True)
+class ProblemArgs:
+    """The problem of a command."""
+
+    problem: str = setting(short="-p", help=f"the problem: {PROBLEM_HELP}")
+    domain: str | None = setting(None, none="the problem's", help="problem domain (quadrotor: large|small)")
+    T: float | None = setting(None, bounds="(0, inf)", unit="s", none="the problem's", help="final time")
+
+
+@dataclass(kw_only=True)
+class StartTime:
+    """The start time of the open-loop problems."""
+
+    start_time: float = setting(0.0, unit="s", old=("--t0",), help="start time t0: solve on [t0, T]")
+
+
+@dataclass(kw_only=True)
+class FactoryDemoArgs:
+    """``ocfactory demo``."""
+
+    n: int = setting(3, bounds="[1, inf)", old=("--count",), help="states per setting")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the sampled states")
+
+
+@dataclass(kw_only=True)
+class SolveArgs(StartTime):
+    """``ocfactory solve``."""
+
+    x0: tuple[float, ...] = setting(help="initial state, comma-separated (n numbers)")
+    plot: str | None = setting(None, none="no plot", help="write a PNG of states and controls to this file")
+
+
+@dataclass(kw_only=True)
+class GenerateArgs(StartTime):
+    """``ocfactory generate``."""
+
+    out: str | None = setting(None, short="-o", none="datasets/<problem>[_<domain>]_T<T>.h5",
+                              help="HDF5 file to write (resumed if it exists)")
+    n: int | None = setting(None, bounds="[1, inf)", none="all the --initial-states",
+                            help="trajectories, sampled uniformly from the domain (with --initial-states: "
+                                 "the first n)")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the sampled initial states")
+    initial_states: str | None = setting(None, none="sampled", help="solve these states: .npy, .csv or an HDF5 "
+                                                                    "file's x0")
+    guess_policy: str | None = setting(None, none="cold solves",
+                                       help="solve each state from this policy's closed loop (an oclearn "
+                                            "checkpoint for the same problem; needs torch)")
+
+
+@dataclass(kw_only=True)
+class InfoArgs:
+    """``ocfactory info``."""
+
+    file: str = setting(argument=True, help="an ocfactory HDF5 trajectory file")
+    as_json: bool = setting(False, cli="--json", help="machine-readable summary")
+    check: bool = setting(False, help="read every dataset fully: 'ok', or exit 2 naming the corrupt dataset")
+
+
+@dataclass(kw_only=True)
+class MergeArgs:
+    """``ocfactory merge``."""
+
+    files: list[str] = setting(argument=True, help="input files (same problem and settings)")
+    out: str = setting(short="-o", help="merged file (a new path or a regular file)")
+    overwrite: bool = setting(False, help="replace OUT if it exists")
+
+
+# --------------------------------------------------------------------------- ocfactory demo / solve
+#: The solver's options offered by ``solve`` and ``generate``.
+SOLVER_FIELDS = ("N", "degree", "scheme", "tol", "max_iter", "marching", "restarts", "defect_tol", "refine")
 
 
 def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:
@@ -180,60 +479,53 @@ def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:
 
 @factory_app.command()
 @cli_errors
-def demo(count: int = typer.Option(3, help="states per setting"), seed: int = typer.Option(0)):
-    """The main job on a small embedded default (see README)."""
+@takes(run=FactoryDemoArgs)
+def demo(run: FactoryDemoArgs):
+    """The main job on a small embedded default: solve a few states of each paper setting.
+
+    \b
+    Example:
+      ocfactory demo --n 3
+    """
     from factory.run.demo import run_demo
 
-    if count <= 0:
-        raise ValueError(f"count must be > 0, got {count}")
     try:
-        run_demo(count, seed, echo=typer.echo)
+        run_demo(run.n, run.seed, echo=typer.echo)
     except KeyboardInterrupt as e:
         _interrupted(e, "rerun the command to start again")
 
 
-# --------------------------------------------------------------------------- ocfactory solve
 @factory_app.command()
 @cli_errors
-def solve(
-    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
-    x0: str = typer.Option(..., "--x0", help="initial state, comma-separated (n numbers)"),
-    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
-    t0: float = typer.Option(0.0, "--t0", help="start time [s]"),
-    N: Optional[int] = _SOLVER_OPTS["N"], degree: int = _SOLVER_OPTS["degree"],
-    scheme: str = _SOLVER_OPTS["scheme"], tol: float = _SOLVER_OPTS["tol"],
-    max_iter: int = _SOLVER_OPTS["max_iter"], marching: str = _SOLVER_OPTS["marching"],
-    restarts: int = _SOLVER_OPTS["restarts"], defect_tol: float = _SOLVER_OPTS["defect_tol"],
-    refine: int = _SOLVER_OPTS["refine"],
-    open_loop: bool = typer.Option(_SO.verify_open_loop, "--open-loop/--no-open-loop",
-                                   help="also report the open-loop re-simulation figure (never a gate)"),
-    plot: Optional[str] = typer.Option(None, "--plot", help="write a PNG of states and controls"),
-):
-    """Solve one open-loop problem and print its cost, status and time."""
+@takes(target=ProblemArgs, run=SolveArgs, solver=given(SolverOptions, *SOLVER_FIELDS, "verify_open_loop"))
+def solve(target: ProblemArgs, run: SolveArgs, solver: dict):
+    """Solve one open-loop problem and print its cost, status and time.
+
+    \b
+    Example:
+      ocfactory solve -p sat --x0 0.5,-0.3,0.2,0.1,0,-0.1 --plot sat.png
+    """
     from factory import solve as _solve
     from factory.common.files import check_output
 
-    opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
-                       restarts=restarts, defect_tol=defect_tol, refine=refine,
-                       verify_open_loop=open_loop).validate()
-    if plot:
-        check_output(plot, "plot")
-    prob = make_problem(problem, domain, T)
+    opts = SolverOptions(**solver).validate()
+    if run.plot:
+        check_output(run.plot, "plot")
+    prob = make_problem(target)
     try:
-        sol = _solve(prob, parse_floats(x0, "x0"), t0=t0, options=opts)
+        sol = _solve(prob, list(run.x0), t0=run.start_time, options=opts)
     except KeyboardInterrupt as e:
         _interrupted(e, "nothing was written")
     typer.echo(f"problem {prob.name} {prob.params_json()}")
     typer.echo(f"status {sol.status}  J {sol.J:.10g}  ipopt {sol.ipopt_status}  iterations {sol.iterations}  "
                f"method {sol.method}  intervals {sol.intervals}  defect {sol.defect:.2e}  "
-               + (f"open-loop defect {sol.open_loop_defect:.2e}  " if open_loop else "")
+               + (f"open-loop defect {sol.open_loop_defect:.2e}  " if opts.verify_open_loop else "")
                + f"time {sol.solve_time:.3f} s")
-    if plot:
+    if run.plot:
         from factory.solver.plotting import plot_solution
 
-        plot_solution(sol, plot)
-        typer.echo(f"plot written to {plot}")
+        plot_solution(sol, run.plot)
+        typer.echo(f"plot written to {run.plot}")
     if not sol.success:
         raise typer.Exit(1)
 
@@ -241,74 +533,31 @@ def solve(
 # --------------------------------------------------------------------------- ocfactory generate/info/merge
 @factory_app.command()
 @cli_errors
-def generate(
-    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="HDF5 file to write (resumed if it exists); "
-                                      "default datasets/<problem>[_<domain>]_T<T>.h5"),
-    n: Optional[int] = typer.Option(None, "--n", help="trajectories (sampled uniformly from the domain; "
-                                                     "with --initial-states: use the first n)"),
-    jobs: int = typer.Option(_GO.jobs, "--jobs", "-j", help="worker processes (loky) or parallel tasks (dask)"),
-    seed: Optional[int] = typer.Option(None, help="seed of the sampled initial states [0]"),
-    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
-    initial_states: Optional[str] = typer.Option(None, "--initial-states",
-                                                 help="solve these states: .npy, .csv or an HDF5 file's x0"),
-    start_time: float = typer.Option(0.0, "--start-time", help="start time t0: solve on [t0, T]"),
-    points: int = typer.Option(_GO.points, "--points", help="samples per trajectory (K equally spaced times t0..T)"),
-    backend: str = typer.Option(_GO.backend, help="loky (local processes) | dask (a dask.distributed cluster)"),
-    scheduler: Optional[str] = typer.Option(_GO.scheduler, help="dask scheduler address, e.g. tcp://HOST:8786"),
-    dask_timeout: float = typer.Option(_GO.dask_timeout, "--dask-timeout",
-                                       help="seconds without any dask worker before the run fails"),
-    N: Optional[int] = _SOLVER_OPTS["N"], degree: int = _SOLVER_OPTS["degree"],
-    scheme: str = _SOLVER_OPTS["scheme"], tol: float = _SOLVER_OPTS["tol"],
-    max_iter: int = _SOLVER_OPTS["max_iter"], marching: str = _SOLVER_OPTS["marching"],
-    restarts: int = _SOLVER_OPTS["restarts"], defect_tol: float = _SOLVER_OPTS["defect_tol"],
-    refine: int = _SOLVER_OPTS["refine"],
-    warm: str = typer.Option(_GO.warm, "--warm", help="warm start from the nearest solved neighbour: "
-                                                      "fallback (after a failed cold solve) | first | best | guarded | off"),
-    chunk_size: Optional[int] = typer.Option(_GO.chunk_size, "--chunk-size",
-                                             help="states per worker task (default: guided)"),
-    overwrite: bool = typer.Option(_GO.overwrite, "--overwrite", help="replace an existing file made otherwise"),
-    append: bool = typer.Option(_GO.append, "--append", help="add other initial states to an existing file"),
-    quiet: bool = typer.Option(_GO.quiet, "--quiet", "-q", help="no progress bar or summary"),
-    check_convergence: bool = typer.Option(_GO.check_convergence, "--check-convergence/--no-check-convergence",
-                                           help="for a problem that declares no step: warn if J is not "
-                                                "converged in N on the first 3 states"),
-    gains: bool = typer.Option(_GO.gains, "--gains", help="also store the feedback gains K = du*/dx at every "
-                                                          "sample (dataset gain (rows, points, m, n))"),
-    guess_policy: Optional[str] = typer.Option(None, "--guess-policy",
-                                               help="solve each state from this policy's closed loop (an oclearn "
-                                                    "checkpoint for the same problem; needs torch)"),
-    guess_guard: float = typer.Option(_GO.guess_guard, "--guess-guard",
-                                      help="with --guess-policy: also solve cold where the loop's cost and the "
-                                           "solution's differ by more than this fraction"),
-):
-    """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md)."""
+@takes(target=ProblemArgs, run=GenerateArgs, solver=given(SolverOptions, *SOLVER_FIELDS), gen=given(GenerateOptions))
+def generate(target: ProblemArgs, run: GenerateArgs, solver: dict, gen: dict):
+    """Solve many open-loop problems in parallel into a resumable HDF5 file (see datasets/README.md).
+
+    \b
+    Example:
+      ocfactory generate -p quad --domain small --n 1000 --jobs 4 --out quad_small.h5
+    """
     from factory.run.generate import ClusterLost, generate as _generate
     from factory.storage.statefiles import read_states
 
     # every option is validated before any file is read or written
-    opts = _SolverOpts(N=N, degree=degree, scheme=scheme, tol=tol, max_iter=max_iter, marching=marching,
-                       restarts=restarts, defect_tol=defect_tol, refine=refine).validate()
-    gen = _GenOpts(points=points, jobs=jobs, backend=backend, scheduler=scheduler, dask_timeout=dask_timeout, warm=warm,
-                   chunk_size=chunk_size, overwrite=overwrite, append=append, quiet=quiet,
-                   check_convergence=check_convergence, gains=gains, guess_guard=guess_guard).validate()
-    if guess_guard != _GO.guess_guard and not guess_policy:
+    opts = SolverOptions(**solver).validate()
+    settings = GenerateOptions(**gen).validate()
+    if "guess_guard" in gen and not run.guess_policy:
         raise ValueError("--guess-guard needs --guess-policy")
-    if n is not None and n <= 0:
-        raise ValueError(f"--n must be >= 1, got {n}")
-    if initial_states is None and n is None:
+    if run.initial_states is None and run.n is None:
         raise ValueError("give --n (sampled states) or --initial-states FILE")
-    prob = make_problem(problem, domain, T)
-    guesses = _policy_guesses(guess_policy, prob) if guess_policy else None
-    if out is None:  # datasets live in datasets/ by default
-        dom = getattr(prob, "domain", None)
-        out = os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
-        os.makedirs("datasets", exist_ok=True)
-    x0s = read_states(initial_states, prob.n) if initial_states else None
+    prob = make_problem(target)
+    guesses = _policy_guesses(run.guess_policy, prob) if run.guess_policy else None
+    out = run.out or _default_dataset(prob)
+    x0s = read_states(run.initial_states, prob.n) if run.initial_states else None
     try:
-        res = _generate(prob, x0s, out=out, n=n, seed=seed if initial_states is None else None, t0=start_time,
-                        options=opts, settings=gen, guesses=guesses)
+        res = _generate(prob, x0s, out=out, n=run.n, seed=run.seed if run.initial_states is None else None,
+                        t0=run.start_time, options=opts, settings=settings, guesses=guesses)
     except KeyboardInterrupt as e:
         _interrupted(e, f"the rows solved so far are kept in {out}; rerun the same command to resume")
     except ClusterLost as e:
@@ -318,6 +567,13 @@ def generate(
     shutdown_workers()
     if res["file_rows"] and res["file_ok"] == 0:
         raise typer.Exit(1)
+
+
+def _default_dataset(prob) -> str:
+    """``datasets/<problem>[_<domain>]_T<T>.h5`` (the folder made if missing)."""
+    dom = getattr(prob, "domain", None)
+    os.makedirs("datasets", exist_ok=True)
+    return os.path.join("datasets", f"{prob.name}{'_' + dom if dom else ''}_T{prob.T:g}.h5")
 
 
 def _policy_guesses(path: str, prob):
@@ -335,439 +591,364 @@ def _policy_guesses(path: str, prob):
 
 @factory_app.command()
 @cli_errors
-def info(
-    file: str = typer.Argument(..., help="an ocfactory HDF5 trajectory file"),
-    as_json: bool = typer.Option(False, "--json", help="machine-readable summary"),
-    check: bool = typer.Option(False, "--check", help="read every dataset fully: 'ok', or exit 2 naming "
-                                                      "the corrupt dataset"),
-):
-    """Summary of a dataset file: problem, counts ok/failed, cost statistics, solve times."""
+@takes(run=InfoArgs)
+def info(run: InfoArgs):
+    """Summary of a dataset file: problem, counts ok/failed, cost statistics, solve times.
+
+    \b
+    Example:
+      ocfactory info datasets/satellite_T20.h5 --check
+    """
     import json as _json
 
     from factory.storage.dataset import check_file, format_summary, summarize
 
-    if check:
-        c = check_file(file)
+    if run.check:
+        c = check_file(run.file)
         state = f", in progress: {c.shards} shards" if c.shards else ""
-        typer.echo(f"{file}: ok ({c.datasets} datasets read, {c.rows} rows, {c.requested} requested{state})")
+        typer.echo(f"{run.file}: ok ({c.datasets} datasets read, {c.rows} rows, {c.requested} requested{state})")
         return
-    s = summarize(file)
-    typer.echo(_json.dumps(s, indent=2, sort_keys=True) if as_json else format_summary(s))
+    s = summarize(run.file)
+    typer.echo(_json.dumps(s, indent=2, sort_keys=True) if run.as_json else format_summary(s))
 
 
 @factory_app.command()
 @cli_errors
-def merge(
-    files: list[str] = typer.Argument(..., help="input files (same problem and settings)"),
-    out: str = typer.Option(..., "--out", "-o", help="merged file (a new path or a regular file)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT if it exists"),
-):
-    """Concatenate dataset files of the same problem and settings (refuses others)."""
+@takes(run=MergeArgs)
+def merge(run: MergeArgs):
+    """Concatenate dataset files of the same problem and settings (refuses others).
+
+    \b
+    Example:
+      ocfactory merge part1.h5 part2.h5 --out all.h5
+    """
     from factory.storage.dataset import merge as _merge
 
-    s = _merge(files, out, overwrite=overwrite)
-    typer.echo(f"{out}: {s['rows']} rows (ok {s['ok']}, failed {s['failed']}) from {len(files)} files")
+    s = _merge(run.files, run.out, overwrite=run.overwrite)
+    typer.echo(f"{run.out}: {s['rows']} rows (ok {s['ok']}, failed {s['failed']}) from {len(run.files)} files")
 
 
 # --------------------------------------------------------------------------- oclearn (learner)
-# Defaults of the learner commands come from the configuration dataclasses (learner.training.config,
-# learner.workflows.adaptive.AdaptiveConfig, learner.workflows.pipeline.DemoConfig) and the problem's own settings
-# (Problem.defaults): every option below is None unless given, and the dataclass decides.
-def _net_over(width, depth, activation, head=None) -> dict:
-    return {k: v for k, v in {"width": width, "depth": depth, "activation": activation, "head": head}.items()
-            if v is not None}
+# The learner's dataclasses, imported when oclearn first builds its commands (torch).  Their
+# options are None unless given: the dataclass's default applies, or the problem's own
+# (Problem.defaults, through ``for_problem``).
+SL, DO, FT, NET = (f"learner.training.config:{c}" for c in ("SLConfig", "DOConfig", "FinetuneConfig", "NetConfig"))
+EVAL = "learner.evaluation.closed_loop:EvalConfig"
 
 
-_HEAD = typer.Option(None, "--head", help="plain | lqr-residual (u = u_d - K_lqr(t)(x - x*) + a residual flat at x*)")
+@dataclass(kw_only=True)
+class TrainingRun:
+    """How a training command runs."""
+
+    resume: bool = setting(False, help="continue from OUT.last.pt")
+    progress: bool = setting(True, help="report progress (a bar on a terminal, periodic lines otherwise)")
 
 
-def _given(**kw) -> dict:
-    return {k: v for k, v in kw.items() if v is not None}
+@dataclass(kw_only=True)
+class PretrainArgs:
+    """``oclearn pretrain``."""
+
+    data: str = setting(help="training trajectories (HDF5 from ocfactory)")
+    out: str = setting("pre.pt", short="-o", help="best policy; also OUT.last.pt (resumable) and OUT.csv")
+    val_data: str | None = setting(None, none="none", help="validation trajectories (HDF5)")
 
 
-_PROGRESS = typer.Option(True, "--progress/--no-progress", help="report progress (a bar on a terminal, "
-                                                                  "periodic lines otherwise)")
+@dataclass(kw_only=True)
+class DirectArgs:
+    """``oclearn direct``."""
+
+    out: str = setting("do.pt", short="-o", help="best policy; also OUT.last.pt (resumable) and OUT.csv")
+
+
+@dataclass(kw_only=True)
+class FinetuneArgs:
+    """``oclearn finetune``."""
+
+    policy: str = setting(help="pre-trained policy checkpoint")
+    out: str = setting("ft.pt", short="-o", help="best policy; also OUT.last.pt (resumable) and OUT.csv")
+
+
+@dataclass(kw_only=True)
+class ExportArgs:
+    """``oclearn export``."""
+
+    policy: str = setting(help="policy checkpoint")
+    fmt: str | None = setting(None, cli="--format", none="onnx", help="onnx or torchscript")
+    out: str | None = setting(None, short="-o", none="POLICY with .onnx / .ts", help="output file")
+
+
+@dataclass(kw_only=True)
+class EvaluateArgs:
+    """``oclearn evaluate``."""
+
+    policy: list[str] = setting(factory=list, none="none (baselines only)",
+                                help="policy checkpoint, or a PPO model .zip (repeat for several)")
+    label: list[str] = setting(factory=list, none="the file names", help="name of each --policy in the report, in order")
+    data: str | None = setting(None, none="none", help="ocfactory HDF5 file of validation states with J*")
+    out: str = setting("report", short="-o", help="report folder")
+    initial_states: str | None = setting(None, none="the data's", help=".npy/.csv initial states")
+    reference_costs: str | None = setting(None, none="the data's", help=".npy/.csv optimal costs")
+
+
+@dataclass(kw_only=True)
+class EvaluateProblemArgs(ProblemArgs):
+    """The problem of ``oclearn evaluate``: optional."""
+
+    problem: str | None = setting(None, short="-p", none="from the data or the policy",
+                                  help=f"the problem: {PROBLEM_HELP}")
+
+
+@dataclass(kw_only=True)
+class AdaptiveProblemArgs(ProblemArgs):
+    """The problem of ``oclearn adaptive``: the paper's quadrotor by default (whose grid and sizes
+    are AdaptiveConfig's defaults)."""
+
+    problem: str = setting("quad", short="-p", help=f"the problem: {PROBLEM_HELP}")
+
+
+@dataclass(kw_only=True)
+class RunFolder:
+    """The folder of a resumable multi-stage run."""
+
+    out: str = setting(short="-o", help="directory of the run (resumable)")
+
+
+@dataclass(kw_only=True)
+class AdaptiveArgs(RunFolder):
+    """``oclearn adaptive``."""
+
+    finetune_iters: int | None = setting(None, bounds="[0, inf)", none="no fine-tuning",
+                                         help="fine-tune the final policy this many iterations (0: none)")
+    quiet: bool = setting(False, help="no progress of the factory's runs")
+
+
+@dataclass(kw_only=True)
+class Polish:
+    """The polish stage of ``oclearn adaptive`` (options ``--polish-*``)."""
+
+    epochs: int | None = setting(None, bounds="[0, inf)", none="no polish",
+                                 help="after the rounds, SL epochs on all the data at a decaying lr (0: none)")
+    lr: float | None = setting(None, bounds="(0, inf)", none="SLConfig.polish's", help="first lr of the polish "
+                                                                                        "(halved 3 times)")
+
+
+@dataclass(kw_only=True)
+class PPOArgs:
+    """``oclearn ppo``."""
+
+    out: str = setting("ppo.zip", short="-o", help="the SB3 model (.zip); also OUT.last.zip (resumable)")
+    resume: bool = setting(False, help="continue from OUT.last.zip")
+
+
+def _anchors(over: dict) -> dict:
+    """``--anchors`` given once: the path itself (as the library records it), else the list."""
+    if len(over.get("anchors") or ()) == 1:
+        over = {**over, "anchors": over["anchors"][0]}
+    return over
 
 
 @learn_app.command()
 @cli_errors
-def pretrain(
-    data: str = typer.Option(..., "--data", help="training trajectories (HDF5 from ocfactory)"),
-    out: str = typer.Option("pre.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
-    val_data: Optional[str] = typer.Option(None, "--val-data", help="validation trajectories (HDF5)"),
-    epochs: Optional[int] = typer.Option(None, help="epochs [the problem's]"),
-    lr: Optional[float] = typer.Option(None, help="Adam learning rate [the problem's]"),
-    batch: Optional[int] = typer.Option(None, help="samples per step [the problem's]"),
-    lr_step: Optional[int] = typer.Option(None, "--lr-step", help="StepLR period [epochs]"),
-    lr_gamma: Optional[float] = typer.Option(None, "--lr-gamma", help="StepLR factor"),
-    val_every: Optional[int] = typer.Option(None, "--val-every", help="epochs between validations"),
-    seed: Optional[int] = typer.Option(None, help="random seed"),
-    width: Optional[int] = typer.Option(None, help="hidden units per layer"),
-    depth: Optional[int] = typer.Option(None, help="hidden layers"),
-    activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
-    head: Optional[str] = _HEAD,
-    gain_weight: Optional[float] = typer.Option(None, "--gain-weight",
-                                                help="weight of the gain (du/dx) loss; needs data from "
-                                                     "ocfactory generate --gains [0]"),
-    dtype: Optional[str] = typer.Option(None, help="float32|float64"),
-    device: Optional[str] = typer.Option(None, help="cpu|cuda|cuda:N|mps"),
-    resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
-    progress: bool = _PROGRESS,
-):
-    """Supervised pre-training: MSE on scaled u over the (t, x, u) samples of ok trajectories."""
+@takes(run=PretrainArgs, sl=given(SL), net=given(NET), train=TrainingRun)
+def pretrain(run: PretrainArgs, sl: dict, net: dict, train: TrainingRun):
+    """Supervised pre-training: MSE on scaled u over the (t, x, u) samples of ok trajectories.
+
+    Defaults: the dataclass's, unless the problem declares its own (Problem.defaults).
+
+    \b
+    Example:
+      oclearn pretrain --data datasets/satellite_T20.h5 --epochs 100 --out pre.pt
+    """
     from factory.storage.dataset import read_problem
     from learner.training.config import SLConfig
     from learner.training.train import pretrain as _pretrain
 
-    cfg = SLConfig.for_problem(read_problem(data), epochs=epochs, lr=lr, batch=batch, lr_step=lr_step,
-                               lr_gamma=lr_gamma, val_every=val_every, seed=seed, dtype=dtype, device=device,
-                               gain_weight=gain_weight, **_net_over(width, depth, activation, head))
-    _pretrain(data, out, cfg, val_data=val_data, resume=resume, progress=progress, log=typer.echo)
-
-
-_DO_OPTS = dict(
-    iters=typer.Option(None, help="iterations"),
-    batch=typer.Option(None, help="initial states per iteration"),
-    lr=typer.Option(None, help="Adam learning rate"),
-    lr_final=typer.Option(None, "--lr-final", help="cosine decay of lr down to this value"),
-    method=typer.Option(None, help="rk23|rk45 (adaptive) or rk4|midpoint|euler with --step-size"),
-    rtol=typer.Option(None, help="rollout rtol"),
-    atol=typer.Option(None, help="rollout atol"),
-    step_size=typer.Option(None, "--step-size", help="fixed step (s) instead of adaptive"),
-    val_every=typer.Option(None, "--val-every", help="iterations between validations"),
-    n_val=typer.Option(None, "--n-val", help="validation initial states"),
-    clip_grad=typer.Option(None, "--clip-grad", help="max gradient norm"),
-    noise=typer.Option(None, help="measurement noise sigma (controller sees x + U(-sigma, sigma))"),
-    seed=typer.Option(None, help="random seed"),
-    dtype=typer.Option(None, help="float32|float64"),
-    device=typer.Option(None, help="cpu|cuda|cuda:N|mps"),
-    compile=typer.Option(None, "--compile/--no-compile", help="torch.compile the rollout steps (~1 min once, then faster)"),
-    loss=typer.Option(None, "--loss", help="mean (batch mean of J) | log (batch mean of log J)"),
-    margin=typer.Option(None, "--margin", help="draw training x0 from the box widened by this fraction per side"),
-    chunk=typer.Option(None, "--chunk", help="roll the batch out this many states at a time (gradients accumulate; "
-                       "bounds memory, which grows with batch x steps)"),
-)
+    cfg = SLConfig.for_problem(read_problem(run.data), **sl, **net)
+    _pretrain(run.data, run.out, cfg, val_data=run.val_data, resume=train.resume, progress=train.progress,
+              log=typer.echo)
 
 
 @learn_app.command()
 @cli_errors
-def direct(
-    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
-    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time (s)"),
-    out: str = typer.Option("do.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
-    iters: Optional[int] = _DO_OPTS["iters"], batch: Optional[int] = _DO_OPTS["batch"],
-    lr: Optional[float] = _DO_OPTS["lr"], lr_final: Optional[float] = _DO_OPTS["lr_final"],
-    method: Optional[str] = _DO_OPTS["method"],
-    rtol: Optional[float] = _DO_OPTS["rtol"], atol: Optional[float] = _DO_OPTS["atol"],
-    step_size: Optional[float] = _DO_OPTS["step_size"], val_every: Optional[int] = _DO_OPTS["val_every"],
-    n_val: Optional[int] = _DO_OPTS["n_val"], clip_grad: Optional[float] = _DO_OPTS["clip_grad"],
-    noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
-    dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
-    compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
-    margin: Optional[float] = _DO_OPTS["margin"], chunk: Optional[int] = _DO_OPTS["chunk"],
-    width: Optional[int] = typer.Option(None, help="hidden units per layer"),
-    depth: Optional[int] = typer.Option(None, help="hidden layers"),
-    activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
-    head: Optional[str] = _HEAD,
-    resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
-    progress: bool = _PROGRESS,
-):
-    """Direct policy optimisation from a random policy: loss = mean closed-loop J of fresh x0 batches."""
+@takes(target=ProblemArgs, run=DirectArgs, do=given(DO), net=given(NET), train=TrainingRun)
+def direct(target: ProblemArgs, run: DirectArgs, do: dict, net: dict, train: TrainingRun):
+    """Direct policy optimisation from a random policy: loss = mean closed-loop J of fresh x0 batches.
+
+    Defaults: the dataclass's, unless the problem declares its own (Problem.defaults).
+
+    \b
+    Example:
+      oclearn direct -p sat --iters 2000 --batch 1024 --out do.pt
+    """
     from learner.training.config import DOConfig
     from learner.training.train import direct as _direct
 
-    prob = make_problem(problem, domain, T)
-    cfg = DOConfig.for_problem(prob, iters=iters, batch=batch, lr=lr,
-                               lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
-                               val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
-                               dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
-                               chunk=chunk, **_net_over(width, depth, activation, head))
-    _direct(prob, out, cfg, resume=resume, progress=progress, log=typer.echo)
+    prob = make_problem(target)
+    cfg = DOConfig.for_problem(prob, **_anchors(do), **net)
+    _direct(prob, run.out, cfg, resume=train.resume, progress=train.progress, log=typer.echo)
 
 
 @learn_app.command()
 @cli_errors
-def finetune(
-    policy: str = typer.Option(..., "--policy", help="pre-trained policy checkpoint"),
-    out: str = typer.Option("ft.pt", "--out", help="best policy; also OUT.last.pt (resumable) and OUT.csv"),
-    iters: Optional[int] = _DO_OPTS["iters"], batch: Optional[int] = _DO_OPTS["batch"],
-    lr: Optional[float] = _DO_OPTS["lr"], lr_final: Optional[float] = _DO_OPTS["lr_final"],
-    method: Optional[str] = _DO_OPTS["method"],
-    rtol: Optional[float] = _DO_OPTS["rtol"], atol: Optional[float] = _DO_OPTS["atol"],
-    step_size: Optional[float] = _DO_OPTS["step_size"], val_every: Optional[int] = _DO_OPTS["val_every"],
-    n_val: Optional[int] = _DO_OPTS["n_val"], clip_grad: Optional[float] = _DO_OPTS["clip_grad"],
-    noise: Optional[float] = _DO_OPTS["noise"], seed: Optional[int] = _DO_OPTS["seed"],
-    dtype: Optional[str] = _DO_OPTS["dtype"], device: Optional[str] = _DO_OPTS["device"],
-    compile: Optional[bool] = _DO_OPTS["compile"], loss: Optional[str] = _DO_OPTS["loss"],
-    margin: Optional[float] = _DO_OPTS["margin"], chunk: Optional[int] = _DO_OPTS["chunk"],
-    anchors: Optional[List[str]] = typer.Option(None, "--anchors", help="trajectory file whose t0 = 0 rows' optima "
-                                                "anchor a regret term (e.g. the pre-training data); "
-                                                "repeat for several files"),
-    anchor_batch: Optional[int] = typer.Option(None, "--anchor-batch", help="anchor states per iteration [128]"),
-    anchor_weight: Optional[float] = typer.Option(None, "--anchor-weight", help="weight of the anchors' term [2]"),
-    anchor_tail: Optional[float] = typer.Option(None, "--anchor-tail",
-                                                help="worst fraction of the anchors' log regrets averaged [0.1]"),
-    resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.pt"),
-    progress: bool = _PROGRESS,
-):
-    """Fine-tune a pre-trained policy with the direct objective (Pre-train and Fine-tune)."""
+@takes(run=FinetuneArgs, ft=given(FT), train=TrainingRun)
+def finetune(run: FinetuneArgs, ft: dict, train: TrainingRun):
+    """Fine-tune a pre-trained policy with the direct objective (Pre-train and Fine-tune).
+
+    Defaults: the dataclass's, unless the problem declares its own (Problem.defaults).
+
+    \b
+    Example:
+      oclearn finetune --policy pre.pt --iters 100 --anchors datasets/satellite_T20.h5 --out ft.pt
+    """
     from learner.training.config import FinetuneConfig
     from learner.model.policy import Policy
     from learner.training.train import finetune as _finetune
 
-    pi = Policy.load(policy)
+    pi = Policy.load(run.policy)
     prob = pi.make_problem()
-    cfg = FinetuneConfig.for_problem(prob, iters=iters, batch=batch, lr=lr,
-                                     lr_final=lr_final, method=method, rtol=rtol, atol=atol, step_size=step_size,
-                                     val_every=val_every, n_val=n_val, clip_grad=clip_grad, noise=noise, seed=seed,
-                                     dtype=dtype, device=device, compile=compile, loss=loss, margin=margin,
-                                     anchors=(anchors[0] if len(anchors) == 1 else list(anchors)) if anchors else None,
-                                     anchor_batch=anchor_batch, anchor_weight=anchor_weight,
-                                     anchor_tail=anchor_tail, chunk=chunk)
-    _finetune(pi, out, cfg, problem=prob, resume=resume, progress=progress, log=typer.echo)
+    cfg = FinetuneConfig.for_problem(prob, **_anchors(ft))
+    _finetune(pi, run.out, cfg, problem=prob, resume=train.resume, progress=train.progress, log=typer.echo)
 
 
 @learn_app.command()
 @cli_errors
-def export(
-    policy: str = typer.Option(..., "--policy", help="policy checkpoint"),
-    fmt: Optional[str] = typer.Option(None, "--format", help="onnx|torchscript [onnx]"),
-    out: Optional[str] = typer.Option(None, "--out", help="output file (default: POLICY with .onnx / .ts)"),
-):
-    """Export a policy (t (B,), x (B, n) -> u (B, m), float32) to ONNX or TorchScript."""
+@takes(run=ExportArgs)
+def export(run: ExportArgs):
+    """Export a policy (t (B,), x (B, n) -> u (B, m), float32) to ONNX or TorchScript.
+
+    \b
+    Example:
+      oclearn export --policy ft.pt --format onnx --out ft.onnx
+    """
     from learner.model.export import DEFAULT_FORMAT, FORMATS, export_policy
 
-    fmt = (fmt or DEFAULT_FORMAT).lower()
+    fmt = (run.fmt or DEFAULT_FORMAT).lower()
     if fmt not in FORMATS:
         raise ValueError(f"unknown export format {fmt!r} (choose {', '.join(FORMATS)})")
-    if out is None:
-        out = (policy[:-3] if policy.endswith(".pt") else policy) + FORMATS[fmt]
-    export_policy(policy, out, fmt)
-    typer.echo(f"exported {policy} -> {out} ({fmt})")
+    out = run.out or (run.policy[:-3] if run.policy.endswith(".pt") else run.policy) + FORMATS[fmt]
+    export_policy(run.policy, out, fmt)
+    typer.echo(f"exported {run.policy} -> {out} ({fmt})")
 
 
 # --------------------------------------------------------------------------- oclearn evaluate
-# unset options take EvalConfig's defaults (the numbers in the help are checked against it by the tests)
 @learn_app.command()
 @cli_errors
-def evaluate(
-    policy: list[str] = typer.Option([], "--policy", help="policy checkpoint, or a PPO model .zip (repeat for several)"),
-    label: list[str] = typer.Option([], "--label", help="name of each --policy in the report, in order "
-                                                        "(default: the file names)"),
-    data: Optional[str] = typer.Option(None, "--data", help="ocfactory HDF5 file of validation states with J*"),
-    out: str = typer.Option("report", "--out", help="report folder"),
-    noise: Optional[str] = typer.Option(None, "--noise", help="noise levels sigma, comma-separated (default: 0)"),
-    baselines: Optional[str] = typer.Option(None, "--baselines", help="baselines, comma-separated, '' for none (default: zero,lqr)"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="seed of the noise (default: 0)"),
-    initial_states: Optional[str] = typer.Option(None, "--initial-states", help=".npy/.csv initial states"),
-    reference_costs: Optional[str] = typer.Option(None, "--reference-costs", help=".npy/.csv optimal costs"),
-    problem: Optional[str] = typer.Option(None, "--problem", help="problem (default: from the data or policy)"),
-    domain: Optional[str] = typer.Option(None, help="problem domain"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time"),
-    rtol: Optional[float] = typer.Option(None, help="evaluation integrator tolerance, DOP853, rtol = atol (default: 1e-10)"),
-    noise_rate: Optional[float] = typer.Option(None, help="zero-order-hold rate of the noise [Hz] (default: 50)"),
-):
-    """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV."""
+@takes(run=EvaluateArgs, target=EvaluateProblemArgs,
+       ev=given(EVAL, "rtol", "noises", "baselines", "seed", "noise_rate", "noise_substeps", "blowup", "n_plot"))
+def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
+    """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV.
+
+    \b
+    Example:
+      oclearn evaluate --policy pre.pt --policy ft.pt --label SL --label SL+FT --data val.h5 --noise 0,0.05
+    """
     from learner.evaluation.closed_loop import EvalConfig, evaluate_policies
     from learner.evaluation.report import markdown_table
 
-    given = {"rtol": rtol, "atol": rtol, "noise_rate": noise_rate, "seed": seed,
-             "noises": None if noise is None else tuple(parse_floats(noise, "--noise")),
-             "baselines": None if baselines is None else tuple(b for b in baselines.split(",") if b.strip())}
-    cfg = EvalConfig(**{k: v for k, v in given.items() if v is not None}).validate()
-    prob = make_problem(problem, domain, T) if problem else None
+    cfg = EvalConfig(**ev, **({"atol": ev["rtol"]} if "rtol" in ev else {})).validate()
+    prob = make_problem(target) if target.problem else None
     talk = verbosity() > 0
-    ev = evaluate_policies(policy, data, out, cfg, labels=label, initial_states=initial_states,
-                           reference_costs=reference_costs, problem=prob, echo=typer.echo if talk else None,
-                           command=_command_line("oclearn", "evaluate"))
+    res = evaluate_policies(run.policy, run.data, run.out, cfg, labels=run.label, initial_states=run.initial_states,
+                            reference_costs=run.reference_costs, problem=prob, echo=typer.echo if talk else None,
+                            command=_command_line("oclearn", "evaluate"))
     if talk:
-        typer.echo(markdown_table(ev["results"]))
-        typer.echo(f"report written to {out}/")
+        typer.echo(markdown_table(res["results"]))
+        typer.echo(f"report written to {run.out}/")
 
 
-# --------------------------------------------------------------------------- oclearn adaptive
+# --------------------------------------------------------------------------- oclearn adaptive / fit
 @learn_app.command()
 @cli_errors
-def adaptive(
-    problem: str = typer.Option("quad", "--problem", "-p", help="problem name or module:Class"),
-    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time [s]"),
-    n: Optional[int] = typer.Option(None, "--n", help="initial states (as many as a uniform dataset's)"),
-    grid: Optional[str] = typer.Option(None, "--grid", help="time grid 0 < t_1 < ... < T [the paper's 0,10,14,16]"),
-    jobs: Optional[int] = typer.Option(None, "--jobs", help="factory worker processes"),
-    out: str = typer.Option(..., "--out", help="directory of the run (resumable)"),
-    seed: Optional[int] = typer.Option(None, "--seed"),
-    points: Optional[int] = typer.Option(None, "--points", help="samples per trajectory"),
-    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [the problem's]"),
-    later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
-    reach_box: Optional[float] = typer.Option(None, "--reach-box", help="drop reached states outside the x0 box "
-                                              "widened by this many half-widths per side [10]"),
-    lr: Optional[float] = typer.Option(None, help="SL learning rate"),
-    batch: Optional[int] = typer.Option(None, help="SL batch"),
-    width: Optional[int] = typer.Option(None, help="hidden units per layer"),
-    depth: Optional[int] = typer.Option(None, help="hidden layers"),
-    activation: Optional[str] = typer.Option(None, help="tanh|relu|elu|silu|gelu|softplus"),
-    head: Optional[str] = _HEAD,
-    polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs",
-                                                help="after the rounds, SL epochs on all the data at a decaying lr "
-                                                     "(none by default; 0: none)"),
-    polish_lr: Optional[float] = typer.Option(None, "--polish-lr", help="first lr of the polish (halved 3 times)"),
-    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters",
-                                                 help="fine-tune the final policy (none by default; 0: none)"),
-    finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
-    finetune_lr: Optional[float] = typer.Option(None, "--finetune-lr"),
-    finetune_lr_final: Optional[float] = typer.Option(None, "--finetune-lr-final", help="cosine decay down to this"),
-    finetune_loss: Optional[str] = typer.Option(None, "--finetune-loss", help="mean | log"),
-    finetune_margin: Optional[float] = typer.Option(None, "--finetune-margin", help="widen the sampling box"),
-    N: Optional[int] = typer.Option(None, "--N", help="collocation intervals"),
-    policy_guesses: bool = typer.Option(False, "--policy-guesses/--no-policy-guesses",
-                                        help="rounds k > 0: solve from the current policy's closed loops, with "
-                                             "the guard of ocfactory generate --guess-policy [off: cold]"),
-    quiet: bool = typer.Option(False, "--quiet"),
-):
-    """IVP-enhanced adaptive sampling: solve, train, simulate to t_k, solve from there, retrain."""
-    from factory.solver.collocation import SolverOptions
+@takes(target=AdaptiveProblemArgs, run=AdaptiveArgs, ada=given("learner.workflows.adaptive:AdaptiveConfig"),
+       sl=given(SL, "epochs", "lr", "batch"), net=given(NET), polish=Group(Polish, prefix="polish", build=True),
+       ft=given(FT, "batch", "lr", "lr_final", "loss", "margin", prefix="finetune"), solver=given(SolverOptions, "N"))
+def adaptive(target: AdaptiveProblemArgs, run: AdaptiveArgs, ada: dict, sl: dict, net: dict, polish: Polish,
+             ft: dict, solver: dict):
+    """IVP-enhanced adaptive sampling: solve, train, simulate to t_k, solve from there, retrain.
+
+    Defaults: the dataclass's, unless the problem declares its own (Problem.defaults).
+
+    \b
+    Example:
+      oclearn adaptive -p quad --n 1000 --grid 0,10,14,16 --jobs 2 --polish-epochs 400 --out runs/ada
+    """
     from learner.workflows.adaptive import AdaptiveConfig, adaptive as _adaptive
     from learner.training.config import FinetuneConfig, SLConfig
 
-    prob = make_problem(problem, domain, T)
-    sl = SLConfig.for_problem(prob, sampling="adaptive", epochs=epochs, lr=lr,
-                              batch=batch, seed=seed, **_net_over(width, depth, activation, head))
-    if polish_lr is not None and not polish_epochs:
+    prob = make_problem(target)
+    slc = SLConfig.for_problem(prob, sampling="adaptive", seed=ada.get("seed"), **sl, **net)
+    if polish.lr is not None and not polish.epochs:
         raise ValueError("--polish-lr needs --polish-epochs")
-    polish = sl.polish(polish_epochs, **_given(lr=polish_lr)) if polish_epochs else None
-    ft_opts = _given(batch=finetune_batch, lr=finetune_lr, lr_final=finetune_lr_final, loss=finetune_loss,
-                     margin=finetune_margin)
-    if ft_opts and not finetune_iters:
-        raise ValueError(f"--finetune-{next(iter(ft_opts)).replace('_', '-')} needs --finetune-iters")
-    ft = FinetuneConfig.for_problem(prob, iters=finetune_iters, seed=seed, **ft_opts) if finetune_iters else None
-    cfg = AdaptiveConfig(**_given(n=n, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None,
-                                  jobs=jobs, seed=seed, points=points, later_epochs=later_epochs,
-                                  reach_box=reach_box),
-                         sl=sl, polish=polish, finetune=ft, guess_from_policy=policy_guesses)
-    meta = _adaptive(prob, out, cfg, options=SolverOptions(N=N), quiet=quiet, log=typer.echo)
+    pol = slc.polish(polish.epochs, **({"lr": polish.lr} if polish.lr is not None else {})) if polish.epochs else None
+    if ft and not run.finetune_iters:
+        raise ValueError(f"--finetune-{next(iter(ft)).replace('_', '-')} needs --finetune-iters")
+    ftc = FinetuneConfig.for_problem(prob, iters=run.finetune_iters, seed=ada.get("seed"), **ft) \
+        if run.finetune_iters else None
+    cfg = AdaptiveConfig(**ada, sl=slc, polish=pol, finetune=ftc)
+    meta = _adaptive(prob, run.out, cfg, options=SolverOptions(**solver), quiet=run.quiet, log=typer.echo)
     from factory.run.generate import shutdown_workers  # the workers' CPU then counts in this process's rusage
 
     shutdown_workers()
     typer.echo(f"final policy: {meta['final']}")
 
 
-# --------------------------------------------------------------------------- oclearn fit
 @learn_app.command()
 @cli_errors
-def fit(
-    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
-    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
-    out: str = typer.Option(..., "--out", help="directory of the run (resumable)"),
-    n: Optional[int] = typer.Option(None, "--n", help="initial states of the rounds [the recipe's: 1000 / 500]"),
-    jobs: Optional[int] = typer.Option(None, "--jobs", help="factory worker processes"),
-    seed: Optional[int] = typer.Option(None, "--seed"),
-    grid: Optional[str] = typer.Option(None, "--grid", help="rounds' time grid [uniform: 0,T; adaptive: "
-                                       "0,5T/8,7T/8,T]"),
-    epochs: Optional[int] = typer.Option(None, help="SL epochs of round 0 [uniform: 300; adaptive: the problem's]"),
-    later_epochs: Optional[int] = typer.Option(None, "--later-epochs", help="SL epochs of later rounds"),
-    polish_epochs: Optional[int] = typer.Option(None, "--polish-epochs", help="SL epochs on all the data (0: none) "
-                                                "[the recipe's: 0 / 200]"),
-    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations (0: none) "
-                                                 "[the recipe's: 80 / 120]"),
-    finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch"),
-    finetune_lr: Optional[float] = typer.Option(None, "--finetune-lr", help="fine-tuning lr, cosine down to 1e-5 [3e-4]"),
-    n_test: Optional[int] = typer.Option(None, "--n-test", help="fresh test states, solved with restarts"),
-    test_seed: Optional[int] = typer.Option(None, "--test-seed"),
-    test_restarts: Optional[int] = typer.Option(None, "--test-restarts", help="restarts of each test reference solve"),
-    n_sweep: Optional[int] = typer.Option(None, "--n-sweep", help="fresh states of the reference-free sweep (0: none)"),
-    head: Optional[str] = _HEAD,
-    gain_weight: Optional[float] = typer.Option(None, "--gain-weight", help="SL gain-loss weight; the data then "
-                                                "store feedback gains [1 without control bounds, 0 with]"),
-    restarts: Optional[int] = typer.Option(None, "--restarts", help="extra solves of round 0's problems from "
-                                           "perturbed guesses, the lowest cost kept [the recipe's: 1 / 0]"),
-    anchors: Optional[bool] = typer.Option(None, "--anchors/--no-anchors", help="fine-tune with a regret term on "
-                                           "the worst of round 0's initial states (their optima known) [the recipe's]"),
-    recipe: Optional[str] = typer.Option(None, "--recipe", help="uniform (one round with gains, restarts, anchored "
-                                         "fine-tuning) | adaptive (IVP rounds, polish) [uniform without control "
-                                         "bounds, adaptive with]"),
-    policy_guesses: bool = typer.Option(False, "--policy-guesses/--no-policy-guesses",
-                                        help="rounds k > 0: solve from the current policy's closed loops, with "
-                                             "the guard of ocfactory generate --guess-policy [off: cold]"),
-    mine: Optional[int] = typer.Option(None, "--mine", help="regret mining after fine-tuning: fresh states solved "
-                                       "from the policy's loops, the highest-regret ones as anchors of more "
-                                       "fine-tuning (0: none) [0]"),
-    mine_top: Optional[int] = typer.Option(None, "--mine-top", help="mined states kept as anchors [256]"),
-    mine_iters: Optional[int] = typer.Option(None, "--mine-iters", help="fine-tuning iterations of the mining "
-                                             "stage; its last iterate is the final policy [100]"),
-    mine_seed: Optional[int] = typer.Option(None, "--mine-seed", help="sampling seed of the mined states [777]"),
-):
+@takes(target=ProblemArgs, run=RunFolder, cfg=given("learner.workflows.fit:FitConfig"))
+def fit(target: ProblemArgs, run: RunFolder, cfg: dict):
     """The whole recipe: adaptive rounds, polish, fine-tuning, a fresh test set solved with
-    restarts, evaluation with baselines; prints the cost-ratio table and the compute used."""
+    restarts, evaluation with baselines; prints the cost-ratio table and the compute used.
+
+    \b
+    Example:
+      oclearn fit -p lq --out runs/fit_lq
+    """
     from learner.workflows.fit import FitConfig, fit as _fit
 
-    cfg = FitConfig(**_given(n=n, jobs=jobs, seed=seed, epochs=epochs, later_epochs=later_epochs,
-                             polish_epochs=polish_epochs, finetune_iters=finetune_iters,
-                             finetune_batch=finetune_batch, finetune_lr=finetune_lr, n_test=n_test, test_seed=test_seed,
-                             test_restarts=test_restarts, n_sweep=n_sweep, head=head, gain_weight=gain_weight,
-                             restarts=restarts, anchors=anchors, recipe=recipe, policy_guesses=policy_guesses, mine=mine,
-                             mine_top=mine_top, mine_iters=mine_iters, mine_seed=mine_seed, grid=tuple(parse_floats(grid, "--grid")) if grid is not None else None)).validate()
-    prob = make_problem(problem, domain, T)
-    cfg.adaptive_config(prob)  # every stage's settings checked before any work
-    _fit(prob, out, cfg, log=typer.echo)
+    fc = FitConfig(**cfg).validate()
+    prob = make_problem(target)
+    fc.adaptive_config(prob)  # every stage's settings checked before any work
+    _fit(prob, run.out, fc, log=typer.echo)
 
 
-# --------------------------------------------------------------------------- oclearn ppo
+# --------------------------------------------------------------------------- oclearn ppo / demo
 @learn_app.command()
 @cli_errors
-def ppo(
-    problem: str = typer.Option(..., "--problem", "-p", help="sat|satellite|quad|quadrotor|lq|module:Class"),
-    domain: Optional[str] = typer.Option(None, help="problem domain (quadrotor: large|small)"),
-    T: Optional[float] = typer.Option(None, "--T", help="final time [s] (default: the problem's)"),
-    out: str = typer.Option("ppo.zip", "--out", help="the SB3 model (.zip); also OUT.last.zip (resumable)"),
-    timesteps: Optional[int] = typer.Option(None, "--timesteps", help="environment steps in all"),
-    envs: Optional[int] = typer.Option(None, "--envs", help="environments stepped at once (batched torch)"),
-    dt: Optional[float] = typer.Option(None, "--dt", help="control hold [s]"),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="networks, action noise and initial states"),
-    eval_every: Optional[int] = typer.Option(None, "--eval-every", help="steps between validations of the "
-                                             "deterministic policy; OUT is the best one (0: none, OUT is the last)"),
-    resume: bool = typer.Option(False, "--resume", help="continue from OUT.last.zip"),
-):
+@takes(target=ProblemArgs, run=PPOArgs, ppo=given("learner.rl.ppo:PPOConfig", extra="rl"),
+       env=given("learner.rl.env:EnvConfig", "dt", "substeps", "lqr_margin", "blowup", "divergence_penalty",
+                 extra="rl"))
+def ppo(target: ProblemArgs, run: PPOArgs, ppo: dict, env: dict):
     """Reinforcement learning baseline: stable-baselines3 PPO on the problem's batched environment
-    (the paper's appendix settings; needs the rl extra). Evaluate with `oclearn evaluate --policy OUT`."""
+    (the paper's appendix settings; needs the rl extra). Evaluate with `oclearn evaluate --policy OUT`.
+
+    \b
+    Example:
+      oclearn ppo -p sat --timesteps 1000000 --envs 64 --out ppo.zip
+    """
     from dataclasses import replace
 
-    try:
-        from learner.rl.ppo import PPOConfig, train_ppo
-    except ImportError:
-        raise ValueError("PPO needs the rl extra: pip install -e .[rl]") from None
-    cfg = PPOConfig()
-    over = {k: v for k, v in dict(total_timesteps=timesteps, n_envs=envs, learning_rate=lr, seed=seed,
-                                  eval_every=eval_every).items()
-            if v is not None}
-    cfg = replace(cfg, **over, env=replace(cfg.env, dt=dt) if dt is not None else cfg.env).validate()
-    prob = make_problem(problem, domain, T)
-    path = train_ppo(prob, cfg, out, resume=resume)
+    from learner.rl.ppo import PPOConfig, train_ppo
+
+    cfg = PPOConfig(**ppo)
+    cfg = replace(cfg, env=replace(cfg.env, **env)).validate()
+    prob = make_problem(target)
+    path = train_ppo(prob, cfg, run.out, resume=run.resume)
     typer.echo(f"PPO model written to {path}")
 
 
-# --------------------------------------------------------------------------- oclearn demo
 @learn_app.command("demo")
 @cli_errors
-def learn_demo(
-    out: Optional[str] = typer.Option(None, "--out", help="directory for data, policies and the report [demo]"),
-    n_train: Optional[int] = typer.Option(None, "--n-train", help="training trajectories"),
-    n_val: Optional[int] = typer.Option(None, "--n-val", help="held-out validation states"),
-    jobs: Optional[int] = typer.Option(None, "--jobs", help="solver processes"),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="supervised epochs"),
-    finetune_iters: Optional[int] = typer.Option(None, "--finetune-iters", help="fine-tuning iterations"),
-    finetune_batch: Optional[int] = typer.Option(None, "--finetune-batch", help="initial states per iteration"),
-    seed: Optional[int] = typer.Option(None, "--seed"),
-):
-    """The main job: satellite data -> pretrain -> fine-tune -> evaluate (under a minute on 2 cores)."""
+@takes(demo=given("learner.workflows.pipeline:DemoConfig"))
+def learn_demo(demo: dict):
+    """The main job: satellite data -> pretrain -> fine-tune -> evaluate (about a minute on 2 cores).
+
+    \b
+    Example:
+      oclearn demo --out demo
+    """
     from learner.workflows.pipeline import DemoConfig, run_pipeline_demo
 
-    run_pipeline_demo(DemoConfig(**_given(out=out, n_train=n_train, n_val=n_val, jobs=jobs, epochs=epochs,
-                                          finetune_iters=finetune_iters, finetune_batch=finetune_batch,
-                                          seed=seed)), echo=typer.echo)
+    run_pipeline_demo(DemoConfig(**demo), echo=typer.echo)
 
 
 if __name__ == "__main__":  # pragma: no cover

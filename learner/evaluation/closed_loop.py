@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass
+from factory.common.settings import check, setting
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -51,37 +52,26 @@ _MAX_NOISE_RATE = 1e4  # [Hz]; beyond it the fixed-step RK4 loop would run for h
 
 @dataclass
 class EvalConfig:
-    """Settings of an evaluation: integrator, noise levels, baselines.
+    """Settings of an evaluation: integrator, noise levels, baselines (the training integrators
+    use 1e-5; ``oclearn evaluate`` and ``oclearn demo`` both use these defaults)."""
 
-    rtol, atol: DOP853 tolerances of the noise-free closed loops (the training integrators use
-        1e-5); ``oclearn evaluate`` and ``oclearn demo`` both use these defaults.
-    noises: measurement-noise levels sigma (state units) to evaluate at, each >= 0.
-    baselines: controllers to compare with besides the policies, from ``BASELINES``.
-    noise_rate: zero-order-hold rate [Hz] of the measurement noise.
-    noise_substeps: fixed RK4 steps per hold interval when there is noise.
-    blowup: a state component beyond this magnitude counts as blown up.
-    seed: seed of the noise.
-    n_plot: initial states whose closed-loop trajectories are plotted.
-    """
-
-    rtol: float = 1e-10
-    atol: float = 1e-10
-    noises: tuple[float, ...] = (0.0,)
-    baselines: tuple[str, ...] = BASELINES
-    noise_rate: float = 50.0
-    noise_substeps: int = 4
-    blowup: float = 1e6
-    seed: int = 0
-    n_plot: int = 3
+    rtol: float = setting(1e-10, bounds="[1e-14, 1)",
+                          help="relative tolerance of the DOP853 closed loops (oclearn evaluate: atol = rtol)")
+    atol: float = setting(1e-10, bounds="(0, 1)", help="absolute tolerance of the DOP853 closed loops")
+    noises: tuple[float, ...] = setting((0.0,), cli="--noise",
+                                        help="measurement-noise levels sigma to evaluate at, each >= 0 (state units)")
+    baselines: tuple[str, ...] = setting(BASELINES, help=f"controllers compared besides the policies, from "
+                                                         f"{', '.join(BASELINES)} ('' for none)")
+    noise_rate: float = setting(50.0, bounds=f"(0, {_MAX_NOISE_RATE:g}]", unit="Hz",
+                                help="zero-order-hold rate of the measurement noise")
+    noise_substeps: int = setting(4, bounds="[1, inf)", help="fixed RK4 steps per hold interval when there is noise")
+    blowup: float = setting(1e6, bounds="(0, inf)", help="a state component beyond this magnitude counts as blown up")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the noise")
+    n_plot: int = setting(3, bounds="[0, inf)", help="initial states whose closed-loop trajectories are plotted")
 
     def validate(self) -> "EvalConfig":
         """Raise ValueError for a setting that cannot work; returns self (noises, baselines as tuples)."""
-        for name in ("rtol", "atol"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v < 1):
-                raise ValueError(f"{name} must be a number in (0, 1), got {v}")
-        if self.rtol < 1e-14:
-            raise ValueError(f"rtol must be >= 1e-14 (the integrator cannot do better in float64), got {self.rtol}")
+        check(self)
         self.noises = tuple(float(s) for s in self.noises)
         if not self.noises:
             raise ValueError("give at least one noise level (0 for none)")
@@ -96,16 +86,6 @@ class EvalConfig:
                 raise ValueError(f"unknown baseline {b!r} ({', '.join(BASELINES)})")
         if len(set(self.baselines)) != len(self.baselines):
             raise ValueError(f"baselines repeat: {list(self.baselines)}")
-        if not (math.isfinite(self.noise_rate) and 0 < self.noise_rate <= _MAX_NOISE_RATE):
-            raise ValueError(f"noise_rate must be in (0, {_MAX_NOISE_RATE:g}] Hz, got {self.noise_rate}")
-        if not (isinstance(self.noise_substeps, int) and self.noise_substeps >= 1):
-            raise ValueError(f"noise_substeps must be an integer >= 1, got {self.noise_substeps}")
-        if not (math.isfinite(self.blowup) and self.blowup > 0):
-            raise ValueError(f"blowup must be finite and > 0, got {self.blowup}")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
-        if not (isinstance(self.n_plot, int) and self.n_plot >= 0):
-            raise ValueError(f"n_plot must be an integer >= 0, got {self.n_plot}")
         return self
 
 

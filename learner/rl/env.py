@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from typing import Any
+from factory.common.settings import check, setting
 
 import gymnasium as gym
 import numpy as np
@@ -64,41 +65,26 @@ from learner.model.lqr import LQRController
 
 @dataclass
 class EnvConfig:
-    """Settings of the environments (see the module docstring for the conventions).
+    """Settings of the environments (see the module docstring for the conventions)."""
 
-    dt: control hold [s]. substeps: RK4 steps per hold interval.
-    u_half_width: action half-width s where the problem has no control bounds (scalar or (m,)
-        [control units]); None: ``lqr_margin`` x the largest LQR control over the domain box.
-    lqr_margin: factor on the LQR-based half-width.
-    normalize_obs: observation scaled to [-1, 1] on the domain box instead of raw (t, x).
-    blowup: a state component beyond this magnitude counts as diverged.
-    divergence_penalty: reward (negated) of the step that diverges.
-    """
-
-    dt: float = 0.1
-    substeps: int = 4
-    u_half_width: float | tuple[float, ...] | None = None
-    lqr_margin: float = 2.0
-    normalize_obs: bool = False
-    blowup: float = 1e6
-    divergence_penalty: float = 1e6
+    dt: float = setting(0.1, bounds="(0, inf)", unit="s", help="control hold")
+    substeps: int = setting(4, bounds="[1, inf)", help="RK4 steps per hold interval")
+    u_half_width: float | tuple[float, ...] | None = setting(
+        None, none="lqr_margin x the largest LQR control over the domain box",
+        help="action half-width where the problem has no control bounds: a number or one per control "
+             "(control units)")
+    lqr_margin: float = setting(2.0, bounds="(0, inf)", help="factor on the LQR-based half-width")
+    normalize_obs: bool = setting(False, help="observation scaled to [-1, 1] on the domain box instead of raw (t, x)")
+    blowup: float = setting(1e6, bounds="(0, inf)", help="a state component beyond this magnitude counts as diverged")
+    divergence_penalty: float = setting(1e6, bounds="[0, inf)", help="reward (negated) of the step that diverges")
 
     def validate(self) -> "EnvConfig":
         """Raise ValueError on a bad setting; return self."""
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be a positive number of seconds, got {self.dt}")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps}")
+        check(self)
         if self.u_half_width is not None:
             s = np.asarray(self.u_half_width, dtype=float)
             if not (np.all(np.isfinite(s)) and np.all(s > 0)):
                 raise ValueError(f"u_half_width must be positive and finite, got {self.u_half_width}")
-        if not (math.isfinite(self.lqr_margin) and self.lqr_margin > 0):
-            raise ValueError(f"lqr_margin must be > 0, got {self.lqr_margin}")
-        if not (math.isfinite(self.blowup) and self.blowup > 0):
-            raise ValueError(f"blowup must be > 0, got {self.blowup}")
-        if not (math.isfinite(self.divergence_penalty) and self.divergence_penalty >= 0):
-            raise ValueError(f"divergence_penalty must be >= 0, got {self.divergence_penalty}")
         return self
 
     def to_dict(self) -> dict:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -39,7 +39,8 @@ from factory.problems import Problem
 from factory.common.progress import Progress
 
 from learner.rl.env import BatchedControlEnv, EnvConfig, control_spec
-from learner.model.policy import ACTIVATIONS, check_net, versions
+from learner.model.policy import ACTIVATIONS, versions
+from factory.common.settings import check, setting
 from learner.evaluation.closed_loop import EvalConfig, simulate
 
 MODEL_FORMAT = "ocfactory-ppo"
@@ -57,83 +58,54 @@ class PPOConfig:
     the half-width of the control box), orthogonal initialisation. ``n_steps=32`` per environment
     with ``n_envs=64`` makes SB3's default rollout of 2048 transitions per update.
 
-    total_timesteps: environment steps in all (summed over the environments; one step = one hold
-        interval ``env.dt``).
-    n_envs: B, environments stepped at once by :class:`~learner.rl.env.BatchedControlEnv`.
-    width, depth, activation: the actor's and the critic's hidden layers.
-    env: the environment (observation scaled to [-1, 1] by default, the rest as ``EnvConfig()``).
-    env_dtype: "float64" or "float32", the environments' integration precision.
-    seed: seeds SB3 (networks, action noise) and the environments' initial states.
-    threads: torch CPU threads during training (None: torch's default).
-    checkpoint_every: environment steps between saves of ``OUT.last.zip`` (for ``resume``).
-    eval_every: environment steps between validations of the deterministic policy (0: none, and
-        OUT is the last model). A validation runs the closed loops of ``eval_states`` initial
-        states drawn from the problem's box (``eval_seed``) through
-        :func:`learner.evaluation.closed_loop.simulate` (DOP853 at ``eval_rtol``) and scores them by the mean
-        of log J (a blown-up loop scores inf); OUT is the best-scoring model, kept meanwhile as
-        ``OUT.best.zip``. PPO's training cost (stochastic actions) is a poor guide: on the
-        satellite it rose from 8 to 4.7e6 within 5 M steps of a 16 M-step run.
-    eval_states, eval_seed, eval_rtol: the validation's initial states, their seed, its tolerance.
+    A validation (every ``eval_every`` environment steps) runs the closed loops of
+    ``eval_states`` initial states drawn from the problem's box (``eval_seed``) through
+    :func:`learner.evaluation.closed_loop.simulate` (DOP853 at ``eval_rtol``) and scores them by
+    the mean of log J (a blown-up loop scores inf); OUT is the best-scoring model, kept meanwhile
+    as ``OUT.best.zip``.  PPO's training cost (stochastic actions) is a poor guide: it can rise
+    by orders of magnitude late in a run while the deterministic policy improves.
     """
 
-    total_timesteps: int = 1_000_000
-    n_envs: int = 64
-    n_steps: int = 32
-    batch_size: int = 64
-    n_epochs: int = 1
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.98
-    clip_range: float = 0.2
-    normalize_advantage: bool = True
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    target_kl: float | None = None
-    log_std_init: float = 0.0
-    width: int = 64
-    depth: int = 3
-    activation: str = "tanh"
-    env: EnvConfig = field(default_factory=lambda: EnvConfig(normalize_obs=True))
-    env_dtype: str = "float64"
-    seed: int = 0
-    threads: int | None = 1
-    checkpoint_every: int = 200_000
-    eval_every: int = 500_000
-    eval_states: int = 64
-    eval_seed: int = 1
-    eval_rtol: float = 1e-6
+    total_timesteps: int = setting(1_000_000, bounds="[1, inf)", cli="--timesteps",
+                                   help="environment steps in all (summed over the environments; one step is one "
+                                        "hold interval env.dt)")
+    n_envs: int = setting(64, bounds="[1, inf)", cli="--envs", help="environments stepped at once (batched torch)")
+    n_steps: int = setting(32, bounds="[1, inf)", help="steps per environment and update")
+    batch_size: int = setting(64, bounds="[1, inf)", help="minibatch size")
+    n_epochs: int = setting(1, bounds="[1, inf)", help="passes over each rollout")
+    learning_rate: float = setting(3e-4, bounds="(0, inf)", cli="--lr", help="Adam learning rate")
+    gamma: float = setting(0.99, bounds="(0, 1]", help="discount factor")
+    gae_lambda: float = setting(0.98, bounds="(0, 1]", help="GAE lambda")
+    clip_range: float = setting(0.2, bounds="(0, inf)", help="PPO clip range")
+    normalize_advantage: bool = setting(True, help="normalise the advantages of each minibatch")
+    ent_coef: float = setting(0.0, bounds="[0, inf)", help="entropy coefficient")
+    vf_coef: float = setting(0.5, bounds="[0, inf)", help="value-function coefficient")
+    max_grad_norm: float = setting(0.5, bounds="(0, inf]", help="largest gradient norm")
+    target_kl: float | None = setting(None, bounds="(0, inf)", none="no limit",
+                                      help="stop an update's epochs beyond this KL divergence")
+    log_std_init: float = setting(0.0, help="initial log standard deviation of the actions")
+    width: int = setting(64, bounds="[1, inf)", help="hidden units per layer of the actor and the critic")
+    depth: int = setting(3, bounds="[1, inf)", help="hidden layers of the actor and the critic")
+    activation: str = setting("tanh", choices=tuple(ACTIVATIONS), help="activation of the hidden layers")
+    env: EnvConfig = setting(factory=lambda: EnvConfig(normalize_obs=True),
+                             help="the environment (observation scaled to [-1, 1], the rest as EnvConfig())")
+    env_dtype: str = setting("float64", choices=("float64", "float32"), help="the environments' integration precision")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the networks, the action noise and the initial states")
+    threads: int | None = setting(1, bounds="[1, inf)", none="torch's default", help="torch CPU threads")
+    checkpoint_every: int = setting(200_000, bounds="[1, inf)", help="environment steps between saves of OUT.last.zip")
+    eval_every: int = setting(500_000, bounds="[0, inf)", cli="--val-every", old=("--eval-every",),
+                              help="environment steps between validations of the deterministic policy; OUT is the "
+                                   "best one (0: none, OUT is the last)")
+    eval_states: int = setting(64, bounds="[1, inf)", cli="--n-val", help="initial states of a validation")
+    eval_seed: int = setting(1, bounds="[0, inf)", cli="--val-seed", help="seed of the validation's initial states")
+    eval_rtol: float = setting(1e-6, bounds="(0, 1)", cli="--val-rtol", help="tolerance of the validation's closed loops")
 
     def validate(self) -> "PPOConfig":
         """Raise ValueError on a bad setting; return self."""
-        for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
-                     "eval_every", "eval_states", "eval_seed"):
-            v = getattr(self, name)
-            low = 0 if name in ("eval_every", "eval_seed") else 1
-            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low):
-                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
-        if not (isinstance(self.eval_rtol, (int, float)) and 0 < self.eval_rtol < 1):
-            raise ValueError(f"eval_rtol must be in (0, 1), got {self.eval_rtol!r}")
+        check(self)
         rollout = self.n_steps * self.n_envs
         if rollout < 2 or rollout % self.batch_size:
             raise ValueError(f"n_steps * n_envs = {rollout} must be >= 2 and a multiple of batch_size = {self.batch_size}")
-        for name, lo, hi in (("learning_rate", 0.0, np.inf), ("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0),
-                             ("clip_range", 0.0, np.inf), ("max_grad_norm", 0.0, np.inf)):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and lo < v <= hi):
-                raise ValueError(f"{name} must be in ({lo}, {hi}], got {v!r}")
-        for name in ("ent_coef", "vf_coef"):
-            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.target_kl is not None and not self.target_kl > 0:
-            raise ValueError(f"target_kl must be > 0 or None, got {self.target_kl!r}")
-        if not np.isfinite(self.log_std_init):
-            raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
-        check_net(self.width, self.depth, self.activation)
-        if self.env_dtype not in ("float64", "float32"):
-            raise ValueError(f"env_dtype must be 'float64' or 'float32', got {self.env_dtype!r}")
-        if self.threads is not None and not (isinstance(self.threads, int) and self.threads >= 1):
-            raise ValueError(f"threads must be an integer >= 1 or None, got {self.threads!r}")
         self.env.validate()
         return self
 

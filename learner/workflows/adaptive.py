@@ -30,11 +30,12 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from learner.training.config import FinetuneConfig, SLConfig, _int, _num, to_dict
+from learner.training.config import FinetuneConfig, SLConfig, to_dict
+from factory.common.settings import check, setting
 from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate, widened_box
 from factory.problems import get_problem
 from factory.common.files import check_output_dir, atomic_write, write_text
@@ -52,60 +53,50 @@ from learner.workflows.guesses import PolicyGuesses
 class AdaptiveConfig:
     """Settings of the adaptive loop.
 
-    n: initial states (sampled uniformly from the problem's domain with ``seed``).
-    grid: time grid t_0 = 0 < ... < t_K = T (the paper's quadrotor grid: 0, 10, 14, 16).
-    jobs: factory worker processes.  points: samples per trajectory in the data files.
-    sl: supervised training of every round (round k > 0 starts from round k-1's policy).
-    later_epochs: epochs of rounds k > 0 (None: sl.epochs).
-    Feedback gains are stored in the rounds' data when an SL stage uses the gain loss
-    (``sl.gain_weight`` or ``polish.gain_weight`` > 0; :meth:`gains`).
-    polish: supervised training of the last round's policy on all the data after the rounds,
-        typically at a small, decaying learning rate (None: none).  The rounds keep their
-        learning rate high (each one starts from the previous policy on more data); this last
-        pass brings the fit error down (benchmarks/results/adaptive_vs_uniform_large.md
-        compares the policies before and after it).
-    finetune: fine-tuning of the final policy (None: no fine-tuning).
-    anchor_round0: fine-tune with round 0's data (``DIR/data_round0.h5``: its initial states and
-        their optima) as the anchors of :class:`~learner.training.config.DOConfig` (a regret term on the
-        worst of them), unless ``finetune.anchors`` names a file itself.
-    restarts: extra solves of round 0's problems from perturbed guesses, the lowest cost kept
-        (the solver's ``restarts``; None: the ``options`` passed to :func:`adaptive`, 0 by
-        default).  Later rounds solve without them.  A solve that lands in a local minimum
-        teaches the policy the wrong control around its state, and supervised learning cannot
-        tell: on the spring chain 17 of 500 round-0 solves were local minima 1-34 % above the
-        best of 4 restarts, and 2 restarts found 14 of them; the tails of round 1 (from the
-        closed loops' states) had none (benchmarks/results/fit_spring_chain.md).
-    reach_box: a reached state is solved from only if every component lies within the initial-
-        state box widened by this many half-widths on each side (a zero-width component, such as
-        the quadrotor's angular rates, counts as width 1) (10: 11 times the box, wide
-        enough for velocities that swing well beyond their initial range, as on the spring
-        chain); the others (closed loops of an early policy that ran away) are dropped and
-        counted.  The same
-        bound freezes a runaway loop during the simulation, so one diverging state cannot
-        shrink the shared step of the whole batch.
-    guess_from_policy: rounds k > 0 solve each reached state from the current policy's closed
-        loop from it (:class:`learner.workflows.guesses.PolicyGuesses`: the loop at the collocation nodes,
-        with a cost guard that adds a cold solve where the loop's cost and the solution's differ
-        by more than 2 %; ``factory.solver.collocation.solve_guessed``) instead of cold.  Off by default: on
-        the cart-pole's rounds the tails' cold solves took 5 IPOPT iterations, the solves from
-        the round-0 policy's loops as many, and the guard fired on every state (a tail's cost is
-        small, so an early policy's loop is far above it relatively): twice the CPU.  Round 0
-        has no policy and solves cold either way.
+    Round k > 0 starts from round k-1's policy.  Feedback gains are stored in the rounds' data
+    when an SL stage uses the gain loss (``sl.gain_weight`` or ``polish.gain_weight`` > 0;
+    :meth:`gains`).  The rounds keep their learning rate high (each one starts from the previous
+    policy on more data); ``polish``, a last pass at a small, decaying learning rate, brings the
+    fit error down (benchmarks/results/adaptive_vs_uniform_large.md compares the policies before
+    and after it).  ``anchor_round0`` fine-tunes with round 0's data (``DIR/data_round0.h5``: its
+    initial states and their optima) as the anchors of :class:`~learner.training.config.DOConfig`,
+    unless ``finetune.anchors`` names a file itself.  ``restarts`` applies to round 0 only: a
+    solve that lands in a local minimum teaches the policy the wrong control around its state,
+    and supervised learning cannot tell; the tails of later rounds (from the closed loops'
+    states) have few (benchmarks/results/fit_spring_chain.md).  ``reach_box``: a reached state
+    is solved from only if every component lies within the initial-state box widened by this
+    many half-widths on each side (a zero-width component, such as the quadrotor's angular
+    rates, counts as width 1); the others (closed loops of an early policy that ran away) are
+    dropped and counted.  The same bound freezes a runaway loop during the simulation, so one
+    diverging state cannot shrink the shared step of the whole batch.  ``guess_from_policy``:
+    rounds k > 0 solve each reached state from the current policy's closed loop from it
+    (:class:`learner.workflows.guesses.PolicyGuesses`, with the cost guard of
+    ``factory.solver.collocation.solve_guessed``) instead of cold; off by default, since an early
+    policy's loop lies far above a tail's small cost, so that the guard fires and the state is
+    solved twice.  Round 0 has no policy and solves cold either way.
     """
 
-    n: int = 1000
-    grid: tuple = (0.0, 10.0, 14.0, 16.0)
-    jobs: int = 2
-    seed: int = 0
-    points: int = 81
-    sl: SLConfig = field(default_factory=SLConfig)
-    later_epochs: int | None = None
-    polish: SLConfig | None = None
-    finetune: FinetuneConfig | None = None
-    reach_box: float = 10.0
-    restarts: int | None = None
-    anchor_round0: bool = False
-    guess_from_policy: bool = False
+    n: int = setting(1000, bounds="[1, inf)", help="initial states (sampled uniformly from the domain)")
+    grid: tuple[float, ...] = setting((0.0, 10.0, 14.0, 16.0),
+                                      help="time grid 0 = t_0 < ... < t_K = T")
+    jobs: int = setting(2, bounds="[1, inf)", short="-j", help="factory worker processes")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the sampling and of the training")
+    points: int = setting(81, bounds="[2, inf)", help="samples per trajectory in the data files")
+    sl: SLConfig = setting(factory=SLConfig, help="supervised training of every round")
+    later_epochs: int | None = setting(None, bounds="[1, inf)", none="sl.epochs", help="SL epochs of rounds k > 0")
+    polish: SLConfig | None = setting(None, none="no polish",
+                                      help="supervised training of the last round's policy on all the data")
+    finetune: FinetuneConfig | None = setting(None, none="no fine-tuning", help="fine-tuning of the final policy")
+    reach_box: float = setting(10.0, bounds="[0, inf)",
+                               help="drop reached states outside the x0 box widened by this many half-widths "
+                                    "per side")
+    restarts: int | None = setting(None, bounds="[0, inf)", none="the solver options' (0)",
+                                   help="extra solves of round 0's problems from perturbed guesses, the lowest "
+                                        "cost kept")
+    anchor_round0: bool = setting(False, help="fine-tune with round 0's initial states and optima as anchors")
+    guess_from_policy: bool = setting(False, cli="--policy-guesses",
+                                      help="rounds k > 0: solve from the current policy's closed loops, with the "
+                                           "guard of ocfactory generate --guess-policy (off: cold)")
 
     def gains(self) -> bool:
         """Whether the rounds' data store feedback gains (``ocfactory generate --gains``): when
@@ -122,17 +113,7 @@ class AdaptiveConfig:
         if (len(g) < 2 or not all(math.isfinite(v) for v in g) or g[0] != 0.0 or abs(g[-1] - T) > 1e-9
                 or any(b <= a for a, b in zip(g, g[1:]))):
             raise ValueError(f"grid must increase from 0 to T={T:g}, got {', '.join(f'{v:g}' for v in g)}")
-        _int("n", self.n, 1)
-        _int("jobs", self.jobs, 1)
-        _int("points", self.points, 2)
-        _int("seed", self.seed, 0)
-        _num("reach_box", self.reach_box, lo=0.0, lo_open=False)
-        if self.restarts is not None:
-            _int("restarts", self.restarts, 0)
-        if self.later_epochs is not None:
-            _int("later_epochs", self.later_epochs, 1)
-        if not isinstance(self.guess_from_policy, bool):
-            raise ValueError(f"guess_from_policy must be true or false, got {self.guess_from_policy!r}")
+        check(self)
         self.sl.validate("sl.")
         if self.polish is not None:
             self.polish.validate("polish.")

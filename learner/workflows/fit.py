@@ -37,7 +37,7 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Callable
 
-from learner.training.config import _int, _num
+from factory.common.settings import check, setting
 from factory.common.files import check_output_dir, write_text
 from factory.run.generate import generate, shutdown_workers
 from factory.solver.options import SolverOptions
@@ -90,67 +90,67 @@ class FitConfig:
 
     recipe: "uniform" or "adaptive" (None: "uniform" when the SL stages use the gain loss, i.e. by
     default for a problem without control bounds, else "adaptive"; :data:`RECIPES` holds what
-    each sets).  n: initial states of the rounds.  grid: the rounds' time grid (None: (0, T) for
-    "uniform", (0, 5T/8, 7T/8, T) for "adaptive").  epochs / later_epochs: SL epochs of round 0 / of
-    later rounds (None: the recipe's, or the problem's SL default / 30 % of it).  polish_epochs:
-    SL epochs on all the data after the rounds (lr 1e-3 halved every quarter).  finetune_iters,
-    finetune_batch, finetune_lr,
-    finetune_lr_final: fine-tuning (log-J loss, cosine decay from lr to lr_final).  n_test,
-    test_seed, test_restarts: the test set and the restarts of its reference solves.  ref_rtol,
-    max_doublings: the convergence in N asked of the test references.  n_sweep, sweep_seed,
-    sweep_rtol, sweep_factor: the reference-free divergence sweep (0 states: none).  jobs:
-    factory worker processes.  seed: sampling and training seed.  head: the policy head
-    ("plain" or "lqr-residual"; None: "lqr-residual" for a problem without control bounds,
-    "plain" with them, see :func:`unbounded`).  gain_weight: the SL gain (Sobolev) loss weight of
-    every SL stage; the rounds' data then store feedback gains (None: 1 without control bounds,
-    0 with them).  restarts: extra solves of round 0's problems from perturbed guesses, the
-    lowest cost kept (:class:`~learner.workflows.adaptive.AdaptiveConfig`): they remove most local minima
-    from the data (spring chain: 14 of the 17 in 500 round-0 solves at 2 restarts, each solve
-    2.75x dearer; benchmarks/results/local_minima.md).  anchors: fine-tune with round 0's
-    initial states and optima as anchors (a regret term on the worst of them,
-    :class:`~learner.training.config.DOConfig`); with restarts, so that the anchors' optima are the best
-    found, this is what brings the worst test states down (benchmarks/results/fit_spring_chain.md).
-    policy_guesses: rounds k > 0 solve from the current policy's closed loops
-        (:attr:`~learner.workflows.adaptive.AdaptiveConfig.guess_from_policy`; off by default).
-    mine, mine_top, mine_iters, mine_seed: regret mining after fine-tuning (:mod:`learner.workflows.mining`;
-        0 states: none, the default): ``mine`` fresh states (seed ``mine_seed``) solved from the
-        policy's loops, the ``mine_top`` of highest regret J_pi / J as anchors of ``mine_iters``
-        more fine-tuning iterations (lr 1e-4 to ``finetune_lr_final``), whose last iterate is the
-        final policy.  On the large quadrotor domain it took the test max from 1.081 to 1.051 at a
-        mean 1.0038 -> 1.006 (seed 0; seeds 1, 2: 1.099 -> 1.063, 1.187 -> 1.157;
-        benchmarks/results/fit_quad_large.md).
+    each sets).  Fine-tuning uses the log-J loss, with a cosine decay from ``finetune_lr`` to
+    ``finetune_lr_final``.  head and gain_weight default by the problem's control bounds
+    (:func:`unbounded`).  ``restarts`` removes most local minima from round 0's data
+    (benchmarks/results/local_minima.md); ``anchors`` (with restarts, so that the anchors'
+    optima are the best found) brings the worst test states down
+    (benchmarks/results/fit_spring_chain.md).  ``policy_guesses``:
+    :attr:`~learner.workflows.adaptive.AdaptiveConfig.guess_from_policy`.  Regret mining
+    (:mod:`learner.workflows.mining`, ``mine`` > 0): ``mine`` fresh states (seed ``mine_seed``)
+    solved from the policy's loops, the ``mine_top`` of highest regret J_pi / J as anchors of
+    ``mine_iters`` more fine-tuning iterations (lr 1e-4 to ``finetune_lr_final``), whose last
+    iterate is the final policy (benchmarks/results/fit_quad_large.md).
     """
 
-    n: int | None = None
-    grid: tuple | None = None
-    epochs: int | None = None
-    later_epochs: int | None = None
-    polish_epochs: int | None = None
-    finetune_iters: int | None = None
-    finetune_batch: int = 512
-    finetune_lr: float = 3e-4
-    finetune_lr_final: float = 1e-5
-    n_test: int = 300
-    test_seed: int = 12345
-    test_restarts: int = 4
-    ref_rtol: float = 1e-5
-    max_doublings: int = 2
-    n_sweep: int = 4096
-    sweep_seed: int = 54321
-    sweep_rtol: float = 1e-7
-    sweep_factor: float = 10.0
-    jobs: int = 2
-    seed: int = 0
-    head: str | None = None
-    gain_weight: float | None = None
-    restarts: int | None = None
-    anchors: bool | None = None
-    recipe: str | None = None
-    policy_guesses: bool = False
-    mine: int = 0
-    mine_top: int = 256
-    mine_iters: int = 100
-    mine_seed: int = 777
+    n: int | None = setting(None, bounds="[1, inf)", none="the recipe's", help="initial states of the rounds")
+    grid: tuple[float, ...] | None = setting(None, none="uniform: 0,T; adaptive: 0,5T/8,7T/8,T",
+                                             help="the rounds' time grid")
+    epochs: int | None = setting(None, bounds="[1, inf)", none="the recipe's, or the problem's SL epochs",
+                                 help="SL epochs of round 0")
+    later_epochs: int | None = setting(None, bounds="[1, inf)", none="30 % of epochs", help="SL epochs of later rounds")
+    polish_epochs: int | None = setting(None, bounds="[0, inf)", none="the recipe's",
+                                        help="SL epochs on all the data after the rounds, lr 1e-3 halved every "
+                                             "quarter (0: none)")
+    finetune_iters: int | None = setting(None, bounds="[0, inf)", none="the recipe's",
+                                         help="fine-tuning iterations (0: none)")
+    finetune_batch: int = setting(512, bounds="[1, inf)", help="fine-tuning initial states per iteration")
+    finetune_lr: float = setting(3e-4, bounds="(0, inf)", help="first fine-tuning lr, cosine decay to finetune_lr_final")
+    finetune_lr_final: float = setting(1e-5, bounds="(0, inf)", help="last fine-tuning lr")
+    n_test: int = setting(300, bounds="[1, inf)", help="fresh test states, solved with restarts")
+    test_seed: int = setting(12345, bounds="[0, inf)", help="seed of the test states")
+    test_restarts: int = setting(4, bounds="[0, inf)", help="restarts of each test reference solve")
+    ref_rtol: float = setting(1e-5, bounds="[1e-13, 1)", help="convergence in N asked of the test references")
+    max_doublings: int = setting(2, bounds="[0, inf)", help="doublings of N allowed to the test references")
+    n_sweep: int = setting(4096, bounds="[0, inf)", help="fresh states of the reference-free divergence sweep (0: none)")
+    sweep_seed: int = setting(54321, bounds="[0, inf)", help="seed of the sweep's states")
+    sweep_rtol: float = setting(1e-7, bounds="[1e-13, 1)", help="tolerance of the sweep's closed loops")
+    sweep_factor: float = setting(10.0, bounds="(1, inf)", help="a sweep cost above this x the median counts as diverged")
+    jobs: int = setting(2, bounds="[1, inf)", short="-j", help="factory worker processes")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the sampling and of the training")
+    head: str | None = setting(None, none="lqr-residual without control bounds, plain with them",
+                               help="policy head: plain or lqr-residual")
+    gain_weight: float | None = setting(None, bounds="[0, inf)", none="1 without control bounds, 0 with them",
+                                        help="SL gain-loss weight; the data then store feedback gains")
+    restarts: int | None = setting(None, bounds="[0, inf)", none="the recipe's",
+                                   help="extra solves of round 0's problems from perturbed guesses, the lowest "
+                                        "cost kept")
+    anchors: bool | None = setting(None, none="the recipe's",
+                                   help="fine-tune with a regret term on the worst of round 0's initial states "
+                                        "(their optima known)")
+    recipe: str | None = setting(None, choices=tuple(RECIPES), none="uniform without control bounds, adaptive "
+                                                                    "with them",
+                                 help="uniform (one round with gains, restarts, anchored fine-tuning) or adaptive "
+                                      "(IVP rounds, polish)")
+    policy_guesses: bool = setting(False, help="rounds k > 0: solve from the current policy's closed loops, with the "
+                                               "guard of ocfactory generate --guess-policy (off: cold)")
+    mine: int = setting(0, bounds="[0, inf)",
+                        help="regret mining after fine-tuning: fresh states solved from the policy's loops, the "
+                             "highest-regret ones anchors of more fine-tuning (0: none)")
+    mine_top: int = setting(256, bounds="[1, inf)", help="mined states kept as anchors")
+    mine_iters: int = setting(100, bounds="[1, inf)",
+                              help="fine-tuning iterations of the mining stage; its last iterate is the final policy")
+    mine_seed: int = setting(777, bounds="[0, inf)", help="sampling seed of the mined states")
 
     def recipe_for(self, problem) -> str:
         """``recipe`` if set, else "uniform" when the SL stages use the gain loss, else "adaptive"."""
@@ -187,25 +187,7 @@ class FitConfig:
 
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
-        for name, lo in (("finetune_batch", 1), ("n_test", 1), ("test_seed", 0), ("test_restarts", 0), ("jobs", 1),
-                         ("seed", 0), ("max_doublings", 0), ("n_sweep", 0), ("sweep_seed", 0), ("mine", 0),
-                         ("mine_top", 1), ("mine_iters", 1), ("mine_seed", 0)):
-            _int(name, getattr(self, name), lo)
-        for name, lo in (("n", 1), ("epochs", 1), ("later_epochs", 1), ("polish_epochs", 0), ("finetune_iters", 0),
-                         ("restarts", 0)):
-            if getattr(self, name) is not None:
-                _int(name, getattr(self, name), lo)
-        if self.recipe is not None and self.recipe not in RECIPES:
-            raise ValueError(f"unknown recipe {self.recipe!r} ({', '.join(RECIPES)})")
-        if self.anchors is not None and not isinstance(self.anchors, bool):
-            raise ValueError(f"anchors must be True or False, got {self.anchors!r}")
-        _num("finetune_lr", self.finetune_lr)
-        _num("finetune_lr_final", self.finetune_lr_final)
-        for name in ("ref_rtol", "sweep_rtol"):
-            _num(name, getattr(self, name), lo=1e-13, hi=1.0, lo_open=False, hi_open=True)
-        _num("sweep_factor", self.sweep_factor, lo=1.0)
-        if self.gain_weight is not None:
-            _num("gain_weight", self.gain_weight, lo=0.0, lo_open=False)
+        check(self)
         if self.mine:
             if self.mine_seed in (self.test_seed, self.sweep_seed, self.seed):
                 raise ValueError(f"mine_seed {self.mine_seed} is the test, sweep or training seed: the mined states "

@@ -33,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-from learner.training.config import _int, _num
+from factory.common.settings import check, setting
 from factory.storage.dataset import read_dataset
 from factory.common.files import atomic_write, sha256_of, write_text
 from factory.run.generate import generate
@@ -46,45 +46,33 @@ from learner.training.config import FinetuneConfig
 
 @dataclass
 class MineConfig:
-    """Settings of a mining stage (module docstring).
+    """Settings of a mining stage (module docstring); ``oclearn fit`` refuses its test, sweep and
+    training seeds as the pool's ``seed``.  The fine-tuning uses the log-J loss with a cosine
+    decay from ``lr`` to ``lr_final``; the regret term is :class:`learner.training.config.DOConfig`'s.
+    Messages name the fields as ``oclearn fit`` does (``mine_top``)."""
 
-    pool: fresh states solved from the policy's loops.  top: the highest-regret ones kept as
-    anchors.  seed: the pool's sampling seed (``oclearn fit`` refuses its test, sweep and training seeds).
-    rtol: tolerance of the closed loops that give J_pi.  iters, batch, lr, lr_final: the
-    fine-tuning (log-J loss, cosine decay).  anchor_batch, anchor_tail, anchor_weight: the regret
-    term (:class:`learner.training.config.DOConfig`).  train_seed: the fine-tuning's sampling seed.
-    jobs: factory worker processes.
-    """
-
-    pool: int = 4096
-    top: int = 256
-    seed: int = 777
-    rtol: float = 1e-8
-    iters: int = 100
-    batch: int = 512
-    lr: float = 1e-4
-    lr_final: float = 1e-5
-    anchor_batch: int = 128
-    anchor_tail: float = 0.1
-    anchor_weight: float = 2.0
-    train_seed: int = 1
-    jobs: int = 2
+    pool: int = setting(4096, bounds="[1, inf)", help="fresh states solved from the policy's loops")
+    top: int = setting(256, bounds="[1, inf)", help="the highest-regret states kept as anchors")
+    seed: int = setting(777, bounds="[0, inf)", help="the pool's sampling seed")
+    rtol: float = setting(1e-8, bounds="[1e-13, 1)", help="tolerance of the closed loops that give J_pi")
+    iters: int = setting(100, bounds="[1, inf)", help="fine-tuning iterations")
+    batch: int = setting(512, bounds="[1, inf)", help="fine-tuning initial states per iteration")
+    lr: float = setting(1e-4, bounds="(0, inf)", help="first fine-tuning lr")
+    lr_final: float = setting(1e-5, bounds="(0, inf)", help="last fine-tuning lr")
+    anchor_batch: int = setting(128, bounds="[1, inf)", help="anchor states per iteration")
+    anchor_tail: float = setting(0.1, bounds="(0, 1]", help="worst fraction of the anchors' log regrets averaged")
+    anchor_weight: float = setting(2.0, bounds="[0, inf)", help="weight of the anchors' regret term")
+    train_seed: int = setting(1, bounds="[0, inf)", help="the fine-tuning's sampling seed")
+    jobs: int = setting(2, bounds="[1, inf)", help="factory worker processes")
 
     def validate(self) -> "MineConfig":
         """ValueError (one line naming the option) on a bad setting; returns self."""
-        for name, lo in (("pool", 1), ("top", 1), ("seed", 0), ("iters", 1), ("batch", 1), ("anchor_batch", 1),
-                         ("train_seed", 0), ("jobs", 1)):
-            _int("mine_" + name, getattr(self, name), lo)
+        check(self, "mine_")
         if self.top > self.pool:
             raise ValueError(f"mine_top ({self.top}) must not exceed the pool ({self.pool})")
-        _num("mine_rtol", self.rtol, lo=1e-13, hi=1.0, lo_open=False, hi_open=True)
-        _num("mine_lr", self.lr)
-        _num("mine_lr_final", self.lr_final)
         if self.lr_final > self.lr:
             raise ValueError(f"the mining stage's final lr ({self.lr_final:g}; fit: --finetune-lr-final) must be "
                              f"<= its lr ({self.lr:g})")
-        _num("mine_anchor_tail", self.anchor_tail, lo=0.0, hi=1.0, lo_open=True, hi_open=False)
-        _num("mine_anchor_weight", self.anchor_weight, lo=0.0, lo_open=False)
         return self
 
     def finetune_config(self, problem, anchors: str):

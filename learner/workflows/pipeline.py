@@ -14,7 +14,8 @@ from factory.common.interrupt import handled
 from learner.training.callbacks import TrainingInterrupted
 from factory.run.generate import generate
 from factory.problems import get_problem
-from learner.training.config import FinetuneConfig, SLConfig, _int
+from learner.training.config import FinetuneConfig, SLConfig
+from factory.common.settings import check, setting
 from learner.evaluation.closed_loop import evaluate_policies
 from learner.training.train import finetune, pretrain
 from learner.evaluation.report import markdown_table
@@ -23,27 +24,20 @@ from factory.common.files import check_output_dir
 
 @dataclass
 class DemoConfig:
-    """Sizes of the demo (defaults: under a minute on 2 cores, about 36 s wall).  out: the run's folder;
-    n_train / n_val: training trajectories and validation states; jobs: solver processes;
-    epochs: supervised epochs; finetune_iters / finetune_batch: fine-tuning iterations and x0
-    per iteration; seed: sampling and training seed."""
+    """Sizes of the demo (the defaults run in about a minute on 2 cores)."""
 
-    out: str = "demo"
-    n_train: int = 100
-    n_val: int = 100
-    jobs: int = 2
-    epochs: int = 100
-    finetune_iters: int = 20
-    finetune_batch: int = 256
-    seed: int = 0
+    out: str = setting("demo", short="-o", help="folder of the data, the policies and the report")
+    n_train: int = setting(100, bounds="[1, inf)", help="training trajectories")
+    n_val: int = setting(100, bounds="[1, inf)", help="held-out validation states")
+    jobs: int = setting(2, bounds="[1, inf)", short="-j", help="solver processes")
+    epochs: int = setting(100, bounds="[1, inf)", help="supervised epochs")
+    finetune_iters: int = setting(20, bounds="[1, inf)", help="fine-tuning iterations")
+    finetune_batch: int = setting(256, bounds="[1, inf)", help="fine-tuning initial states per iteration")
+    seed: int = setting(0, bounds="[0, inf)", help="seed of the sampling and of the training")
 
     def validate(self) -> "DemoConfig":
         """ValueError (one line, naming the option) for a size that makes no sense; returns self."""
-
-
-        for name in ("n_train", "n_val", "jobs", "epochs", "finetune_iters", "finetune_batch"):
-            _int(name, getattr(self, name), 1)
-        _int("seed", self.seed, 0)
+        check(self)
         check_output_dir(self.out, "demo folder")
         return self
 
