@@ -9,13 +9,22 @@ refused output path, a full disk) is one line ``error: ...`` on stderr and exit 
 says how to resume and exits 130, anything else is one line ``error: internal error: ...`` and
 exit code 1 (the traceback only with ``-v``); never a traceback otherwise. Usage errors of the
 command line itself (an unknown option, ``--n abc``) are one ``error:`` line and exit code 2 too.
+
+Every option is generated from a settings declaration (:func:`factory.common.settings.setting`)
+by :func:`takes`: its name, type, help, unit and default come from the one field of a library
+dataclass (``SolverOptions``, ``SLConfig``, ...) or of a command's own dataclass here
+(``ProblemArgs``, ``GenerateArgs``, ...).  Every option is None (not given) unless typed: the
+dataclass's default applies, or the problem's own (``Problem.defaults``); the help shows the
+dataclass's.  One concept, one spelling: ``--out/-o``, ``--jobs/-j``, ``--problem/-p``,
+``--seed``, ``--start-time``, ``--n``, ``--val-every`` on every command that has it; old
+spellings (``--t0``, ``--count``, ``--eval-every``) still work, with a warning on stderr.
+docs/cli.md lists every command and option (``python docs/generate.py``).
 """
 from __future__ import annotations
 
 import functools
 import importlib
 import inspect
-import math
 import os
 import sys
 import traceback
@@ -27,7 +36,7 @@ from typing import Any, Callable, List, NoReturn, Optional, Sequence
 import typer
 from typer.core import TyperGroup
 
-from factory import __version__
+import factory
 from factory.common.files import DiskFull, OutputError
 from factory.common.progress import set_verbosity, verbosity
 from factory.common.settings import REQUIRED, Declared, check, declared, default_text, setting
@@ -64,15 +73,19 @@ class _OneLineErrors(TyperGroup):
 
 # rich markup off: it would swallow the units of the help texts ("[s]")
 factory_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors, rich_markup_mode=None,
-                          help="ocfactory: solve open-loop optimal control problems and build HDF5 datasets.")
+                          help="ocfactory: solve open-loop optimal control problems and build HDF5 datasets.\n\n"
+                               "\b\nExample:\n  ocfactory generate -p sat --n 100 --jobs 2 --out sat.h5\n\n"
+                               "Every option: docs/cli.md.")
 learn_app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_OneLineErrors, rich_markup_mode=None,
-                        help="oclearn: train, fine-tune and evaluate neural feedback controllers.")
+                        help="oclearn: train, fine-tune and evaluate neural feedback controllers.\n\n"
+                             "\b\nExample:\n  oclearn pretrain --data sat.h5 --out pre.pt\n\n"
+                             "Every option: docs/cli.md.")
 
 
 def _version_option(prog: str):
     def show(value: bool) -> None:
         if value:
-            typer.echo(f"{prog} {__version__}")
+            typer.echo(f"{prog} {factory.__version__}")
             raise typer.Exit()
 
     return typer.Option(False, "--version", callback=show, is_eager=True, help="print the version and exit")
@@ -252,7 +265,7 @@ def _metavar(o: Option) -> str | None:
     if o.parse is not None:
         return "X,Y,..." if o.parse is _parse_floats else "A,B,..."
     if o.field.setting.argument:
-        return o.param.upper() + ("..." if o.annotation is List[str] else "")
+        return o.param.upper()
     return {bool: None, int: "INT", float: "FLOAT"}.get(d.base, "TEXT")
 
 
@@ -385,13 +398,13 @@ def takes(**groups: "Group | type") -> Callable[[Callable], Command]:
     return lambda fn: Command(fn, groups)
 
 
-def command_options(callback: Callable) -> list[Option]:
-    """The generated options of a registered command's callback (for the reference docs)."""
+def command_of(callback: Callable) -> Command | None:
+    """The :class:`Command` behind a registered command's callback (None: a plain function)."""
     while not isinstance(callback, Command):
         callback = getattr(callback, "__wrapped__", None)
         if callback is None:
-            return []
-    return callback.options
+            return None
+    return callback
 
 
 # --------------------------------------------------------------------------- the commands' own settings

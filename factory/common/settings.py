@@ -155,8 +155,8 @@ class Declared:
 
     @property
     def optional(self) -> bool:
-        """Whether None is an allowed value (the type is ``X | None``)."""
-        return type(None) in _members(self.type)
+        """Whether None is an allowed value (the type is ``X | None``, or Any)."""
+        return self.type is Any or type(None) in _members(self.type)
 
     @property
     def base(self) -> Any:
@@ -267,13 +267,18 @@ def default_text(d: Declared) -> str:
 
 
 def type_text(d: Declared) -> str:
-    """The type of ``d`` in words: ``int``, ``float``, ``one of a|b``, ``floats`` (a comma-separated
-    list), the annotation otherwise."""
+    """The type of ``d`` in words: ``int``, ``float``, the choices ``a|b``, ``tuple[float, ...]``,
+    ``str | list[str]``... (None, where allowed, is told by the default)."""
     if d.setting.choices is not None:
         return "|".join(map(str, d.setting.choices))
-    if d.kind is not None:
-        return d.kind
-    args = typing.get_args(d.base)
-    if typing.get_origin(d.base) in (tuple, list) and args:
-        return {float: "floats", str: "strings", int: "integers"}.get(args[0], str(d.base))
-    return getattr(d.base, "__name__", str(d.base)).replace("typing.", "")
+    return _type_name(d.base)
+
+
+def _type_name(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join(_type_name(a) for a in args)
+    if origin is not None:
+        inner = ", ".join("..." if a is Ellipsis else _type_name(a) for a in args)
+        return f"{origin.__name__}[{inner}]" if inner else origin.__name__
+    return getattr(tp, "__name__", str(tp).replace("typing.", ""))

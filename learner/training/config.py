@@ -38,8 +38,7 @@ def _dtype_setting() -> Any:
 
 def _threads_setting() -> Any:
     return setting(1, bounds="[1, inf)", none="torch's default",
-                   help="torch intra-op threads (1 by default: more threads slow small batches down on a "
-                        "shared CPU)")
+                   help="torch intra-op threads (more threads slow small batches down on a shared CPU)")
 
 
 def _seed_setting(what: str) -> Any:
