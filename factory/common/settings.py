@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["REQUIRED", "Bounds", "Setting", "Declared", "setting", "declared", "check", "check_value",
-           "default_text", "type_text"]
+           "default_text", "type_text", "value_text"]
 
 META_KEY = "setting"  # the key of a field's metadata that holds its Setting
 SCALARS = {bool: "bool", int: "int", float: "float", str: "str"}
