@@ -848,6 +848,18 @@ def export(run: ExportArgs):
 @cli_errors
 @takes(run=EvaluateArgs, target=EvaluateProblemArgs,
        ev=given(EVAL, "rtol", "noises", "baselines", "seed", "noise_rate", "noise_substeps", "blowup", "n_plot"))
+def _policy_loaders(paths) -> dict:
+    """Loaders of the policy files that are not oclearn checkpoints: PPO models (.zip), when the
+    rl extra is installed (without it, the evaluation names the missing extra)."""
+    if not any(str(p).endswith(".zip") for p in paths or ()):
+        return {}
+    try:
+        from learner.rl.ppo import PPOController
+    except ImportError:
+        return {}
+    return {".zip": PPOController}
+
+
 def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
     """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV.
 
@@ -863,7 +875,7 @@ def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
     talk = verbosity() > 0
     res = evaluate_policies(run.policy, run.data, run.out, cfg, labels=run.label, initial_states=run.initial_states,
                             reference_costs=run.reference_costs, problem=prob, echo=typer.echo if talk else None,
-                            command=_command_line("oclearn", "evaluate"))
+                            command=_command_line("oclearn", "evaluate"), loaders=_policy_loaders(run.policy))
     if talk:
         typer.echo(markdown_table(res["results"]))
         typer.echo(f"report written to {run.out}/")

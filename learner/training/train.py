@@ -558,7 +558,7 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     optimiser state and multiplies lr by ``lr_backoff``; the saved policy is never corrupted.
     Settings and output paths are checked before any work.  Returns the best policy.
     """
-    cfg = (config or DOConfig()).validate()
+    cfg = (config or DOConfig.for_problem(problem)).validate()  # the problem's own settings, as the CLI
     say = _say(log)
     paths = checked_paths(out)
     dtype, device = _runtime(cfg)
