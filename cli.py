@@ -655,6 +655,16 @@ class TrainingRun:
 
     resume: bool = setting(False, help="continue from OUT.last.pt")
     progress: bool = setting(True, help="report progress (a bar on a terminal, periodic lines otherwise)")
+    tensorboard: str | None = setting(None, none="none", help="also write the learning curve in TensorBoard "
+                                      "format into this folder (needs the tensorboard extra)")
+
+    def callbacks(self, columns: list[str]) -> list:
+        """The training callbacks these options ask for."""
+        if self.tensorboard is None:
+            return []
+        from learner.training.callbacks import TensorBoardLog
+
+        return [TensorBoardLog(self.tensorboard, header=columns)]
 
 
 @dataclass(kw_only=True)
@@ -774,11 +784,11 @@ def pretrain(run: PretrainArgs, sl: dict, net: dict, train: TrainingRun):
     """
     from factory.storage.dataset import read_problem
     from learner.training.config import SLConfig
-    from learner.training.train import pretrain as _pretrain
+    from learner.training.train import SL_COLUMNS, pretrain as _pretrain
 
     cfg = SLConfig.for_problem(read_problem(run.data), **sl, **net)
     _pretrain(run.data, run.out, cfg, val_data=run.val_data, resume=train.resume, progress=train.progress,
-              log=typer.echo)
+              log=typer.echo, callbacks=train.callbacks(SL_COLUMNS))
 
 
 @learn_app.command()
@@ -794,11 +804,12 @@ def direct(target: ProblemArgs, run: DirectArgs, do: dict, net: dict, train: Tra
       oclearn direct -p sat --iters 2000 --batch 1024 --out do.pt
     """
     from learner.training.config import DOConfig
-    from learner.training.train import direct as _direct
+    from learner.training.train import DO_COLUMNS, direct as _direct
 
     prob = make_problem(target)
     cfg = DOConfig.for_problem(prob, **_anchors(do), **net)
-    _direct(prob, run.out, cfg, resume=train.resume, progress=train.progress, log=typer.echo)
+    _direct(prob, run.out, cfg, resume=train.resume, progress=train.progress, log=typer.echo,
+            callbacks=train.callbacks(DO_COLUMNS))
 
 
 @learn_app.command()
@@ -815,12 +826,13 @@ def finetune(run: FinetuneArgs, ft: dict, train: TrainingRun):
     """
     from learner.training.config import FinetuneConfig
     from learner.model.policy import Policy
-    from learner.training.train import finetune as _finetune
+    from learner.training.train import DO_COLUMNS, finetune as _finetune
 
     pi = Policy.load(run.policy)
     prob = pi.make_problem()
     cfg = FinetuneConfig.for_problem(prob, **_anchors(ft))
-    _finetune(pi, run.out, cfg, problem=prob, resume=train.resume, progress=train.progress, log=typer.echo)
+    _finetune(pi, run.out, cfg, problem=prob, resume=train.resume, progress=train.progress, log=typer.echo,
+              callbacks=train.callbacks(DO_COLUMNS))
 
 
 @learn_app.command()
