@@ -12,7 +12,7 @@ iterations at the constant --finetune-lr on fresh batches; --width / --depth cha
 policy's network.  Every stage resumes (rerun the same command after a kill; other polish /
 fine-tuning settings redo only those stages).  Writes a Markdown table.
 
-    python benchmarks/adaptive_vs_uniform.py --settings small large
+    python -m benchmarks.adaptive_vs_uniform --settings small large
 
 On two cores, ``--only uniform`` and ``--only adaptive`` (same other arguments) run the two
 pipelines' training stages in two processes at once; the same command without ``--only`` then
@@ -30,23 +30,16 @@ from dataclasses import replace
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from factory.solver.collocation import SolverOptions  # noqa: E402
-from factory.storage.dataset import summarize  # noqa: E402
-from factory.run.generate import generate  # noqa: E402
-from factory.problems import get_problem  # noqa: E402
-from learner.workflows.adaptive import AdaptiveConfig, adaptive  # noqa: E402
-from learner.training.checkpoint import SettingsMismatch  # noqa: E402
-from learner.training.config import FinetuneConfig, SLConfig  # noqa: E402
-from learner.evaluation.closed_loop import (  # noqa: E402
-    EvalConfig,
-    closed_loop_costs,
-    policy_controller,
-    evaluate_policies,
-)
-from learner.model.policy import Policy  # noqa: E402
-from learner.training.train import finetune, pretrain  # noqa: E402
+from factory.problems import get_problem
+from factory.run.generate import generate
+from factory.solver.options import SolverOptions
+from factory.storage.dataset import summarize
+from learner.evaluation.closed_loop import EvalConfig, closed_loop_costs, evaluate_policies, policy_controller
+from learner.model.policy import Policy
+from learner.training.checkpoint import SettingsMismatch
+from learner.training.config import FinetuneConfig, SLConfig
+from learner.training.train import finetune, pretrain
+from learner.workflows.adaptive import AdaptiveConfig, adaptive
 
 PAPER = {  # Table 3 (small, T=16) and Table 4 (large, T=16): mean / max of the cost ratio
     "small": {"uniform SL": "9.59 / 51.2", "uniform SL + FT": "2.31 / 6.93"},
@@ -130,122 +123,186 @@ def stage(times, key, out: str, run, redo: bool = False) -> bool:
     return True
 
 
-def run_setting(domain: str, args, log) -> dict:
-    p = get_problem("quad", domain=domain, T=16.0)
-    d = os.path.join(args.work, f"quad_{domain}_T16")
-    os.makedirs(d, exist_ok=True)
-    n = args.n or (500 if domain == "small" else 1000)
-    path = lambda s: os.path.join(d, s)  # noqa: E731
-    times = load_times(d, args.only)
-    ex = lambda s: os.path.exists(path(s))  # noqa: E731
-    sl_uni = SLConfig.for_problem("quadrotor", domain, sampling="uniform")
-    sl_ada = SLConfig.for_problem("quadrotor", domain, sampling="adaptive")
-    if args.epochs:
-        sl_uni, sl_ada = replace(sl_uni, epochs=args.epochs), replace(sl_ada, epochs=args.epochs)
-    net = replace(sl_uni.net, **{k: v for k, v in (("width", args.width), ("depth", args.depth)) if v})
-    sl_uni, sl_ada = replace(sl_uni, net=net), replace(sl_ada, net=net)
-    ft = FinetuneConfig.for_problem("quadrotor", domain, iters=args.finetune_iters, batch=args.finetune_batch,
-                                    lr=args.finetune_lr, lr_final=args.finetune_lr_final,
-                                    loss=args.finetune_loss, margin=args.finetune_margin)
-    log(f"== quadrotor {domain} T=16: n={n}, network {net.depth} x {net.width}, SL epochs {sl_uni.epochs}, "
-        f"fine-tune {ft.iters} x {ft.batch}")
-    cfg = AdaptiveConfig(n=n, grid=(0.0, 10.0, 14.0, 16.0), jobs=args.jobs, seed=args.seed, points=101, sl=sl_ada,
-                         later_epochs=args.later_epochs,
-                         polish=sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs else None,
-                         finetune=ft if args.finetune_iters else None)
-    # a second fine-tuning phase (--finetune-more): fresh batches, constant lr, from the fine-tuned policy
-    ft2 = replace(ft, iters=args.finetune_more, lr_final=None, seed=ft.seed + 1)
-    def more(key: str, src: str, dst: str) -> None:  # redone when its input is newer than its checkpoint
-        if args.finetune_more:
-            stage(times, key, path(dst), lambda r: finetune(path(src), path(dst), ft2, problem=p, resume=r, log=None),
-                  redo=newer(path(src), path(dst[:-3] + ".last.pt")))
-    if args.only == "adaptive":  # the loop keeps its stage times in its own adaptive.json
-        adaptive(p, path("adaptive"), cfg, quiet=True, log=None)
-        if args.finetune_iters:
-            more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
-        return None
-    timed(times, "validation data", generate, p, out=path("val.h5"), n=args.n_val, seed=10_000 + args.seed,
-          jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True, fresh=not ex("val.h5"))
-    if args.n_test:  # a second, larger held-out set (only x0 and J* are used)
-        timed(times, "test data", generate, p, out=path("test.h5"), n=args.n_test, seed=args.test_seed,
-              points=11, jobs=args.jobs, options=SolverOptions(restarts=args.val_restarts), quiet=True,
-              fresh=not ex("test.h5"))
-    timed(times, "uniform data", generate, p, out=path("uniform.h5"), n=n, seed=args.seed, jobs=args.jobs, quiet=True,
-          fresh=not ex("uniform.h5"))
-    redo = stage(times, "uniform SL", path("uniform_sl.pt"), lambda r: pretrain(
-        path("uniform.h5"), path("uniform_sl.pt"), sl_uni, resume=r, log=None))
-    uni_sl = "uniform_sl.pt"
-    polish = cfg.polish
-    if polish:  # the same last pass as the adaptive run's
-        uni_sl = "uniform_polished.pt"
-        redo = stage(times, "uniform SL polish", path(uni_sl), lambda r: pretrain(
-            path("uniform.h5"), path(uni_sl), sl_uni.polish(args.polish_epochs, args.polish_lr),
-            init=path("uniform_sl.pt"), resume=r, log=None), redo=redo)
-    if args.finetune_iters:
-        stage(times, "uniform FT", path("uniform_ft.pt"), lambda r: finetune(
-            path(uni_sl), path("uniform_ft.pt"), ft, problem=p, resume=r, log=None), redo=redo)
-        more("uniform FT, more", "uniform_ft.pt", "uniform_ft_more.pt")
-    if args.only == "uniform":
-        return None
-    meta = adaptive(p, path("adaptive"), cfg, quiet=True, log=None)  # it keeps its own stage times
-    for k in ADAPTIVE_KEYS:
-        times[k] = 0.0
-    for k, v in meta["timings"].items():
-        if k.startswith("round"):
-            times["adaptive data"] += v["generate_s"] + v["simulate_s"]
-            times["adaptive SL"] += v["train_s"]
-        elif k == "finetune":
-            times["adaptive FT"] = v["seconds"]
-        elif k == "polish":
-            times["adaptive SL polish"] = v["seconds"]
-    if not polish:
-        times.pop("adaptive SL polish")
-    if args.finetune_iters:
-        more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
-    uni = [path("uniform_sl.pt")] + ([path(uni_sl)] if polish else [])
-    ada = [path("adaptive/policy_round2.pt")] + ([path("adaptive/polished.pt")] if polish else [])
-    if args.finetune_iters:
-        uni.append(path("uniform_ft.pt"))
-        ada.append(path("adaptive/finetuned.pt"))
-        if args.finetune_more:
-            uni.append(path("uniform_ft_more.pt"))
-            ada.append(path("adaptive/finetuned_more.pt"))
-    policies = uni + ada
-    before = " (before the polish)" if polish else ""
-    names = {"uniform_sl": "uniform SL" + before, "uniform_polished": "uniform SL", "uniform_ft": "uniform SL + FT",
-             "policy_round2": "adaptive SL" + before, "polished": "adaptive SL",
-             "finetuned": "adaptive SL + FT", "uniform_ft_more": f"uniform SL + FT + {args.finetune_more} it.",
-             "finetuned_more": f"adaptive SL + FT + {args.finetune_more} it.", "zero": "zero control", "lqr": "LQR (u = u_d - K(t) x)"}
-    sets = [("val.h5", "report")] + ([("test.h5", "report_test")] if args.n_test else [])
-    tables = []
-    for data, rep in sets:
-        ev = timed(times, f"evaluation ({data})", evaluate_policies, policies, path(data), path(rep),
-                   echo=None, command="benchmarks/adaptive_vs_uniform.py")
-        with open(path(f"{rep}/report.json")) as fh:
-            dropped = json.load(fh)["meta"]["dropped"]
-        tables.append({"data": data, "n_states": len(ev["results"][0]["J"]), "dropped": dropped,
-                       "rows": [(names.get(r["controller"], r["controller"]), r["stats"]) for r in ev["results"]]})
-    sweep = []
-    if args.n_sweep:  # the whole domain, no references: where does a policy diverge?
-        xs = p.sample_x0(args.n_sweep, args.test_seed + 1)
+NAMES = {"uniform_sl": "uniform SL", "uniform_polished": "uniform SL", "uniform_ft": "uniform SL + FT",
+         "policy_round2": "adaptive SL", "polished": "adaptive SL", "finetuned": "adaptive SL + FT",
+         "zero": "zero control", "lqr": "LQR (u = u_d - K(t) x)"}  # policy file stem -> row label
+
+
+class Setting:
+    """One quadrotor setting (a domain, T = 16): its configurations, its resumable stages in the
+    run folder ``args.work/quad_<domain>_T16`` and their times."""
+
+    def __init__(self, domain: str, args, log):
+        self.domain, self.args = domain, args
+        self.p = get_problem("quad", domain=domain, T=16.0)
+        self.d = os.path.join(args.work, f"quad_{domain}_T16")
+        os.makedirs(self.d, exist_ok=True)
+        self.n = args.n or (500 if domain == "small" else 1000)
+        self.times = load_times(self.d, args.only)
+        sl_uni = SLConfig.for_problem("quadrotor", domain, sampling="uniform")
+        sl_ada = SLConfig.for_problem("quadrotor", domain, sampling="adaptive")
+        if args.epochs:
+            sl_uni, sl_ada = replace(sl_uni, epochs=args.epochs), replace(sl_ada, epochs=args.epochs)
+        self.net = replace(sl_uni.net, **{k: v for k, v in (("width", args.width), ("depth", args.depth)) if v})
+        self.sl_uni, sl_ada = replace(sl_uni, net=self.net), replace(sl_ada, net=self.net)
+        self.ft = FinetuneConfig.for_problem("quadrotor", domain, iters=args.finetune_iters,
+                                             batch=args.finetune_batch, lr=args.finetune_lr,
+                                             lr_final=args.finetune_lr_final, loss=args.finetune_loss,
+                                             margin=args.finetune_margin)
+        log(f"== quadrotor {domain} T=16: n={self.n}, network {self.net.depth} x {self.net.width}, SL epochs "
+            f"{self.sl_uni.epochs}, fine-tune {self.ft.iters} x {self.ft.batch}")
+        self.cfg = AdaptiveConfig(n=self.n, grid=(0.0, 10.0, 14.0, 16.0), jobs=args.jobs, seed=args.seed, points=101,
+                                  sl=sl_ada, later_epochs=args.later_epochs,
+                                  polish=sl_ada.polish(args.polish_epochs, args.polish_lr) if args.polish_epochs
+                                  else None,
+                                  finetune=self.ft if args.finetune_iters else None)
+        # a second fine-tuning phase (--finetune-more): fresh batches, constant lr, from the fine-tuned policy
+        self.ft2 = replace(self.ft, iters=args.finetune_more, lr_final=None, seed=self.ft.seed + 1)
+
+    def path(self, s: str) -> str:
+        return os.path.join(self.d, s)
+
+    def exists(self, s: str) -> bool:
+        return os.path.exists(self.path(s))
+
+    def more(self, key: str, src: str, dst: str) -> None:
+        """--finetune-more from src into dst (redone when its input is newer than its checkpoint)."""
+        if self.args.finetune_more:
+            stage(self.times, key, self.path(dst),
+                  lambda r: finetune(self.path(src), self.path(dst), self.ft2, problem=self.p, resume=r, log=None),
+                  redo=newer(self.path(src), self.path(dst[:-3] + ".last.pt")))
+
+    def data(self) -> None:
+        """The validation set, the optional second held-out set and the uniform training set."""
+        a, path = self.args, self.path
+        timed(self.times, "validation data", generate, self.p, out=path("val.h5"), n=a.n_val, seed=10_000 + a.seed,
+              jobs=a.jobs, options=SolverOptions(restarts=a.val_restarts), quiet=True,
+              fresh=not self.exists("val.h5"))
+        if a.n_test:  # a second, larger held-out set (only x0 and J* are used)
+            timed(self.times, "test data", generate, self.p, out=path("test.h5"), n=a.n_test, seed=a.test_seed,
+                  points=11, jobs=a.jobs, options=SolverOptions(restarts=a.val_restarts), quiet=True,
+                  fresh=not self.exists("test.h5"))
+        timed(self.times, "uniform data", generate, self.p, out=path("uniform.h5"), n=self.n, seed=a.seed,
+              jobs=a.jobs, quiet=True, fresh=not self.exists("uniform.h5"))
+
+    def uniform(self) -> str:
+        """The uniform pipeline's training stages; returns the file of its SL policy (polished or not)."""
+        a, path, times = self.args, self.path, self.times
+        redo = stage(times, "uniform SL", path("uniform_sl.pt"), lambda r: pretrain(
+            path("uniform.h5"), path("uniform_sl.pt"), self.sl_uni, resume=r, log=None))
+        uni_sl = "uniform_sl.pt"
+        if self.cfg.polish:  # the same last pass as the adaptive run's
+            uni_sl = "uniform_polished.pt"
+            redo = stage(times, "uniform SL polish", path(uni_sl), lambda r: pretrain(
+                path("uniform.h5"), path(uni_sl), self.sl_uni.polish(a.polish_epochs, a.polish_lr),
+                init=path("uniform_sl.pt"), resume=r, log=None), redo=redo)
+        if a.finetune_iters:
+            stage(times, "uniform FT", path("uniform_ft.pt"), lambda r: finetune(
+                path(uni_sl), path("uniform_ft.pt"), self.ft, problem=self.p, resume=r, log=None), redo=redo)
+            self.more("uniform FT, more", "uniform_ft.pt", "uniform_ft_more.pt")
+        return uni_sl
+
+    def adaptive(self) -> None:
+        """The adaptive pipeline (it keeps its own stage times in adaptive.json: copied into ours)."""
+        meta = adaptive(self.p, self.path("adaptive"), self.cfg, quiet=True, log=None)
+        times = self.times
+        for k in ADAPTIVE_KEYS:
+            times[k] = 0.0
+        for k, v in meta["timings"].items():
+            if k.startswith("round"):
+                times["adaptive data"] += v["generate_s"] + v["simulate_s"]
+                times["adaptive SL"] += v["train_s"]
+            elif k == "finetune":
+                times["adaptive FT"] = v["seconds"]
+            elif k == "polish":
+                times["adaptive SL polish"] = v["seconds"]
+        if not self.cfg.polish:
+            times.pop("adaptive SL polish")
+        if self.args.finetune_iters:
+            self.more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
+
+    def policies(self, uni_sl: str) -> list[str]:
+        """The files of every trained policy: the uniform pipeline's, then the adaptive one's."""
+        a, path, polish = self.args, self.path, self.cfg.polish
+        uni = [path("uniform_sl.pt")] + ([path(uni_sl)] if polish else [])
+        ada = [path("adaptive/policy_round2.pt")] + ([path("adaptive/polished.pt")] if polish else [])
+        if a.finetune_iters:
+            uni.append(path("uniform_ft.pt"))
+            ada.append(path("adaptive/finetuned.pt"))
+            if a.finetune_more:
+                uni.append(path("uniform_ft_more.pt"))
+                ada.append(path("adaptive/finetuned_more.pt"))
+        return uni + ada
+
+    def names(self) -> dict[str, str]:
+        """Row label of each policy file stem and baseline."""
+        before = " (before the polish)" if self.cfg.polish else ""
+        more = self.args.finetune_more
+        return {**NAMES, "uniform_sl": "uniform SL" + before, "policy_round2": "adaptive SL" + before,
+                "uniform_ft_more": f"uniform SL + FT + {more} it.", "finetuned_more": f"adaptive SL + FT + {more} it."}
+
+    def evaluate(self, policies: list[str]) -> list[dict]:
+        """Every policy, the zero control and the LQR on the validation set (and the test set)."""
+        names = self.names()
+        sets = [("val.h5", "report")] + ([("test.h5", "report_test")] if self.args.n_test else [])
+        tables = []
+        for data, rep in sets:
+            ev = timed(self.times, f"evaluation ({data})", evaluate_policies, policies, self.path(data),
+                       self.path(rep), echo=None, command="python -m benchmarks.adaptive_vs_uniform")
+            with open(self.path(f"{rep}/report.json")) as fh:
+                dropped = json.load(fh)["meta"]["dropped"]
+            tables.append({"data": data, "n_states": len(ev["results"][0]["J"]), "dropped": dropped,
+                           "rows": [(names.get(r["controller"], r["controller"]), r["stats"]) for r in ev["results"]]})
+        return tables
+
+    def sweep(self, policies: list[str]) -> list[tuple]:
+        """The whole domain, no references (--n-sweep fresh states): where does a policy diverge?"""
+        names, sweep = self.names(), []
+        if not self.args.n_sweep:
+            return sweep
+        xs = self.p.sample_x0(self.args.n_sweep, self.args.test_seed + 1)
         for pol_path in policies:
-            ctl = policy_controller(Policy.load(pol_path, problem=p))
-            J = timed(times, "domain sweep", closed_loop_costs, p, ctl, xs, 0.0, 0.0, EvalConfig(rtol=1e-7, atol=1e-7),
-                      fresh=not sweep)  # blown-up closed loops: inf
+            ctl = policy_controller(Policy.load(pol_path, problem=self.p))
+            J = timed(self.times, "domain sweep", closed_loop_costs, self.p, ctl, xs, 0.0, 0.0,
+                      EvalConfig(rtol=1e-7, atol=1e-7), fresh=not sweep)  # blown-up closed loops: inf
             med = float(np.nanmedian(J))
             sweep.append((names.get(os.path.basename(pol_path)[:-3]), med, float(np.nanquantile(J, 0.99)),
                           float(np.nanmax(J)), int(np.sum(~(J <= 10 * med)))))
-    solve_times = {k: summarize(path(f))["solve_time_total"]
-                   for k, f in [("validation data", "val.h5"), ("test data", "test.h5"), ("uniform data", "uniform.h5")]
-                   if ex(f)}
-    return {"domain": domain, "n": n, "tables": tables, "sweep": sweep, "solve_times": solve_times, "times": times, "epochs": sl_uni.epochs,
-            "later_epochs": args.later_epochs, "net": (net.depth, net.width), "polish": (args.polish_epochs, args.polish_lr),
-            "ft": (ft.iters, ft.batch, ft.lr, ft.loss, ft.lr_final, ft.margin), "more": args.finetune_more}
+        return sweep
+
+    def result(self, uni_sl: str) -> dict:
+        """The evaluated setting: its tables, sweep, data solve times, stage times and settings."""
+        a, ft = self.args, self.ft
+        policies = self.policies(uni_sl)
+        tables, sweep = self.evaluate(policies), self.sweep(policies)
+        solve_times = {k: summarize(self.path(f))["solve_time_total"]
+                       for k, f in [("validation data", "val.h5"), ("test data", "test.h5"),
+                                    ("uniform data", "uniform.h5")] if self.exists(f)}
+        return {"domain": self.domain, "n": self.n, "tables": tables, "sweep": sweep, "solve_times": solve_times,
+                "times": self.times, "epochs": self.sl_uni.epochs, "later_epochs": a.later_epochs,
+                "net": (self.net.depth, self.net.width), "polish": (a.polish_epochs, a.polish_lr),
+                "ft": (ft.iters, ft.batch, ft.lr, ft.loss, ft.lr_final, ft.margin), "more": a.finetune_more}
+
+
+def run_setting(domain: str, args, log) -> dict | None:
+    """Train and evaluate one setting (None with --only: that pipeline's stages only)."""
+    s = Setting(domain, args, log)
+    if args.only == "adaptive":  # the loop keeps its stage times in its own adaptive.json
+        adaptive(s.p, s.path("adaptive"), s.cfg, quiet=True, log=None)
+        if args.finetune_iters:
+            s.more("adaptive FT, more", "adaptive/finetuned.pt", "adaptive/finetuned_more.pt")
+        return None
+    s.data()
+    uni_sl = s.uniform()
+    if args.only == "uniform":
+        return None
+    s.adaptive()
+    return s.result(uni_sl)
 
 
 def write(results, args, path):
     lines = ["# Uniform vs adaptive (IVP-enhanced) data, pre-train and fine-tune: quadrotor T=16", "",
-             f"Made by `python benchmarks/adaptive_vs_uniform.py {' '.join(sys.argv[1:])}` on "
+             f"Made by `python -m benchmarks.adaptive_vs_uniform {' '.join(sys.argv[1:])}` on "
              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {platform.machine()}, {os.cpu_count()} cores, "
              f"load average at the end {os.getloadavg()[0]:.1f}.", "",
              "Cost ratio J(closed loop) / J* on held-out initial states (J* from collocation with "

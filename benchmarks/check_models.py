@@ -1,10 +1,10 @@
 """Re-evaluate the shipped policies of the paper tables on their tables' test sets with the code
 as it is now, and compare with the figures their manifest entries hold.
 
-    python benchmarks/check_models.py [--models models] [--runs benchmarks/runs/paper]
+    python -m benchmarks.check_models [--models models] [--runs benchmarks/runs/paper]
         [--only NAME,...] [--jobs 2] [--out benchmarks/results/models_check.md]
 
-Every ``models/paper_<table>[_T<T>]_<row>...`` entry was evaluated by ``benchmarks/reproduce.py``
+Every ``models/paper_<table>[_T<T>]_<row>...`` entry was evaluated by ``benchmarks.reproduce``
 on the test set ``RUNS/<table>[/T<T>]/test.h5`` (300 states, seed 12345, 4 restarts) with
 ``oclearn evaluate``'s defaults (DOP853, rtol = atol = 1e-10).  This script runs the same
 evaluation in-process (``learner.evaluation.closed_loop.evaluate_controllers``) and reports, per policy, the
@@ -20,11 +20,17 @@ import json
 import math
 import os
 import re
+import subprocess
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+import torch
+from joblib import Parallel, delayed
+
+from benchmarks.report import ROOT
+from factory.problems import from_description
+from learner.evaluation.closed_loop import EvalConfig, evaluate_controllers, load_reference, policy_controller
+from learner.model.policy import Policy, check_problem
 
 STATS = ("mean", "max", "median")
 
@@ -38,7 +44,7 @@ def test_set(name: str, runs: str) -> tuple[str | None, str]:
     table, T = m.group(1), m.group(2)
     sub = os.path.join(table, f"T{T}") if T else table
     hor = f" --horizons {T}" if T else ""
-    return os.path.join(runs, sub, "test.h5"), f"python benchmarks/reproduce.py --table {table}{hor} --rows zero"
+    return os.path.join(runs, sub, "test.h5"), f"python -m benchmarks.reproduce --table {table}{hor} --rows zero"
 
 
 def _rel_diff(a: float, b: float) -> float:
@@ -50,21 +56,21 @@ def _rel_diff(a: float, b: float) -> float:
     return abs(a - b) / abs(b)
 
 
+def ppo_controller(path: str, problem):
+    """The controller of a PPO model file (``oclearn ppo``; needs the rl extra)."""
+    from learner.rl.ppo import PPOController  # the rl extra: gymnasium and stable-baselines3
+
+    return PPOController(path, problem)
+
+
 def check_one(name: str, entry: dict, models: str, data: str) -> dict:
     """Evaluate one shipped policy on ``data``; returns its figures, today's and the time taken."""
-    import torch
-
-    from learner.evaluation.closed_loop import EvalConfig, _ppo_controller, evaluate_controllers, load_reference, \
-        policy_controller
-    from learner.model.policy import Policy, check_problem
-    from factory.problems import from_description
-
     torch.set_num_threads(1)
     ref = load_reference(data)
     problem = from_description(ref.description)
     path = os.path.join(models, entry["file"])
     if path.endswith(".zip"):
-        controller = _ppo_controller(path, problem)
+        controller = ppo_controller(path, problem)
     else:
         pi = Policy.load(path, dtype=torch.float64)
         check_problem(pi.problem_desc, problem)
@@ -92,9 +98,9 @@ def _ok(row: dict, tol: float) -> bool:
 
 def report(rows: list[dict], skipped: list[tuple[str, str]], tol: float, commit: str) -> str:
     out = ["# Shipped policies re-evaluated with today's code", "",
-           f"Command: `python benchmarks/check_models.py` (code of commit {commit}). Each paper-table policy "
+           f"Command: `python -m benchmarks.check_models` (code of commit {commit}). Each paper-table policy "
            "in `models/` evaluated again on its table's test set (300 states, seed 12345, 4 restarts; "
-           "DOP853 at rtol = atol = 1e-10, as `benchmarks/reproduce.py` evaluated it) and compared with "
+           "DOP853 at rtol = atol = 1e-10, as `benchmarks.reproduce` evaluated it) and compared with "
            f"the figures in `models/manifest.json`; a policy passes when mean, max and median agree to {tol:g} "
            "relative.", "",
            "| policy | test set | manifest mean / max / median | today | largest rel. difference | CPU-s |",
@@ -117,7 +123,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default=os.path.join(ROOT, "models"))
     ap.add_argument("--runs", default=os.path.join(ROOT, "benchmarks", "runs", "paper"),
-                    help="run folder of benchmarks/reproduce.py (its test sets)")
+                    help="run folder of benchmarks.reproduce (its test sets)")
     ap.add_argument("--only", default=None, help="comma-separated manifest names")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--tol", type=float, default=1e-9)
@@ -145,8 +151,6 @@ def main(argv=None) -> int:
             skipped.append((n, f"test set {_rel(data)} not here: `{why}` makes it"))
         else:
             todo.append((n, data))
-    from joblib import Parallel, delayed
-
     # the slowest first (a policy far from optimal makes DOP853 at 1e-10 take many steps)
     todo.sort(key=lambda nd: -float(manifest[nd[0]]["test"]["mean"]))
     rows = Parallel(n_jobs=a.jobs)(delayed(check_one)(n, manifest[n], a.models, d) for n, d in todo)
@@ -154,8 +158,6 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['name']:>32}  mean {r['now']['mean']:.6g}  max {r['now']['max']:.6g}  diff {r['diff']:.1e}"
               f"  ({r['cpu_s']:.0f} CPU-s)", flush=True)
-    import subprocess
-
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
                             text=True).stdout.strip() or "unknown"
     if subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "*.py"], cwd=ROOT,

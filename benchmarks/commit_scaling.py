@@ -6,12 +6,12 @@ compress like solved ones; no solving).  Two measurements:
 * **marginal commit**: a finished file of N rows, then ``--commits`` commits of ``--batch`` rows
   appended to it; bytes written (``wchar`` of /proc/self/io: every byte this process passed to
   write()) and wall time per commit, per row.  The new scheme for every N, the old scheme (the
-  writer of format version 1, taken from git: ``git show REV:factory/storage/dataset.py``) up to
+  writer of format version 1, taken from git: ``git show REV:factory/dataset.py``) up to
   ``--old-max``.
 * **whole run**: N rows committed ``--batch`` at a time from an empty file, then finished (merges
   and the final sorted file included): bytes written per row, against the file size per row.
 
-    .venv/bin/python benchmarks/commit_scaling.py --sizes 1000 3000 10000 30000 100000 --old-max 10000
+    python -m benchmarks.commit_scaling --sizes 1000 3000 10000 30000 100000 --old-max 10000
 
 Files go to a temporary folder (``--dir``) and are deleted after each size.
 """
@@ -31,11 +31,10 @@ import time
 import h5py
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from factory import dataset as ds  # noqa: E402
-from factory.storage.layout import Dims, create_layout  # noqa: E402
-from factory.problems import get_problem  # noqa: E402
+from benchmarks.report import ROOT
+from factory.problems import get_problem
+from factory.storage import dataset as ds
+from factory.storage.layout import Dims, create_layout
 
 K, N_STATE, M = 101, 12, 4
 DIMS = Dims(K, N_STATE, M)
@@ -88,9 +87,10 @@ def build_finished(path: str, n_rows: int, n_requested: int, version: int, block
 
 
 def load_old_module(rev: str):
-    """factory/storage/dataset.py as of ``rev`` (the old writer), imported from a temporary file."""
-    src = subprocess.run(["git", "show", f"{rev}:factory/storage/dataset.py"], capture_output=True, text=True, check=True,
-                         cwd=os.path.dirname(os.path.abspath(__file__))).stdout
+    """The dataset module as of ``rev`` (the old writer; then factory/dataset.py), imported from a
+    temporary file."""
+    src = subprocess.run(["git", "show", f"{rev}:factory/dataset.py"], capture_output=True, text=True, check=True,
+                         cwd=ROOT).stdout
     path = os.path.join(tempfile.gettempdir(), f"ocfactory_dataset_{rev}.py")
     with open(path, "w") as fh:
         fh.write(src)
@@ -144,8 +144,7 @@ def main(argv=None) -> None:
     ap.add_argument("--batch", type=int, default=16, help="rows per commit")
     ap.add_argument("--commits", type=int, default=10, help="commits per marginal measurement")
     ap.add_argument("--dir", default=None, help="scratch folder (default: a temporary one)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                                  "commit_scaling.md"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "commit_scaling.md"))
     a = ap.parse_args(argv)
     scratch = tempfile.mkdtemp(prefix="commit_scaling_", dir=a.dir)
     load_before = os.getloadavg()[0]
@@ -174,7 +173,7 @@ def main(argv=None) -> None:
 
 
 def write_report(a, lines, load_before: float) -> None:
-    cmd = "python benchmarks/commit_scaling.py " + " ".join(sys.argv[1:])
+    cmd = "python -m benchmarks.commit_scaling " + " ".join(sys.argv[1:])
     out = [f"# Commit cost against file size\n",
            f"Command: `{cmd}`\n",
            f"Machine: {platform.machine()}, {os.cpu_count()} logical CPUs (shared), Python {platform.python_version()}, "
@@ -185,7 +184,7 @@ def write_report(a, lines, load_before: float) -> None:
            "Bytes written: `wchar` of /proc/self/io (all bytes passed to write()).\n",
            "## Marginal commit on a finished file of N rows\n",
            f"Median of {a.commits} commits. old = the copy-per-commit writer of format version 1 "
-           f"(`git show {OLD_REV}:factory/storage/dataset.py`), new = shard + virtual-dataset master. The files of N rows "
+           f"(`git show {OLD_REV}:factory/dataset.py`), new = shard + virtual-dataset master. The files of N rows "
            "are built uncompressed (fast to build; 24.5 kB a row): the old commit copies the file, so its "
            "cost follows that size; the new one links it.\n",
            "| scheme | N rows | file [MB] | ms / commit | ms / row | kB written / row |",

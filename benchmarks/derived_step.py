@@ -1,7 +1,7 @@
 """The derived collocation step of problems that declare none (factory/solver/defaults.py): J at the
 derived N against J at 4N, for the step factor c in use and its neighbours.
 
-    python benchmarks/derived_step.py --out benchmarks/results/derived_step.md
+    python -m benchmarks.derived_step --out benchmarks/results/derived_step.md
 
 rate = max |eig(df/dx)| at (x_target, u_d); N(c) = T rate / c within the clips of
 factory.solver.defaults (the factor in use is STEP_FACTOR); 5 random states per problem (seed 0),
@@ -11,17 +11,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from factory import SolverOptions, solve  # noqa: E402
-from factory.solver.defaults import STEP_FACTOR, derived_step, linear_rate  # noqa: E402
-from factory.problems import get_problem  # noqa: E402
+from factory import SolverOptions, solve
+from factory.problems import get_problem
+from factory.solver.defaults import STEP_FACTOR, derived_step, linear_rate
 
 PROBLEMS = ["lq", "examples.vanderpol:VanDerPol", "examples.cartpole:CartPole", "examples.spring_chain:SpringChain"]
 
@@ -49,7 +45,7 @@ def main() -> None:
             rows.append((p.name, rate, c, p.T / N, N, max(errs), float(np.median(errs)), float(np.median(ts))))
             print(rows[-1], flush=True)
     lines = ["# Derived collocation step: J at N vs 4N\n",
-             f"`python benchmarks/derived_step.py --factors {' '.join(map(str, a.factors))} --states {a.states}`; "
+             f"`python -m benchmarks.derived_step --factors {' '.join(map(str, a.factors))} --states {a.states}`; "
              f"the factor in use is c = {STEP_FACTOR} (h = c / rate within the clips of factory/solver/defaults.py).\n",
              "| problem | rate [1/s] | c | h [s] | N | max rel. J error vs 4N | median | CPU s per solve at N |",
              "|---|---|---|---|---|---|---|---|"]

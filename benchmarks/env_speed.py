@@ -7,7 +7,7 @@ that the load of a shared machine hits all alike; the median over rounds is repo
 ``--ppo-steps N`` adds the end-to-end rate of ``train_ppo`` (rollouts + PPO updates) with the
 default PPOConfig (B = 64) over N environment steps.
 
-    .venv/bin/python benchmarks/env_speed.py [--problem sat] [--batch 64,1024] [--steps 200]
+    python -m benchmarks.env_speed [--problem sat] [--batch 64,1024] [--steps 200]
         [--rounds 3] [--threads 1] [--ppo-steps 20480] [--out benchmarks/results/env_speed.md]
 
 Needs the ``rl`` extra.
@@ -18,7 +18,6 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,6 +25,7 @@ import time
 import numpy as np
 import torch
 
+from benchmarks.report import load
 from factory.problems import get_problem
 from learner.rl.env import BatchedControlEnv, ControlEnv
 from learner.rl.ppo import PPOConfig, train_ppo
@@ -53,13 +53,6 @@ def batched_rate(problem, B: int, steps: int, rng: np.random.Generator, dtype: t
     for a in actions:
         env.step(a)
     return B * steps / (time.perf_counter() - t)
-
-
-def load() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return "?"
 
 
 def main(argv=None) -> None:
@@ -96,7 +89,7 @@ def main(argv=None) -> None:
             ppo_rate = args.ppo_steps / (time.perf_counter() - t)
     after = load()
     base = statistics.median(rates[impls[0][0]])
-    cmd = "python benchmarks/env_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python -m benchmarks.env_speed " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
         "# Environment speed: single gymnasium env vs batched torch env",
         "",

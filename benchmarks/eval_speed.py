@@ -16,14 +16,13 @@ states of the box, three ways:
 Reports right-hand-side calls (deterministic), CPU seconds (median of ``--rounds``) and the
 largest relative change of J against the first variant.  Writes a Markdown table.
 
-    python benchmarks/eval_speed.py --problem examples.spring_chain:SpringChain --n 100 \\
+    python -m benchmarks.eval_speed --problem examples.spring_chain:SpringChain --n 100 \\
         --rounds 3 --out benchmarks/results/eval_speed.md
 """
 from __future__ import annotations
 
 import argparse
 import datetime
-import os
 import platform
 import statistics
 import sys
@@ -32,18 +31,15 @@ import time
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from benchmarks._report import emit, load  # noqa: E402
-from factory.problems import get_problem  # noqa: E402
-from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate  # noqa: E402
-from learner.model.policy import Policy  # noqa: E402
+from benchmarks.report import emit, load
+from factory.problems import get_problem
+from learner.evaluation.closed_loop import EvalConfig, policy_controller, simulate
+from learner.model.lqr import gain_table
+from learner.model.policy import Policy
 
 
 def _policy(prob, head: str, scale: float, seed: int) -> Policy:
     if head == "lqr-residual, linear table":
-        from learner.model.lqr import gain_table
-
         t, K, _ = gain_table(prob, start=65, slopes=False)  # the table of checkpoints before the slopes
         pi = Policy.for_problem(prob, seed=seed, head="lqr-residual").double()
         pi = Policy(**{**pi.config(), "lqr_times": t, "lqr_gain": K}).double()
@@ -117,7 +113,7 @@ def main() -> None:
                          len(pi.breakpoints()) if pi.breakpoints() is not None else 0))
     load1 = load()
     L = ["# Closed-loop evaluation cost: module call, folded network, restarts at the gain knots", "",
-         f"Command: `python benchmarks/eval_speed.py {' '.join(sys.argv[1:])}`",
+         f"Command: `python -m benchmarks.eval_speed {' '.join(sys.argv[1:])}`",
          f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC; {platform.machine()}, 1 torch thread.",
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
          f"Problem `{a.problem}`, {a.n} states (seed {a.seed}), DOP853 at rtol = atol = {a.rtol:g}, policies with "

@@ -1,9 +1,9 @@
 """Throughput of ``ocfactory generate`` at equal quality: warm-start modes side by side (not a test).
 
-    .venv/bin/python benchmarks/factory_throughput.py                      # 300 quad large T=16 + 300 satellite
-    .venv/bin/python benchmarks/factory_throughput.py --n 40 --variants fallback guarded
-    .venv/bin/python benchmarks/factory_throughput.py --variants fallback guarded:warm_guard=0.05,warm_checkpoint=8
-    .venv/bin/python benchmarks/factory_throughput.py --variants fallback fallback:guess=1   # from a shipped policy
+    python -m benchmarks.factory_throughput                      # 300 quad large T=16 + 300 satellite
+    python -m benchmarks.factory_throughput --n 40 --variants fallback guarded
+    python -m benchmarks.factory_throughput --variants fallback guarded:warm_guard=0.05,warm_checkpoint=8
+    python -m benchmarks.factory_throughput --variants fallback fallback:guess=1   # from a shipped policy
 
 Each variant (a ``--warm`` mode, optionally with GenerateOptions fields) runs
 ``factory.run.generate.generate`` on the same states into a fresh temporary file; its cost is the
@@ -23,15 +23,23 @@ Paper reference: 1000 quadrotor trajectories in 12.8 min on 24 processes, i.e. a
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
 import tempfile
 import time
 
+import h5py
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from benchmarks.report import ROOT
+from factory import SolverOptions
+from factory.problems import get_problem
+from factory.run.generate import chain_order, domain_scale, generate, shutdown_workers
+from factory.solver.collocation import solve, verify
+from learner.model.policy import Policy
+from learner.workflows.guesses import PolicyGuesses
 
 PAPER_CORE_S = 24 * 12.8 * 60 / 1000  # core-seconds per quadrotor trajectory in the paper
 
@@ -57,11 +65,6 @@ def load() -> str:
 
 
 def run_one(name: str, n: int, jobs: int, warm: str, seed: int) -> dict:
-    import h5py
-
-    from factory.run.generate import generate, shutdown_workers
-    from factory.problems import get_problem
-
     s = SETTINGS[name]
     prob = get_problem(s["problem"], domain=s["domain"], T=s["T"])
     with tempfile.TemporaryDirectory() as d:
@@ -79,8 +82,6 @@ def run_one(name: str, n: int, jobs: int, warm: str, seed: int) -> dict:
             (c1.children_system - c0.children_system)
         with h5py.File(out) as f:
             status, st, meth = f["status"][()], f["solve_time"][()], f["method"][()]
-            import json
-
             codes = json.loads(f.attrs["method_codes"])
             J = f["J"][()]
     methods = {codes[str(c)]: int((meth == c).sum()) for c in np.unique(meth)}
@@ -112,22 +113,13 @@ def _guess_source(name: str, prob, kw: dict):
     """The shipped policy's closed loops for a ``guess=1`` variant (the option removed from kw)."""
     if not kw.pop("guess", 0):
         return None
-    from learner.workflows.guesses import PolicyGuesses
-    from learner.model.policy import Policy
-
-    path = os.path.join(os.path.dirname(__file__), "..", POLICIES[name])
+    path = os.path.join(ROOT, POLICIES[name])
     return PolicyGuesses(Policy.load(path, problem=prob), label=POLICIES[name])
 
 
 def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, restarts: int = 0) -> dict:
     """One ``generate`` run of a warm-start variant into a fresh file: CPU of all processes, and
     the rows' cost, status, defect, iterations and method (each (n,), in request order)."""
-    import h5py
-
-    from factory import SolverOptions
-    from factory.run.generate import generate, shutdown_workers
-    from factory.problems import get_problem
-
     s = SETTINGS[name]
     prob = get_problem(s["problem"], domain=s["domain"], T=s["T"])
     mode, kw = parse_variant(variant)
@@ -142,8 +134,6 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
             shutdown_workers()
         cpu = _cpu_since(c0)
         with h5py.File(out) as f:
-            import json
-
             codes = json.loads(f.attrs["method_codes"])
             idx = np.argsort(f["index"][()])
             rows = {k: f[k][()][idx] for k in ("J", "status", "defect", "iterations", "method", "solve_time")}
@@ -157,10 +147,6 @@ def run_variant(name: str, n: int, seed: int, variant: str, jobs: int = 1, resta
 def cost_split(name: str, n: int, seed: int) -> dict:
     """CPU-s per trajectory of the default cold solve without verification, of the verification
     (:func:`factory.solver.collocation.verify`) and of resampling onto the output grid, on ``n`` states."""
-    from factory import SolverOptions
-    from factory.solver.collocation import solve, verify
-    from factory.problems import get_problem
-
     s = SETTINGS[name]
     prob = get_problem(s["problem"], domain=s["domain"], T=s["T"])
     xs = prob.sample_x0(n, seed + 1)
@@ -182,9 +168,6 @@ def cost_split(name: str, n: int, seed: int) -> dict:
 
 def neighbour_distance(name: str, n: int, seed: int) -> float:
     """Median distance (domain box scaled to [0, 1]^n) between consecutive states of the chain."""
-    from factory.run.generate import chain_order, domain_scale
-    from factory.problems import get_problem
-
     s = SETTINGS[name]
     prob = get_problem(s["problem"], domain=s["domain"], T=s["T"])
     lb, sc = domain_scale(prob)
@@ -263,13 +246,13 @@ def main(argv=None):
                     help="also the old scaling table (wall time, speed-up) of every variant at these job counts")
     ap.add_argument("--repeat", type=int, default=1, help="scaling table: runs per setting, the fastest reported")
     ap.add_argument("--seed", type=int, default=2024)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "factory_throughput.md"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "factory_throughput.md"))
     args = ap.parse_args(argv)
     t_begin = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     lines = [
         "# Factory throughput (`ocfactory generate`): warm-start modes at equal quality",
         "",
-        f"Command: `.venv/bin/python benchmarks/factory_throughput.py {' '.join(argv or sys.argv[1:])}`".rstrip(),
+        f"Command: `python -m benchmarks.factory_throughput {' '.join(argv or sys.argv[1:])}`".rstrip(),
         "",
         f"Machine: the shared 2-core machine, under load from other processes ({platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} logical CPUs, Python {platform.python_version()}); run {t_begin}. Because the machine is "

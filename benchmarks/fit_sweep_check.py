@@ -3,8 +3,8 @@ closed loops above ``sweep_factor`` x the median cost are solved like the test s
 against their optima, and split by whether the optimum itself is above the threshold (what
 ``oclearn fit`` does at the end of its sweep; for runs made before it did, and for shipped models).
 
-    python benchmarks/fit_sweep_check.py RUN_DIR
-    python benchmarks/fit_sweep_check.py --problem P --policy POLICY.pt --N N --out DIR [--jobs J]
+    python -m benchmarks.fit_sweep_check RUN_DIR
+    python -m benchmarks.fit_sweep_check --problem P --policy POLICY.pt --N N --out DIR [--jobs J]
 
 The second form uses fit's default sweep (4096 states, seed 54321, DOP853 at 1e-7) and test
 solves (4 restarts at N intervals). Prints the sweep figures and the cost-ratio statistics of
@@ -15,19 +15,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+import numpy as np
+
+from factory.problems import from_description, get_problem
+from factory.run.generate import shutdown_workers
+from learner.workflows.fit import FitConfig, _check_flagged, cpu_seconds, divergence_sweep
 
 
 def main() -> None:
-    import numpy as np
-
-    from factory.problems import from_description, get_problem
-    from factory.run.generate import shutdown_workers
-    from learner.workflows.fit import FitConfig, _check_flagged, cpu_seconds, divergence_sweep
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run", nargs="?", help="an `oclearn fit` output folder")
     ap.add_argument("--problem", help="problem name or module:Class (with --policy)")

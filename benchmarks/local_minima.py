@@ -10,7 +10,7 @@ reference by more than ``--tol`` relative.  Reports, per way: those rows, their 
 max), the IPOPT iterations per state and the CPU seconds per state (workers included).  The
 data files stay in ``--workdir`` (a rerun resumes them).
 
-    python benchmarks/local_minima.py --problem examples.spring_chain:SpringChain --n 500 \\
+    python -m benchmarks.local_minima --problem examples.spring_chain:SpringChain --n 500 \\
         --restarts 1,2,4 --jobs 2 --out benchmarks/results/local_minima.md
 
 ``--states-from FILE`` solves a data file's rows (initial states and start times) instead, e.g.
@@ -26,14 +26,12 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from factory.storage.dataset import read_dataset  # noqa: E402
-from factory.run.generate import generate, shutdown_workers  # noqa: E402
-from factory.solver.options import SolverOptions  # noqa: E402
-from benchmarks._report import emit, load  # noqa: E402
-from factory.problems import get_problem  # noqa: E402
-from learner.workflows.fit import cpu_seconds  # noqa: E402
+from benchmarks.report import emit, load
+from factory.problems import get_problem
+from factory.run.generate import generate, shutdown_workers
+from factory.solver.options import SolverOptions
+from factory.storage.dataset import read_dataset
+from learner.workflows.fit import cpu_seconds
 
 
 def main() -> None:
@@ -80,7 +78,7 @@ def main() -> None:
     best = np.min(np.stack([r["J"] for r in res.values()]), axis=0)
     load1 = load()
     L = ["# Local minima in the factory's data: how often, and what finds the better solution", "",
-         f"Command: `python benchmarks/local_minima.py {' '.join(sys.argv[1:])}`",
+         f"Command: `python -m benchmarks.local_minima {' '.join(sys.argv[1:])}`",
          f"Date: {datetime.datetime.utcnow().strftime('%Y-%m-%d %H:%M')} UTC, {a.jobs} worker processes.",
          f"- load before: `{load0}`", f"- load after: `{load1}`", "",
          f"Problem `{a.problem}`, " + (f"{a.n} initial states (seed {a.seed}) on [0, T]" if states is None else

@@ -1,7 +1,7 @@
 """The feedback gain of trained policies: the spectral norm of dpi/dx at the target x* over time
 and its median over the initial-state box at t = 0.
 
-    python benchmarks/policy_gains.py models/paper_quad-large_ada.pt models/paper_quad-large_ours_large.pt \
+    python -m benchmarks.policy_gains models/paper_quad-large_ada.pt models/paper_quad-large_ours_large.pt \
         [--times 0,3.75,7.5,11.25,15] [--n 200] [--seed 3]
 
 A large gain at x* feeds measurement noise into the controls: it explains why the locally
@@ -11,19 +11,16 @@ quadrotor domain (README, "Reproducing the paper").  Exact Jacobians (``Policy.j
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from learner.model.policy import Policy
 
 
 def gains(path: str, times: list[float], n: int, seed: int) -> tuple[np.ndarray, float]:
     """(|dpi/dx(t, x*)| for t in times, median |dpi/dx(0, x0)| over n states of the box)."""
-    from learner.model.policy import Policy
-
     pi = Policy.load(path, dtype=torch.float64)
     prob = pi.make_problem()
     xt = torch.tensor(np.asarray(prob.x_target, float)).repeat(len(times), 1)  # (len(times), n)

@@ -1,8 +1,8 @@
 """Every table of the paper, one command each: data, training, evaluation, a Markdown report.
 
-    python benchmarks/reproduce.py --table satellite|quad-small|quad-large|noise|all [--jobs J]
+    python -m benchmarks.reproduce --table satellite|quad-small|quad-large|noise|all [--jobs J]
         [--out DIR] [--tiny] [--rows a,b,...] [--horizons 4,8] [--seeds 3] [--do-iters N] [--ppo-timesteps N]
-    python benchmarks/reproduce.py --table ... --ship [--models DIR]   # finished rows' policies into models/
+    python -m benchmarks.reproduce --table ... --ship [--models DIR]   # finished rows' policies into models/
 
 Each table is rebuilt from nothing by subprocesses of the command-line tools (``ocfactory
 generate``, ``oclearn pretrain / direct / finetune / adaptive / fit / ppo / evaluate``), run as
@@ -68,19 +68,25 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-sys.path.insert(0, ROOT)
+import numpy as np
+import torch
+
+from benchmarks import ship_model
+from benchmarks.report import ROOT
+from factory.problems import get_problem
+from learner.model.policy import Policy
+from learner.workflows.fit import FitConfig
 
 TABLES = ("satellite", "quad-small", "quad-large", "noise")
 TEST_SEED, VAL_SEED, TRAIN_SEED = 12345, 1, 0
 N_TEST, TEST_RESTARTS, N_VAL = 300, 4, 100
 NOISE = {"satellite": (0.01, 0.025, 0.05), "quad-large": (0.01, 0.05, 0.1, 0.25)}  # docs/conventions.md
-PPO_DEFAULT_STEPS = 16_000_000  # ~1.9 CPU-hours at the 2357 steps/s of benchmarks/results/env_speed.md
+PPO_DEFAULT_STEPS = 16_000_000  # environment steps (its CPU: the rates of benchmarks/results/env_speed.md)
 QUAD_SMALL_T = (4, 8, 16)  # the small-domain horizons of the paper's Table 3 [s]
 QUAD_DO_ITERS = 1000  # the paper's 3000 with --do-iters 3000 (about 3x the CPU)
 
 # The paper's numbers (cost ratio J / J* on held-out states), typed from docs/conventions.md and
-# benchmarks/adaptive_vs_uniform.py.  Keys: sub-table -> row id -> statistic (or "note").
+# benchmarks.adaptive_vs_uniform.  Keys: sub-table -> row id -> statistic (or "note").
 PAPER: dict[str, dict[str, dict]] = {
     # the paper's satellite table (T = 20): DO, SL, baselines; PPO from its RL comparison (1x the
     # DO sample count; 5x in the note)
@@ -329,8 +335,6 @@ class Sub:
 
 def problem_of(args: list[str]):
     """The Problem named by a sub-table's ``-p NAME [--domain D] [--T T]`` arguments."""
-    from factory.problems import get_problem
-
     kw = {"domain": args[args.index("--domain") + 1]} if "--domain" in args else {}
     if "--T" in args:
         kw["T"] = float(args[args.index("--T") + 1])
@@ -339,8 +343,6 @@ def problem_of(args: list[str]):
 
 def fit_note(args: list[str]) -> str:
     """What ``oclearn fit`` runs at its defaults on the sub-table's problem (its resolved recipe)."""
-    from learner.workflows.fit import FitConfig
-
     c = FitConfig().resolved(problem_of(args))
     if c.recipe == "uniform":
         how = (f"{c.n} uniform initial states with feedback gains, {c.restarts} restart per solve, "
@@ -488,17 +490,7 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
             stage("fit", "oclearn", args)
             return {"ours (fit, large-domain settings)": d("fit", "adaptive", "final.pt")}, recs
         args += ["--mine", "12", "--mine-top", "3", "--mine-iters", "2"] if tiny else ["--mine", "4096"]
-        src, dst = os.path.join(ROOT, sub.path("ours_large", "fit", "adaptive")), os.path.join(ROOT, d("fit"))
-        large = os.path.join(sub.folder, "ours_large")
-        with _folder_lock(large):  # ours_large's fit, recorded once it succeeded, not running now
-            finished = "fit" in _load(os.path.join(large, "stages.json"), {}) and os.path.isdir(src)
-            if finished and not os.path.exists(dst):
-                # ours_large's adaptive stage ran with these very settings: fit resumes after it
-                tmp = dst + ".copying"
-                shutil.rmtree(tmp, ignore_errors=True)  # a copy interrupted earlier
-                shutil.copytree(src, os.path.join(tmp, "adaptive"))
-                os.rename(tmp, dst)
-                log(f"  (copied {rel(src)} -> {d('fit', 'adaptive')}: fit resumes after it)")
+        start_from_large_fit(sub, d("fit"), log)
         stage("fit", "oclearn", args)
         return {"ours (fit + regret mining)": d("fit", "mining", "final.pt")}, recs
     if row == "ppo":
@@ -512,6 +504,21 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
         # the model of the best validation (oclearn ppo's default) and the last one
         return {"PPO": d("model.zip"), "PPO, last iterate": d("model.last.zip")}, recs
     raise ValueError(f"row {row!r} has no training")
+
+
+def start_from_large_fit(sub: Sub, fit_dir: str, log) -> None:
+    """Copy ours_large's finished adaptive stage into ``fit_dir`` (ours_mined's fit folder, relative
+    to the repository root) unless that folder exists: the same settings, so fit resumes after it."""
+    src, dst = os.path.join(ROOT, sub.path("ours_large", "fit", "adaptive")), os.path.join(ROOT, fit_dir)
+    large = os.path.join(sub.folder, "ours_large")
+    with _folder_lock(large):  # ours_large's fit, recorded once it succeeded, not running now
+        finished = "fit" in _load(os.path.join(large, "stages.json"), {}) and os.path.isdir(src)
+        if finished and not os.path.exists(dst):
+            tmp = dst + ".copying"
+            shutil.rmtree(tmp, ignore_errors=True)  # a copy interrupted earlier
+            shutil.copytree(src, os.path.join(tmp, "adaptive"))
+            os.rename(tmp, dst)
+            log(f"  (copied {rel(src)} -> {os.path.join(fit_dir, 'adaptive')}: fit resumes after it)")
 
 
 def ppo_available() -> bool:
@@ -557,13 +564,10 @@ def inference_times(path: str, problem_args: list[str], folder: str, tiny: bool,
     """Per-control inference time of a learned policy: torch (one thread, float32, no grad) at
     batch 1 [us per call] and batch 1024 [ms per call], medians of repeated calls; ONNX through
     onnxruntime when installed (else None), after ``oclearn export``."""
-    import numpy as np
-    import torch
-
     torch.set_num_threads(1)
     reps = 20 if tiny else 200
     if path.endswith(".zip"):
-        from learner.rl.ppo import PPOController
+        from learner.rl.ppo import PPOController  # the rl extra: gymnasium and stable-baselines3
 
         prob = problem_of(problem_args)
         ctl = PPOController(os.path.join(ROOT, path), prob)
@@ -572,8 +576,6 @@ def inference_times(path: str, problem_args: list[str], folder: str, tiny: bool,
         make = lambda B: lb + (ub - lb) * np.random.default_rng(0).random((B, len(lb)))  # noqa: E731
         onnx_ok = False
     else:
-        from learner.model.policy import Policy
-
         pi = Policy.load(os.path.join(ROOT, path), dtype=torch.float32).eval()
 
         def call(x):
@@ -722,8 +724,6 @@ def cdf_figure(entry: dict, path: str) -> str | None:
         from matplotlib.ticker import FuncFormatter, NullFormatter
     except ImportError:
         return None
-    import numpy as np
-
     done = {r: res for r, res in entry["results"].items() if res}
     if not done:
         return None
@@ -756,7 +756,9 @@ def cdf_figure(entry: dict, path: str) -> str | None:
 
 
 # --------------------------------------------------------------------------- report
-def _f(v, ratio: bool = True) -> str:
+def fmt(v, ratio: bool = True) -> str:
+    """A table cell: "-" for None, "inf", a ratio near 1 (``ratio``) with up to five decimals, else
+    four significant digits."""
     if v is None:
         return "-"
     if isinstance(v, float) and math.isinf(v):
@@ -767,7 +769,7 @@ def _f(v, ratio: bool = True) -> str:
 
 
 def _stat_cells(st: dict) -> list[str]:
-    return [_f(st.get(k)) for k in STATS]
+    return [fmt(st.get(k)) for k in STATS]
 
 
 def max_per_100(ratios: list[float]) -> float | None:
@@ -780,7 +782,7 @@ def max_per_100(ratios: list[float]) -> float | None:
 
 def header(cfg: ReproConfig) -> list[str]:
     argv = " ".join(shlex.quote(a) for a in sys.argv[1:])
-    return [f"Made by `python benchmarks/reproduce.py {argv}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+    return [f"Made by `python -m benchmarks.reproduce {argv}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
             f"the shared 2-core machine ({platform.machine()}, {os.cpu_count()} cores, load average at the end "
             f"{os.getloadavg()[0]:.1f})" + (" -- a --tiny smoke run: miniature sizes, the numbers mean nothing" if cfg.tiny
                                              else "") + "; rows finished by earlier runs into the same folder "
@@ -794,50 +796,8 @@ def header(cfg: ReproConfig) -> list[str]:
             f"{os.environ.get('OMP_NUM_THREADS', '1')}.", ""]
 
 
-def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
-    sub: Sub = res["sub"]
-    paper = PAPER.get(sub.key, {})
-    L = [f"## {sub.title}", ""]
-    data = res["data"]
-    L += ["| controller | mean | std | max | min | median | inf | max per 100 | paper mean | paper std | paper max | "
-          "paper min | paper median | paper note |", "|" + "---|" * 14]
-    for row, label in sub.rows:
-        r = res["results"].get(row)
-        p = paper.get(row, {})
-        pc = [_f(p.get(k)) for k in STATS] + [p.get("note", "")]
-        if r is None:
-            why = ("not run: stable-baselines3 is not installed" if row == "ppo" and not ppo_available()
-                   else "not run (rerun with this row)")
-            L.append(f"| {label} [{row}] | {why} | | | | | | | " + " | ".join(pc) + " |")
-            continue
-        labs = list(r["stats"])
-        if row == "sl" and len(labs) > 1:
-            cells = []
-            for k in STATS:
-                vals = [r["stats"][lab][k] for lab in labs]
-                fin = [v for v in vals if math.isfinite(v)]
-                cells.append(f"{_f(statistics.mean(vals)) if len(fin) == len(vals) else 'inf'} "
-                             f"({_f(min(vals))}-{_f(max(vals))})")
-            m100 = [max_per_100(r["ratios"][lab]) for lab in labs]
-            m100_cell = "-" if None in m100 else f"{_f(statistics.mean(m100))} ({_f(min(m100))}-{_f(max(m100))})"
-            L.append(f"| {label} [{row}]: mean (range) over seeds | " + " | ".join(cells)
-                     + f" | {sum(r['stats'][lab]['n_inf'] for lab in labs)} | {m100_cell} | " + " | ".join(pc) + " |")
-            for lab, m in zip(labs, m100):
-                L.append(f"| &nbsp;&nbsp;{lab} | " + " | ".join(_stat_cells(r["stats"][lab]))
-                         + f" | {r['stats'][lab]['n_inf']} | {_f(m)} | | | | | | |")
-        else:
-            for i, lab in enumerate(labs):  # a row's further policies (PPO's last iterate) by their labels
-                L.append(f"| {label if i == 0 else label + ': ' + lab} [{row}] | " + " | ".join(_stat_cells(r["stats"][lab]))
-                         + f" | {r['stats'][lab]['n_inf']} | {_f(max_per_100(r['ratios'][lab]))} | "
-                         + " | ".join(pc) + " |")
-    L.append("")
-    L += ["max per 100: the median, over the test set's disjoint blocks of 100 states, of each block's max "
-          "(the paper's test sets have 100 states, and a max grows with the number of states).", ""]
-    n = next((len(next(iter(r["ratios"].values()))) for r in res["results"].values() if r), None)
-    sizes = res["sizes"]
-    if sizes:
-        L += ["Data: " + "; ".join(f"{k} {v[0]} states (seed {v[1]}, {v[2]} restarts)" for k, v in sizes.items())
-              + (f"; {n} test states with a converged reference" if n is not None else "") + ".", ""]
+def sub_notes(sub: Sub, cfg: ReproConfig) -> list[str]:
+    """How the rows of a sub-table were made, where they differ from the paper's (the report's notes)."""
     notes = []
     if any(r == "do" for r, _ in sub.rows):
         iters = "2 (tiny)" if cfg.tiny else str(cfg.do_iters or (QUAD_DO_ITERS if sub.problem[1] == "quad" else 2000))
@@ -869,7 +829,55 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
                      f"({20 * steps / one_x:.2g}% of its 5x). \"PPO\" is the best-validating model (`oclearn ppo`'s "
                      "default: the deterministic policy's closed loops from 64 fixed states every 500,000 steps, "
                      "history in model.csv), \"PPO, last iterate\" the model at the end of training.")
-    L += [f"- {x}" for x in notes] + [""]
+    return notes
+
+
+def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
+    """A sub-table's report: its rows beside the paper's, data, notes, compute and commands."""
+    sub: Sub = res["sub"]
+    paper = PAPER.get(sub.key, {})
+    L = [f"## {sub.title}", ""]
+    data = res["data"]
+    L += ["| controller | mean | std | max | min | median | inf | max per 100 | paper mean | paper std | paper max | "
+          "paper min | paper median | paper note |", "|" + "---|" * 14]
+    for row, label in sub.rows:
+        r = res["results"].get(row)
+        p = paper.get(row, {})
+        pc = [fmt(p.get(k)) for k in STATS] + [p.get("note", "")]
+        if r is None:
+            why = ("not run: stable-baselines3 is not installed" if row == "ppo" and not ppo_available()
+                   else "not run (rerun with this row)")
+            L.append(f"| {label} [{row}] | {why} | | | | | | | " + " | ".join(pc) + " |")
+            continue
+        labs = list(r["stats"])
+        if row == "sl" and len(labs) > 1:
+            cells = []
+            for k in STATS:
+                vals = [r["stats"][lab][k] for lab in labs]
+                fin = [v for v in vals if math.isfinite(v)]
+                cells.append(f"{fmt(statistics.mean(vals)) if len(fin) == len(vals) else 'inf'} "
+                             f"({fmt(min(vals))}-{fmt(max(vals))})")
+            m100 = [max_per_100(r["ratios"][lab]) for lab in labs]
+            m100_cell = "-" if None in m100 else f"{fmt(statistics.mean(m100))} ({fmt(min(m100))}-{fmt(max(m100))})"
+            L.append(f"| {label} [{row}]: mean (range) over seeds | " + " | ".join(cells)
+                     + f" | {sum(r['stats'][lab]['n_inf'] for lab in labs)} | {m100_cell} | " + " | ".join(pc) + " |")
+            for lab, m in zip(labs, m100):
+                L.append(f"| &nbsp;&nbsp;{lab} | " + " | ".join(_stat_cells(r["stats"][lab]))
+                         + f" | {r['stats'][lab]['n_inf']} | {fmt(m)} | | | | | | |")
+        else:
+            for i, lab in enumerate(labs):  # a row's further policies (PPO's last iterate) by their labels
+                L.append(f"| {label if i == 0 else label + ': ' + lab} [{row}] | " + " | ".join(_stat_cells(r["stats"][lab]))
+                         + f" | {r['stats'][lab]['n_inf']} | {fmt(max_per_100(r['ratios'][lab]))} | "
+                         + " | ".join(pc) + " |")
+    L.append("")
+    L += ["max per 100: the median, over the test set's disjoint blocks of 100 states, of each block's max "
+          "(the paper's test sets have 100 states, and a max grows with the number of states).", ""]
+    n = next((len(next(iter(r["ratios"].values()))) for r in res["results"].values() if r), None)
+    sizes = res["sizes"]
+    if sizes:
+        L += ["Data: " + "; ".join(f"{k} {v[0]} states (seed {v[1]}, {v[2]} restarts)" for k, v in sizes.items())
+              + (f"; {n} test states with a converged reference" if n is not None else "") + ".", ""]
+    L += [f"- {x}" for x in sub_notes(sub, cfg)] + [""]
     L += ["Compute and inference per row (CPU s of all processes; inference: per call, one thread, float32):", "",
           "| row | training CPU [s] | training wall [s] | evaluation CPU [s] | policy | torch batch 1 [us] | "
           "torch batch 1024 [ms] | ONNX batch 1 [us] | ONNX batch 1024 [ms] |", "|" + "---|" * 9]
@@ -884,9 +892,9 @@ def sub_section(res: dict, cfg: ReproConfig) -> list[str]:
             lead = (f"| {row} | {r['train_cpu_s']:.1f} | {r['train_wall_s']:.1f} | {r['eval_cpu_s']:.1f} |" if first
                     else "| | | | |")
             first = False
-            onnx = (f"{_f(it.get('onnx_b1_us'), False)} | {_f(it.get('onnx_b1024_ms'), False)}" if it.get("onnx_b1_us") is not None
+            onnx = (f"{fmt(it.get('onnx_b1_us'), False)} | {fmt(it.get('onnx_b1024_ms'), False)}" if it.get("onnx_b1_us") is not None
                     else f"{(it.get('onnx') or 'n/a')} | n/a" if lab else " | ")
-            L.append(f"{lead} {lab or '-'} | {_f(it.get('torch_b1_us'), False)} | {_f(it.get('torch_b1024_ms'), False)} | {onnx} |")
+            L.append(f"{lead} {lab or '-'} | {fmt(it.get('torch_b1_us'), False)} | {fmt(it.get('torch_b1024_ms'), False)} | {onnx} |")
     L.append("")
     L += ["Commands (in the order they ran; relative to the repository root):", "", "```"]
     L += [v["command"] + f"   # CPU {v['cpu_s']:.1f} s" for k, v in data.items() if k.startswith("data ")]
@@ -944,9 +952,6 @@ def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
     ``.zip``; its last iterate is evaluated, not shipped) into ``cfg.models_dir()`` with a manifest entry: the command that reproduces the row, the commands
     that made the policy, the data seeds, its test-set figures and training CPU.  Returns the
     names shipped."""
-    spec = importlib.util.spec_from_file_location("ship_model", os.path.join(ROOT, "benchmarks", "ship_model.py"))
-    shipper = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(shipper)
     shipped = []
     for table in cfg.tables():
         if table == "noise":
@@ -970,11 +975,11 @@ def ship_rows(cfg: ReproConfig, log=print) -> list[str]:
                                        "test_restarts": TEST_RESTARTS},
                              "test": {k: st.get(k) for k in ("n", "mean", "max", "median", "n_inf")},
                              "cpu_seconds": res.get("train_cpu_s")}
-                    cmd = command_line("python", ["benchmarks/reproduce.py", "--table", table, *hor, "--rows", row])
-                    shipper.ship(name, os.path.join(ROOT, path) if not os.path.isabs(path) else path, cmd,
+                    cmd = command_line("python", ["-m", "benchmarks.reproduce", "--table", table, *hor, "--rows", row])
+                    ship_model.ship(name, os.path.join(ROOT, path) if not os.path.isabs(path) else path, cmd,
                                  note=f"{sub.title}: {lab}", extra=extra, run=os.path.join(ROOT, cfg.out),
                                  models=cfg.models_dir())
-                    log(f"shipped {name} ({lab}: mean {_f(st.get('mean'))}, max {_f(st.get('max'))})")
+                    log(f"shipped {name} ({lab}: mean {fmt(st.get('mean'))}, max {fmt(st.get('max'))})")
                     shipped.append(name)
     return shipped
 

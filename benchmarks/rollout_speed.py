@@ -13,7 +13,7 @@ interleaved (one iteration of each per round, the order rotating) so that the lo
 machine hits all of them alike; the median over rounds is reported with the steps each took,
 the one-off compilation time and the dynamo frame counts (no recompilation while timing).
 
-    .venv/bin/python benchmarks/rollout_speed.py [--batch 2048] [--rounds 5] [--threads 1,2]
+    python -m benchmarks.rollout_speed [--batch 2048] [--rounds 5] [--threads 1,2]
         [--policy P.pt] [--impls torchdiffeq,ours,ours-compiled] [--warm-cache]
         [--problem quad] [--out benchmarks/results/rollout_speed.md]
 
@@ -33,18 +33,17 @@ import datetime
 import gc
 import json
 import os
-import tempfile
-import warnings
 import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+import warnings
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from benchmarks._report import load, machine  # noqa: E402
+from benchmarks.report import ROOT, load, machine
 from factory.problems import get_problem
 from learner import Policy
 from learner.simulation.rollout import closed_loop_rhs, compile_seconds, rollout
@@ -248,7 +247,7 @@ def main(argv=None):
     ap.add_argument("--warm-cache", action="store_true",
                     help="keep inductor's on-disk cache (default: a fresh one per process, a cold compilation)")
     ap.add_argument("--json", default=None, help=argparse.SUPPRESS)  # the child process's result
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "rollout_speed.md"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "rollout_speed.md"))
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore")
     if a.json:  # child: one thread count
@@ -263,11 +262,11 @@ def main(argv=None):
             env = dict(os.environ)
             if not a.warm_cache:
                 env["TORCHINDUCTOR_CACHE_DIR"] = cache.name
-            cmd = [sys.executable, os.path.abspath(__file__), "--threads", str(th), "--json", os.path.join(tmp, "r.json"),
-                   "--batch", str(a.batch), "--T", str(a.T or 0.0), "--rounds", str(a.rounds), "--rtol", str(a.rtol),
-                   "--atol", str(a.atol), "--impls", a.impls, "--problem", a.problem] + (
-                       ["--policy", a.policy] if a.policy else [])
-            subprocess.run(cmd, env=env, check=True)
+            cmd = [sys.executable, "-m", "benchmarks.rollout_speed", "--threads", str(th),
+                   "--json", os.path.join(tmp, "r.json"), "--batch", str(a.batch), "--T", str(a.T or 0.0),
+                   "--rounds", str(a.rounds), "--rtol", str(a.rtol), "--atol", str(a.atol), "--impls", a.impls,
+                   "--problem", a.problem] + (["--policy", a.policy] if a.policy else [])
+            subprocess.run(cmd, cwd=ROOT, env=env, check=True)
             with open(os.path.join(tmp, "r.json")) as fh:
                 runs.append(json.load(fh))
     text = report(a, runs)
@@ -281,7 +280,7 @@ def main(argv=None):
 
 def report(a, runs: list[dict]) -> str:
     env = "".join(f"{k}={os.environ[k]} " for k in ("OMP_WAIT_POLICY",) if k in os.environ)
-    cmd = env + "python benchmarks/rollout_speed.py" + "".join(
+    cmd = env + "python -m benchmarks.rollout_speed" + "".join(
         f" --{k} {v}" for k, v in [("batch", a.batch), ("rounds", a.rounds), ("threads", a.threads)]
         + [("problem", a.problem)] * (a.problem != "quad") + [("policy", a.policy)] * bool(a.policy)
         + [("impls", a.impls)] * (a.impls != "torchdiffeq,ours,ours-compiled"))

@@ -1,8 +1,8 @@
 """Copy a trained policy into ``models/`` and record it in ``models/manifest.json``.
 
-    python benchmarks/ship_model.py NAME --policy RUN/adaptive/final.pt --fit-json RUN/fit.json \
+    python -m benchmarks.ship_model NAME --policy RUN/adaptive/final.pt --fit-json RUN/fit.json \
         --command "oclearn fit -p examples.cartpole:CartPole --out RUN --jobs 2"
-    python benchmarks/ship_model.py NAME --policy P.pt --eval-report EVAL/report.json --command "..."
+    python -m benchmarks.ship_model NAME --policy P.pt --eval-report EVAL/report.json --command "..."
 
 The manifest entry holds the command that made the policy, its sha256, the software versions
 recorded in the checkpoint, the problem it was trained for, and (with ``--fit-json``) the
@@ -15,15 +15,16 @@ import argparse
 import json
 import os
 import pickle
+import shutil
 import sys
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-MODELS = os.path.join(ROOT, "models")
+from benchmarks.report import ROOT
+from factory.common.files import sha256_of as sha256
+from learner.model.policy import Policy
 
-from factory.common.files import sha256_of as sha256  # noqa: E402 - after the path set-up above
+MODELS = os.path.join(ROOT, "models")
 
 
 def _relative(obj, run: str):
@@ -65,8 +66,6 @@ def ship(name: str, policy: str, command: str, note: str = "", extra: dict | Non
 
 
 def _ship_policy(name, policy, command, note, extra, run, models) -> dict:
-    from learner.model.policy import Policy
-
     pi = Policy.load(policy)  # a loadable policy, or an error before anything is copied
     os.makedirs(models, exist_ok=True)
     dst = os.path.join(models, name + ".pt")
@@ -85,9 +84,7 @@ def _ship_policy(name, policy, command, note, extra, run, models) -> dict:
 
 def _ship_ppo(name, model, command, note, extra, models) -> dict:
     """A PPO model (stable-baselines3 zip from ``oclearn ppo``), copied as it is."""
-    import shutil
-
-    from learner.rl.ppo import _load
+    from learner.rl.ppo import _load  # the rl extra
 
     meta = _load(model).ocfactory_meta  # a loadable ocfactory PPO model, or an error first
     os.makedirs(models, exist_ok=True)

@@ -14,7 +14,7 @@ with the paper's 3 x 64 tanh network in float32:
 
 Medians of interleaved rounds (the order rotates every round).  Writes a Markdown table.
 
-    python benchmarks/sobolev_cost.py --problem quad --domain small --samples 16384 --batch 4096 \\
+    python -m benchmarks.sobolev_cost --problem quad --domain small --samples 16384 --batch 4096 \\
         --rollout-batch 512 --steps 200 --calls 20 --rounds 3 --out benchmarks/results/sobolev_cost.md
 """
 from __future__ import annotations
@@ -22,22 +22,18 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime
-import os
 import platform
 import statistics
-import subprocess
-import sys
 import time
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from factory.problems import get_problem  # noqa: E402
-from learner.model.policy import Policy  # noqa: E402
-from learner.simulation.rollout import rollout  # noqa: E402
-from learner.training.train import sobolev_terms  # noqa: E402
+from benchmarks.report import load
+from factory.problems import get_problem
+from learner.model.policy import Policy
+from learner.simulation.rollout import rollout
+from learner.training.train import sobolev_terms
 
 
 def jac_func(policy: Policy, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -124,19 +120,19 @@ def main() -> None:
             rollout(pi, p, xr, method="rk4", step_size=p.T / a.steps)
     names = list(cases)
     times = {k: [] for k in names}
-    load0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load0 = load()
     for r in range(a.rounds):
         order = names[r % len(names):] + names[:r % len(names)]
         for k in order:
             t0 = time.perf_counter()
             cases[k]()
             times[k].append(time.perf_counter() - t0)
-    load1 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    load1 = load()
     med = {k: statistics.median(v) for k, v in times.items()}
     base_sl = names[0]
     lines = [f"# Cost of the gain (Sobolev) SL loss and of the LQR-residual head",
              "",
-             f"Command: `python benchmarks/sobolev_cost.py --problem {a.problem}"
+             f"Command: `python -m benchmarks.sobolev_cost --problem {a.problem}"
              f"{' --domain ' + a.domain if a.domain else ''} --samples {a.samples} "
              f"--batch {a.batch} --points {a.points} --rollout-batch {a.rollout_batch} --calls {a.calls} --steps {a.steps} "
              f"--rounds {a.rounds} --threads {a.threads}`",

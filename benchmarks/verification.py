@@ -1,6 +1,6 @@
 """Local defect vs open-loop re-simulation, on stable and open-loop unstable problems.
 
-    python benchmarks/verification.py --n 100 --out benchmarks/results/verification.md
+    python -m benchmarks.verification --n 100 --out benchmarks/results/verification.md
 
 For n random initial states per problem (seed 123), solve with refinement off and report both
 verification figures: how many exceed the default defect_tol 1e-5, their maxima and medians,
@@ -9,16 +9,12 @@ and J's change when N is doubled (the convergence check) on the first few states
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from factory import solve  # noqa: E402
-from factory.problems import get_problem  # noqa: E402
+from factory import solve
+from factory.problems import get_problem
 
 PROBLEMS = {
     "satellite T=20": lambda: get_problem("sat"),
@@ -53,7 +49,7 @@ def main() -> None:
                      (time.process_time() - tic) / a.n))
         print(rows[-1], flush=True)
     lines = [f"# Verification: local defect vs open-loop re-simulation\n",
-             f"`python benchmarks/verification.py --n {a.n} --conv {a.conv} --seed {a.seed}`: {a.n} random "
+             f"`python -m benchmarks.verification --n {a.n} --conv {a.conv} --seed {a.seed}`: {a.n} random "
              "initial states per problem, refinement off, default h. 'fail' = figure above defect_tol 1e-5 "
              "(or not finite). 'J(2N) vs J(N)': largest relative change of J when N is doubled, over the "
              f"first {a.conv} states.\n",

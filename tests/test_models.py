@@ -49,7 +49,7 @@ def test_shipped_policy(name):
 
 
 def test_ship_model_records_an_evaluate_report(tmp_path):
-    """benchmarks/ship_model.py --eval-report: the test figures of an `oclearn evaluate` run."""
+    """python -m benchmarks.ship_model --eval-report: the test figures of an `oclearn evaluate` run."""
     import subprocess
     import sys
 
@@ -60,7 +60,7 @@ def test_ship_model_records_an_evaluate_report(tmp_path):
     rep.write_text(json.dumps({"meta": {"command": "oclearn evaluate ..."}, "results": [
         {"controller": "mine", "sigma": 0.0, "stats": stats},
         {"controller": "mine", "sigma": 0.05, "stats": {**stats, "mean": 2.0}}]}))
-    run = lambda *a: subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "ship_model.py"), *a],  # noqa: E731
+    run = lambda *a: subprocess.run([sys.executable, "-m", "benchmarks.ship_model", *a], cwd=ROOT,  # noqa: E731
                                     capture_output=True, text=True)
     r = run("copy", "--policy", src, "--command", "oclearn pretrain ...", "--eval-report", str(rep),
             "--models", str(tmp_path / "m"))
@@ -75,20 +75,16 @@ def test_ship_model_records_an_evaluate_report(tmp_path):
 
 
 def test_policy_gains_of_an_lqr_residual_policy_are_the_lqr_gains():
-    """benchmarks/policy_gains.py: at x* the LQR-residual head's Jacobian is -K_lqr(t) exactly."""
-    import importlib.util
-
+    """benchmarks.policy_gains: at x* the LQR-residual head's Jacobian is -K_lqr(t) exactly."""
+    from benchmarks.policy_gains import gains
     from learner.model.lqr import LQRController
 
     name = next((n for n, e in MANIFEST.items() if n == "paper_quad-large_ours_large"), None)
     if name is None:
         pytest.skip("policy not shipped")
-    spec = importlib.util.spec_from_file_location("policy_gains", os.path.join(ROOT, "benchmarks", "policy_gains.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     path = os.path.join(MODELS, MANIFEST[name]["file"])
     times = [0.0, 7.5, 15.0]
-    g, med = mod.gains(path, times, 8, 0)
+    g, med = gains(path, times, 8, 0)
     lqr = LQRController(Policy.load(path).make_problem())
     want = [np.linalg.norm(lqr.K(t), 2) for t in times]
     np.testing.assert_allclose(g, want, rtol=1e-3)  # the head's tabulated gain: 1e-4 of max |K|

@@ -1,8 +1,7 @@
-"""benchmarks/reproduce.py: a tiny satellite table end to end, its report, and a resumed rerun."""
+"""python -m benchmarks.reproduce: a tiny satellite table end to end, its report, and a resumed rerun."""
 from __future__ import annotations
 
 import glob
-import importlib.util
 import json
 import os
 import subprocess
@@ -11,21 +10,15 @@ import sys
 import pytest
 import torch
 
+from benchmarks import reproduce
+
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-SCRIPT = os.path.join(ROOT, "benchmarks", "reproduce.py")
-
-
-def _load_module():
-    spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["reproduce"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=ROOT)
-    return subprocess.run([sys.executable, SCRIPT, *args], cwd=ROOT, env=env, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "benchmarks.reproduce", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True)
 
 
 @pytest.fixture(scope="module")
@@ -37,12 +30,11 @@ def tiny_satellite(tmp_path_factory):
 
 
 def test_report_has_every_row_and_the_papers_numbers(tiny_satellite):
-    mod = _load_module()
     md = (tiny_satellite / "paper_satellite.md").read_text()
-    sub = mod.make_subs("satellite", mod.ReproConfig(tiny=True))[0]
+    sub = reproduce.make_subs("satellite", reproduce.ReproConfig(tiny=True))[0]
     for row, label in sub.rows:
         assert f"| {label} [{row}]" in md, row
-    paper = mod.PAPER["satellite"]
+    paper = reproduce.PAPER["satellite"]
     for row in ("sl", "do", "ppo"):
         assert f"{paper[row]['mean']:.4g}" in md and f"{paper[row]['max']:.4g}" in md, row
     assert "| 118 |" in md and "| 1.03 |" in md  # zero control and LQR, mean
@@ -101,7 +93,7 @@ def test_ship_copies_every_learned_row_with_its_manifest_entry(tiny_satellite, t
     for name, e in manifest.items():
         path = models / e["file"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
-        assert e["command"].startswith("python benchmarks/reproduce.py")
+        assert e["command"].startswith("python -m benchmarks.reproduce")
         if e["file"].endswith(".zip"):
             from learner.rl.ppo import PPOController
 
@@ -130,26 +122,23 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
 
 
 def test_max_per_100_is_the_median_of_the_block_maxima():
-    mod = _load_module()
     ratios = [1.0] * 300
     ratios[5], ratios[150], ratios[299] = 3.0, 1.5, 1.2  # block maxima 3.0, 1.5, 1.2
-    assert mod.max_per_100(ratios) == 1.5
-    assert mod.max_per_100(ratios[:250]) == 2.25  # two whole blocks (3.0, 1.5); the rest ignored
-    assert mod.max_per_100(ratios[:150]) is None  # one block: no spread to speak of
+    assert reproduce.max_per_100(ratios) == 1.5
+    assert reproduce.max_per_100(ratios[:250]) == 2.25  # two whole blocks (3.0, 1.5); the rest ignored
+    assert reproduce.max_per_100(ratios[:150]) is None  # one block: no spread to speak of
 
 
 def test_ratios_near_one_keep_their_digits():
-    mod = _load_module()
-    assert mod._f(1.00003) == "1.00003" and mod._f(1.0) == "1" and mod._f(1.026) == "1.026"
-    assert mod._f(125.94) == "125.9" and mod._f(0.00279) == "0.00279" and mod._f(None) == "-"
+    assert reproduce.fmt(1.00003) == "1.00003" and reproduce.fmt(1.0) == "1" and reproduce.fmt(1.026) == "1.026"
+    assert reproduce.fmt(125.94) == "125.9" and reproduce.fmt(0.00279) == "0.00279" and reproduce.fmt(None) == "-"
 
 
 def test_horizons_pick_the_quad_small_subtables_that_run():
-    mod = _load_module()
-    cfg = mod.ReproConfig(table="quad-small", horizons=(8,)).validate()
-    assert [cfg.runs(s) for s in mod.make_subs("quad-small", cfg)] == [False, True, False]
+    cfg = reproduce.ReproConfig(table="quad-small", horizons=(8,)).validate()
+    assert [cfg.runs(s) for s in reproduce.make_subs("quad-small", cfg)] == [False, True, False]
     for bad, table in (((5,), "quad-small"), ((4,), "satellite"), ((), "quad-small")):
         with pytest.raises(ValueError, match="^--horizons"):
-            mod.ReproConfig(table=table, horizons=bad).validate()
+            reproduce.ReproConfig(table=table, horizons=bad).validate()
     r = _run("--table", "quad-small", "--horizons", "eight")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error: --horizons")

@@ -1,8 +1,12 @@
-"""Small helpers the benchmark scripts share: the machine's load, and writing a report."""
+"""What the benchmarks share: the repository root, the machine's load, and writing a report."""
 from __future__ import annotations
 
 import os
 import subprocess
+
+#: The repository root: benchmarks run from it (``python -m benchmarks.NAME``) and name their
+#: files relative to it.
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def load() -> str:
