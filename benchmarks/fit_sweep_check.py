@@ -20,7 +20,7 @@ import numpy as np
 
 from factory.problems import from_description, get_problem
 from factory.run.generate import shutdown_workers
-from learner.workflows.fit import FitConfig, _check_flagged, cpu_seconds, divergence_sweep
+from learner.workflows.fit import FitConfig, check_flagged, cpu_seconds, divergence_sweep
 
 
 def main() -> None:
@@ -44,7 +44,7 @@ def main() -> None:
     c0 = cpu_seconds()
     sweep = divergence_sweep(prob, policy, cfg)
     x0 = np.asarray(sweep.pop("flagged_x0"))
-    check = _check_flagged(prob, policy, x0, N, cfg, os.path.join(out_dir, "sweep_check.h5"),
+    check = check_flagged(prob, policy, x0, N, cfg, os.path.join(out_dir, "sweep_check.h5"),
                            median=sweep["median"]) if len(x0) else None
     shutdown_workers()
     out = {"sweep": sweep, "check": check, "cpu_seconds": cpu_seconds() - c0}

@@ -21,7 +21,7 @@ import numpy as np
 
 from factory import solve
 from factory.problems import get_problem
-from factory.run.generate import _limit_threads
+from factory.run.generate import limit_threads
 from factory.solver.gains import feedback_gains
 from factory.solver.options import DEFAULT_POINTS
 
@@ -72,7 +72,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=DEFAULT_POINTS, help="output times K")
     ap.add_argument("--out", default="benchmarks/results/gains.md")
     a = ap.parse_args()
-    _limit_threads()
+    limit_threads()
     rows = []
     for name in a.settings:
         rows.append(measure(name, a.n, a.points))

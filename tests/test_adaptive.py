@@ -155,14 +155,14 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     assert s["reference"]["converged"] and s["reference"]["checks"][0]["change_to_2N"] <= 1e-5
     assert s["sweep"]["n"] == 40 and 0 <= s["sweep"]["diverged"] <= 40 and s["sweep"]["median"] > 0
     # flagged sweep states are solved and scored against their optima
-    from learner.workflows.fit import FitConfig, _check_flagged
+    from learner.workflows.fit import FitConfig, check_flagged
 
     prob = get_problem("lq")
-    c = _check_flagged(prob, s["final"], prob.sample_x0(2, 7), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
+    c = check_flagged(prob, s["final"], prob.sample_x0(2, 7), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
                        str(tmp_path / "check.h5"))
     assert c["solved"] == 2 and 1 - 1e-6 <= c["mean"] <= c["max"]
     # a rerun after new fine-tuning flags other states: they replace the file's (not refused)
-    c = _check_flagged(prob, s["final"], prob.sample_x0(3, 8), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
+    c = check_flagged(prob, s["final"], prob.sample_x0(3, 8), s["reference"]["N"], FitConfig(test_restarts=0, jobs=1),
                        str(tmp_path / "check.h5"))
     assert c["solved"] == 3 and c["of"] == 3
     assert set(s["results"]) == {"fit", "zero", "lqr"} and s["results"]["lqr"]["mean"] == pytest.approx(1, abs=1e-6)

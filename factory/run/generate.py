@@ -56,7 +56,8 @@ class ClusterLost(RuntimeError):
 
 
 # ------------------------------------------------------------------------------------------ worker
-def _limit_threads():
+def limit_threads():
+    """One BLAS / OpenMP thread per worker process (set before the numeric libraries start threads)."""
     for v in _THREAD_VARS:
         os.environ[v] = "1"
     try:  # pragma: no cover - optional
@@ -145,7 +146,7 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     states warm-accepted since the previous checkpoint, the better kept).  Only the chunk's own
     states are used, so the rows do not depend on the worker count.  Failed solves give rows
     with NaN trajectories and their status."""
-    _limit_threads()
+    limit_threads()
     chunk = _Chunk(spec)
     for pos, task in enumerate(tasks):
         chunk.solve_task(pos, task)

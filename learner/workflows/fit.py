@@ -362,11 +362,11 @@ class _Fit:
         return {"results": {r["controller"]: r["stats"] for r in ev["results"]}, "table": markdown_table(ev["results"])}
 
     def sweep(self, final: str, N: int) -> dict:
-        """The divergence sweep; its flagged states (if any) solved and scored (:func:`_check_flagged`)."""
+        """The divergence sweep; its flagged states (if any) solved and scored (:func:`check_flagged`)."""
         sweep = divergence_sweep(self.prob, final, self.cfg)
         flagged_x0 = np.asarray(sweep.pop("flagged_x0"))
         if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
-            sweep["check"] = _check_flagged(self.prob, final, flagged_x0, N, self.cfg,
+            sweep["check"] = check_flagged(self.prob, final, flagged_x0, N, self.cfg,
                                             self.path("sweep_check.h5"), median=sweep["median"])
         return {"sweep": sweep}
 
@@ -442,7 +442,7 @@ def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
 MAX_CHECKED = 64
 
 
-def _check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str, median: float | None = None) -> dict:
+def check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str, median: float | None = None) -> dict:
     """Solve the flagged sweep states (the most expensive first, at most MAX_CHECKED) like the
     test set and return the policy's cost-ratio statistics on them: a loop that merely starts
     in an expensive corner has a ratio near 1, a diverging one does not.
