@@ -856,10 +856,6 @@ def export(run: ExportArgs):
 
 
 # --------------------------------------------------------------------------- oclearn evaluate
-@learn_app.command()
-@cli_errors
-@takes(run=EvaluateArgs, target=EvaluateProblemArgs,
-       ev=given(EVAL, "rtol", "noises", "baselines", "seed", "noise_rate", "noise_substeps", "blowup", "n_plot"))
 def _policy_loaders(paths) -> dict:
     """Loaders of the policy files that are not oclearn checkpoints: PPO models (.zip), when the
     rl extra is installed (without it, the evaluation names the missing extra)."""
@@ -872,6 +868,10 @@ def _policy_loaders(paths) -> dict:
     return {".zip": PPOController}
 
 
+@learn_app.command()
+@cli_errors
+@takes(run=EvaluateArgs, target=EvaluateProblemArgs,
+       ev=given(EVAL, "rtol", "noises", "baselines", "seed", "noise_rate", "noise_substeps", "blowup", "n_plot"))
 def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
     """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV.
 
