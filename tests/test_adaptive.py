@@ -272,10 +272,10 @@ def test_reached_states_drop_runaway_loops():
 
 def test_round_with_no_state_left_is_skipped(tmp_path):
     """Every closed loop runs away: the round is skipped (no solve), the last policy kept, and the
-    run still ends with a final policy."""
+    run still ends with a final policy, polished on the data of the rounds that ran."""
     args = [a for a in ARGS if a != "--quiet"]
     args[args.index("--reach-box") + 1] = "0"
-    r = CliRunner().invoke(learn_app, args + ["--out", str(tmp_path / "run")])
+    r = CliRunner().invoke(learn_app, args + ["--polish-epochs", "1", "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     meta = json.loads((tmp_path / "run" / "adaptive.json").read_text())
     skipped = [k for k in (1, 2) if meta["timings"][f"round{k}"].get("skipped")]

@@ -331,7 +331,8 @@ class _Loop:
         resume = os.path.exists(out[:-3] + ".last.pt")
         log = None if self.quiet else self.log
         if stage == "polish":
-            merged = self.path(f"train_round{self.rounds - 1}.h5")
+            trained = [k for k in range(self.rounds) if not self.wf.entry(f"round{k}").get("skipped")]
+            merged = self.path(f"train_round{trained[-1]}.h5")  # all the data: later rounds were skipped
             pretrain(merged, out, stage_cfg, resume=resume, init=current, log=log, progress=not self.quiet)
             return
         if self.cfg.anchor_round0 and stage_cfg.anchors is None:
