@@ -240,11 +240,14 @@ class Option:
         """The help line: the declaration's help, its unit and its default."""
         s = self.field.setting
         text = s.help + (f" [{s.unit}]" if s.unit else "")
-        return text if self.field.default is REQUIRED else f"{text} (default: {default_text(self.field)})"
+        if self.field.default is REQUIRED:
+            return text if s.argument else f"{text} (required)"
+        return f"{text} (default: {default_text(self.field)})"
 
     def parameter(self) -> inspect.Parameter:
         """The signature's parameter (a typer Option or Argument with its help)."""
-        required = self.field.default is REQUIRED
+        # a required option may come from --config: the command checks it (Command.__call__)
+        required = self.field.default is REQUIRED and self.field.setting.argument
         kind = typer.Argument if self.field.setting.argument else typer.Option
         decls = () if self.field.setting.argument else self.decls
         info = kind(... if required else None, *decls, help=self.help(), show_default=False, metavar=_metavar(self))
@@ -353,20 +356,72 @@ class Command:
     @property
     def __signature__(self) -> inspect.Signature:
         params = [o.parameter() for o in self.options]
-        return inspect.Signature(params + [p for o in self.options for p in o.deprecated()])
+        config = inspect.Parameter("config", inspect.Parameter.KEYWORD_ONLY, annotation=Optional[str],
+                                   default=typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP))
+        return inspect.Signature(params + [config] + [p for o in self.options for p in o.deprecated()])
 
     def __call__(self, **values: Any) -> Any:
         if self.missing:
             extra = next(iter(self.missing.values()))
             raise ValueError(f"{self.__name__} needs the {extra} extra: pip install -e .[{extra}]")
-        values = _take_deprecated(self.options, values)
+        config = values.pop("config", None)
+        values = _with_config(self, self.options, _take_deprecated(self.options, values), config)
         args = {}
         for key, group in self.groups.items():
             got = {o.field.name: _value(o, values[o.param]) for o in self.options
                    if o.group == key and values[o.param] not in (None, [], ())}
             cls = group.resolve()
             args[key] = check(cls(**got), f"{group.prefix} " if group.prefix else "") if group.build else got
-        return self.__wrapped__(**args)
+        result = self.__wrapped__(**args)
+        _record_options(self, self.options, values, args)
+        return result
+
+
+CONFIG_HELP = ("TOML file of option values: keys are option names, a [COMMAND] table applies to this command "
+               "only; the command line overrides it")
+
+
+def _command_names(command: Callable) -> tuple[str, str]:
+    """(app, command) of a running command, as typed (typer names a command after its function)."""
+    return os.path.basename(sys.argv[0]) or "ocfactory/oclearn", command.__name__.replace("_", "-")
+
+
+def _with_config(command: Callable, options: list[Option], values: dict[str, Any], path: str | None) -> dict[str, Any]:
+    """The values with the options not typed on the command line taken from the --config file;
+    ValueError for a required option given nowhere."""
+    values = dict(values)
+    if path is not None:
+        from factory.common.configfile import read_config
+
+        given = read_config(path, _command_names(command)[1], [o.param for o in options])
+        for o in options:
+            if values[o.param] in (None, [], ()) and o.param in given:
+                values[o.param] = _from_file(o, given[o.param])
+    missing = [o.name for o in options if o.field.default is REQUIRED and values[o.param] in (None, [], ())]
+    if missing:
+        raise ValueError(f"missing option {missing[0]} (give it on the command line or in a --config file)")
+    return values
+
+
+def _from_file(o: Option, v: Any) -> Any:
+    """A TOML value in the form the command line gives it."""
+    if o.parse is not None and isinstance(v, list):
+        return ",".join(map(str, v))
+    if typing.get_origin(o.annotation) is list and not isinstance(v, list):
+        return [v]
+    return v
+
+
+def _record_options(command: Callable, options: list[Option], values: dict[str, Any], args: dict[str, Any]) -> None:
+    """The options a run used, beside its output (``OUT`` stem + .config.toml, or OUT/config.toml)."""
+    out = next((getattr(a, "out", None) if not isinstance(a, dict) else a.get("out") for a in args.values()
+                if (getattr(a, "out", None) if not isinstance(a, dict) else a.get("out"))), None)
+    if out is None or not os.path.exists(out):
+        return
+    from factory.common.configfile import write_config
+
+    used = {o.param: _value(o, values[o.param]) for o in options if values[o.param] not in (None, [], ())}
+    write_config(out, *_command_names(command), used)
 
 
 def _value(o: Option, raw: Any) -> Any:

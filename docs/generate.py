@@ -91,7 +91,11 @@ def cli_page() -> str:
              "warning on stderr.", "",
              "Global options go before the command: `--version`, `-q/--quiet` (errors only), "
              "`-v/--verbose` (tracebacks of internal errors too). Bad input is one line `error: ...` "
-             "on stderr and exit code 2; Ctrl-C exits 130; an internal error exits 1.", ""]
+             "on stderr and exit code 2; Ctrl-C exits 130; an internal error exits 1.", "",
+             "Every command with options also takes `--config FILE.toml`: " + cli.CONFIG_HELP + ". A command "
+             "that writes an output `OUT` records the options it ran with beside it, in `OUT`'s stem + "
+             "`.config.toml` (a folder: `OUT/config.toml`), which `--config` reads back "
+             "(`factory/common/configfile.py`).", ""]
     for prog, app in APPS:
         lines += [f"## {prog}", ""]
         for name, cmd in typer.main.get_command(app).commands.items():

@@ -41,7 +41,7 @@ def test_every_option_comes_from_a_declaration(prog, name, cmd):
     assert command is not None, f"{prog} {name}: options not generated (cli.takes)"
     generated = {o.param for o in command.options}
     for p in cmd.params:
-        if p.name == "help":
+        if p.name in ("help", "config"):  # --config FILE.toml: every command's, the file of option values
             continue
         assert p.name in generated or "__old" in p.name, f"{prog} {name}: {p.name} is not declared"
         assert p.required or p.default is None, f"{prog} {name}: {p.name} holds a literal default {p.default!r}"

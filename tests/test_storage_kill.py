@@ -45,4 +45,4 @@ def test_sigkill_at_a_commit_then_resume(tmp_path):
         assert idx.tolist() == list(range(6))  # each state once, in index order
         assert np.allclose(f["requested_x0"][()][idx], f["x0"][()]) and (f["status"][()] == 0).all()
         assert "parts" not in f.attrs
-    assert sorted(os.listdir(tmp_path)) == ["k.h5"]
+    assert sorted(os.listdir(tmp_path)) == ["k.config.toml", "k.h5"]  # the file and the options the run used
