@@ -6,7 +6,7 @@ and its median over the initial-state box at t = 0.
 
 A large gain at x* feeds measurement noise into the controls: it explains why the locally
 optimal LQR-residual policies are the most noise-sensitive of the good ones on the large
-quadrotor domain (README, "Reproducing the paper").  Exact Jacobians (``Policy.jacobian``).
+quadrotor domain (docs/results.md, "The paper's tables").  Exact Jacobians (``Policy.jacobian``).
 """
 from __future__ import annotations
 
