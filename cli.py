@@ -816,6 +816,8 @@ class PPOArgs:
 
     out: str = setting("ppo.zip", short="-o", help="the SB3 model (.zip); also OUT.last.zip (resumable)")
     resume: bool = setting(False, help="continue from OUT.last.zip")
+    device: str = setting("cpu", help="torch device of the policy and value networks: cpu, cuda, cuda:N or mps "
+                          "(the environments step on the CPU)")
 
 
 def _anchors(over: dict) -> dict:
@@ -1024,7 +1026,7 @@ def ppo(target: ProblemArgs, run: PPOArgs, ppo: dict, env: dict):
     cfg = PPOConfig(**ppo)
     cfg = replace(cfg, env=replace(cfg.env, **env)).validate()
     prob = make_problem(target)
-    path = train_ppo(prob, cfg, run.out, resume=run.resume)
+    path = train_ppo(prob, cfg, run.out, resume=run.resume, device=run.device)
     typer.echo(f"PPO model written to {path}")
 
 
