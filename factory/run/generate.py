@@ -553,6 +553,14 @@ def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
 
 
 # ------------------------------------------------------------------------------------------ main API
+def _problem_for(problem, domain: str | None, T: float | None, gen: GenerateOptions) -> Problem:
+    """The checked problem; ValueError when other processes solve (jobs > 1, dask) and cannot rebuild it."""
+    prob = get_problem(problem, domain=domain, T=T)
+    if gen.backend == "dask" or gen.jobs > 1:
+        require_rebuildable(prob, "the workers")
+    return prob
+
+
 def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | None = None, t0=0.0,
              options: SolverOptions | None = None, settings: GenerateOptions | None = None, round: int = 0,
              origin=None, domain: str | None = None, T: float | None = None, guesses=None, **kw) -> dict:
@@ -589,9 +597,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     if out is None:
         raise ValueError("an output file (out=...) is required")
     out = check_output(out, "output file")
-    prob = get_problem(problem, domain=domain, T=T)
-    if gen.backend == "dask" or gen.jobs > 1:
-        require_rebuildable(prob, "the workers")
+    prob = _problem_for(problem, domain, T, gen)
     p = plan(prob, out, x0s, n, seed, t0, origin, round, opts, gen)
     if guesses is not None:
         if not callable(guesses):
