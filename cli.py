@@ -575,6 +575,7 @@ def solve(target: ProblemArgs, run: SolveArgs, solver: dict):
     """
     from factory import solve as _solve
     from factory.common.files import check_output
+    from factory.solver import messages
 
     opts = SolverOptions(**solver).validate()
     if run.plot:
@@ -589,6 +590,9 @@ def solve(target: ProblemArgs, run: SolveArgs, solver: dict):
                f"method {sol.method}  intervals {sol.intervals}  defect {sol.defect:.2e}  "
                + (f"open-loop defect {sol.open_loop_defect:.2e}  " if opts.verify_open_loop else "")
                + f"time {sol.solve_time:.3f} s")
+    noise = messages.summary(messages.take())
+    if noise:
+        typer.echo(noise, err=True)
     if run.plot:
         from factory.solver.plotting import plot_solution
 
@@ -633,8 +637,11 @@ def generate(target: ProblemArgs, run: GenerateArgs, solver: dict, gen: dict):
     from factory.run.generate import shutdown_workers  # so that the workers' CPU counts in this process's rusage
 
     shutdown_workers()
-    if res["file_rows"] and res["file_ok"] == 0:
-        raise typer.Exit(1)
+    if res["failures"]:
+        fail(f"{res['failures']}: the rows are kept (ocfactory info {out}); rerun with --restarts, a larger --N or "
+             f"--allow-failures to accept them", 1)
+    if res["unconverged"]:
+        fail(f"{out}: {res['unconverged'].split(': ', 1)[1]}", 1)
 
 
 def _default_dataset(prob) -> str:
@@ -729,6 +736,9 @@ class PretrainArgs:
     data: str = setting(help="training trajectories (HDF5 from ocfactory)")
     out: str = setting("pre.pt", short="-o", help="best policy; also OUT.last.pt (resumable) and OUT.csv")
     val_data: str | None = setting(None, none="none", help="validation trajectories (HDF5)")
+    recipe: str = setting("best", choices=("best", "paper"),
+                          help="best: the measured best head, loss and epochs for the problem and the data "
+                               "(said at the start); paper: the paper's plain SL; options given win")
 
 
 @dataclass(kw_only=True)
@@ -744,6 +754,8 @@ class FinetuneArgs:
 
     policy: str = setting(help="pre-trained policy checkpoint")
     out: str = setting("ft.pt", short="-o", help="best policy; also OUT.last.pt (resumable) and OUT.csv")
+    recipe: str = setting("best", choices=("best", "paper"),
+                          help="best: mean log J loss (said at the start); paper: the paper's mean J; --loss wins")
 
 
 @dataclass(kw_only=True)
@@ -833,17 +845,20 @@ def _anchors(over: dict) -> dict:
 def pretrain(run: PretrainArgs, sl: dict, net: dict, train: TrainingRun):
     """Supervised pre-training: MSE on scaled u over the (t, x, u) samples of ok trajectories.
 
-    Defaults: the dataclass's, unless the problem declares its own (Problem.defaults).
+    Defaults: the best recipe for the problem and the data, said in one line at the start (the
+    LQR-residual head without control bounds; the gain loss and 300 epochs on data with gains;
+    --recipe paper: the paper's plain SL), over the problem's own settings; options given win.
 
     \b
     Example:
       oclearn pretrain --data datasets/satellite_T20.h5 --epochs 100 --out pre.pt
     """
-    from factory.storage.dataset import read_problem
-    from learner.training.config import SLConfig
+    from learner.training.recipe import pretrain_config
     from learner.training.train import SL_COLUMNS, pretrain as _pretrain
 
-    cfg = SLConfig.for_problem(read_problem(run.data), **sl, **net)
+    cfg, line = pretrain_config(run.data, run.recipe, **sl, **net)
+    if verbosity() > 0:
+        typer.echo(line)
     _pretrain(run.data, run.out, cfg, val_data=run.val_data, resume=train.resume, progress=train.progress,
               log=typer.echo, callbacks=train.callbacks(SL_COLUMNS))
 
@@ -875,19 +890,22 @@ def direct(target: ProblemArgs, run: DirectArgs, do: dict, net: dict, train: Tra
 def finetune(run: FinetuneArgs, ft: dict, train: TrainingRun):
     """Fine-tune a pre-trained policy with the direct objective (Pre-train and Fine-tune).
 
-    Defaults: the dataclass's, unless the problem declares its own (Problem.defaults).
+    Defaults: the best recipe (loss: mean log J; --recipe paper: the paper's mean J), over the
+    problem's own settings (Problem.defaults); options given win.
 
     \b
     Example:
       oclearn finetune --policy pre.pt --iters 100 --anchors datasets/satellite_T20.h5 --out ft.pt
     """
-    from learner.training.config import FinetuneConfig
     from learner.model.policy import Policy
+    from learner.training.recipe import finetune_config
     from learner.training.train import DO_COLUMNS, finetune as _finetune
 
     pi = Policy.load(run.policy)
     prob = pi.make_problem()
-    cfg = FinetuneConfig.for_problem(prob, **_anchors(ft))
+    cfg, line = finetune_config(prob, run.recipe, **_anchors(ft))
+    if verbosity() > 0:
+        typer.echo(line)
     _finetune(pi, run.out, cfg, problem=prob, resume=train.resume, progress=train.progress, log=typer.echo,
               callbacks=train.callbacks(DO_COLUMNS))
 
@@ -947,7 +965,7 @@ def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
                             command=_command_line("oclearn", "evaluate"), loaders=_policy_loaders(run.policy))
     if talk:
         typer.echo(markdown_table(res["results"]))
-        typer.echo(f"report written to {run.out}/")
+        typer.echo(f"report written to {run.out}/ ({res['unscored']})")
 
 
 # --------------------------------------------------------------------------- oclearn adaptive / fit

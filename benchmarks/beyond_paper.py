@@ -304,7 +304,7 @@ class Ablation:
         if a.report_only and f"pretrain {tag}" not in R.state:
             self.missing.append(f"n = {n} {v}")
             return []
-        tr = R.cli(f"pretrain {tag}", ["oclearn", "-q", "pretrain", "--data", self.rel(f"train_n{n}_gains.h5"),
+        tr = R.cli(f"pretrain {tag}", ["oclearn", "-q", "pretrain", "--recipe", "paper", "--data", self.rel(f"train_n{n}_gains.h5"),
                                       "--epochs", str(ep), *extra, "--no-progress", "--out", pol])
         stages = [("SL", pol, tr["cpu"], ep)]
         if v in a.finetune and a.report_only and f"finetune {tag}" not in R.state:

@@ -431,7 +431,7 @@ def train_row(sub: Sub, row: str, cfg: ReproConfig, log) -> tuple[dict[str, str]
         os.makedirs(os.path.join(sub.folder, "sl", f"seed{k}"), exist_ok=True)
         recs.append(run_stage(os.path.join(sub.folder, "sl", f"seed{k}"), "pretrain", "oclearn",
                               ["pretrain", "--data", sub.path("train.h5"), "--val-data", sub.path("val.h5"),
-                               "--seed", str(k), *(["--epochs", "30"] if tiny else []), "--out", out, *_resume(out)],
+                               "--recipe", "paper", "--seed", str(k), *(["--epochs", "30"] if tiny else []), "--out", out, *_resume(out)],
                               log))
         return out
 

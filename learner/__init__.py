@@ -10,6 +10,7 @@ Training and evaluation::
 
     from learner import pretrain, finetune, evaluate, SLConfig, FinetuneConfig
     pi = pretrain("data.h5", "sl.pt", SLConfig(epochs=200))
+    cfg, why = pretrain_config("data.h5")   # what oclearn pretrain uses: the best recipe for the data
     ft = finetune("sl.pt", "ft.pt", FinetuneConfig(iters=100))
     evaluate(["sl.pt", "ft.pt"], "test.h5", "report")
 
@@ -33,6 +34,7 @@ _EXPORTS = {
     "finetune": "learner.training.train",
     "NetConfig": "learner.training.config", "SLConfig": "learner.training.config",
     "DOConfig": "learner.training.config", "FinetuneConfig": "learner.training.config",
+    "pretrain_config": "learner.training.recipe", "finetune_config": "learner.training.recipe",
     "EvalConfig": "learner.evaluation.closed_loop", "simulate": "learner.evaluation.closed_loop",
     "evaluate_policies": "learner.evaluation.closed_loop",
     "evaluate_controllers": "learner.evaluation.closed_loop",
@@ -52,6 +54,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from learner.model.export import export_policy
     from learner.simulation.rollout import RolloutResult, rollout, rollout_cost
     from learner.training.config import DOConfig, FinetuneConfig, NetConfig, SLConfig
+    from learner.training.recipe import finetune_config, pretrain_config
     from learner.training.train import direct, finetune, pretrain
     from learner.workflows.adaptive import AdaptiveConfig, adaptive
     from learner.workflows.fit import FitConfig, fit

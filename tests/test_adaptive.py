@@ -202,7 +202,8 @@ def test_fit_head_and_gain_weight_follow_the_control_bounds():
     from examples.cartpole import CartPole
     from examples.spring_chain import SpringChain
     from examples.vanderpol import VanDerPol
-    from learner.workflows.fit import FitConfig, unbounded
+    from learner.workflows.fit import FitConfig
+    from learner.training.recipe import unbounded
 
     assert [unbounded(p) for p in (SpringChain(), get_problem("sat"), VanDerPol(), CartPole())] == [1, 1, 0, 0]
     assert not unbounded(get_problem("quad", u_lb=[0, -1, -1, -1]))  # one finite bound is enough

@@ -76,27 +76,53 @@ def test_convergence_check_measures_the_change_in_J():
     assert smooth.converged and smooth.change < 1e-10 and smooth.suggested_N == smooth.N == 20
 
 
-def test_generate_warns_when_J_is_not_converged_and_writes_the_same_rows(tmp_path, capsys):
-    p = VanDerPol()  # declares no h: derived N = 24, J moves ~1e-5 at 2N
+def test_generate_doubles_N_until_J_is_converged_and_says_so(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(conv, "_RESOLVED", {})  # resolved and said once per process: start afresh
+    monkeypatch.setattr("factory.run.generate._SAID", set())
+    p = VanDerPol()  # declares no h: derived N = 24, J moves ~1e-5 at 2N, 4e-7 from 96 to 192
     x0s = p.sample_x0(4, 0)
     generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True)
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("warning: J not converged in N for problem vanderpol (")
-    assert err[0].endswith("between N=24 and N=48); pass --N 96")
+    assert len(err) == 1 and err[0].startswith("note: J not converged in N for problem vanderpol at the default "
+                                               "N=24 (1.4e-05 to N=48); solving at N=96 ("), err
+    a = read_dataset(tmp_path / "a.h5")
+    assert np.all(a["intervals"] == 96)
+    # the same N for every file of the problem (the check's states are the box's, not the request's)
+    generate(p, p.sample_x0(3, 5), tmp_path / "a2.h5", points=11, quiet=True)
+    assert np.all(read_dataset(tmp_path / "a2.h5")["intervals"] == 96)
+    # off, or an explicit N: the user's N, no check
     generate(p, x0s, tmp_path / "b.h5", points=11, quiet=True, check_convergence=False)
-    assert capsys.readouterr().err == ""
-    a, b = read_dataset(tmp_path / "a.h5"), read_dataset(tmp_path / "b.h5")
-    for k in ("x", "u", "J", "V", "lam", "status", "intervals", "x0"):
-        np.testing.assert_array_equal(a[k], b[k])
-    assert np.all(a["intervals"] == 24)
-    # an explicit N skips the check (the user chose N)
     generate(p, x0s, tmp_path / "c.h5", points=11, quiet=True, options=SolverOptions(N=24))
     assert capsys.readouterr().err == ""
+    b, c = read_dataset(tmp_path / "b.h5"), read_dataset(tmp_path / "c.h5")
+    assert np.all(b["intervals"] == 24) and np.all(c["intervals"] == 24)
+    ok = (a["status"] == 0) & (b["status"] == 0)
+    np.testing.assert_allclose(a["J"][ok], b["J"][ok], rtol=1e-4)  # the coarse mesh's error, below 1e-4
+    # a file made at the resolved N resumes (the rerun resolves to the same N)
+    r = generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True)
+    assert r["already_done"] == 4 and r["solved"] == 0
+
+
+def test_J_not_converged_even_at_the_largest_N_exits_1(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from cli import factory_app
+
+    monkeypatch.setattr(conv, "MAX_DOUBLINGS", 0)  # VanDerPol's default N is not converged
+    monkeypatch.setattr(conv, "_RESOLVED", {})
+    out = tmp_path / "v.h5"
+    r = CliRunner().invoke(factory_app, ["generate", "-p", "examples.vanderpol:VanDerPol", "--n", "2", "--points",
+                                         "11", "--out", str(out)])
+    assert r.exit_code == 1, r.output
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "J not converged in N for problem vanderpol even at N=24" in errors[0]
+    assert out.is_file()  # the rows are kept
 
 
 def test_generate_is_silent_when_J_is_converged(tmp_path, capsys, monkeypatch):
     calls = []
     real = conv.convergence_check
+    monkeypatch.setattr(conv, "_RESOLVED", {})  # resolved once per process: start afresh
     monkeypatch.setattr(conv, "convergence_check", lambda *a, **k: calls.append(a) or real(*a, **k))
     lq = get_problem("lq")
     generate(lq, lq.sample_x0(5, 1), tmp_path / "lq.h5", points=11, quiet=True)

@@ -46,6 +46,8 @@ class Problem(ABC):
             not set, the control that holds the target (``f(x_target, u_d) = 0``), with a note.
         u_lb, u_ub: (m,) optional control bounds (``None``: unbounded, as in the paper).
         state_names, control_names, state_units, control_units: labels for plots and files.
+        time_unit: the unit of t and T in plots, reports and files (default ``"s"``; the
+            docstrings' [s] stand for it).
     """
 
     name: str = "problem"
@@ -61,6 +63,7 @@ class Problem(ABC):
     control_names: Sequence[str] = ()
     state_units: Sequence[str] = ()
     control_units: Sequence[str] = ()
+    time_unit: str = "s"
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -225,7 +228,7 @@ class Problem(ABC):
     @staticmethod
     def from_functions(f: Callable, L: Callable, M: Callable, *, n: int, m: int, T: float, x0_box,
                        u_bounds=None, u_d=None, x_target=None, name: str = "problem", state_names=(),
-                       control_names=(), state_units=(), control_units=(),
+                       control_names=(), state_units=(), control_units=(), time_unit: str = "s",
                        defaults: dict[str, dict] | None = None, reference: str | None = None) -> "Problem":
         """A checked problem made of three functions, ``f(x, u, ops)`` (n components),
         ``L(x, u, ops)`` and ``M(x, ops)`` (one number per state; ``ops`` may be left out of
@@ -242,7 +245,7 @@ class Problem(ABC):
         home = caller.f_globals.get("__name__") if caller is not None else None
         return FunctionProblem(
             (f, L, M), n=n, m=m, T=T, x0_box=x0_box, u_bounds=u_bounds, u_d=u_d, x_target=x_target, name=name,
-            labels=(state_names, control_names, state_units, control_units), defaults=defaults,
+            labels=(state_names, control_names, state_units, control_units), time_unit=time_unit, defaults=defaults,
             reference=reference, home=home).check()
 
 
@@ -294,7 +297,7 @@ class FunctionProblem(Problem):
     """
 
     def __init__(self, functions: tuple[Callable, Callable, Callable], *, n, m, T, x0_box, u_bounds=None, u_d=None,
-                 x_target=None, name: str = "problem", labels=((), (), (), ()), defaults=None,
+                 x_target=None, name: str = "problem", labels=((), (), (), ()), time_unit: str = "s", defaults=None,
                  reference: str | None = None, home: str | None = None):
         for what, fn in zip(("f", "L", "M"), functions):
             if not callable(fn):
@@ -310,6 +313,7 @@ class FunctionProblem(Problem):
             self.u_d = u_d
         self.target = None if x_target is None else np.asarray(x_target, dtype=float)
         self.state_names, self.control_names, self.state_units, self.control_units = (tuple(v) for v in labels)
+        self.time_unit = str(time_unit)
         self.section_defaults = {k: dict(v) for k, v in (defaults or {}).items()}
         self.reference, self.home, self.serial = reference, home, next(_SERIALS)
 

@@ -27,6 +27,7 @@ import contextlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from typing import Iterator
@@ -36,12 +37,14 @@ import numpy as np
 from factory.storage import dataset as ds
 from factory.common import interrupt
 from factory.solver.collocation import Solution, solve, solve_guarded, solve_guessed
-from factory.solver.convergence import CHECK_STATES, warn_if_unconverged
+from factory.run.failures import failure_region, reasons_text, too_many_failures
+from factory.solver.convergence import Resolution, resolve_intervals
 from factory.common.files import check_output
 from factory.solver.options import (CHUNK_DIVISOR, DEFAULT_GUESS_GUARD, DEFAULT_WARM_CHECKPOINT, DEFAULT_WARM_GUARD, MAX_CHUNK,
                       GenerateOptions, SolverOptions)
 from factory.problems import Problem, from_description, get_problem, require_rebuildable
 from factory.common.progress import Progress, verbosity
+from factory.solver import messages
 from factory.solver.gains import feedback_gains
 
 __all__ = ["generate", "GenerateOptions", "ChunkSpec", "ClusterLost", "chain_order", "chunks", "domain_scale",
@@ -148,8 +151,11 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     with NaN trajectories and their status."""
     limit_threads()
     chunk = _Chunk(spec)
+    messages.take()  # what this process printed before is not this chunk's
     for pos, task in enumerate(tasks):
         chunk.solve_task(pos, task)
+    if chunk.rows:
+        chunk.rows[-1]["messages"] = messages.take()  # the chunk's solver noise, counted
     return chunk.rows
 
 
@@ -553,6 +559,22 @@ def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
 
 
 # ------------------------------------------------------------------------------------------ main API
+_SAID: set[str] = set()  # the resolution notes said in this process
+
+
+def _resolved(prob: Problem, opts: SolverOptions, gen: GenerateOptions):
+    """``opts`` with the N of :func:`factory.solver.convergence.resolve_intervals` (when the
+    check is on and it changed N) and the resolution; its note said once per process (unless
+    the command line's -q)."""
+    if not gen.check_convergence:
+        return opts, Resolution(None, (), True, "")
+    res = resolve_intervals(prob, opts)
+    if res.note and res.note not in _SAID and verbosity() != 0:
+        _SAID.add(res.note)
+        print(res.note, file=sys.stderr, flush=True)
+    return (opts if res.N is None else replace(opts, N=res.N)), res
+
+
 def _problem_for(problem, domain: str | None, T: float | None, gen: GenerateOptions) -> Problem:
     """The checked problem; ValueError when other processes solve (jobs > 1, dask) and cannot rebuild it."""
     prob = get_problem(problem, domain=domain, T=T)
@@ -585,7 +607,8 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     with a guess is solved from it with ``settings.guess_guard`` (:func:`factory.solver.collocation.
     solve_guessed`).  A new request (not a resumed or extended one) records its ``label``
     attribute, if any, and the guard.
-    Returns a summary dict (counts of this run and of the file).  SIGINT / SIGTERM raise
+    Returns a summary dict (counts of this run and of the file; ``failures``: the one-line error
+    when more rows failed than ``allow_failures`` allows, else None).  SIGINT / SIGTERM raise
     :class:`factory.common.interrupt.Interrupted` after committing the rows received.
     """
     t_begin = time.perf_counter()
@@ -598,6 +621,7 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
         raise ValueError("an output file (out=...) is required")
     out = check_output(out, "output file")
     prob = _problem_for(problem, domain, T, gen)
+    opts, resolution = _resolved(prob, opts, gen)
     p = plan(prob, out, x0s, n, seed, t0, origin, round, opts, gen)
     if guesses is not None:
         if not callable(guesses):
@@ -610,16 +634,39 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
         if own_client:
             with contextlib.suppress(Exception):
                 client.close()
+    result["total_time"] = time.perf_counter() - t_begin
+    result["unconverged"] = None if resolution.converged else resolution.note
+    _report(prob, out, result, gen)
+    return result
+
+
+def _report(prob: Problem, out: str, result: dict, gen: GenerateOptions) -> None:
+    """Add the file's counts to ``result`` (``file_rows``, ``file_ok``, ``file_failed``,
+    ``failed_by_reason``, ``failures``: the one-line error when more rows failed than
+    ``gen.allow_failures`` allows, else None) and print the run's summary (unless quiet): the
+    counts, the failures by reason and where they concentrate, the convergence warning again
+    (``result["unconverged"]``)."""
     summary = ds.summarize(out)
     result.update(file_rows=summary["rows"], file_ok=summary["ok"], file_failed=summary["failed"],
-                  total_time=time.perf_counter() - t_begin)
-    if not (gen.quiet or verbosity() == 0):
-        wt = result["wall_time"]
-        rate = f", {60.0 * result['solved'] / wt:.1f} trajectories/min" if wt > 0 else ""
-        print(f"{out}: {summary['rows']} rows (ok {summary['ok']}, failed {summary['failed']}); this run solved "
-              f"{result['solved']} (ok {result['ok']}, failed {result['failed']}, {result['already_done']} already "
-              f"done) in {wt:.1f} s{rate}", flush=True)
-    return result
+                  failed_by_reason=summary["failed_by_reason"])
+    region = ""
+    if summary["failed"]:
+        d = ds.read_dataset(out, fields=["x0", "status"])
+        region = failure_region(d["x0"], d["status"] != 0, getattr(prob, "state_names", ()))
+    result["failures"] = too_many_failures(out, summary["rows"], summary["failed"], summary["failed_by_reason"],
+                                           float(gen.allow_failures), region)
+    if gen.quiet or verbosity() == 0:
+        return
+    wt = result["wall_time"]
+    rate = f", {60.0 * result['solved'] / wt:.1f} trajectories/min" if wt > 0 else ""
+    why = f": {reasons_text(summary['failed_by_reason'])}; {region}" if summary["failed"] else ""
+    print(f"{out}: {summary['rows']} rows (ok {summary['ok']}, failed {summary['failed']}{why}); this run solved "
+          f"{result['solved']} (ok {result['ok']}, failed {result['failed']}, {result['already_done']} already "
+          f"done) in {wt:.1f} s{rate}", flush=True)
+    if result.get("solver_messages"):
+        print(messages.summary(result["solver_messages"]), file=sys.stderr, flush=True)
+    if result.get("unconverged"):  # said before the solves too, and maybe lost in their output
+        print(result["unconverged"], file=sys.stderr, flush=True)
 
 
 def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client, source=None) -> dict:
@@ -637,9 +684,7 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client, s
             have = writer.indices
             todo = [i for i in range(len(p.x0s)) if (p.start + i) not in have]
             result = {"out": p.out, "requested": len(p.x0s), "already_done": len(p.x0s) - len(todo), "solved": 0,
-                      "ok": 0, "failed": 0, "wall_time": 0.0}
-            if todo and gen.check_convergence:
-                warn_if_unconverged(p.prob, opts, p.x0s[todo[:CHECK_STATES]], p.t0s[todo[:CHECK_STATES]])
+                      "ok": 0, "failed": 0, "wall_time": 0.0, "solver_messages": {}}
             if todo:
                 spec = ChunkSpec(ds.canonical_json(p.prob.describe()), asdict(opts), int(gen.points), gen.warm,
                                  float(gen.warm_radius), int(gen.warm_max_iter), bool(gen.gains),
@@ -666,6 +711,8 @@ def _write(p: Plan, writer: ds.TrajectoryWriter, results: Iterator[list], result
         for rows in results:
             writer.add_rows(_to_columns(rows, writer, int(p.info["round"]), p.origins, p.start))
             for r in rows:
+                for k, v in r.get("messages", {}).items():
+                    result["solver_messages"][k] = result["solver_messages"].get(k, 0) + int(v)
                 result["solved"] += 1
                 result["ok" if r["status"] == "ok" else "failed"] += 1
                 total_time += float(r.get("solve_time", 0.0))

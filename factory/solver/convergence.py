@@ -2,9 +2,10 @@
 
 ``convergence_check(problem, opts, states)``: J from a few initial states at N and 2N
 intervals; the largest relative change says whether J is converged in N.
-``warn_if_unconverged``: that check before a :func:`factory.run.generate.generate` run (first
-CHECK_STATES pending states; skipped when ``--N`` is given, the problem declares ``h`` or
-``GenerateOptions.check_convergence`` is off), one warning line on stderr, never an error.
+``resolve_intervals``: that check before a :func:`factory.run.generate.generate` run, with N
+doubled until J is converged (skipped when ``--N`` is given, the problem declares ``h`` or
+``GenerateOptions.check_convergence`` is off).  ``warn_if_unconverged``: the check alone, one
+warning line on stderr.
 """
 from __future__ import annotations
 
@@ -68,6 +69,58 @@ def convergence_check(problem: Problem, opts: SolverOptions, states, t0s=None) -
         if all(np.isfinite(Js)):
             changes.append(abs(Js[1] - Js[0]) / max(abs(Js[1]), 1e-300))
     return Convergence(N=N, change=float(max(changes, default=0.0)), states=len(changes))
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """The N that :func:`resolve_intervals` chose: ``N`` (None: the options' own, kept), the
+    checks made (one :class:`Convergence` per N tried, in order), whether J is converged at the
+    chosen N, and the note that says what was done ("" when nothing changed)."""
+
+    N: int | None
+    checks: tuple[Convergence, ...]
+    converged: bool
+    note: str
+
+
+#: doublings of N that :func:`resolve_intervals` tries beyond the default
+MAX_DOUBLINGS = 3
+_RESOLVED: dict[str, Resolution] = {}  # (problem key, options) -> resolution, once per process
+
+
+def resolve_intervals(problem: Problem, opts: SolverOptions) -> Resolution:
+    """Automatic resolution in N for a problem that declares no step and options without N:
+    J at N and 2N from CHECK_STATES states of the box (seed 0, the same for every file of the
+    problem, so that files made apart can be merged and resumed), N doubled (at most
+    :data:`MAX_DOUBLINGS` times) until J changes by at most CONVERGENCE_RTOL.  Once per problem
+    and options in a process."""
+    if declares_step(problem, opts):
+        return Resolution(None, (), True, "")
+    key = problem.key() + opts.to_json()
+    if key not in _RESOLVED:
+        _RESOLVED[key] = _resolve(problem, opts)
+    return _RESOLVED[key]
+
+
+def _resolve(problem: Problem, opts: SolverOptions) -> Resolution:
+    states = problem.sample_x0(CHECK_STATES, 0)
+    N0 = N = opts.intervals(problem)
+    checks = []
+    for k in range(MAX_DOUBLINGS + 1):
+        checks.append(convergence_check(problem, replace(opts, N=N), states))
+        if checks[-1].converged or k == MAX_DOUBLINGS:
+            break
+        N *= 2
+    last, first = checks[-1], checks[0]
+    if first.converged:
+        return Resolution(None, tuple(checks), True, "")
+    if last.converged:
+        note = (f"note: J not converged in N for problem {problem.name} at the default N={N0} ({first.change:.1e} to "
+                f"N={2 * N0}); solving at N={N} ({last.change:.1e} to N={2 * N}); --N fixes it yourself")
+    else:
+        note = (f"warning: J not converged in N for problem {problem.name} even at N={N} ({last.change:.1e} to "
+                f"N={2 * N}, {CONVERGENCE_RTOL:g} asked); solving at N={N}: pass --N, or give the problem a step h")
+    return Resolution(N, tuple(checks), last.converged, note)
 
 
 def warn_if_unconverged(problem: Problem, opts: SolverOptions, states, t0s=None) -> Convergence | None:

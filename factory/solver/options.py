@@ -37,6 +37,9 @@ DEFAULT_WARM_CHECKPOINT = 4
 DEFAULT_GUESS_GUARD = 0.02
 #: Seconds between commits of the dataset writer (at least; longer when the file is large).
 DEFAULT_FLUSH_INTERVAL = 1.0
+#: Largest failed fraction of a file's rows with which ``generate`` (and a round of ``oclearn
+#: adaptive`` / ``fit``) still goes on: the data of a run above it misses exactly the hard states.
+DEFAULT_ALLOW_FAILURES = 0.05
 #: Largest number of states in one worker task.
 MAX_CHUNK = 16
 #: Guided chunking: a chunk holds about remaining / CHUNK_DIVISOR states (at most MAX_CHUNK, at
@@ -129,9 +132,10 @@ class GenerateOptions:
     guess is accepted without a cold solve when the guess's own cost and the solution's differ by
     at most ``guess_guard``; the guess's solve is capped at ``warm_max_iter`` IPOPT iterations.
     ``check_convergence``: for a problem that declares no step ``h`` and no explicit solver N,
-    the first few requested states are solved at N and 2N before the run and a warning names
-    the N to use if J is not converged (:func:`factory.solver.convergence.convergence_check`);
-    the rows written are the same either way.  ``gains`` stores the neighbouring-optimal
+    three states of the box (seed 0, the same for every file of the problem) are solved at N and
+    2N before the run and N is doubled until J is converged, at most three times
+    (:func:`factory.solver.convergence.resolve_intervals`); the run then solves at that N and
+    says so, or warns that J is not converged even there (and ``ocfactory generate`` exits 1).  ``gains`` stores the neighbouring-optimal
     feedback gains (dataset ``gain`` (N, K, m, n); :func:`factory.solver.gains.feedback_gains`).
     """
 
@@ -167,10 +171,13 @@ class GenerateOptions:
     quiet: bool = setting(False, short="-q", help="no progress bar and no summary")
     overwrite: bool = setting(False, help="replace an existing file made otherwise")
     append: bool = setting(False, help="add other initial states to an existing file as a new request")
-    check_convergence: bool = setting(True, help="for a problem that declares no step: warn if J is not "
-                                                 "converged in N on the first states")
+    check_convergence: bool = setting(True, help="for a problem that declares no step and no --N: double N "
+                                                 "until J is converged (checked on 3 states of the box)")
     gains: bool = setting(False, help="also store the feedback gains K = du*/dx at every sample "
                                       "(dataset gain (rows, points, m, n))")
+    allow_failures: float = setting(DEFAULT_ALLOW_FAILURES, bounds="[0, 1]",
+                                    help="largest fraction of the file's rows that may fail: above it the run "
+                                         "ends with an error (exit 1; the rows are kept)")
 
     def validate(self) -> "GenerateOptions":
         """Raise ValueError (one line naming the option) on a bad setting; return self."""

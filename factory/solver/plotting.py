@@ -19,8 +19,15 @@ def _matplotlib() -> None:
         raise ValueError("plots need matplotlib (pip install matplotlib)") from None
 
 
+def _label(names, units, i: int, symbol: str) -> str:
+    """``"name [unit]"`` of component i; ``x3`` / ``u0`` where the problem names none, no
+    brackets where it gives no unit."""
+    name = names[i] if i < len(names) and names[i] else f"{symbol}{i}"
+    return f"{name} [{units[i]}]" if i < len(units) and units[i] else name
+
+
 def solution_figure(sol, axes: Sequence[Any] | None = None):
-    """The states (top) and controls (bottom) of a Solution against t [s]; returns the Figure.
+    """The states (top) and controls (bottom) of a Solution against t [time_unit]; returns the Figure.
 
     axes: two matplotlib Axes to draw into (states, controls); default: a new pyplot figure of
     two rows, laid out tight)."""
@@ -33,14 +40,12 @@ def solution_figure(sol, axes: Sequence[Any] | None = None):
     ax_x, ax_u = axes
     p = sol.problem
     for i in range(p.n):
-        unit = p.state_units[i] if i < len(p.state_units) else ""
-        ax_x.plot(sol.t, sol.x[:, i], label=f"{p.state_names[i]} [{unit}]")
+        ax_x.plot(sol.t, sol.x[:, i], label=_label(p.state_names, p.state_units, i, "x"))
     for j in range(p.m):
-        unit = p.control_units[j] if j < len(p.control_units) else ""
-        ax_u.plot(sol.t, sol.u[:, j], label=f"{p.control_names[j]} [{unit}]")
+        ax_u.plot(sol.t, sol.u[:, j], label=_label(p.control_names, p.control_units, j, "u"))
     ax_x.set_ylabel("state")
     ax_u.set_ylabel("control")
-    ax_u.set_xlabel("t [s]")
+    ax_u.set_xlabel(f"t [{getattr(p, 'time_unit', 's')}]")
     ax_x.set_title(f"{p.name}: J = {sol.J:.6g} ({sol.status})")
     for ax in (ax_x, ax_u):
         ax.grid(alpha=0.3)

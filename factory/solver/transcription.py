@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 
 from factory.common import interrupt
+from factory.solver import messages
 from factory.solver.compiled import compiled
 from factory.solver.lagrange import LagrangeBasis, collocation_nodes
 from factory.solver.options import SolverOptions
@@ -151,7 +152,7 @@ class Transcription:
         args = dict(x0=w0, p=np.concatenate([x0, [t0]]), lbg=0.0, ubg=0.0, lbx=self.lbx, ubx=self.ubx)
         if kind == "warm":
             args.update(lam_x0=lam_x0, lam_g0=lam_g0)
-        with interrupt.native():
+        with interrupt.native(), messages.captured():
             res = S(**args)
         st = S.stats()
         w = np.asarray(res["x"]).ravel()

@@ -119,7 +119,7 @@ def _vec_json(v) -> str:
 def problem_attrs(problem) -> dict:
     """Root attributes that describe the problem without this package: names and units of the
     states and controls, the initial-state box, u_d, the control bounds (JSON; null where
-    unbounded), T, the class as ``module:Class`` and a sha256 of its module's source (so a file
+    unbounded), T and its unit (``time_unit``), the class as ``module:Class`` and a sha256 of its module's source (so a file
     made with a user's problem says which code made it)."""
     cls = type(problem)
     source = problem.definition_source()
@@ -130,6 +130,7 @@ def problem_attrs(problem) -> dict:
         "control_units": canonical_json(list(getattr(problem, "control_units", ()))),
         "x0_lb": _vec_json(problem.x0_lb), "x0_ub": _vec_json(problem.x0_ub), "u_d": _vec_json(problem.u_d),
         "u_lb": _vec_json(problem.u_lb), "u_ub": _vec_json(problem.u_ub), "T": float(problem.T),
+        "time_unit": str(getattr(problem, "time_unit", "s")),
         "problem_class": f"{cls.__module__}:{cls.__qualname__}",
         "problem_source_sha256": hashlib.sha256(source.encode()).hexdigest() if source else "",
     }

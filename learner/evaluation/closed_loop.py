@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -45,7 +45,7 @@ from factory.problems import from_description, get_problem
 from factory.common.settings import check, setting
 from learner.model.lqr import LQRController, ZeroController
 from learner.model.policy import Policy, check_problem
-from learner.evaluation.report import write_report
+from learner.evaluation.report import unscored_text, write_report
 
 BASELINES = ("zero", "lqr")
 REFERENCE_TOL = 1e-6  # ratios below 1 - (this + the reference's defect): the reference is not optimal
@@ -294,8 +294,8 @@ def ratio_stats(ratios: np.ndarray, tol: np.ndarray | float = REFERENCE_TOL) -> 
 class References:
     """Converged reference solutions: initial states x0 (N, n), start times t0 (N,) [s], optimal
     costs J (N,), their verification defects (N,) (zeros when the file has none), the problem
-    description of an ocfactory file (None for plain state files) and the rows dropped (not
-    converged)."""
+    description of an ocfactory file (None for plain state files), the rows dropped (no
+    converged reference: they cannot be scored) and how many for each reason."""
 
     x0: np.ndarray
     t0: np.ndarray
@@ -303,6 +303,7 @@ class References:
     defect: np.ndarray
     description: dict | None
     dropped: int
+    unscored: dict[str, int] = field(default_factory=dict)
 
 
 def load_reference(path: str, reference_costs: str | None = None) -> References:
@@ -325,14 +326,20 @@ def load_reference(path: str, reference_costs: str | None = None) -> References:
         x0, t0, J, status = d["x0"], d["t0"], d["J"], d["status"]
         ok = (status == 0) & np.isfinite(J)
         defect = np.where(np.isfinite(defect), defect, 0.0)
-        return References(x0[ok], t0[ok], J[ok], defect[ok], desc, int((~ok).sum()))
+        names, counts = np.unique(d["status_names"][status != 0].astype(str), return_counts=True)
+        reasons = {str(k): int(v) for k, v in zip(names, counts)}
+        if ((status == 0) & ~np.isfinite(J)).any():
+            reasons["cost not finite"] = int(((status == 0) & ~np.isfinite(J)).sum())
+        return References(x0[ok], t0[ok], J[ok], defect[ok], desc, int((~ok).sum()), reasons)
 
     x0 = read_states(path)
     J = read_values(reference_costs, "reference costs")
     if len(J) != len(x0):
         raise ValueError(f"{len(x0)} initial states but {len(J)} reference costs")
     ok = np.isfinite(J)
-    return References(x0[ok], np.zeros(int(ok.sum())), J[ok], np.zeros(int(ok.sum())), None, int((~ok).sum()))
+    unscored = {"reference cost not finite": int((~ok).sum())} if (~ok).any() else {}
+    return References(x0[ok], np.zeros(int(ok.sum())), J[ok], np.zeros(int(ok.sum())), None, int((~ok).sum()),
+                      unscored)
 
 
 def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: EvalConfig | None = None,
@@ -538,7 +545,8 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     ``loaders``: file suffix -> ``loader(path, problem) -> controller`` for policy files that are
     not oclearn checkpoints (:func:`policy_loader`), e.g. ``{".zip": PPOController}``.  Every input
     is checked before any closed loop runs; nothing is written unless the whole evaluation
-    finishes. Returns :func:`evaluate_controllers`' dict plus "paths" of the files.
+    finishes. Returns :func:`evaluate_controllers`' dict plus "paths" of the files and "unscored" (the line on
+    the states without a converged reference, which no ratio covers).
     """
     import torch
 
@@ -553,7 +561,7 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     controllers = _job_controllers(names, policies, loaded, problem, cfg.baselines, t0)
     if echo:
         echo(f"evaluating {len(controllers)} controllers at {len(cfg.noises)} noise levels on {len(x0)} states of "
-             f"{problem.name} ({ref.dropped} unconverged references dropped)")
+             f"{problem.name} ({unscored_text(ref.dropped, len(x0) + ref.dropped, ref.unscored)})")
     try:
         with handled():  # Ctrl-C and SIGTERM
             ev = evaluate_controllers(problem, controllers, x0, t0, J_ref, cfg, defect=ref.defect, echo=echo)
@@ -562,6 +570,8 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
         raise KeyboardInterrupt("interrupted; no report written: rerun the same command to evaluate again") from None
     meta = {"problem": problem.name, "problem_params": problem.params(), "data": data or initial_states,
             "policies": list(policies), "labels": names, "noises": list(cfg.noises), "dropped": ref.dropped,
+            "unscored": {"count": ref.dropped, "of": len(x0) + ref.dropped, "by_reason": dict(ref.unscored)},
             "command": command}
     ev["paths"] = write_report(out, ev, x0, J_ref, meta, traj)
+    ev["unscored"] = unscored_text(ref.dropped, len(x0) + ref.dropped, ref.unscored)
     return ev

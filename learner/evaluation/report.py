@@ -64,7 +64,7 @@ def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarr
     table = markdown_table(results)
     md = [f"# Closed-loop evaluation: {meta.get('problem', '')}", "",
           f"Cost ratio J(closed loop) / J*(open-loop optimum) on {len(x0)} initial states "
-          f"({meta.get('dropped', 0)} reference solutions dropped: not converged).", "",
+          f"({_unscored_line(meta, len(x0))}).", "",
           f"Integrator: scipy solve_ivp DOP853, rtol={evaluation['config']['rtol']:g}, "
           f"atol={evaluation['config']['atol']:g} (one adaptive step size for the whole batch); with noise, "
           f"noise held at {evaluation['config']['noise_rate']:g} Hz and classical RK4 with "
@@ -87,7 +87,7 @@ def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarr
         for i in range(len(x0)):
             w.writerow([i, *x0[i], J_ref[i], r["controller"], r["sigma"], r["J"][i], r["ratio"][i]])
     write_text(paths["csv"], buf.getvalue(), "per-state costs")
-    paths.update(plot_cdfs(out_dir, results))
+    paths.update(plot_cdfs(out_dir, results, _unscored_line(meta, len(x0)) if meta.get("dropped") else ""))
     if trajectories:
         paths["trajectories"] = plot_trajectories(os.path.join(out_dir, "trajectories.png"), **trajectories)
     return paths
@@ -148,13 +148,32 @@ def cdf_figure(results: list[dict], sigma: float, ax=None):
     return ax.figure
 
 
-def plot_cdfs(out_dir: str, results: list[dict]) -> dict:
+def unscored_text(count: int, total: int, by_reason: dict[str, int]) -> str:
+    """``"3 of 100 states unscored: no converged reference (2 not_converged, 1 ipopt)"`` (or
+    ``"every state scored"``)."""
+    if not count:
+        return f"all {total} states scored"
+    why = ", ".join(f"{v} {k}" for k, v in sorted(by_reason.items(), key=lambda kv: -kv[1]))
+    return f"{count} of {total} states unscored: no converged reference" + (f" ({why})" if why else "")
+
+
+def _unscored_line(meta: dict, scored: int) -> str:
+    """The report's line on the states it could not score (their reasons from ``meta["unscored"]``)."""
+    info = meta.get("unscored") or {}
+    return unscored_text(int(meta.get("dropped", 0)), int(info.get("of", scored + int(meta.get("dropped", 0)))),
+                         info.get("by_reason", {}))
+
+
+def plot_cdfs(out_dir: str, results: list[dict], note: str = "") -> dict:
     """Write one CDF plot of the cost ratio per noise level (:func:`cdf_figure`) as
-    ``out_dir/cdf_sigma{sigma}.png``; returns {"cdf_{sigma}": path}."""
+    ``out_dir/cdf_sigma{sigma}.png``, ``note`` (e.g. how many states are unscored) under its
+    title; returns {"cdf_{sigma}": path}."""
     paths = {}
     for s in sorted({r["sigma"] for r in results}):
         p = os.path.join(out_dir, f"cdf_sigma{s:g}.png")
         fig = cdf_figure(results, s, _new_figure((6, 4)).subplots())
+        if note:
+            fig.axes[0].set_title(f"CDF of the cost ratio, sigma = {s:g}\n{note}", fontsize=9)
         fig.tight_layout()
         _save_figure(fig, p, 110)
         paths[f"cdf_{s:g}"] = p
@@ -181,7 +200,7 @@ def trajectories_figure(problem, t: np.ndarray, curves: dict, fig=None):
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
-    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 0].set_xlabel(f"t [{getattr(problem, 'time_unit', 's')}]")
     fig.tight_layout()
     return fig
 

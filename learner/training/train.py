@@ -36,7 +36,7 @@ from learner.training.trainer import Callback, StepRecord, Trainer
 
 Log = Callable[[str], None]
 
-__all__ = ["pretrain", "direct", "finetune", "validation_x0", "sobolev_terms", "load_anchors", "anchor_regret",
+__all__ = ["pretrain", "direct", "finetune", "check_gain_data", "validation_x0", "sobolev_terms", "load_anchors", "anchor_regret",
            "SupervisedSteps", "DirectSteps", "SL_COLUMNS", "DO_COLUMNS"]
 
 #: Learning-curve columns of pre-training (then ``gain_loss`` when gain_weight > 0).
@@ -216,14 +216,21 @@ def _sl_data(data, val_data, cfg: SLConfig) -> tuple[Samples, Samples | None, An
     va = load_samples(val_data) if val_data is not None else None
     if va is not None:
         check_problem(tr.problem, va.problem)
-    if cfg.gain_weight > 0:
-        if tr.gain is None:
-            raise ValueError(f"{os.fspath(data)} has no gain dataset (needed by gain_weight > 0): "
-                             "generate it with `ocfactory generate --gains`")
-        for smp in (tr, va):
-            if smp is not None and smp.gain is not None and not np.isfinite(smp.gain).all():
-                raise ValueError(f"{smp.path}: dataset 'gain' is not finite at some samples")
+    check_gain_data(cfg, tr, va)
     return tr, va, problem
+
+
+def check_gain_data(cfg: SLConfig, train: Samples, val: Samples | None = None) -> None:
+    """ValueError (one line) when ``cfg`` uses the gain loss and the training samples have no
+    gains, or the training or validation gains are not finite."""
+    if cfg.gain_weight <= 0:
+        return
+    if train.gain is None:
+        raise ValueError(f"{train.path} has no gain dataset (needed by gain_weight > 0): "
+                         "generate it with `ocfactory generate --gains`")
+    for smp in (train, val):
+        if smp is not None and smp.gain is not None and not np.isfinite(smp.gain).all():
+            raise ValueError(f"{smp.path}: dataset 'gain' is not finite at some samples")
 
 
 def pretrain(data, out, config: SLConfig | None = None, val_data=None, resume: bool = False,

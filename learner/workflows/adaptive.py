@@ -44,11 +44,12 @@ from factory.common.files import check_output_dir, atomic_write
 from factory.common.stage import OTHERS, Stage, Workflow
 from factory.common.interrupt import handled
 from learner.training.callbacks import TrainingInterrupted
-from factory.storage.dataset import merge, read_dataset
+from factory.storage.dataset import merge, read_dataset, summarize
+from factory.run.failures import failure_region, reasons_text, too_many_failures
 from factory.run.generate import generate
 from learner.model.policy import Policy
 from learner.training.train import finetune, pretrain
-from factory.solver.options import SolverOptions
+from factory.solver.options import DEFAULT_ALLOW_FAILURES, SolverOptions
 from learner.workflows.guesses import PolicyGuesses
 
 
@@ -100,6 +101,9 @@ class AdaptiveConfig:
     guess_from_policy: bool = setting(False, cli="--policy-guesses",
                                       help="rounds k > 0: solve from the current policy's closed loops, with the "
                                            "guard of ocfactory generate --guess-policy (off: cold)")
+    allow_failures: float = setting(DEFAULT_ALLOW_FAILURES, bounds="[0, 1]",
+                                    help="largest fraction of a round's states that may fail: above it the run "
+                                         "stops before training on that round (its data kept; a rerun resumes)")
 
     def gains(self) -> bool:
         """Whether the rounds' data store feedback gains (``ocfactory generate --gains``): when
@@ -271,6 +275,7 @@ class _Loop:
         tic = time.perf_counter()
         data_k = self.solve(k, tk, states, origin)
         gen_time = time.perf_counter() - tic
+        self.check_round(k, data_k)
         self.merge(k)
         tic = time.perf_counter()
         self.train(k)
@@ -303,6 +308,24 @@ class _Loop:
                  options=self.options0 if k == 0 else self.options, seed=cfg.seed, quiet=self.quiet, round=k,
                  origin=origin, gains=cfg.gains(), guesses=guesses)
         return data_k
+
+    def check_round(self, k: int, data_k: str) -> None:
+        """ValueError (one line: the counts by reason and where the failures concentrate) when more
+        of round k's states failed than ``allow_failures`` allows: training on the rest would drop
+        exactly the hard states."""
+        d = read_dataset(data_k, fields=["x0", "status"])
+        failed = d["status"] != 0
+        if not failed.any():
+            return
+        summary = summarize(data_k)
+        region = failure_region(d["x0"], failed, getattr(self.prob, "state_names", ()))
+        msg = too_many_failures(f"round {k}", len(failed), int(failed.sum()), summary["failed_by_reason"],
+                                float(self.cfg.allow_failures), region)
+        if msg:
+            raise ValueError(f"{msg}; not trained on (the rows are kept in {data_k}): rerun with more restarts, a "
+                             f"larger N or --allow-failures to train on the rest")
+        self.log(f"round {k}: {int(failed.sum())} of {len(failed)} states failed "
+                 f"({reasons_text(summary['failed_by_reason'])}); {region}; trained on the rest")
 
     def merge(self, k: int) -> None:
         """Rounds 0..k's data (those not skipped) merged into train_round{k}.h5."""

@@ -47,7 +47,7 @@ from factory.common.settings import check, setting
 from factory.common.files import check_output_dir, write_text
 from factory.common.stage import OTHERS, Stage, Workflow
 from factory.run.generate import generate, shutdown_workers
-from factory.solver.options import SolverOptions
+from factory.solver.options import DEFAULT_ALLOW_FAILURES, SolverOptions
 from factory.problems import get_problem
 from learner.workflows.adaptive import adaptive, check_folder, AdaptiveConfig
 from learner.evaluation.closed_loop import evaluate_policies, EvalConfig, closed_loop_costs, policy_controller
@@ -57,6 +57,7 @@ from factory.solver.convergence import convergence_check
 from learner.model.policy import Policy
 from factory.storage.dataset import read_dataset
 from learner.training.config import FinetuneConfig, SLConfig
+from learner.training.recipe import unbounded
 
 
 def _end_compile_workers() -> None:
@@ -156,6 +157,9 @@ class FitConfig:
     mine_iters: int = setting(100, bounds="[1, inf)",
                               help="fine-tuning iterations of the mining stage; its last iterate is the final policy")
     mine_seed: int = setting(777, bounds="[0, inf)", help="sampling seed of the mined states")
+    allow_failures: float = setting(DEFAULT_ALLOW_FAILURES, bounds="[0, 1]",
+                                    help="largest fraction of a round's states that may fail: above it the run "
+                                         "stops before training on that round (its data kept; a rerun resumes)")
 
     def recipe_for(self, problem) -> str:
         """``recipe`` if set, else "uniform" when the SL stages use the gain loss, else "adaptive"."""
@@ -225,25 +229,8 @@ class FitConfig:
         cfg = AdaptiveConfig(n=c.n, grid=tuple(c.grid), jobs=c.jobs, seed=c.seed, sl=sl,
                              later_epochs=later, polish=sl.polish(c.polish_epochs) if c.polish_epochs else None,
                              finetune=ft, restarts=c.restarts, anchor_round0=bool(c.anchors and ft is not None),
-                             guess_from_policy=c.policy_guesses)
+                             guess_from_policy=c.policy_guesses, allow_failures=c.allow_failures)
         return cfg.validate(float(problem.T))
-
-
-def unbounded(problem) -> bool:
-    """Whether ``problem`` has no finite control bound: fit's defaults then use the LQR-residual
-    head and the gain (Sobolev) SL loss on data with feedback gains; with bounds, the plain head
-    and loss.
-
-    Why: both methods are exact only where no bound is active.  The head is the LQR of the
-    linearisation plus a residual; the gains are the neighbouring-extremal ones
-    (:mod:`factory.solver.gains`), exact du*/dx while the set of saturated controls does not change and
-    blind to how the switching times move with x.  Without bounds they pay off; with bounds
-    active on much of the paths the gain loss misleads the fit, and the head can let a closed
-    loop leave the region its linearisation describes (the cart-pole's pole falls from some
-    states).  The comparisons are in benchmarks/results (fit_spring_chain.md, beyond_paper.md,
-    fit_vanderpol.md, fit_cartpole.md)."""
-    bounds = (getattr(problem, "u_lb", None), getattr(problem, "u_ub", None))
-    return not any(b is not None and np.isfinite(np.asarray(b, float)).any() for b in bounds)
 
 
 def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[str], None] | None = print,
@@ -293,7 +280,8 @@ class _Fit:
                       needs=both)]
 
     def settings(self) -> dict:
-        return {"problem": self.prob.describe(), **{k: v for k, v in asdict(self.cfg).items() if k != "jobs"}}
+        return {"problem": self.prob.describe(),
+                **{k: v for k, v in asdict(self.cfg).items() if k not in ("jobs", "allow_failures")}}
 
     def run(self) -> dict:
         cfg, steps = self.cfg, self.steps
