@@ -637,11 +637,14 @@ def generate(target: ProblemArgs, run: GenerateArgs, solver: dict, gen: dict):
     from factory.run.generate import shutdown_workers  # so that the workers' CPU counts in this process's rusage
 
     shutdown_workers()
+    problems = [m for m in (res["failures"], res["unconverged"] and f"{out}: {res['unconverged'].split(': ', 1)[1]}")
+                if m]
     if res["failures"]:
-        fail(f"{res['failures']}: the rows are kept (ocfactory info {out}); rerun with --restarts, a larger --N or "
-             f"--allow-failures to accept them", 1)
-    if res["unconverged"]:
-        fail(f"{out}: {res['unconverged'].split(': ', 1)[1]}", 1)
+        accept = "" if res["file_ok"] == 0 else "accept them with --allow-failures, or "
+        problems[0] += (f": the rows are kept (ocfactory info {out}); {accept}solve again into another --out (or "
+                        f"with --overwrite) with --restarts or a larger --N")
+    if problems:
+        fail("; and ".join(problems), 1)
 
 
 def _default_dataset(prob) -> str:

@@ -103,6 +103,26 @@ def test_generate_doubles_N_until_J_is_converged_and_says_so(tmp_path, capsys, m
     assert r["already_done"] == 4 and r["solved"] == 0
 
 
+def test_a_file_keeps_the_N_it_was_made_with(tmp_path, monkeypatch):
+    p = VanDerPol()
+    x0s = p.sample_x0(4, 0)
+    # as a file made before the resolution: N not recorded (the problem's own step, 24)
+    generate(p, x0s[:2], tmp_path / "old.h5", points=11, quiet=True, check_convergence=False)
+    r = generate(p, x0s[:3], tmp_path / "old.h5", points=11, quiet=True)  # extends the request
+    assert r["solved"] == 1
+    r = generate(p, x0s[3:], tmp_path / "old.h5", points=11, quiet=True, append=True)  # another request
+    assert r["solved"] == 1 and np.all(read_dataset(tmp_path / "old.h5")["intervals"] == 24)
+    r = generate(p, x0s[:3], tmp_path / "old.h5", points=11, quiet=True)  # resumes the first request
+    assert r["already_done"] == 3
+
+
+def test_a_check_where_nothing_solves_warns_and_keeps_N(monkeypatch):
+    monkeypatch.setattr(conv, "_RESOLVED", {})
+    res = conv.resolve_intervals(VanDerPol(), SolverOptions(max_iter=1))
+    assert res.N is None and res.checks[0].states == 0
+    assert res.note.startswith("warning: could not check whether J is converged in N for problem vanderpol")
+
+
 def test_J_not_converged_even_at_the_largest_N_exits_1(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
@@ -121,12 +141,15 @@ def test_J_not_converged_even_at_the_largest_N_exits_1(tmp_path, monkeypatch):
 
 def test_generate_is_silent_when_J_is_converged(tmp_path, capsys, monkeypatch):
     calls = []
-    real = conv.convergence_check
+    real = conv._costs
     monkeypatch.setattr(conv, "_RESOLVED", {})  # resolved once per process: start afresh
-    monkeypatch.setattr(conv, "convergence_check", lambda *a, **k: calls.append(a) or real(*a, **k))
+    monkeypatch.setattr(conv, "_costs", lambda *a, **k: calls.append(a) or real(*a, **k))
     lq = get_problem("lq")
     generate(lq, lq.sample_x0(5, 1), tmp_path / "lq.h5", points=11, quiet=True)
     assert capsys.readouterr().err == ""
-    assert len(calls) == 1 and len(calls[0][2]) == conv.CHECK_STATES  # 3 states, once
+    assert [(c[3], len(c[2])) for c in calls] == [(20, conv.CHECK_STATES), (40, conv.CHECK_STATES)]  # N, 2N once
+    generate(lq, lq.sample_x0(2, 2), tmp_path / "lq2.h5", points=11, quiet=True)
+    assert len(calls) == 2  # resolved once per process
     generate(get_problem("sat"), get_problem("sat").sample_x0(1, 1), tmp_path / "sat.h5", points=11, quiet=True)
-    assert len(calls) == 1  # a declared h: no check
+    assert len(calls) == 2  # a declared h: no check
+    assert np.all(read_dataset(tmp_path / "lq.h5")["intervals"] == 20)

@@ -46,8 +46,10 @@ def test_generate_exits_1_above_the_allowed_failures_and_keeps_the_rows(tmp_path
     assert len(errors) == 1 and "4 of 4 states failed" in errors[0] and "--allow-failures 0.05" in errors[0]
     assert "failed 4: 4 not_converged" in r.output
     assert len(read_dataset(str(out), fields=["status"])["status"]) == 4  # kept
-    r = runner.invoke(factory_app, args + ["--allow-failures", "1"])  # resumes: nothing to solve, accepted
-    assert r.exit_code == 0, r.output
+    assert "accept them" not in errors[0]  # no row is ok: nothing to accept
+    r = runner.invoke(factory_app, args + ["--allow-failures", "1"])  # resumes: nothing to solve
+    assert r.exit_code == 1 and "none of its 4 rows is ok" in r.output, r.output  # nothing to accept
+    assert "accept them" not in r.output
 
 
 def test_an_adaptive_round_with_too_many_failures_is_not_trained_on(tmp_path):
@@ -125,3 +127,30 @@ def test_solver_noise_is_counted_not_printed(capsys):
     counts = messages.take()
     assert counts.get("NaN in an evaluation", 0) >= 1 and messages.take() == {}
     assert messages.summary(counts).startswith("solver messages (not printed): ")
+
+
+def test_captures_of_threads_nest_and_restore_the_streams():
+    import sys
+    import threading
+
+    from factory.solver import messages
+
+    before = (sys.stdout, sys.stderr)
+    messages.take()
+    started, release = threading.Barrier(2), threading.Event()
+
+    def talk(text):
+        with messages.captured():
+            started.wait()
+            print(text)
+            release.wait(5)
+
+    threads = [threading.Thread(target=talk, args=(t,)) for t in ("something odd", "another")]
+    for t in threads:
+        t.start()
+    release.set()
+    for t in threads:
+        t.join()
+    assert (sys.stdout, sys.stderr) == before
+    counts = messages.take()
+    assert counts == {"other (first: something odd)": 2} or counts == {"other (first: another)": 2}

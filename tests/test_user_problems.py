@@ -54,6 +54,9 @@ def make_simple():
 def user_module(tmp_path, monkeypatch):
     """write(source) -> the name of a new importable module holding ``source`` (on sys.path and
     on PYTHONPATH, for the workers)."""
+    from factory.run.generate import shutdown_workers
+
+    shutdown_workers()  # workers of earlier tests know another PYTHONPATH
     folder = tmp_path / "user_code"
     folder.mkdir()
     monkeypatch.syspath_prepend(str(folder))

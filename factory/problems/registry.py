@@ -131,6 +131,11 @@ def from_description(desc: dict) -> Problem:
 def require_rebuildable(problem: Problem, where: str = "workers") -> None:
     """ValueError unless other processes (``where``) can rebuild ``problem`` from its description:
     a problem of functions that no module-level name holds can only be used where it was made."""
-    if is_placeholder(problem.describe()["problem"]):
+    ref = problem.describe()["problem"]
+    if is_placeholder(ref):
         raise ValueError(f"{problem.label()}: no module-level name holds it, so {where} cannot rebuild it: "
                          f"{UNREFERENCED_HINT}")
+    if ref.startswith("__main__:"):
+        raise ValueError(f"{problem.label()} is defined in the script or notebook that runs ({ref}), which {where} "
+                         f"cannot import: define it in an importable module (then --problem module:attribute), or "
+                         f"use one process (jobs=1)")

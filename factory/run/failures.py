@@ -9,8 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 #: a half of the states counts as where failures concentrate when its failure rate is at least
-#: this much above the other half's
+#: this much (a difference of fractions) above the other half's
 CONCENTRATION = 0.1
+#: fewer failures than this are too few to say where they lie
+MIN_FAILURES = 5
 
 
 def reasons_text(failed_by_reason: dict[str, int]) -> str:
@@ -27,6 +29,8 @@ def failure_region(x0: np.ndarray, failed: np.ndarray, names=()) -> str:
         return "none failed"
     if failed.all():
         return "every state failed"
+    if failed.sum() < MIN_FAILURES:
+        return f"too few failures to say where they lie ({int(failed.sum())} of {len(failed)})"
     best = (0.0, "")
     for i in range(x0.shape[1]):
         med = float(np.median(x0[:, i]))
@@ -40,7 +44,8 @@ def failure_region(x0: np.ndarray, failed: np.ndarray, names=()) -> str:
                 best = (rate - rest, f"failures concentrate where {name} {side} {med:.3g} ({rate:.0%} of those "
                                      f"states failed, {rest:.0%} of the others)")
     if best[0] < CONCENTRATION:
-        return f"failures spread over the states (no half of a component fails {CONCENTRATION:.0%} more often)"
+        return (f"failures spread over the states (no half of a component fails {CONCENTRATION:.0%} of its states "
+                f"more than the other half)")
     return best[1]
 
 

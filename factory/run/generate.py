@@ -151,7 +151,6 @@ def solve_chunk(spec: ChunkSpec, tasks: list) -> list[dict]:
     with NaN trajectories and their status."""
     limit_threads()
     chunk = _Chunk(spec)
-    messages.take()  # what this process printed before is not this chunk's
     for pos, task in enumerate(tasks):
         chunk.solve_task(pos, task)
     if chunk.rows:
@@ -562,17 +561,55 @@ def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
 _SAID: set[str] = set()  # the resolution notes said in this process
 
 
-def _resolved(prob: Problem, opts: SolverOptions, gen: GenerateOptions):
-    """``opts`` with the N of :func:`factory.solver.convergence.resolve_intervals` (when the
-    check is on and it changed N) and the resolution; its note said once per process (unless
-    the command line's -q)."""
-    if not gen.check_convergence:
+def recorded_N(path: str) -> tuple[bool, int | None]:
+    """(whether ``path`` is a trajectory file that records its solver settings, the N it records:
+    None for the problem's own step or a file made before N was resolved)."""
+    if not os.path.isfile(path):
+        return False, None
+    try:
+        with ds.open_dataset(path) as f:
+            solver = ds.read_attrs(f).get("solver")
+    except (OSError, ValueError, KeyError):
+        return False, None
+    if not isinstance(solver, dict):
+        return False, None
+    return True, solver.get("N")
+
+
+def _kept_N(opts: SolverOptions, gen: GenerateOptions, out: str) -> tuple[SolverOptions, Resolution | None]:
+    """``opts`` and a resolution when N needs no resolving: the check is off or N given, or
+    ``out`` exists (resumed or extended) and keeps the N it records, so that a file made before
+    the resolution, or at another N, resumes as it was made; (opts, None) when it needs resolving."""
+    if not gen.check_convergence or opts.N is not None:
         return opts, Resolution(None, (), True, "")
+    exists, N = recorded_N(out) if not gen.overwrite else (False, None)
+    if exists:
+        return replace(opts, N=N), Resolution(N, (), True, "")
+    return opts, None
+
+
+def _resolved(prob: Problem, opts: SolverOptions, gen: GenerateOptions) -> tuple[SolverOptions, Resolution]:
+    """``opts`` with the N of :func:`factory.solver.convergence.resolve_intervals` where it
+    changed N, and the resolution; its note said once per process on stderr (a warning, not a
+    summary: also when ``gen.quiet``; not with the command line's -q)."""
     res = resolve_intervals(prob, opts)
     if res.note and res.note not in _SAID and verbosity() != 0:
         _SAID.add(res.note)
         print(res.note, file=sys.stderr, flush=True)
     return (opts if res.N is None else replace(opts, N=res.N)), res
+
+
+def _resolved_plan(prob: Problem, out: str, request: tuple, opts: SolverOptions, gen: GenerateOptions):
+    """The plan of ``request`` = (x0s, n, seed, t0, origin, round) at the N the run solves at
+    (:func:`_kept_N`, else :func:`_resolved`: a bad request is refused before the resolution's
+    solves); returns (plan, options, resolution)."""
+    opts, resolution = _kept_N(opts, gen, out)
+    p = plan(prob, out, *request, opts, gen)
+    if resolution is None:
+        opts, resolution = _resolved(prob, opts, gen)
+        if opts.N is not None:
+            p = plan(prob, out, *request, opts, gen)
+    return p, opts, resolution
 
 
 def _problem_for(problem, domain: str | None, T: float | None, gen: GenerateOptions) -> Problem:
@@ -607,8 +644,11 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
     with a guess is solved from it with ``settings.guess_guard`` (:func:`factory.solver.collocation.
     solve_guessed`).  A new request (not a resumed or extended one) records its ``label``
     attribute, if any, and the guard.
-    Returns a summary dict (counts of this run and of the file; ``failures``: the one-line error
-    when more rows failed than ``allow_failures`` allows, else None).  SIGINT / SIGTERM raise
+    Returns a summary dict (counts of this run and of the file, ``failed_by_reason`` of the file,
+    ``solver_messages``: the solver noise captured (:mod:`factory.solver.messages`);
+    ``failures``: the one-line error when more of the file's or of this run's rows failed than
+    ``allow_failures`` allows, or none is ok, else None; ``unconverged``: the warning when J is not
+    converged in N even at the largest N tried, else None).  SIGINT / SIGTERM raise
     :class:`factory.common.interrupt.Interrupted` after committing the rows received.
     """
     t_begin = time.perf_counter()
@@ -621,8 +661,8 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
         raise ValueError("an output file (out=...) is required")
     out = check_output(out, "output file")
     prob = _problem_for(problem, domain, T, gen)
-    opts, resolution = _resolved(prob, opts, gen)
-    p = plan(prob, out, x0s, n, seed, t0, origin, round, opts, gen)
+    messages.take()  # solver noise from before this run is not this run's
+    p, opts, resolution = _resolved_plan(prob, out, (x0s, n, seed, t0, origin, round), opts, gen)
     if guesses is not None:
         if not callable(guesses):
             raise ValueError("guesses must be a callable guess source (see generate's docstring)")
@@ -653,8 +693,12 @@ def _report(prob: Problem, out: str, result: dict, gen: GenerateOptions) -> None
     if summary["failed"]:
         d = ds.read_dataset(out, fields=["x0", "status"])
         region = failure_region(d["x0"], d["status"] != 0, getattr(prob, "state_names", ()))
-    result["failures"] = too_many_failures(out, summary["rows"], summary["failed"], summary["failed_by_reason"],
-                                           float(gen.allow_failures), region)
+    allowed = float(gen.allow_failures)
+    result["failures"] = (
+        too_many_failures(out, summary["rows"], summary["failed"], summary["failed_by_reason"], allowed, region)
+        or too_many_failures(f"{out} (this run)", result["solved"], result["failed"], summary["failed_by_reason"],
+                             allowed, region)
+        or (f"{out}: none of its {summary['rows']} rows is ok" if summary["rows"] and not summary["ok"] else None))
     if gen.quiet or verbosity() == 0:
         return
     wt = result["wall_time"]

@@ -20,7 +20,7 @@ from factory.solver.options import SolverOptions
 
 #: Largest relative change of J between N and 2N that counts as converged.
 CONVERGENCE_RTOL = 1e-6
-#: Initial states the convergence check solves (the first requested ones).
+#: Initial states the convergence checks solve (:func:`resolve_intervals`: states of the box, seed 0).
 CHECK_STATES = 3
 
 
@@ -90,28 +90,43 @@ _RESOLVED: dict[str, Resolution] = {}  # (problem key, options) -> resolution, o
 
 def resolve_intervals(problem: Problem, opts: SolverOptions) -> Resolution:
     """Automatic resolution in N for a problem that declares no step and options without N:
-    J at N and 2N from CHECK_STATES states of the box (seed 0, the same for every file of the
-    problem, so that files made apart can be merged and resumed), N doubled (at most
-    :data:`MAX_DOUBLINGS` times) until J changes by at most CONVERGENCE_RTOL.  Once per problem
-    and options in a process."""
+    J from CHECK_STATES states of the box (seed 0, the same for every file of the problem, so
+    that files made apart can be merged and resumed) at N, 2N, 4N, ... (each N solved once), N
+    doubled (at most :data:`MAX_DOUBLINGS` times) until J changes by at most CONVERGENCE_RTOL to
+    the next.  A check where no state solved at both N and 2N tells nothing: N is kept, with a
+    warning.  Once per problem and solver settings in a process."""
     if declares_step(problem, opts):
         return Resolution(None, (), True, "")
-    key = problem.key() + opts.to_json()
+    base = replace(opts, refine=0, restarts=0, seed=0)  # what the check solves with
+    key = problem.key() + base.to_json()
     if key not in _RESOLVED:
-        _RESOLVED[key] = _resolve(problem, opts)
+        _RESOLVED[key] = _resolve(problem, base)
     return _RESOLVED[key]
+
+
+def _costs(problem: Problem, opts: SolverOptions, states: np.ndarray, N: int) -> np.ndarray:
+    """J (B,) of ``states`` (B, n) at N intervals (NaN where the solve failed)."""
+    return np.array([solve(problem, x0, options=replace(opts, N=N)).J for x0 in states], dtype=float)
 
 
 def _resolve(problem: Problem, opts: SolverOptions) -> Resolution:
     states = problem.sample_x0(CHECK_STATES, 0)
     N0 = N = opts.intervals(problem)
+    J = _costs(problem, opts, states, N)
     checks = []
     for k in range(MAX_DOUBLINGS + 1):
-        checks.append(convergence_check(problem, replace(opts, N=N), states))
-        if checks[-1].converged or k == MAX_DOUBLINGS:
+        J2 = _costs(problem, opts, states, 2 * N)
+        both = np.isfinite(J) & np.isfinite(J2)
+        change = float(np.max(np.abs(J2[both] - J[both]) / np.maximum(np.abs(J2[both]), 1e-300), initial=0.0))
+        checks.append(Convergence(N=N, change=change, states=int(both.sum())))
+        if not both.any() or checks[-1].converged or k == MAX_DOUBLINGS:
             break
-        N *= 2
+        N, J = 2 * N, J2
     last, first = checks[-1], checks[0]
+    if not last.states:
+        note = (f"warning: could not check whether J is converged in N for problem {problem.name}: none of the "
+                f"{CHECK_STATES} states of the check solved at both N={last.N} and N={2 * last.N}; solving at N={N0}")
+        return Resolution(None, tuple(checks), True, note)
     if first.converged:
         return Resolution(None, tuple(checks), True, "")
     if last.converged:

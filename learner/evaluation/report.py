@@ -150,7 +150,7 @@ def cdf_figure(results: list[dict], sigma: float, ax=None):
 
 def unscored_text(count: int, total: int, by_reason: dict[str, int]) -> str:
     """``"3 of 100 states unscored: no converged reference (2 not_converged, 1 ipopt)"`` (or
-    ``"every state scored"``)."""
+    ``"all N states scored"``)."""
     if not count:
         return f"all {total} states scored"
     why = ", ".join(f"{v} {k}" for k, v in sorted(by_reason.items(), key=lambda kv: -kv[1]))

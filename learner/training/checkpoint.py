@@ -62,8 +62,10 @@ def check_resume(policy: Policy, kind: str, cfg, last_path: str) -> None:
         old["net"] = {**{k: v for k, v in _LEGACY_NET.items() if k in new["net"]}, **old["net"]}
     diff = sorted(k for k in old if k in new and k not in RESUMABLE and old[k] != new[k])
     if diff:
+        hint = (" (a pre-training begun before 0.2.0 used the paper's recipe: add --recipe paper)"
+                if {"net", "gain_weight", "epochs"} & set(diff) else "")
         raise SettingsMismatch(f"{last_path} was trained with other settings ({', '.join(diff)}); "
-                               "use another output path or the same settings")
+                               f"use another output path or the same settings{hint}")
 
 
 class ResumePoint(NamedTuple):

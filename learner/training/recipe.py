@@ -75,10 +75,19 @@ def has_gains(samples: Samples) -> bool:
     return samples.gain is not None and bool(np.isfinite(samples.gain).all())
 
 
-def sl_choice(problem, gains: bool, recipe: str, given: dict[str, Any]) -> tuple[dict[str, Any], str]:
+def missing_gains(samples: Samples) -> str:
+    """Why ``samples`` offer no gain loss: no gains in the file, or how many are not finite."""
+    if samples.gain is None:
+        return "the file holds no feedback gains"
+    bad = int((~np.isfinite(samples.gain).reshape(len(samples.gain), -1).all(axis=1)).sum())
+    return f"the file's gains are not finite at {bad} of {len(samples.gain)} samples (their Riccati solve failed)"
+
+
+def sl_choice(problem, gains: bool, recipe: str, given: dict[str, Any],
+              why_no_gains: str = "the file holds no feedback gains") -> tuple[dict[str, Any], str]:
     """The :class:`SLConfig` fields ``recipe`` sets for ``problem`` and a training file with
-    (``gains``) or without finite feedback gains, those in ``given`` left out, and the one line
-    that says which recipe and why."""
+    (``gains``) or without finite feedback gains (``why_no_gains`` says which), those in
+    ``given`` left out, and the one line that says which recipe and why."""
     if recipe not in RECIPES:
         raise ValueError(f"unknown recipe {recipe!r} (choose {', '.join(RECIPES)})")
     if recipe == "paper":
@@ -95,7 +104,7 @@ def sl_choice(problem, gains: bool, recipe: str, given: dict[str, Any]) -> tuple
         choice["epochs"] = (GAIN_EPOCHS, f"{GAIN_EPOCHS} epochs")
     parts = [why for k, (_, why) in choice.items() if k not in given]
     if not gains:
-        parts.append("MSE on u (the file holds no feedback gains; ocfactory generate --gains adds the gain loss)")
+        parts.append(f"MSE on u ({why_no_gains}; ocfactory generate --gains adds the gain loss)")
     overridden = [k for k in choice if k in given]
     note = f"; as given: {', '.join(overridden)}" if overridden else ""
     kept = {k: v for k, (v, _) in choice.items() if k not in given}
@@ -111,7 +120,7 @@ def pretrain_config(data: "str | os.PathLike | Samples", recipe: str = "best", *
     samples = data if isinstance(data, Samples) else load_samples(data)
     problem = from_description(samples.problem)
     given = {k: v for k, v in given.items() if v is not None}
-    choice, line = sl_choice(problem, has_gains(samples), recipe, given)
+    choice, line = sl_choice(problem, has_gains(samples), recipe, given, missing_gains(samples))
     cfg = SLConfig.for_problem(problem, **choice, **given).validate()
     check_gain_data(cfg, samples)
     return cfg, line

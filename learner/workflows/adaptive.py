@@ -46,7 +46,7 @@ from factory.common.interrupt import handled
 from learner.training.callbacks import TrainingInterrupted
 from factory.storage.dataset import merge, read_dataset, summarize
 from factory.run.failures import failure_region, reasons_text, too_many_failures
-from factory.run.generate import generate
+from factory.run.generate import generate, recorded_N
 from learner.model.policy import Policy
 from learner.training.train import finetune, pretrain
 from factory.solver.options import DEFAULT_ALLOW_FAILURES, SolverOptions
@@ -304,9 +304,12 @@ class _Loop:
         guesses = None
         if k > 0 and cfg.guess_from_policy:
             guesses = PolicyGuesses(self.policy, label=f"policy_round{k - 1}.pt")
-        generate(self.prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs,
-                 options=self.options0 if k == 0 else self.options, seed=cfg.seed, quiet=self.quiet, round=k,
-                 origin=origin, gains=cfg.gains(), guesses=guesses)
+        opts, same_N = self.options0 if k == 0 else self.options, {}
+        made, N = recorded_N(self.path("data_round0.h5"))
+        if k > 0 and made:  # every round at round 0's N (resolved, or the problem's own): the rounds merge
+            opts, same_N = replace(opts or SolverOptions(), N=N), {"check_convergence": False}
+        generate(self.prob, states, data_k, t0=tk, points=cfg.points, jobs=cfg.jobs, options=opts, seed=cfg.seed,
+                 quiet=self.quiet, round=k, origin=origin, gains=cfg.gains(), guesses=guesses, **same_N)
         return data_k
 
     def check_round(self, k: int, data_k: str) -> None:
@@ -322,8 +325,8 @@ class _Loop:
         msg = too_many_failures(f"round {k}", len(failed), int(failed.sum()), summary["failed_by_reason"],
                                 float(self.cfg.allow_failures), region)
         if msg:
-            raise ValueError(f"{msg}; not trained on (the rows are kept in {data_k}): rerun with more restarts, a "
-                             f"larger N or --allow-failures to train on the rest")
+            raise ValueError(f"{msg}; not trained on (the rows are kept in {data_k}): rerun with --allow-failures to "
+                             f"train on the rest, or start another folder with more restarts or a larger N")
         self.log(f"round {k}: {int(failed.sum())} of {len(failed)} states failed "
                  f"({reasons_text(summary['failed_by_reason'])}); {region}; trained on the rest")
 

@@ -57,7 +57,7 @@ from factory.solver.convergence import convergence_check
 from learner.model.policy import Policy
 from factory.storage.dataset import read_dataset
 from learner.training.config import FinetuneConfig, SLConfig
-from learner.training.recipe import unbounded
+from learner.training.recipe import lqr_gain_problem, unbounded
 
 
 def _end_compile_workers() -> None:
@@ -189,10 +189,10 @@ class FitConfig:
 
     def head_for(self, problem) -> str:
         """The policy head for ``problem``: ``head`` if set, else "lqr-residual" without control
-        bounds and "plain" with them (:func:`unbounded`)."""
+        bounds (and with an LQR gain at the target) and "plain" otherwise (:func:`unbounded`)."""
         if self.head is not None:
             return self.head
-        return "lqr-residual" if unbounded(problem) else "plain"
+        return "lqr-residual" if unbounded(problem) and lqr_gain_problem(problem) is None else "plain"
 
     def validate(self) -> "FitConfig":
         """ValueError (one line naming the option) on a bad setting; return self."""
