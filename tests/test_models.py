@@ -31,6 +31,8 @@ def test_shipped_policy(name):
     assert e["command"].split()[0] in ("oclearn", "ocfactory", "python")
     if e["file"].endswith(".zip"):  # a PPO model (oclearn ppo)
         pytest.importorskip("stable_baselines3")
+        if int(np.__version__.split(".")[0]) < 2:
+            pytest.skip("the shipped PPO models were saved with numpy 2: their pickles need numpy >= 2")
         from factory.problems import from_description
         from learner.rl.ppo import PPOController
 
