@@ -537,7 +537,8 @@ class MergeArgs:
 
 # --------------------------------------------------------------------------- ocfactory demo / solve
 #: The solver's options offered by ``solve`` and ``generate``.
-SOLVER_FIELDS = ("N", "degree", "scheme", "tol", "max_iter", "marching", "restarts", "defect_tol", "refine")
+SOLVER_FIELDS = ("N", "degree", "scheme", "tol", "max_iter", "marching", "restarts", "defect_tol", "refine", "mesh",
+                 "converge", "cost_tol")
 
 
 def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:

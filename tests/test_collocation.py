@@ -170,11 +170,45 @@ def test_failed_verification_is_refined():
     x0 = SAT.sample_x0(1, 12)[0]
     coarse = solve(SAT, x0, N=10, refine=0, defect_tol=1e-6)
     assert coarse.status == "failed:verification"
-    fine = solve(SAT, x0, N=10, refine=2, defect_tol=1e-6)
+    fine = solve(SAT, x0, N=10, refine=2, defect_tol=1e-6, mesh="doubling")
     assert fine.success and fine.method.endswith("+refined")
     assert fine.intervals in (20, 40) and fine.transcription.N == fine.intervals
     assert [a.method for a in fine.attempts][-1] == "refine"
     assert fine.J == pytest.approx(solve(SAT, x0).J, rel=1e-6)
+
+
+def test_adaptive_mesh_splits_only_where_the_error_is():
+    """The default refinement splits the failing intervals: a non-uniform mesh with fewer
+    intervals than doubling, verified, with the converged cost."""
+    x0 = SAT.sample_x0(1, 12)[0]
+    sol = solve(SAT, x0, N=10, defect_tol=1e-6)
+    assert sol.success and sol.method.endswith("+refined") and "refine" in [a.method for a in sol.attempts]
+    frac = sol.transcription.frac_bound
+    assert sol.grid[0] == tuple(frac) and len(set(np.round(np.diff(frac), 12))) > 1  # unequal intervals
+    assert sol.intervals == len(frac) - 1 and sol.intervals % 8 == 0 and sol.defect <= 1e-6
+    assert sol.J == pytest.approx(solve(SAT, x0).J, rel=1e-6)
+    # the stored samples come from the polynomials of the final mesh
+    res = sol.resample(21)
+    assert np.allclose(res["x"][0], x0) and np.all(np.isfinite(res["u"]))
+
+
+def test_cost_converged_in_the_mesh():
+    """converge on: the solution is re-solved on finer meshes until J changes by at most
+    cost_tol; an impossible tolerance says so in the status once the passes are spent."""
+    from examples.bangbang import BangBang
+
+    p = BangBang()
+    x0 = np.array([1.31, -0.36])
+    plain = solve(p, x0, converge="off")
+    sol = solve(p, x0)  # auto: on, the problem declares no step
+    assert plain.success and sol.success and sol.method.endswith("+converged")
+    assert sol.intervals > plain.intervals
+    fine = solve(p, x0, N=8 * sol.intervals, converge="off", refine=0)
+    assert fine.success
+    assert abs(sol.J - fine.J) <= 1e-5 * abs(fine.J) < abs(plain.J - fine.J)
+    capped = solve(p, x0, cost_tol=1e-15)
+    assert capped.status == "failed:mesh_convergence" and np.isfinite(capped.J)
+    assert solve(SAT, x0=SAT.sample_x0(1, 3)[0]).method == "direct"  # a declared step: not checked
 
 
 def test_bounds_set_after_construction_are_not_ignored():

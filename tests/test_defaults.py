@@ -81,38 +81,40 @@ def test_generate_doubles_N_until_J_is_converged_and_says_so(tmp_path, capsys, m
     monkeypatch.setattr("factory.run.generate._SAID", set())
     p = VanDerPol()  # declares no h: derived N = 24, J moves ~1e-5 at 2N, 4e-7 from 96 to 192
     x0s = p.sample_x0(4, 0)
-    generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True)
+    off = SolverOptions(converge="off")  # the resolution alone: rows not checked one by one
+    generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True, options=off)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("note: J not converged in N for problem vanderpol at the default "
                                                "N=24 (1.4e-05 to N=48); solving at N=96 ("), err
     a = read_dataset(tmp_path / "a.h5")
     assert np.all(a["intervals"] == 96)
     # the same N for every file of the problem (the check's states are the box's, not the request's)
-    generate(p, p.sample_x0(3, 5), tmp_path / "a2.h5", points=11, quiet=True)
+    generate(p, p.sample_x0(3, 5), tmp_path / "a2.h5", points=11, quiet=True, options=off)
     assert np.all(read_dataset(tmp_path / "a2.h5")["intervals"] == 96)
     # off, or an explicit N: the user's N, no check
-    generate(p, x0s, tmp_path / "b.h5", points=11, quiet=True, check_convergence=False)
-    generate(p, x0s, tmp_path / "c.h5", points=11, quiet=True, options=SolverOptions(N=24))
+    generate(p, x0s, tmp_path / "b.h5", points=11, quiet=True, check_convergence=False, options=off)
+    generate(p, x0s, tmp_path / "c.h5", points=11, quiet=True, options=SolverOptions(N=24, converge="off"))
     assert capsys.readouterr().err == ""
     b, c = read_dataset(tmp_path / "b.h5"), read_dataset(tmp_path / "c.h5")
     assert np.all(b["intervals"] == 24) and np.all(c["intervals"] == 24)
     ok = (a["status"] == 0) & (b["status"] == 0)
     np.testing.assert_allclose(a["J"][ok], b["J"][ok], rtol=1e-4)  # the coarse mesh's error, below 1e-4
     # a file made at the resolved N resumes (the rerun resolves to the same N)
-    r = generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True)
+    r = generate(p, x0s, tmp_path / "a.h5", points=11, quiet=True, options=off)
     assert r["already_done"] == 4 and r["solved"] == 0
 
 
 def test_a_file_keeps_the_N_it_was_made_with(tmp_path, monkeypatch):
     p = VanDerPol()
     x0s = p.sample_x0(4, 0)
+    off = SolverOptions(converge="off")
     # as a file made before the resolution: N not recorded (the problem's own step, 24)
-    generate(p, x0s[:2], tmp_path / "old.h5", points=11, quiet=True, check_convergence=False)
-    r = generate(p, x0s[:3], tmp_path / "old.h5", points=11, quiet=True)  # extends the request
+    generate(p, x0s[:2], tmp_path / "old.h5", points=11, quiet=True, check_convergence=False, options=off)
+    r = generate(p, x0s[:3], tmp_path / "old.h5", points=11, quiet=True, options=off)  # extends the request
     assert r["solved"] == 1
-    r = generate(p, x0s[3:], tmp_path / "old.h5", points=11, quiet=True, append=True)  # another request
+    r = generate(p, x0s[3:], tmp_path / "old.h5", points=11, quiet=True, append=True, options=off)  # another
     assert r["solved"] == 1 and np.all(read_dataset(tmp_path / "old.h5")["intervals"] == 24)
-    r = generate(p, x0s[:3], tmp_path / "old.h5", points=11, quiet=True)  # resumes the first request
+    r = generate(p, x0s[:3], tmp_path / "old.h5", points=11, quiet=True, options=off)  # resumes the first
     assert r["already_done"] == 3
 
 
@@ -132,11 +134,20 @@ def test_J_not_converged_even_at_the_largest_N_exits_1(tmp_path, monkeypatch):
     monkeypatch.setattr(conv, "_RESOLVED", {})
     out = tmp_path / "v.h5"
     r = CliRunner().invoke(factory_app, ["generate", "-p", "examples.vanderpol:VanDerPol", "--n", "2", "--points",
-                                         "11", "--out", str(out)])
+                                         "11", "--converge", "off", "--out", str(out)])
     assert r.exit_code == 1, r.output
     errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "J not converged in N for problem vanderpol even at N=24" in errors[0]
     assert out.is_file()  # the rows are kept
+    # at the defaults every row is checked on finer meshes: a note, the rows converged, exit 0
+    monkeypatch.setattr(conv, "_RESOLVED", {})
+    monkeypatch.setattr("factory.run.generate._SAID", set())
+    r = CliRunner().invoke(factory_app, ["generate", "-p", "examples.vanderpol:VanDerPol", "--n", "2", "--points",
+                                         "11", "--out", str(tmp_path / "w.h5")])
+    assert r.exit_code == 0, r.output
+    assert "note: J not converged in N for problem vanderpol even at N=24" in r.output
+    assert not [ln for ln in r.output.splitlines() if ln.startswith(("error:", "warning:"))]
+    assert np.all(read_dataset(tmp_path / "w.h5")["intervals"] > 24)
 
 
 def test_generate_is_silent_when_J_is_converged(tmp_path, capsys, monkeypatch):
@@ -145,10 +156,10 @@ def test_generate_is_silent_when_J_is_converged(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(conv, "_RESOLVED", {})  # resolved once per process: start afresh
     monkeypatch.setattr(conv, "_costs", lambda *a, **k: calls.append(a) or real(*a, **k))
     lq = get_problem("lq")
-    generate(lq, lq.sample_x0(5, 1), tmp_path / "lq.h5", points=11, quiet=True)
+    generate(lq, lq.sample_x0(5, 1), tmp_path / "lq.h5", points=11, quiet=True, options=SolverOptions(converge="off"))
     assert capsys.readouterr().err == ""
     assert [(c[3], len(c[2])) for c in calls] == [(20, conv.CHECK_STATES), (40, conv.CHECK_STATES)]  # N, 2N once
-    generate(lq, lq.sample_x0(2, 2), tmp_path / "lq2.h5", points=11, quiet=True)
+    generate(lq, lq.sample_x0(2, 2), tmp_path / "lq2.h5", points=11, quiet=True, options=SolverOptions(converge="off"))
     assert len(calls) == 2  # resolved once per process
     generate(get_problem("sat"), get_problem("sat").sample_x0(1, 1), tmp_path / "sat.h5", points=11, quiet=True)
     assert len(calls) == 2  # a declared h: no check

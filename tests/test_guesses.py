@@ -24,7 +24,7 @@ def _samples(prob, sol, opts, t0=0.0):
 @pytest.mark.parametrize("scheme,t0", [("radau", 0.3), ("legendre", 0.0)])
 def test_guess_from_the_optimum_on_both_schemes(scheme, t0):
     p = LinearQuadratic()
-    opts = SolverOptions(scheme=scheme, degree=3)
+    opts = SolverOptions(scheme=scheme, degree=3, converge="off")  # the guess alone, no finer meshes
     x0 = p.sample_x0(1, 3)[0]
     cold = solve(p, x0, t0=t0, options=opts)
     got = solve_guessed(p, x0, _samples(p, cold, opts, t0), t0=t0, options=opts)
@@ -66,6 +66,10 @@ def test_guard_adds_a_cold_solve_when_the_guess_costs_much_more():
         solve_guessed(p, x0, (t, x, u, J), options=opts, guard=-1.0)
 
 
+#: the LQ toy declares no step: without this its rows are re-solved on finer meshes (method "converged")
+OFF = SolverOptions(converge="off")
+
+
 class _FromColdSolves:
     """A guess source that solves each state cold itself and counts the states it was asked for."""
 
@@ -89,10 +93,10 @@ def test_generate_with_a_guess_source_and_resume(tmp_path):
     p = LinearQuadratic()
     x0 = p.sample_x0(5, 1)
     plain, guessed = tmp_path / "plain.h5", tmp_path / "guessed.h5"
-    generate(p, x0, str(plain), quiet=True)
-    generate(p, x0[:2], str(guessed), quiet=True)  # a partial run without guesses, then all 5 with them:
+    generate(p, x0, str(plain), quiet=True, options=OFF)
+    generate(p, x0[:2], str(guessed), quiet=True, options=OFF)  # a partial run without guesses, then all 5 with them:
     src = _FromColdSolves()
-    generate(p, x0, str(guessed), quiet=True, guesses=src)
+    generate(p, x0, str(guessed), quiet=True, options=OFF, guesses=src)
     assert len(src.asked) == 3  # the source is asked for the pending states only
     np.testing.assert_allclose(np.array(src.asked), x0[2:])
     with h5py.File(plain) as a, h5py.File(guessed) as b:
@@ -103,7 +107,7 @@ def test_generate_with_a_guess_source_and_resume(tmp_path):
         names = [codes[str(c)] for c in b["method"][()][ib]]
         assert names == ["direct", "direct", "guess", "guess", "direct"]
     # a rerun has nothing pending: the source is not asked again
-    generate(p, x0, str(guessed), quiet=True, guesses=src)
+    generate(p, x0, str(guessed), quiet=True, options=OFF, guesses=src)
     assert len(src.asked) == 3
 
 
@@ -176,17 +180,17 @@ def test_a_file_of_an_earlier_version_gets_the_new_method_codes(tmp_path):
     p = LinearQuadratic()
     x0 = p.sample_x0(3, 4)
     old = tmp_path / "old.h5"
-    generate(p, x0[:1], str(old), quiet=True)
+    generate(p, x0[:1], str(old), quiet=True, options=OFF)
     with h5py.File(old, "a") as f:  # the table before the guess codes existed
         codes = json.loads(f.attrs["method_codes"])
         f.attrs["method_codes"] = json.dumps({k: v for k, v in codes.items() if v not in ("guess", "guess+cold")})
-    generate(p, x0, str(old), quiet=True, guesses=_FromColdSolves())  # resumed: 2 more states, one guessed
+    generate(p, x0, str(old), quiet=True, options=OFF, guesses=_FromColdSolves())  # resumed: 2 more states, one guessed
     with h5py.File(old) as f:
         codes = json.loads(f.attrs["method_codes"])
         assert codes["7"] == "guess" and codes["8"] == "guess+cold"
         assert sorted(codes[str(c)] for c in f["method"][()]) == ["direct", "direct", "guess"]
     older = tmp_path / "older.h5"  # another file of the earlier version, first in the merge
-    generate(p, x0[:1], str(older), quiet=True)
+    generate(p, x0[:1], str(older), quiet=True, options=OFF)
     with h5py.File(older, "a") as f:
         f.attrs["method_codes"] = json.dumps({k: v for k, v in codes.items() if v not in ("guess", "guess+cold")})
     merge([str(older), str(old)], str(tmp_path / "m.h5"))

@@ -89,6 +89,8 @@ def domain_scale(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _method_code(method: str) -> int:
+    if method.endswith("+converged"):  # the cost's convergence check moved it to a finer mesh
+        return 9
     if method.endswith("+refined"):  # factory.solve's own refinement (SolverOptions.refine)
         return 5
     if method.startswith("restart"):
@@ -675,7 +677,8 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
             with contextlib.suppress(Exception):
                 client.close()
     result["total_time"] = time.perf_counter() - t_begin
-    result["unconverged"] = None if resolution.converged else resolution.note
+    # rows checked one by one on finer meshes are converged whatever the initial N was
+    result["unconverged"] = None if resolution.converged or opts.checks_convergence(prob) else resolution.note
     _report(prob, out, result, gen)
     return result
 

@@ -13,7 +13,7 @@ stages, ``stage(run) -> NLPResult | None`` (one way to reach a converged NLP)
 improvements, ``improve(run, found) -> found`` (a better optimum than the stages' one)
     :class:`Restarts`;
 refinements, ``refine(run, sol, tstart) -> Solution`` (a finer mesh after a failed verification)
-    :class:`Doubling`.
+    :class:`MeshRefinement` (split where the error is, the default), :class:`Doubling`.
 
 :func:`plan_for` composes them from the options and the arguments of :func:`solve`; a new
 strategy is one new object in its place in the plan.
@@ -27,6 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from factory.common import interrupt
+from factory.solver import mesh
 from factory.solver.options import SolverOptions
 from factory.solver.transcription import NLPResult, Transcription, grid_of, node_times, transcription
 from factory.problems import Problem, get_problem
@@ -34,7 +35,7 @@ from factory.problems import Problem, get_problem
 __all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transcription", "transcription", "solve",
            "solve_guarded", "solve_guessed", "node_times", "predicted_cost", "verify", "open_loop_defect", "STATUS_OK",
            "SolveRun", "Plan", "plan_for", "DirectSolve", "SpaceMarch", "TimeMarch", "WarmStart", "FromGuess",
-           "Restarts", "Doubling"]
+           "Restarts", "Doubling", "MeshRefinement", "MeshConvergence", "interval_errors"]
 
 STATUS_OK = "ok"
 #: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
@@ -179,33 +180,62 @@ def open_loop_defect(problem: Problem, sol: Solution, rtol: float = 1e-10, metho
 
 def _resimulate(problem: Problem, sol: Solution, rtol: float, method: str, local: bool) -> float:
     """:func:`verify` (``local``: every interval from its own start) or :func:`open_loop_defect`."""
+    errs = _interval_errors(problem, sol, rtol, method, local)
+    if errs is None:
+        return float("inf")
+    state_err, cost_err = errs
+    return max(float(np.max(state_err)), cost_err)
+
+
+def interval_errors(problem: Problem, sol: Solution, rtol: float = 1e-10,
+                    method: str = "cvodes") -> tuple[np.ndarray, np.ndarray]:
+    """The verification's errors per interval: (state (N,), cost (N,)): the scaled state error
+    at the interval's end, integrated from its own start as in :func:`verify`, and the
+    interval's share of the cost error, |running cost integrated - its quadrature| / max(|J|,
+    1e-8); inf everywhere when an integration fails.  What the mesh refinement splits by
+    (:mod:`factory.solver.mesh`)."""
+    out = _interval_errors(problem, sol, rtol, method, True, per_interval=True)
+    if out is None:
+        inf = np.full(sol.transcription.N, np.inf)
+        return inf, inf
+    return out
+
+
+def _interval_errors(problem: Problem, sol: Solution, rtol: float, method: str, local: bool,
+                     per_interval: bool = False):
+    """(state error per interval (N,), relative cost error) of a re-simulation, or with
+    ``per_interval`` the (N,) errors of :func:`interval_errors`; None when it fails."""
     tr = sol.transcription
     n, N = problem.n, tr.N
-    h = (problem.T - sol.t0) / N
+    hs = tr.steps(sol.t0)  # (N,)
     w = sol.w
     Xb = w[tr.ix_bound]  # (N+1, n)
     starts = np.hstack([Xb[:-1], np.zeros((N, 1))]) if local else None  # (N, n+1)
     y0 = np.concatenate([sol.x0, [0.0]])
     if method == "cvodes":
-        P = np.vstack([w[tr.ix_u].reshape(N, -1).T, np.full((1, N), h)])  # (m*d + 1, N)
+        P = np.vstack([w[tr.ix_u].reshape(N, -1).T, hs[None, :]])  # (m*d + 1, N)
         try:
             Y = np.asarray(tr.sim_local(rtol)(starts.T, P) if local else tr.sim_chain(rtol)(y0, P)).T  # (N, n+1)
         except RuntimeError:
-            return float("inf")
+            return None
     elif method == "scipy":
         Y = _simulate_scipy(problem, sol, starts if local else None, y0, rtol)
         if Y is None:
-            return float("inf")
+            return None
     else:
         raise ValueError(f"unknown verification method {method!r} (cvodes or scipy)")
     if not np.all(np.isfinite(Y)):
-        return float("inf")
+        return None
     xs = Y[:, :n]  # (N, n) states at the interval ends
-    state_err = float(np.max(np.abs(xs - Xb[1:]) / (1 + np.abs(Xb[1:]))))
+    state_err = np.max(np.abs(xs - Xb[1:]) / (1 + np.abs(Xb[1:])), axis=1)  # (N,)
+    scale = max(abs(sol.J), 1e-8)
+    if per_interval:
+        Lc = np.array(tr._Lmap(w[tr.ix_x].reshape(-1, n).T, w[tr.ix_u].reshape(-1, problem.m).T)).reshape(N, tr.d)
+        quad = (hs[:, None] * Lc) @ tr.w  # (N,) the collocation's quadrature of each interval
+        return state_err, np.abs(Y[:, n] - quad) / scale
     running = float(np.sum(Y[:, n])) if local else float(Y[-1, n])
     J_q = running + float(problem.M(Xb[-1] if local else xs[-1]))
-    cost_err = abs(J_q - sol.J) / max(abs(sol.J), 1e-8)
-    return max(state_err, cost_err)
+    return state_err, abs(J_q - sol.J) / scale
 
 
 def _simulate_scipy(problem: Problem, sol: Solution, starts: np.ndarray | None, y0: np.ndarray,
@@ -218,16 +248,16 @@ def _simulate_scipy(problem: Problem, sol: Solution, starts: np.ndarray | None, 
 
     tr = sol.transcription
     n, N = problem.n, tr.N
-    h = (problem.T - sol.t0) / N
+    hs, ts = tr.steps(sol.t0), tr.starts(sol.t0)
     # control polynomial coefficients per interval: u(s) = sum_p coef[k, p] s^p
     coef = np.einsum("pj,kjm->kpm", tr.cbasis_coef, sol.w[tr.ix_u])  # (N, d, m)
     powers = np.arange(tr.d)
     f, L = problem.f, problem.L
     Y, y = [], y0
     for k in range(N):
-        ta, ck = sol.t0 + k * h, coef[k]
+        ta, ck, h = ts[k], coef[k], hs[k]
 
-        def fun(t, yy):
+        def fun(t, yy, ta=ta, ck=ck, h=h):
             u = ((t - ta) / h) ** powers @ ck
             return np.append(f(yy[:n], u), L(yy[:n], u))
 
@@ -254,8 +284,8 @@ class SolveRun:
 
     @property
     def grid(self) -> tuple:
-        """(N, degree, scheme) of the transcription in use."""
-        return (self.tr.N, self.tr.d, self.tr.scheme)
+        """(N or the mesh's boundaries, degree, scheme) of the transcription in use."""
+        return (self.tr.mesh_spec, self.tr.d, self.tr.scheme)
 
     def use(self, opts: SolverOptions, tr: Transcription) -> None:
         """Solve with ``opts`` on ``tr`` (its grid) from now on."""
@@ -461,6 +491,89 @@ class Doubling:
         return sol
 
 
+@dataclass(frozen=True)
+class MeshRefinement:
+    """Refinement (h-adaptive, :mod:`factory.solver.mesh`): while the verification fails, up to
+    ``times`` passes that split the failing intervals (by their errors, :func:`interval_errors`)
+    and re-solve from the coarser solution's polynomials (attempts "refine", method suffix
+    "+refined"); the run keeps the finer mesh.  A pass whose re-solve does not converge, or
+    whose mesh would exceed ``BUDGET`` x the initial intervals, ends it (the coarser result
+    kept)."""
+
+    times: int
+
+    def __call__(self, run: SolveRun, sol: Solution, tstart: float) -> Solution:
+        limit = mesh.BUDGET * run.base.intervals(run.prob)
+        for _ in range(self.times):
+            if sol.status != "failed:verification":
+                break
+            opts = run.opts
+            state, cost = interval_errors(run.prob, sol, opts.verify_rtol, opts.verify_method)
+            new = mesh.refined_mesh(run.tr.frac_bound, state, cost, opts.defect_tol, run.tr.d, limit)
+            if new is None:
+                break
+            coarse = run.tr
+            run.use(opts, transcription(run.prob, new, run.tr.d, run.tr.scheme))
+            r = run.record("refine", run.nlp(run.x0, run.t0, run.tr.guess_from(coarse, sol.w, run.t0)))
+            if r is None:
+                run.use(opts, coarse)
+                sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
+                break
+            sol = run.solution(sol.method if sol.method.endswith("+refined") else sol.method + "+refined", r, tstart)
+        return sol
+
+
+@dataclass(frozen=True)
+class MeshConvergence:
+    """The cost's convergence in the mesh (:mod:`factory.solver.mesh`): a verified solution is
+    re-solved on finer meshes, each from the previous solution's polynomials, until J is
+    converged: a re-solve with every interval halved changes J by at most ``cost_tol``
+    (relative).  Where a halving changes J by more, the next meshes halve only the intervals
+    where the last two solutions differ most (:func:`factory.solver.mesh.changed`) until J
+    settles, and a halving of every interval confirms it.  The finest solution is kept
+    (attempts "converge", method suffix "+converged").  After ``times`` re-solves
+    (``CONVERGE_PASSES``), or when the mesh would exceed ``BUDGET`` x the initial intervals, the
+    status is "failed:mesh_convergence"; a finer solve that fails its verification is refined
+    first (``refinement``); one that does not converge, or is not verified, ends the check with
+    the status "failed:mesh_convergence" and the coarser result."""
+
+    times: int
+    refinement: "Refinement"
+
+    def __call__(self, run: SolveRun, sol: Solution, tstart: float) -> Solution:
+        if not sol.success:
+            return sol
+        limit = mesh.BUDGET * run.base.intervals(run.prob)
+        tol = run.opts.cost_tol
+        flags = np.ones(run.tr.N, bool)
+        for _ in range(max(self.times, 1)):
+            full = bool(flags.all())
+            new = mesh.split(run.tr.frac_bound, flags, pad=not full)
+            if len(new) - 1 > limit:
+                break
+            coarse_tr, coarse = run.tr, sol
+            run.use(run.opts, transcription(run.prob, new, run.tr.d, run.tr.scheme))
+            r = run.record("converge", run.nlp(run.x0, run.t0, run.tr.guess_from(coarse_tr, sol.w, run.t0)))
+            if r is None:
+                run.use(run.opts, coarse_tr)
+                break
+            method = sol.method if sol.method.endswith("+converged") else sol.method + "+converged"
+            fine = self.refinement(run, run.solution(method, r, tstart), tstart)
+            if not fine.success:
+                run.use(run.opts, coarse_tr)
+                break
+            sol = fine
+            settled = abs(fine.J - coarse.J) <= tol * max(abs(fine.J), 1e-8)
+            if settled and full:
+                sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
+                return sol
+            flags = (np.ones(run.tr.N, bool) if settled
+                     else mesh.changed(run.tr, fine.w, coarse_tr, coarse.w, run.t0, run.prob))
+        sol.status = "failed:mesh_convergence"
+        sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
+        return sol
+
+
 def first_converged(run: SolveRun, stages: Sequence[Stage]) -> tuple | None:
     """Run stages in order up to the first converged one -> (method, NLPResult) or None."""
     for stage in stages:
@@ -492,6 +605,7 @@ class Plan:
     fallback: list = field(default_factory=list)
     refinement: Refinement = Doubling(0)
     rivals: list = field(default_factory=list)
+    convergence: "MeshConvergence | None" = None
 
     def __call__(self, run: SolveRun, tstart: float) -> Solution:
         found = first_converged(run, self.stages)
@@ -503,6 +617,8 @@ class Plan:
         sol = self.refinement(run, run.solution(method, found[1] if found else None, tstart), tstart)
         if self.rivals and not run.guessed:
             sol = self.best_of_rivals(run, sol, tstart)
+        if self.convergence is not None:
+            sol = self.convergence(run, sol, tstart)
         sol.solve_time = time.perf_counter() - tstart
         return sol
 
@@ -537,10 +653,11 @@ def plan_for(run: SolveRun, warm_start: Solution | None = None, guesses: Sequenc
         stages += own[:1] + tried + own[1:]
     else:
         stages += own
+    refinement = (MeshRefinement if opts.mesh == "adaptive" else Doubling)(opts.refine if opts.verify else 0)
     return Plan(stages, improvements=[Restarts(opts.restarts)] if opts.restarts else [],
-                fallback=tried if guess_mode != "first" and not plain else [],
-                refinement=Doubling(opts.refine if opts.verify else 0),
-                rivals=tried if guess_mode == "best" else [])
+                fallback=tried if guess_mode != "first" and not plain else [], refinement=refinement,
+                rivals=tried if guess_mode == "best" else [],
+                convergence=MeshConvergence(mesh.CONVERGE_PASSES, refinement) if opts.checks_convergence(run.prob) else None)
 
 
 def _check_arguments(prob: Problem, t0: float, guess_mode: str, warm_max_iter) -> None:

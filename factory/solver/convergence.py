@@ -16,10 +16,10 @@ import numpy as np
 
 from factory.problems import Problem
 from factory.solver.collocation import solve
-from factory.solver.options import SolverOptions
+from factory.solver.options import DEFAULT_COST_TOL, SolverOptions
 
 #: Largest relative change of J between N and 2N that counts as converged.
-CONVERGENCE_RTOL = 1e-6
+CONVERGENCE_RTOL = DEFAULT_COST_TOL
 #: Initial states the convergence checks solve (:func:`resolve_intervals`: states of the box, seed 0).
 CHECK_STATES = 3
 
@@ -58,14 +58,15 @@ class Convergence:
 
 def convergence_check(problem: Problem, opts: SolverOptions, states, t0s=None) -> Convergence:
     """Solve ``states`` (B, n) (start times ``t0s`` (B,), default 0) at N = opts.intervals(problem)
-    and at 2N (no refinement, no restarts) and compare J."""
+    and at 2N (no refinement, no restarts, no per-row convergence check) and compare J."""
 
     N = opts.intervals(problem)
     states = np.atleast_2d(np.asarray(states, float))
     t0s = np.zeros(len(states)) if t0s is None else np.broadcast_to(np.asarray(t0s, float), (len(states),))
     changes = []
     for x0, t0 in zip(states, t0s):
-        Js = [solve(problem, x0, t0=float(t0), options=replace(opts, N=k, refine=0, restarts=0)).J for k in (N, 2 * N)]
+        Js = [solve(problem, x0, t0=float(t0), options=replace(opts, N=k, refine=0, restarts=0,
+                                                                           converge="off")).J for k in (N, 2 * N)]
         if all(np.isfinite(Js)):
             changes.append(abs(Js[1] - Js[0]) / max(abs(Js[1]), 1e-300))
     return Convergence(N=N, change=float(max(changes, default=0.0)), states=len(changes))
@@ -97,10 +98,12 @@ def resolve_intervals(problem: Problem, opts: SolverOptions) -> Resolution:
     warning.  Once per problem and solver settings in a process."""
     if declares_step(problem, opts):
         return Resolution(None, (), True, "")
-    base = replace(opts, refine=0, restarts=0, seed=0)  # what the check solves with
-    key = problem.key() + base.to_json()
+    # what the check solves with: the initial mesh itself (no refinement, no per-row check)
+    base = replace(opts, refine=0, restarts=0, seed=0, converge="off")
+    rows_checked = opts.checks_convergence(problem)
+    key = problem.key() + base.to_json() + str(rows_checked)
     if key not in _RESOLVED:
-        _RESOLVED[key] = _resolve(problem, base)
+        _RESOLVED[key] = _resolve(problem, base, rows_checked)
     return _RESOLVED[key]
 
 
@@ -109,7 +112,9 @@ def _costs(problem: Problem, opts: SolverOptions, states: np.ndarray, N: int) ->
     return np.array([solve(problem, x0, options=replace(opts, N=N)).J for x0 in states], dtype=float)
 
 
-def _resolve(problem: Problem, opts: SolverOptions) -> Resolution:
+def _resolve(problem: Problem, opts: SolverOptions, rows_checked: bool = False) -> Resolution:
+    """The resolution (see :func:`resolve_intervals`); ``rows_checked``: every row's cost is then
+    checked on finer meshes, so an N at which J is not converged is a note, not a warning."""
     states = problem.sample_x0(CHECK_STATES, 0)
     N0 = N = opts.intervals(problem)
     J = _costs(problem, opts, states, N)
@@ -132,6 +137,9 @@ def _resolve(problem: Problem, opts: SolverOptions) -> Resolution:
     if last.converged:
         note = (f"note: J not converged in N for problem {problem.name} at the default N={N0} ({first.change:.1e} to "
                 f"N={2 * N0}); solving at N={N} ({last.change:.1e} to N={2 * N}); --N fixes it yourself")
+    elif rows_checked:
+        note = (f"note: J not converged in N for problem {problem.name} even at N={N} ({last.change:.1e} to "
+                f"N={2 * N}); starting every solve at N={N}, each row's mesh refined until its J is converged")
     else:
         note = (f"warning: J not converged in N for problem {problem.name} even at N={N} ({last.change:.1e} to "
                 f"N={2 * N}, {CONVERGENCE_RTOL:g} asked); solving at N={N}: pass --N, or give the problem a step h")

@@ -50,6 +50,14 @@ CHUNK_DIVISOR = 8
 SCHEMES = ("legendre", "radau")
 MARCHING = ("auto", "none", "space", "time")
 VERIFY_METHODS = ("cvodes", "scipy")
+#: Mesh refinement after a failed verification: "adaptive" splits the failing intervals
+#: (:mod:`factory.solver.mesh`); "doubling" re-solves with 2x the intervals everywhere.
+MESHES = ("adaptive", "doubling")
+#: The check of every solution's cost against the solution on a finer mesh: "auto" (on unless the
+#: problem declares its step h, a mesh its author has checked), "on", "off".
+CONVERGE = ("auto", "on", "off")
+#: Largest relative change of J between a mesh and its refinement that counts as converged.
+DEFAULT_COST_TOL = 1e-6
 #: Warm-start modes (the nearest solved neighbour of the chunk, its trajectory shifted):
 #: "fallback" (default) after a failed cold solve; "first" before the cold solve (less CPU, but
 #: some states then land in another local minimum, better or worse); "best": both, the lower
@@ -97,9 +105,19 @@ class SolverOptions:
     defect_tol: float = setting(1e-5, bounds="(0, inf)",
                                 help="largest accepted verification defect (relative cost / scaled state error)")
     seed: int = setting(0, bounds="[0, inf)", help="seed of the restart perturbations")
-    refine: int = setting(1, bounds="[0, inf)",
-                          help="re-solves with 2x the intervals after a failed verification, from the "
-                               "coarse solution")
+    refine: int = setting(4, bounds="[0, inf)",
+                          help="refinement passes after a failed verification, each re-solved from the "
+                               "coarser solution")
+    mesh: str = setting("adaptive", choices=MESHES,
+                        help="refinement: adaptive (split the intervals whose error exceeds defect_tol) or "
+                             "doubling (2x the intervals everywhere)")
+    converge: str = setting("auto", choices=CONVERGE,
+                            help="check each cost against a re-solve on a finer mesh (refined where the two "
+                                 "differ until J changes by at most cost_tol): auto (unless the problem declares "
+                                 "its step h), on, off")
+    cost_tol: float = setting(DEFAULT_COST_TOL, bounds="(0, inf)",
+                              help="largest relative change of J between a mesh and its refinement accepted as "
+                                   "converged")
     ipopt: dict = setting(factory=dict, help='extra IPOPT options, e.g. {"mumps_pivot_order": 7}')
 
     def validate(self) -> "SolverOptions":
@@ -118,6 +136,12 @@ class SolverOptions:
         if h is None:
             h = derived_step(problem)
         return max(10, int(math.ceil(problem.T / h - 1e-9)))
+
+    def checks_convergence(self, problem) -> bool:
+        """Whether each solution's cost is checked on a finer mesh (``converge``)."""
+        if self.converge == "auto":
+            return "h" not in problem.defaults("solver")
+        return self.converge == "on"
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

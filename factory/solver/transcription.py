@@ -1,8 +1,10 @@
 """The collocation NLP of one problem: direct collocation (Legendre or Radau, degree d, N intervals) for IPOPT.
 
-The NLP is built once per (problem, N, d, scheme) with the initial state x0 and the start time
-t0 as parameters and re-solved for many x0 (:func:`transcription` caches it per process).
-Per interval k of length h = (T - t0) / N the state is a degree-d polynomial through X_k
+The NLP is built once per (problem, mesh, d, scheme) with the initial state x0 and the start time
+t0 as parameters and re-solved for many x0 (:func:`transcription` caches it per process).  The
+mesh is either N equal intervals (an int) or the interval boundaries as fractions of the horizon
+(a tuple 0 = s_0 < s_1 < ... < s_N = 1; :mod:`factory.solver.mesh` makes them).
+Per interval k of length h_k = (T - t0) (s_k+1 - s_k) (uniform: (T - t0) / N) the state is a degree-d polynomial through X_k
 (at tau=0) and X_kj (at the collocation points tau_j), the control a degree-(d-1) polynomial
 through U_kj (values at the collocation points, never piecewise constant; docs/conventions.md).
 
@@ -16,7 +18,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import casadi as ca
 import numpy as np
@@ -28,7 +30,7 @@ from factory.solver.lagrange import LagrangeBasis, collocation_nodes
 from factory.solver.options import SolverOptions
 from factory.problems import Problem
 
-__all__ = ["NLPResult", "Transcription", "transcription", "node_times", "grid_of", "CALLBACK_STEP"]
+__all__ = ["NLPResult", "Transcription", "transcription", "node_times", "grid_of", "mesh_key", "CALLBACK_STEP"]
 
 #: IPOPT iterations between two calls of the interrupt check (the check converts the iterate to
 #: arrays, so it is not run at every iteration; a stop still comes within a few iterations).
@@ -50,13 +52,25 @@ class NLPResult:
 
 
 class Transcription:
-    """The collocation NLP of one (problem, N, d, scheme), built once, solvable many times.
+    """The collocation NLP of one (problem, mesh, d, scheme), built once, solvable many times.
+
+    ``N``: the number of equal intervals (int), or the mesh's boundaries as fractions of the
+    horizon (tuple of N+1 increasing floats from 0 to 1; :func:`mesh_key`).
 
     Decision vector w, per interval k: X_k (n), then for j = 1..d: X_kj (n), U_kj (m); then X_N
     (index arrays ix_bound (N+1, n), ix_x (N, d, n), ix_u (N, d, m)).  Constraints g: x(t0) = x0
     (n), then per interval d defects (n each) and the continuity (n) (ig_bound, ig_coll)."""
 
-    def __init__(self, problem: Problem, N: int, degree: int, scheme: str):
+    def __init__(self, problem: Problem, N: "int | tuple", degree: int, scheme: str):
+        self.uniform = not isinstance(N, tuple)
+        self.mesh_spec = N  # as given: the first element of the grid tuple
+        if self.uniform:
+            N = int(N)
+            self.frac_bound = np.linspace(0.0, 1.0, N + 1)  # normalised times of the boundaries (N+1,)
+        else:
+            self.frac_bound = np.asarray(N, float)
+            N = len(N) - 1
+        self.dfrac = np.diff(self.frac_bound)  # (N,) interval lengths as fractions of the horizon
         self.problem, self.N, self.d, self.scheme = problem, N, degree, scheme
         n, m, d = problem.n, problem.m, degree
         tau = collocation_nodes(d, scheme)
@@ -69,38 +83,22 @@ class Transcription:
         self.D = self.state_basis.values([1.0])[0]
         self.w = self.control_basis.integrals([1.0])[:, 0]
         self.cbasis_coef = self.control_basis.coefficients()  # [p, j]: coefficient of s^p
-        self.frac_bound = np.linspace(0.0, 1.0, N + 1)  # normalised times of the boundaries (N+1,)
-        self.frac_coll = (np.arange(N)[:, None] + tau[None, 1:]) / N  # and of the collocation points (N, d)
+        if self.uniform:  # and of the collocation points (N, d)
+            self.frac_coll = (np.arange(N)[:, None] + tau[None, 1:]) / N
+        else:
+            self.frac_coll = self.frac_bound[:-1, None] + self.dfrac[:, None] * tau[None, 1:]
         self._layout()
         self.fns = compiled(problem)
 
-        P = ca.SX.sym("p", n + 1)  # (x0, t0)
-        h = (problem.T - P[n]) / N
-        W = ca.SX.sym("w", self.nw)
-        f, L = self.fns.f, self.fns.L
-        g, J = [W[self.ix_bound[0]] - P[0:n]], 0
-        for k in range(N):
-            Xk = W[self.ix_bound[k]]
-            Xc = [W[self.ix_x[k, j]] for j in range(d)]
-            Uc = [W[self.ix_u[k, j]] for j in range(d)]
-            Xend = self.D[0] * Xk
-            for j in range(1, d + 1):
-                xp = self.C[0, j] * Xk
-                for r in range(1, d + 1):
-                    xp = xp + self.C[r, j] * Xc[r - 1]
-                g.append(h * f(Xc[j - 1], Uc[j - 1]) - xp)
-                J = J + self.w[j - 1] * h * L(Xc[j - 1], Uc[j - 1])
-                Xend = Xend + self.D[j] * Xc[j - 1]
-            g.append(W[self.ix_bound[k + 1]] - Xend)
-        J = J + self.fns.M(W[self.ix_bound[N]])
-        self.nlp = {"x": W, "p": P, "f": J, "g": ca.vertcat(*g)}
+        self._shared = _shared_nlp(self)
+        self.nlp = self._shared["nlp"]
         self.lbx = np.full(self.nw, -np.inf)
         self.ubx = np.full(self.nw, np.inf)
         if problem.u_lb is not None or problem.u_ub is not None:
             self.lbx[self.ix_u] = -np.inf * np.ones(m) if problem.u_lb is None else problem.u_lb
             self.ubx[self.ix_u] = np.inf * np.ones(m) if problem.u_ub is None else problem.u_ub
-        self._solvers: dict[tuple, Any] = {}
-        self._Lmap = self.fns.L.map(N * d)
+        self._solvers: dict[tuple, Any] = self._shared["solvers"]  # shared by every mesh of this N
+        self._Lmap = self._shared.setdefault("Lmap", self.fns.L.map(N * d))
         self._interior = [j for j in range(d) if tau[j + 1] < 1 - 1e-12]
         # integrals of the control basis up to the interior nodes (I, d)
         self._Aint = self.control_basis.integrals(tau[1:][self._interior]).T
@@ -139,7 +137,7 @@ class Transcription:
                               "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
                               "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
                               "mu_init": 1e-6})
-            stop = interrupt.stop_callback(self.nw, self.ng, self.problem.n + 1)
+            stop = interrupt.stop_callback(self.nw, self.ng, self.problem.n + 1 + (0 if self.uniform else self.N))
             S = ca.nlpsol("colloc", "ipopt", self.nlp, {"ipopt": ipopt, "print_time": False, "expand": True,
                                                         "iteration_callback": stop, "iteration_callback_step": CALLBACK_STEP})
             self._solvers[key] = (S, stop)  # the callback must live as long as the solver
@@ -149,7 +147,7 @@ class Transcription:
         """One IPOPT solve from w0 (and multipliers for kind "warm"); SIGINT/SIGTERM stop it
         (:mod:`factory.common.interrupt`)."""
         S = self.solver(kind, opts)
-        args = dict(x0=w0, p=np.concatenate([x0, [t0]]), lbg=0.0, ubg=0.0, lbx=self.lbx, ubx=self.ubx)
+        args = dict(x0=w0, p=np.concatenate([x0, [t0]] + ([] if self.uniform else [self.dfrac])), lbg=0.0, ubg=0.0, lbx=self.lbx, ubx=self.ubx)
         if kind == "warm":
             args.update(lam_x0=lam_x0, lam_g0=lam_g0)
         with interrupt.native(), messages.captured():
@@ -197,11 +195,25 @@ class Transcription:
         return self._solvers[key]
 
     # -- grids ------------------------------------------------------------------------------
+    def steps(self, t0: float) -> np.ndarray:
+        """(N,) interval lengths [time unit] on [t0, T]."""
+        span = self.problem.T - t0
+        return np.full(self.N, span / self.N) if self.uniform else span * self.dfrac
+
+    def starts(self, t0: float) -> np.ndarray:
+        """(N,) interval start times on [t0, T]."""
+        span = self.problem.T - t0
+        return t0 + (np.arange(self.N) * (span / self.N) if self.uniform else span * self.frac_bound[:-1])
+
     def node_times(self, t0: float) -> np.ndarray:
         """Node grid: each interval's start and its interior collocation points, and T."""
-        h = (self.problem.T - t0) / self.N
         taus = [0.0] + [t for t in self.tau[1:] if t < 1 - 1e-12]
-        t = [t0 + (k + tk) * h for k in range(self.N) for tk in taus] + [self.problem.T]
+        if self.uniform:
+            h = (self.problem.T - t0) / self.N
+            t = [t0 + (k + tk) * h for k in range(self.N) for tk in taus] + [self.problem.T]
+        else:
+            a, h = self.starts(t0), self.steps(t0)
+            t = [a[k] + tk * h[k] for k in range(self.N) for tk in taus] + [self.problem.T]
         return np.array(t)
 
     def initial_guess(self, x0: np.ndarray, t0: float, shape: str = "linear") -> np.ndarray:
@@ -222,6 +234,9 @@ class Transcription:
 
     def _grid_times(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
         """(tb (N+1,), tc (N*d,)): the interval boundaries and the collocation points on [t0, T]."""
+        if not self.uniform:
+            span = self.problem.T - t0
+            return t0 + span * self.frac_bound, (t0 + span * self.frac_coll).ravel()
         h = (self.problem.T - t0) / self.N
         return (t0 + np.arange(self.N + 1) * h,
                 (t0 + (np.arange(self.N)[:, None] + self.tau[None, 1:]) * h).ravel())
@@ -258,6 +273,11 @@ class Transcription:
 
     # -- evaluation of the polynomials --------------------------------------------------------
     def _locate(self, t0, t):
+        """(interval index (K,), local time tau in [0, 1] (K,)) of times t (K,)."""
+        if not self.uniform:
+            s = (np.asarray(t, float) - t0) / (self.problem.T - t0)
+            k = np.clip(np.searchsorted(self.frac_bound, s, side="right") - 1, 0, self.N - 1)
+            return k, (s - self.frac_bound[k]) / self.dfrac[k]
         h = (self.problem.T - t0) / self.N
         s = (np.asarray(t, float) - t0) / h
         k = np.clip(np.floor(s).astype(int), 0, self.N - 1)
@@ -283,7 +303,7 @@ class Transcription:
     def unpack(self, w, lam_g, x0, t0):
         """(t, x, u, lam, V) on the node grid from a primal-dual NLP solution."""
         p, N = self.problem, self.N
-        h = (p.T - t0) / N
+        h = (p.T - t0) / N if self.uniform else self.steps(t0)  # scalar, or (N,)
         t = self.node_times(t0)
         x = self.state_at(w, t0, t)
         x[-1] = w[self.ix_bound[N]]
@@ -301,25 +321,87 @@ class Transcription:
         # cost-to-go: V(t_k) from the quadrature; inside intervals the integral of L's interpolant
         Lc = np.array(self._Lmap(w[self.ix_x].reshape(-1, p.n).T, w[self.ix_u].reshape(-1, p.m).T)).reshape(N, self.d)
         Mval = float(self.fns.M(w[self.ix_bound[N]]))
-        int_k = h * Lc @ self.w  # (N,)
+        int_k = (h * Lc @ self.w) if self.uniform else (h[:, None] * Lc) @ self.w  # (N,)
         Vb = Mval + np.concatenate([np.cumsum(int_k[::-1])[::-1], [0.0]])  # (N+1,)
         V = []
         for k in range(N):
             V.append(Vb[k])
-            V.extend(Vb[k] - h * (self._Aint @ Lc[k]))
+            V.extend(Vb[k] - (h if self.uniform else h[k]) * (self._Aint @ Lc[k]))
         V.append(Mval)
         return t, x, u, lam, np.array(V)
 
 
+def _build(tr: Transcription) -> dict:
+    """The symbolic NLP of ``tr``'s layout: parameters (x0, t0) for a uniform mesh, (x0, t0, the
+    N interval fractions) otherwise, so that every mesh of N intervals shares one NLP."""
+    problem, N, d, n = tr.problem, tr.N, tr.d, tr.problem.n
+    P = ca.SX.sym("p", n + 1 + (0 if tr.uniform else N))  # (x0, t0[, dfrac])
+    span = problem.T - P[n]
+    W = ca.SX.sym("w", tr.nw)
+    f, L = tr.fns.f, tr.fns.L
+    g, J = [W[tr.ix_bound[0]] - P[0:n]], 0
+    for k in range(N):
+        h = span / N if tr.uniform else span * P[n + 1 + k]
+        Xk = W[tr.ix_bound[k]]
+        Xc = [W[tr.ix_x[k, j]] for j in range(d)]
+        Uc = [W[tr.ix_u[k, j]] for j in range(d)]
+        Xend = tr.D[0] * Xk
+        for j in range(1, d + 1):
+            xp = tr.C[0, j] * Xk
+            for r in range(1, d + 1):
+                xp = xp + tr.C[r, j] * Xc[r - 1]
+            g.append(h * f(Xc[j - 1], Uc[j - 1]) - xp)
+            J = J + tr.w[j - 1] * h * L(Xc[j - 1], Uc[j - 1])
+            Xend = Xend + tr.D[j] * Xc[j - 1]
+        g.append(W[tr.ix_bound[k + 1]] - Xend)
+    J = J + tr.fns.M(W[tr.ix_bound[N]])
+    return {"nlp": {"x": W, "p": P, "f": J, "g": ca.vertcat(*g)}, "solvers": {}}
+
+
+_SHARED: dict[tuple, dict] = {}
+
+
+def _shared_nlp(tr: Transcription) -> dict:
+    """The NLP and the compiled solvers of ``tr``'s (problem, N, degree, scheme, uniform or
+    not), built once per process."""
+    key = (tr.problem.key(), tr.N, tr.d, tr.scheme, tr.uniform)
+    if key not in _SHARED:
+        _SHARED[key] = _build(tr)
+    return _SHARED[key]
+
+
 _CACHE: dict[tuple, Transcription] = {}
+#: Transcriptions of non-uniform meshes kept per process (each refined trajectory has its own
+#: mesh; they share the NLP of their N, so one is cheap to rebuild).
+MESH_CACHE = 64
 
 
-def transcription(problem: Problem, N: int, degree: int, scheme: str) -> Transcription:
-    """The cached transcription of (problem, N, degree, scheme), built on first use in this
-    process (keyed by :meth:`Problem.key`)."""
-    key = (problem.key(), int(N), int(degree), str(scheme))
+def mesh_key(N: "int | tuple | Sequence[float]") -> "int | tuple":
+    """The first element of a grid: N (an int, N equal intervals) as it is, or a mesh given as
+    boundaries (fractions of the horizon) as a tuple of floats, checked: N+1 >= 2 values, the
+    first 0, the last 1, strictly increasing (ValueError otherwise)."""
+    if isinstance(N, (int, np.integer)):
+        return int(N)
+    s = tuple(float(v) for v in N)
+    if len(s) < 2 or s[0] != 0.0 or s[-1] != 1.0 or not all(b > a for a, b in zip(s, s[1:])):
+        raise ValueError("a mesh is a list of increasing fractions of the horizon from 0 to 1")
+    return s
+
+
+def transcription(problem: Problem, N: "int | tuple", degree: int, scheme: str) -> Transcription:
+    """The cached transcription of (problem, mesh, degree, scheme), built on first use in this
+    process (keyed by :meth:`Problem.key`); ``N``: an int (equal intervals) or the mesh's
+    boundaries (:func:`mesh_key`)."""
+    N = mesh_key(N)
+    key = (problem.key(), N, int(degree), str(scheme))
     if key not in _CACHE:
-        _CACHE[key] = Transcription(problem, int(N), int(degree), str(scheme))
+        if isinstance(N, tuple):
+            meshes = [k for k in _CACHE if isinstance(k[1], tuple)]
+            for k in meshes[:max(0, len(meshes) - MESH_CACHE + 1)]:
+                del _CACHE[k]
+        _CACHE[key] = Transcription(problem, N, int(degree), str(scheme))
+    else:
+        _CACHE[key] = _CACHE.pop(key)  # most recently used last
     return _CACHE[key]
 
 

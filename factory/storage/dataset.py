@@ -47,7 +47,7 @@ from factory.version import __version__
 STATUS_CODES = {0: "ok", 1: "not_converged", 2: "verification", 3: "error"}
 #: How a row was produced (dataset ``method``, int8; attr ``method_codes``).
 METHOD_CODES = {0: "direct", 1: "warm", 2: "space-march", 3: "time-march", 4: "restart", 5: "refined",
-                6: "warm-neighbour", 7: "guess", 8: "guess+cold", -1: "none"}
+                6: "warm-neighbour", 7: "guess", 8: "guess+cold", 9: "converged", -1: "none"}
 
 #: Root attributes that must agree for two files (or a file and a run) to be combined.
 #: (Not the format version: a run of this version resumes or extends a file of an earlier one.)
@@ -140,6 +140,11 @@ def problem_attrs(problem) -> dict:
 #: meaning "off": a file written before the setting existed (format 1) lacks the key, and compares
 #: as if it had this value, so ``generate`` resumes it.
 REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop, "gains": GenerateOptions.gains}
+#: Solver settings added with the adaptive mesh, with the values that files written before them
+#: were made with (a uniform mesh doubled on a failed verification, no per-row convergence check):
+#: such a file compares as if it recorded these, so a run resumes it only with ``--mesh doubling
+#: --converge off`` (and its ``--refine``).
+BEFORE_MESH = {"mesh": "doubling", "converge": "off", "cost_tol": SolverOptions.cost_tol}
 
 
 def _norm_setting(key, value):
@@ -150,7 +155,7 @@ def _norm_setting(key, value):
         except (TypeError, ValueError):
             return value
         if key == "solver" and isinstance(decoded, dict):
-            decoded = {**REPORT_ONLY, **decoded}
+            decoded = {**REPORT_ONLY, **BEFORE_MESH, **decoded}
         return canonical_json(decoded)
     return value
 
