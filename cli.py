@@ -538,7 +538,7 @@ class MergeArgs:
 # --------------------------------------------------------------------------- ocfactory demo / solve
 #: The solver's options offered by ``solve`` and ``generate``.
 SOLVER_FIELDS = ("N", "degree", "scheme", "tol", "max_iter", "marching", "restarts", "defect_tol", "refine", "mesh",
-                 "converge", "cost_tol")
+                 "converge", "cost_tol", "rescue")
 
 
 def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:

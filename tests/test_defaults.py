@@ -139,14 +139,13 @@ def test_J_not_converged_even_at_the_largest_N_exits_1(tmp_path, monkeypatch):
     errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "J not converged in N for problem vanderpol even at N=24" in errors[0]
     assert out.is_file()  # the rows are kept
-    # at the defaults every row is checked on finer meshes: a note, the rows converged, exit 0
+    # at the defaults every row is checked on finer meshes instead: no resolution, exit 0
     monkeypatch.setattr(conv, "_RESOLVED", {})
     monkeypatch.setattr("factory.run.generate._SAID", set())
     r = CliRunner().invoke(factory_app, ["generate", "-p", "examples.vanderpol:VanDerPol", "--n", "2", "--points",
                                          "11", "--out", str(tmp_path / "w.h5")])
     assert r.exit_code == 0, r.output
-    assert "note: J not converged in N for problem vanderpol even at N=24" in r.output
-    assert not [ln for ln in r.output.splitlines() if ln.startswith(("error:", "warning:"))]
+    assert "J not converged" not in r.output and conv._RESOLVED == {}
     assert np.all(read_dataset(tmp_path / "w.h5")["intervals"] > 24)
 
 

@@ -2,6 +2,7 @@
 (m = 2 with a nonzero u_d, a stiff badly scaled reactor, bang-bang arcs) at the defaults."""
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -11,6 +12,7 @@ from typer.testing import CliRunner
 from cli import factory_app
 from examples import TwoLinkArm
 from factory.solver import mesh
+from factory.storage.dataset import mesh_width, read_dataset
 from factory.solver.collocation import SolveRun, SolverOptions, interval_errors, solve, verify
 from factory.solver.transcription import mesh_key, transcription
 
@@ -77,3 +79,28 @@ def test_reactor_generate_reports_minutes_and_meshes(tmp_path):
     with h5py.File(out) as f:
         assert list(f["status"][()]) == [0, 0] and f.attrs["time_unit"] == "min"
         assert np.all(f["intervals"][()] >= 8) and np.all(np.isfinite(f["J"][()]))
+        # each row's mesh: its boundaries' times, NaN after the last (width 16 N0 + 1)
+        N0 = json.loads(f.attrs["solver"])["intervals"]
+        mesh, N = f["mesh"][()], f["intervals"][()]
+        assert mesh.shape == (2, mesh_width(N0))
+        for row, k in zip(mesh, N):
+            assert np.isfinite(row).sum() == k + 1 and np.all(np.isnan(row[k + 1:]))
+            assert row[0] == 0.0 and row[k] == pytest.approx(10.0) and np.all(np.diff(row[:k + 1]) > 0)
+    # the adaptive mesh's rows differ from a uniform mesh's: unequal intervals
+    assert len(set(np.round(np.diff(mesh[0][:N[0] + 1]), 9))) > 1
+    assert read_dataset(out, optional=["mesh"])["mesh"].shape == mesh.shape
+
+
+def test_a_state_every_strategy_fails_is_rescued_by_restarts(monkeypatch):
+    """Before a state is written as failed, ``rescue`` restarts are tried (here the direct solve,
+    the only stage with marching "none", is made to fail)."""
+    from factory.solver import collocation as col
+
+    monkeypatch.setattr(col.DirectSolve, "__call__", lambda self, run: run.record("direct", None, 0))
+    p = TwoLinkArm()
+    x0 = np.array([0.2, 0.1, -0.3, 0.4])
+    lost = solve(p, x0, marching="none", rescue=0, converge="off")
+    assert lost.status == "failed:not_converged" and [a.method for a in lost.attempts] == ["direct"]
+    saved = solve(p, x0, marching="none", converge="off")  # the default: 4 rescue restarts
+    assert saved.success and saved.method.startswith("restart")
+    assert [a.method for a in saved.attempts][:2] == ["direct", "restart1"]

@@ -124,7 +124,8 @@ def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Soluti
            "intervals": sol.intervals, "method": _method_code(sol.method)}
     if sol.success:
         res = sol.resample(K)
-        row.update(J=sol.J, t=res["t"], x=res["x"], u=res["u"], lam=res["lam"], V=res["V"])
+        row.update(J=sol.J, t=res["t"], x=res["x"], u=res["u"], lam=res["lam"], V=res["V"],
+                   mesh=float(t0) + (prob.T - float(t0)) * sol.transcription.frac_bound)
     return row
 
 
@@ -536,10 +537,11 @@ def _label(source) -> str:
     return str(getattr(source, "label", "guess source"))
 
 
-def _open_writer(p: Plan, gen: GenerateOptions) -> ds.TrajectoryWriter:
+def _open_writer(p: Plan, gen: GenerateOptions, opts: SolverOptions) -> ds.TrajectoryWriter:
     if p.mode == "new":
         w = ds.TrajectoryWriter(p.out, attrs=p.attrs, K=int(gen.points), n=p.prob.n, m=p.prob.m,
-                                min_interval=gen.flush_interval, optional=("gain",) if gen.gains else ())
+                                min_interval=gen.flush_interval, optional=(("gain",) if gen.gains else ()) + ("mesh",),
+                                mesh_width=ds.mesh_width(opts.intervals(p.prob)))
     else:
         w = ds.TrajectoryWriter(p.out, min_interval=gen.flush_interval)
     try:
@@ -578,15 +580,19 @@ def recorded_N(path: str) -> tuple[bool, int | None]:
     return True, solver.get("N")
 
 
-def _kept_N(opts: SolverOptions, gen: GenerateOptions, out: str) -> tuple[SolverOptions, Resolution | None]:
+def _kept_N(prob: Problem, opts: SolverOptions, gen: GenerateOptions,
+            out: str) -> tuple[SolverOptions, Resolution | None]:
     """``opts`` and a resolution when N needs no resolving: the check is off or N given, or
     ``out`` exists (resumed or extended) and keeps the N it records, so that a file made before
-    the resolution, or at another N, resumes as it was made; (opts, None) when it needs resolving."""
+    the resolution, or at another N, resumes as it was made, or every row's cost is checked on
+    finer meshes (``SolverOptions.converge``); (opts, None) when it needs resolving."""
     if not gen.check_convergence or opts.N is not None:
         return opts, Resolution(None, (), True, "")
     exists, N = recorded_N(out) if not gen.overwrite else (False, None)
     if exists:
         return replace(opts, N=N), Resolution(N, (), True, "")
+    if opts.checks_convergence(prob):  # each row's mesh is refined where its J needs it: a uniformly
+        return opts, Resolution(None, (), True, "")  # finer start would add intervals everywhere
     return opts, None
 
 
@@ -605,7 +611,7 @@ def _resolved_plan(prob: Problem, out: str, request: tuple, opts: SolverOptions,
     """The plan of ``request`` = (x0s, n, seed, t0, origin, round) at the N the run solves at
     (:func:`_kept_N`, else :func:`_resolved`: a bad request is refused before the resolution's
     solves); returns (plan, options, resolution)."""
-    opts, resolution = _kept_N(opts, gen, out)
+    opts, resolution = _kept_N(prob, opts, gen, out)
     p = plan(prob, out, *request, opts, gen)
     if resolution is None:
         opts, resolution = _resolved(prob, opts, gen)
@@ -725,7 +731,7 @@ def _run_and_write(p: Plan, opts: SolverOptions, gen: GenerateOptions, client, s
             {int(i) for i in ds.read_dataset(p.out, fields=["index"])["index"]}
         pending = [i for i in range(len(p.x0s)) if p.mode in ("new", "append") or (p.start + i) not in done]
         guesses = _guesses(p, pending, opts, source, gen.quiet) if pending else {}
-    writer = _open_writer(p, gen)
+    writer = _open_writer(p, gen, opts)
     try:
         with interrupt.handled():
             have = writer.indices
@@ -784,8 +790,15 @@ def _to_columns(rows: list[dict], writer, round_: int, origins: np.ndarray, star
                 writer.set_attr("status_codes", ds.canonical_json(codes))
         status.append(by_reason[reason])
     cols = {"status": np.array(status, dtype=np.int8)}
+    if "mesh" in writer.dims.optional:  # each row's boundaries, padded with NaN
+        W = writer.dims.mesh_width
+        mesh = np.full((len(rows), W), np.nan)
+        for i, r in enumerate(rows):
+            if "mesh" in r and len(r["mesh"]) <= W:
+                mesh[i, :len(r["mesh"])] = r["mesh"]
+        cols["mesh"] = mesh
     for k in ("index", "x0", "t0", "t", "J", "x", "u", "lam", "V", "solve_time", "iterations", "defect",
-              "intervals", "method", *writer.dims.optional):
+              "intervals", "method", *(k for k in writer.dims.optional if k != "mesh")):
         vals = [r[k] for r in rows if k in r]
         if len(vals) == len(rows):
             cols[k] = np.array(vals)

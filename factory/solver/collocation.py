@@ -596,8 +596,9 @@ def better(a: Solution, b: Solution) -> bool:
 @dataclass(eq=False)
 class Plan:
     """The strategy of one solve: ``stages`` in order up to the first that converges, each of
-    ``improvements`` on their result, the ``fallback`` stages when still nothing converged, the
-    ``refinement`` of the solution; then ``rivals`` (unless a guess stage already ran): stages
+    ``improvements`` on their result, the ``fallback`` stages when still nothing converged, then
+    ``rescue`` restarts (:class:`Restarts`) when still nothing converged, the ``refinement`` of
+    the solution; then ``rivals`` (unless a guess stage already ran): stages
     tried on the options' own grid, their refined result kept when it is :func:`better`."""
 
     stages: list
@@ -606,6 +607,7 @@ class Plan:
     refinement: Refinement = Doubling(0)
     rivals: list = field(default_factory=list)
     convergence: "MeshConvergence | None" = None
+    rescue: int = 0
 
     def __call__(self, run: SolveRun, tstart: float) -> Solution:
         found = first_converged(run, self.stages)
@@ -613,6 +615,8 @@ class Plan:
             found = improve(run, found)
         if found is None:
             found = first_converged(run, self.fallback)
+        if found is None and self.rescue:
+            found = Restarts(self.rescue)(run, None)
         method = found[0] if found else (run.attempts[-1].method if run.attempts else "direct")
         sol = self.refinement(run, run.solution(method, found[1] if found else None, tstart), tstart)
         if self.rivals and not run.guessed:
@@ -657,7 +661,8 @@ def plan_for(run: SolveRun, warm_start: Solution | None = None, guesses: Sequenc
     return Plan(stages, improvements=[Restarts(opts.restarts)] if opts.restarts else [],
                 fallback=tried if guess_mode != "first" and not plain else [], refinement=refinement,
                 rivals=tried if guess_mode == "best" else [],
-                convergence=MeshConvergence(mesh.CONVERGE_PASSES, refinement) if opts.checks_convergence(run.prob) else None)
+                convergence=MeshConvergence(mesh.CONVERGE_PASSES, refinement) if opts.checks_convergence(run.prob) else None,
+                rescue=opts.rescue)
 
 
 def _check_arguments(prob: Problem, t0: float, guess_mode: str, warm_max_iter) -> None:

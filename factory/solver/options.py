@@ -95,6 +95,9 @@ class SolverOptions:
     restarts: int = setting(0, bounds="[0, inf)",
                             help="extra solves (100 IPOPT iterations each) from guesses bent by random smooth "
                                  "detours, the lowest cost kept")
+    rescue: int = setting(4, bounds="[0, inf)",
+                          help="restarts (as --restarts) tried only when every other strategy failed to converge, "
+                               "before the state is written as failed")
     verify: bool = setting(True, help="check every solution by integrating its intervals (the local defect)")
     verify_rtol: float = setting(1e-10, bounds="(0, inf)", help="tolerance of the verification's integration")
     verify_method: str = setting("cvodes", choices=VERIFY_METHODS,
@@ -155,8 +158,8 @@ class GenerateOptions:
     (see WARM_MODES).  With per-state guesses (``generate(..., guesses=...)``) a solution from the
     guess is accepted without a cold solve when the guess's own cost and the solution's differ by
     at most ``guess_guard``; the guess's solve is capped at ``warm_max_iter`` IPOPT iterations.
-    ``check_convergence``: for a problem that declares no step ``h`` and no explicit solver N,
-    three states of the box (seed 0, the same for every file of the problem) are solved at N and
+    ``check_convergence``: for a problem that declares no step ``h``, no explicit solver N and
+    rows that are not checked one by one (``SolverOptions.converge`` off), three states of the box (seed 0, the same for every file of the problem) are solved at N and
     2N before the run and N is doubled until J is converged, at most three times
     (:func:`factory.solver.convergence.resolve_intervals`); the run then solves at that N and
     says so, or warns that J is not converged even there (and ``ocfactory generate`` exits 1).  ``gains`` stores the neighbouring-optimal
@@ -195,8 +198,8 @@ class GenerateOptions:
     quiet: bool = setting(False, short="-q", help="no progress bar and no summary")
     overwrite: bool = setting(False, help="replace an existing file made otherwise")
     append: bool = setting(False, help="add other initial states to an existing file as a new request")
-    check_convergence: bool = setting(True, help="for a problem that declares no step and no --N: double N "
-                                                 "until J is converged (checked on 3 states of the box)")
+    check_convergence: bool = setting(True, help="for a problem that declares no step, no --N and --converge off: "
+                                                 "double N until J is converged (checked on 3 states of the box)")
     gains: bool = setting(False, help="also store the feedback gains K = du*/dx at every sample "
                                       "(dataset gain (rows, points, m, n))")
     allow_failures: float = setting(DEFAULT_ALLOW_FAILURES, bounds="[0, 1]",

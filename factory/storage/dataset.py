@@ -12,7 +12,8 @@ row datasets (N rows, one per solved initial state, ok or failed; in ``index`` o
     ``x0 (N, n)``, ``t0 (N,)``, ``J (N,)``, ``status (N,)`` int8, ``t (N, K)``, ``x (N, K, n)``,
     ``u (N, K, m)``, ``lam (N, K, n)``, ``V (N, K)``, ``solve_time (N,)``, ``iterations (N,)``,
     ``defect (N,)``, ``round (N,)``, ``origin (N,)``, ``index (N,)``, ``intervals (N,)``,
-    ``method (N,)``; optional (files made with ``generate --gains`` only): ``gain (N, K, m, n)``.
+    ``method (N,)``; optional: ``gain (N, K, m, n)`` (files made with ``generate --gains``), ``mesh (N, W)`` (each
+    row's mesh boundaries; files of this version).
 request datasets (R rows, every initial state ever requested, in order)
     ``requested_x0 (R, n)``, ``requested_t0 (R,)``; row ``i`` solved ``requested_x0[index[i]]``.
 
@@ -141,10 +142,10 @@ def problem_attrs(problem) -> dict:
 #: as if it had this value, so ``generate`` resumes it.
 REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop, "gains": GenerateOptions.gains}
 #: Solver settings added with the adaptive mesh, with the values that files written before them
-#: were made with (a uniform mesh doubled on a failed verification, no per-row convergence check):
-#: such a file compares as if it recorded these, so a run resumes it only with ``--mesh doubling
-#: --converge off`` (and its ``--refine``).
-BEFORE_MESH = {"mesh": "doubling", "converge": "off", "cost_tol": SolverOptions.cost_tol}
+#: were made with (a uniform mesh doubled on a failed verification, no per-row convergence check,
+#: no rescue restarts): such a file compares as if it recorded these, so a run resumes it only
+#: with ``--mesh doubling --converge off --rescue 0`` (and its ``--refine``).
+BEFORE_MESH = {"mesh": "doubling", "converge": "off", "cost_tol": SolverOptions.cost_tol, "rescue": 0}
 
 
 def _norm_setting(key, value):
@@ -167,7 +168,7 @@ def settings_of(attrs) -> dict:
 #: Solver settings that steer the search for the optimum, not the problem, its discretisation or
 #: the tolerances: files that differ only in these merge (:func:`merge`; each input's solver
 #: settings are kept in the output's ``merged_from``).
-SEARCH_SETTINGS = ("restarts", "seed")
+SEARCH_SETTINGS = ("restarts", "seed", "rescue")
 
 
 def settings_mismatch(a, b, ignore_solver: tuple = ()) -> list[str]:
@@ -441,6 +442,19 @@ class _Lock:
             self.fd = None
 
 
+def mesh_width(N: int) -> int:
+    """Columns of the ``mesh`` dataset of a file solved at N initial intervals: the most
+    boundaries a refined mesh may have (:data:`factory.solver.mesh.BUDGET` x N, plus one)."""
+    from factory.solver.mesh import BUDGET
+
+    return BUDGET * int(N) + 1
+
+
+def mesh_width_of(f) -> int:
+    """The columns of an open file's ``mesh`` dataset (0 without one)."""
+    return int(f["mesh"].shape[1]) if "mesh" in f else 0
+
+
 class TrajectoryWriter:
     """The only writer of one trajectory file; every commit is atomic and checked.
 
@@ -455,7 +469,8 @@ class TrajectoryWriter:
     """
 
     def __init__(self, path, attrs: dict | None = None, K: int | None = None, n: int | None = None,
-                 m: int | None = None, min_interval: float = 1.0, lock: bool = True, optional: tuple = ()):
+                 m: int | None = None, min_interval: float = 1.0, lock: bool = True, optional: tuple = (),
+                 mesh_width: int = 0):
         self.path = check_output(path, "output")
         self.min_interval = float(min_interval)
         self._lock = _Lock(self.path).acquire() if lock else None
@@ -475,7 +490,10 @@ class TrajectoryWriter:
                 bad = [k for k in optional if k not in OPTIONAL_FIELDS]
                 if bad:
                     raise ValueError(f"unknown optional dataset {bad[0]!r} (known: {', '.join(OPTIONAL_FIELDS)})")
-                self.dims = Dims(int(K), int(n), int(m), tuple(k for k in OPTIONAL_FIELDS if k in optional))
+                if "mesh" in optional and mesh_width < 2:
+                    raise ValueError("a file with the mesh dataset needs its width (mesh_width >= 2)")
+                self.dims = Dims(int(K), int(n), int(m), tuple(k for k in OPTIONAL_FIELDS if k in optional),
+                                 int(mesh_width) if "mesh" in optional else 0)
                 self._rows, self._requested_committed = 0, 0
                 self._indices: set[int] = set()
                 self._parts: list[_commit.Part] = []
@@ -485,7 +503,7 @@ class TrajectoryWriter:
                 with open_dataset(self.path) as f:
                     self.attrs = {k: _py(v) for k, v in f.attrs.items() if k != "parts"}
                     self.dims = Dims(int(f.attrs["points"]), int(f.attrs["n"]), int(f.attrs["m"]),
-                                     tuple(k for k in OPTIONAL_FIELDS if k in f))
+                                     tuple(k for k in OPTIONAL_FIELDS if k in f), mesh_width_of(f))
                     self._rows = int(f["index"].shape[0])
                     self._indices = set(int(i) for i in f["index"][()])
                     self._requested_committed = int(f["requested_x0"].shape[0])
@@ -895,8 +913,9 @@ def merge(inputs: list, out, overwrite: bool = False) -> dict:
     attrs = _merged_attrs(inputs, metas)
     with open_dataset(inputs[0]) as f:  # optional datasets: the settings agree, so all inputs have the same
         optional = tuple(k for k in OPTIONAL_FIELDS if k in f)
+        width = mesh_width_of(f)
     w = TrajectoryWriter(out, attrs=attrs, K=int(attrs["points"]), n=int(attrs["n"]), m=int(attrs["m"]),
-                         min_interval=float("inf"), optional=optional)
+                         min_interval=float("inf"), optional=optional, mesh_width=width)
     try:
         seen: dict[str, int] = {}  # request hash -> start in the output
         for p, a in zip(inputs, metas):

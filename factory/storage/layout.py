@@ -46,6 +46,8 @@ ALL_FIELDS = {**ROW_FIELDS, **REQUEST_FIELDS}
 #: (fill value on failed rows); files without them stay valid.
 OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[int, int, int], tuple], Any]] = {
     "gain": ("f8", lambda K, n, m: (K, m, n), np.nan),
+    # the times of each row's mesh boundaries, NaN after its last (width: Dims.mesh_width)
+    "mesh": ("f8", lambda K, n, m: (), np.nan),
 }
 _SPECS = {**ALL_FIELDS, **OPTIONAL_FIELDS}
 
@@ -57,12 +59,15 @@ def is_row_field(name: str) -> bool:
 
 @dataclass(frozen=True)
 class Dims:
-    """K samples per trajectory, n states, m controls; ``optional``: the OPTIONAL_FIELDS the file has."""
+    """K samples per trajectory, n states, m controls; ``optional``: the OPTIONAL_FIELDS the file
+    has; ``mesh_width``: the columns of its ``mesh`` dataset (the most boundaries a row's mesh may
+    have)."""
 
     K: int
     n: int
     m: int
     optional: tuple = ()
+    mesh_width: int = 0
 
     @property
     def row_fields(self) -> list[str]:
@@ -76,6 +81,8 @@ class Dims:
 
     def tail(self, name: str) -> tuple:
         """Trailing shape of one row of dataset ``name``."""
+        if name == "mesh":
+            return (self.mesh_width,)
         return tuple(_SPECS[name][1](self.K, self.n, self.m))
 
     def dtype(self, name: str) -> np.dtype:
