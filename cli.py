@@ -538,7 +538,8 @@ class MergeArgs:
 # --------------------------------------------------------------------------- ocfactory demo / solve
 #: The solver's options offered by ``solve`` and ``generate``.
 SOLVER_FIELDS = ("N", "degree", "scheme", "tol", "max_iter", "marching", "restarts", "defect_tol", "refine", "mesh",
-                 "converge", "cost_tol", "rescue")
+                 "converge", "cost_tol", "rescue",
+                 "constraint_tol")
 
 
 def _interrupted(e: KeyboardInterrupt, resume: str) -> NoReturn:
@@ -590,6 +591,7 @@ def solve(target: ProblemArgs, run: SolveArgs, solver: dict):
     typer.echo(f"status {sol.status}  J {sol.J:.10g}  ipopt {sol.ipopt_status}  iterations {sol.iterations}  "
                f"method {sol.method}  intervals {sol.intervals}  defect {sol.defect:.2e}  "
                + (f"open-loop defect {sol.open_loop_defect:.2e}  " if opts.verify_open_loop else "")
+               + (f"constraint max {sol.violation:.2e}  " if prob.n_g else "")
                + f"time {sol.solve_time:.3f} s")
     noise = messages.summary(messages.take())
     if noise:

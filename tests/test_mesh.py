@@ -79,7 +79,7 @@ def test_reactor_generate_reports_minutes_and_meshes(tmp_path):
     with h5py.File(out) as f:
         assert list(f["status"][()]) == [0, 0] and f.attrs["time_unit"] == "min"
         assert np.all(f["intervals"][()] >= 8) and np.all(np.isfinite(f["J"][()]))
-        # each row's mesh: its boundaries' times, NaN after the last (width 16 N0 + 1)
+        # each row's mesh: its boundaries' times, NaN after the last (width max(16 N0, 512) + 1)
         N0 = json.loads(f.attrs["solver"])["intervals"]
         mesh, N = f["mesh"][()], f["intervals"][()]
         assert mesh.shape == (2, mesh_width(N0))

@@ -48,6 +48,13 @@ class Problem(ABC):
         state_names, control_names, state_units, control_units: labels for plots and files.
         time_unit: the unit of t and T in plots, reports and files (default ``"s"``; the
             docstrings' [s] stand for it).
+        x_lb, x_ub: (n,) optional bounds on the state along the whole trajectory (``None`` or
+            +-inf components: free); each finite component is a path constraint.
+        constraint_names, constraint_units: labels of the entries of :meth:`_g`.
+
+    Path constraints (optional): :meth:`_g` returns entries that must be <= 0 along the whole
+    trajectory, written like ``_f``; :meth:`g` adds one entry per finite state bound.  A
+    problem without them is unconstrained.
     """
 
     name: str = "problem"
@@ -64,6 +71,10 @@ class Problem(ABC):
     state_units: Sequence[str] = ()
     control_units: Sequence[str] = ()
     time_unit: str = "s"
+    x_lb: np.ndarray | None = None
+    x_ub: np.ndarray | None = None
+    constraint_names: Sequence[str] = ()
+    constraint_units: Sequence[str] = ()
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -82,6 +93,11 @@ class Problem(ABC):
     @abstractmethod
     def _M(self, x: list, ops: Ops) -> Any:
         """Terminal cost (one component)."""
+
+    def _g(self, x: list, u: list, ops: Ops) -> list:
+        """Path constraints: a list of entries that must be <= 0 along the whole trajectory
+        (default: none)."""
+        return []
 
     def defaults(self, section: str) -> dict[str, Any]:
         """Problem-owned defaults of one options section, as ``{field: value}``.
@@ -129,6 +145,40 @@ class Problem(ABC):
         """Terminal cost. x: (batch, n) -> (batch,); casadi -> scalar."""
         ops = ops_for(x)
         return self._M(ops.unpack(x), ops)
+
+    def g(self, x, u):
+        """Path constraints, <= 0 where satisfied: the entries of :meth:`_g`, then x_i - x_ub_i and
+        x_lb_i - x_i for each finite state bound (:meth:`constraint_labels` names them).
+        x: (batch, n), u: (batch, m) -> (batch, n_g); casadi -> (n_g, 1).  Only for n_g > 0."""
+        ops = ops_for(x)
+        xs, us = ops.unpack(x), ops.unpack(u)
+        out = list(self._g(xs, us, ops))
+        lb, ub = self._state_bounds()
+        out += [xs[i] - ub[i] for i in range(self.n) if np.isfinite(ub[i])]
+        out += [lb[i] - xs[i] for i in range(self.n) if np.isfinite(lb[i])]
+        return ops.pack(out)
+
+    def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lb = np.full(self.n, -np.inf) if self.x_lb is None else np.asarray(self.x_lb, float).reshape(-1)
+        ub = np.full(self.n, np.inf) if self.x_ub is None else np.asarray(self.x_ub, float).reshape(-1)
+        return lb, ub
+
+    @property
+    def n_g(self) -> int:
+        """The number of path constraints (0: unconstrained)."""
+        return len(self.constraint_labels())
+
+    def constraint_labels(self) -> list[str]:
+        """One label per entry of :meth:`g`: ``constraint_names`` (or g1, g2, ...) for the
+        entries of :meth:`_g`, then ``<state> <= ub`` / ``<state> >= lb`` for the state bounds."""
+        ops = ops_for(np.zeros(1))
+        k = len(self._g(ops.unpack(np.asarray(self.x0_lb, float)), ops.unpack(np.asarray(self.u_d, float)), ops))
+        names = list(self.constraint_names) if len(self.constraint_names) == k else [f"g{i + 1}" for i in range(k)]
+        lb, ub = self._state_bounds()
+        sn = list(self.state_names) if len(self.state_names) == self.n else [f"x{i + 1}" for i in range(self.n)]
+        names += [f"{sn[i]} <= {ub[i]:g}" for i in range(self.n) if np.isfinite(ub[i])]
+        names += [f"{sn[i]} >= {lb[i]:g}" for i in range(self.n) if np.isfinite(lb[i])]
+        return names
 
     # ---- helpers ------------------------------------------------------------------------
     def sample_x0(self, count: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
@@ -203,7 +253,7 @@ class Problem(ABC):
         """The identity of this problem instance: equal keys mean the same dynamics, costs, horizon,
         domain and bounds. A canonical JSON of :meth:`describe` plus the control bounds, floats
         rounded to 12 significant digits; used for caches, file and checkpoint checks."""
-        return problem_key(self.describe(), self.u_lb, self.u_ub)
+        return problem_key(self.describe(), self.u_lb, self.u_ub, self.x_lb, self.x_ub)
 
     def params_json(self) -> str:
         return json.dumps(self.params(), sort_keys=True)

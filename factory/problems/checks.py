@@ -14,6 +14,7 @@ from typing import Any, Callable
 import numpy as np
 
 from factory.problems.nominal import nominal_control
+from factory.problems.ops import get_ops
 
 #: what each required attribute is, for the "is not set" messages
 REQUIRED = {
@@ -100,6 +101,43 @@ def check_labels(problem: Any, name: str) -> None:
         size = int(getattr(problem, dim))
         if len(labels) not in (0, size):
             raise ValueError(f"{name}: {attr} has {len(labels)} entries, {dim} = {size}")
+
+
+def check_constraints(problem: Any, name: str, xs: np.ndarray, us: np.ndarray) -> None:
+    """The state bounds (n,) each, x_lb <= x_ub, no NaN; ``constraint_names`` / ``units`` one
+    per entry of ``_g``; g one row of n_g numbers per state, finite at the probe states."""
+    n = int(problem.n)
+    for attr in ("x_lb", "x_ub"):
+        v = getattr(problem, attr, None)
+        if v is None:
+            continue
+        try:
+            arr = np.asarray(v, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}: {attr} must be {n} numbers (inf for none), got {v!r}") from None
+        if arr.shape != (n,) or np.any(np.isnan(arr)):
+            raise ValueError(f"{name}: {attr} must be {n} numbers (inf for none), got {arr.size} (n = {n})")
+        problem.__dict__[attr] = arr
+    lb, ub = problem._state_bounds()
+    if np.any(lb > ub):
+        raise ValueError(f"{name}: x_lb > x_ub in component {int(np.argmax(lb > ub))}")
+    try:
+        with np.errstate(all="ignore"):
+            ops = get_ops("numpy")
+            k = len(problem._g(ops.unpack(xs), ops.unpack(us), ops))
+    except Exception as e:  # noqa: BLE001 - the user's code: one line naming it
+        raise ValueError(f"{name}: _g failed on numpy arrays: {type(e).__name__}: {e}") from None
+    for attr in ("constraint_names", "constraint_units"):
+        labels = getattr(problem, attr, ()) or ()
+        if len(labels) not in (0, k):
+            raise ValueError(f"{name}: {attr} has {len(labels)} entries, _g returns {k}")
+    if problem.n_g:
+        with np.errstate(all="ignore"):
+            g = np.asarray(problem.g(xs, us), dtype=float)
+        if g.shape != (len(xs), problem.n_g) or not np.all(np.isfinite(g)):
+            raise ValueError(f"{name}: g must give {problem.n_g} finite numbers per state (shape "
+                             f"{(len(xs), problem.n_g)}), got shape {g.shape}" + ("" if g.shape != (len(xs), problem.n_g)
+                                                                                 else " with NaN or inf"))
 
 
 def check_control_bounds(name: str, vecs: dict, m: int) -> None:
@@ -204,6 +242,7 @@ def check_definition(problem: Any, name: str, rebuild: Callable[[], Any] | None 
     xs = probe_states(vecs["x0_lb"], vecs["x0_ub"])  # (B, n)
     us = np.tile(vecs["u_d"], (len(xs), 1))  # (B, m)
     check_evaluations(problem, name, xs, us)
+    check_constraints(problem, name, xs, us)
     if rebuild is not None:
         check_rebuild(problem, name, rebuild, xs, us)
     return notes

@@ -26,10 +26,13 @@ def normalised(v):
     return v
 
 
-def problem_key(desc: dict, u_lb=None, u_ub=None) -> str:
+def problem_key(desc: dict, u_lb=None, u_ub=None, x_lb=None, x_ub=None) -> str:
     """Canonical identity string of a problem description ``{"problem": ..., "params": ...}``
-    (as stored in files and checkpoints), aliases resolved, floats rounded to 12 digits."""
+    (as stored in files and checkpoints), aliases resolved, floats rounded to 12 digits; the
+    control and state bounds where set."""
     body = {"problem": canonical_name(str(desc.get("problem"))), "params": normalised(desc.get("params", {}))}
     if u_lb is not None or u_ub is not None:
         body["bounds"] = [normalised(u_lb), normalised(u_ub)]
+    if x_lb is not None or x_ub is not None:
+        body["state_bounds"] = [normalised(x_lb), normalised(x_ub)]
     return json.dumps(body, sort_keys=True, separators=(",", ":"))

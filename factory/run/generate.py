@@ -126,6 +126,9 @@ def _row(idx: int, x0: np.ndarray, t0: float, K: int, prob: Problem, sol: Soluti
         res = sol.resample(K)
         row.update(J=sol.J, t=res["t"], x=res["x"], u=res["u"], lam=res["lam"], V=res["V"],
                    mesh=float(t0) + (prob.T - float(t0)) * sol.transcription.frac_bound)
+        if prob.n_g:  # the check's largest value, and the stored samples' own
+            with np.errstate(all="ignore"):
+                row["g_max"] = max(float(sol.violation), float(np.max(prob.g(res["x"], res["u"]))))
     return row
 
 
@@ -540,7 +543,8 @@ def _label(source) -> str:
 def _open_writer(p: Plan, gen: GenerateOptions, opts: SolverOptions) -> ds.TrajectoryWriter:
     if p.mode == "new":
         w = ds.TrajectoryWriter(p.out, attrs=p.attrs, K=int(gen.points), n=p.prob.n, m=p.prob.m,
-                                min_interval=gen.flush_interval, optional=(("gain",) if gen.gains else ()) + ("mesh",),
+                                min_interval=gen.flush_interval,
+                                optional=(("gain",) if gen.gains else ()) + ("mesh",) + (("g_max",) if p.prob.n_g else ()),
                                 mesh_width=ds.mesh_width(opts.intervals(p.prob)))
     else:
         w = ds.TrajectoryWriter(p.out, min_interval=gen.flush_interval)

@@ -28,6 +28,7 @@ import numpy as np
 
 from factory.common import interrupt
 from factory.solver import mesh
+from factory.solver.compiled import compiled
 from factory.solver.options import SolverOptions
 from factory.solver.transcription import NLPResult, Transcription, grid_of, node_times, transcription
 from factory.problems import Problem, get_problem
@@ -35,7 +36,8 @@ from factory.problems import Problem, get_problem
 __all__ = ["SolverOptions", "Solution", "Guess", "Attempt", "NLPResult", "Transcription", "transcription", "solve",
            "solve_guarded", "solve_guessed", "node_times", "predicted_cost", "verify", "open_loop_defect", "STATUS_OK",
            "SolveRun", "Plan", "plan_for", "DirectSolve", "SpaceMarch", "TimeMarch", "WarmStart", "FromGuess",
-           "Restarts", "Doubling", "MeshRefinement", "MeshConvergence", "interval_errors"]
+           "Restarts", "Doubling", "MeshRefinement", "MeshConvergence", "interval_errors",
+           "constraint_violation", "infeasible_start", "CHECK_POINTS"]
 
 STATUS_OK = "ok"
 #: How a guess is combined with the solver's own strategy (GenerateOptions.warm without "off").
@@ -74,7 +76,9 @@ class Solution:
     solve_time: wall time [s].  defect: the local verification defect (max of relative cost
     error and scaled state error, every interval integrated from its own start; :func:`verify`).
     open_loop_defect: the open-loop re-simulation figure (NaN unless
-    ``SolverOptions.verify_open_loop``; :func:`open_loop_defect`).  method: what produced the result: "direct", "warm", "space-march",
+    ``SolverOptions.verify_open_loop``; :func:`open_loop_defect`).  violation: the largest value
+    of the path constraints g found along the solution (:func:`constraint_violation`; <= 0 where
+    every constraint holds, NaN for a problem without constraints).  method: what produced the result: "direct", "warm", "space-march",
     "time-march", "restart<i>", a guess's method (e.g. "warm-neighbour", "guess"), "guess+cold"
     (:func:`solve_guessed` with both solves), "+refined" appended
     after refinement.  intervals: collocation intervals N of the result (refinement doubles
@@ -103,6 +107,7 @@ class Solution:
     attempts: tuple = ()
     grid: tuple = ()  # (N, degree, scheme) of the result's transcription
     rival_J: float = float("nan")  # solve_guarded / solve_guessed: the other solve's cost when both ran
+    violation: float = float("nan")  # the largest path-constraint value found (<= 0: kept; NaN: no constraints)
     _nlp: NLPResult | None = field(default=None, repr=False)  # primal-dual NLP vectors, for warm starts
 
     @property
@@ -269,6 +274,50 @@ def _simulate_scipy(problem: Problem, sol: Solution, starts: np.ndarray | None, 
     return np.array(Y)
 
 
+#: Equally spaced times per interval (both ends included) where the path constraints are checked
+#: between the collocation points.
+CHECK_POINTS = 8
+
+
+def constraint_violation(problem: Problem, sol: Solution, rtol: float = 1e-10) -> np.ndarray:
+    """(N,): the largest path-constraint value g_j per interval of a converged solution (<= 0:
+    every constraint holds there), over CHECK_POINTS equally spaced times of each interval and
+    its collocation points (the state and control polynomials, the control clipped to its
+    bounds as it is stored), and over the state at the interval's end re-integrated from its
+    start (as :func:`verify`; the control's limit from the left there); inf where the
+    re-integration fails."""
+    tr = sol.transcription
+    N, n = tr.N, problem.n
+    hs, starts = tr.steps(sol.t0), tr.starts(sol.t0)
+    s = np.unique(np.concatenate([np.linspace(0.0, 1.0, CHECK_POINTS), tr.tau[1:]]))
+    s = np.clip(s, 0.0, 1.0 - 1e-12)
+    t = (starts[:, None] + hs[:, None] * s[None, :]).ravel()  # (N S,)
+    x, u = tr.state_at(sol.w, sol.t0, t), tr.control_at(sol.w, sol.t0, t)
+    with np.errstate(all="ignore"):
+        g = np.asarray(problem.g(x, u), float).reshape(N, len(s), -1).max(axis=(1, 2))  # (N,)
+    w = sol.w
+    Xb = w[tr.ix_bound]
+    P = np.vstack([w[tr.ix_u].reshape(N, -1).T, hs[None, :]])
+    try:
+        Y = np.asarray(tr.sim_local(rtol)(np.hstack([Xb[:-1], np.zeros((N, 1))]).T, P)).T[:, :n]  # (N, n)
+    except RuntimeError:
+        return np.full(N, np.inf)
+    u_end = tr.control_at(sol.w, sol.t0, starts + hs * (1.0 - 1e-12))
+    with np.errstate(all="ignore"):
+        g_end = np.asarray(problem.g(Y, u_end), float).max(axis=1)
+    out = np.maximum(g, g_end)
+    return np.where(np.isfinite(out), out, np.inf)
+
+
+def infeasible_start(problem: Problem, x0: np.ndarray, tol: float) -> bool:
+    """Whether the initial state itself violates a path constraint that depends on the state
+    only (by more than ``tol``): no trajectory from it can keep the constraints."""
+    fns = compiled(problem)
+    if fns.g is None or not fns.g_state:
+        return False
+    return bool(np.max(np.asarray(problem.g(x0[None, :], np.asarray(problem.u_d, float)[None, :]))) > tol)
+
+
 # ------------------------------------------------------------------------------------------ strategy
 class SolveRun:
     """What the strategy objects of one solve share: the problem, x0, t0, the options and the
@@ -317,8 +366,10 @@ class SolveRun:
             t = tr.node_times(self.t0)
             K = len(t)
             nan = lambda *s: np.full(s, np.nan)  # noqa: E731
+            infeasible = prob.n_g and any(a.status == "Infeasible_Problem_Detected" for a in self.attempts)
             return Solution(prob, self.x0, self.t0, t, nan(K, prob.n), nan(K, prob.m), nan(K, prob.n), nan(K),
-                            float("nan"), "failed:not_converged", "failed", self.iterations,
+                            float("nan"), "failed:infeasible" if infeasible else "failed:not_converged", "failed",
+                            self.iterations,
                             time.perf_counter() - tstart, method=method, intervals=tr.N,
                             attempts=tuple(self.attempts), grid=self.grid)
         t, x, u, lam, V = tr.unpack(r.w, r.lam_g, self.x0, self.t0)
@@ -328,6 +379,10 @@ class SolveRun:
             sol.defect = verify(prob, sol, self.opts.verify_rtol, self.opts.verify_method)
             if not sol.defect <= self.opts.defect_tol:
                 sol.status = "failed:verification"
+            if prob.n_g:
+                sol.violation = float(np.max(constraint_violation(prob, sol, self.opts.verify_rtol)))
+                if sol.status == STATUS_OK and not sol.violation <= self.opts.constraint_tol:
+                    sol.status = "failed:constraint"
             if self.opts.verify_open_loop:
                 sol.open_loop_defect = open_loop_defect(prob, sol, self.opts.verify_rtol, self.opts.verify_method)
         sol.solve_time = time.perf_counter() - tstart
@@ -493,22 +548,26 @@ class Doubling:
 
 @dataclass(frozen=True)
 class MeshRefinement:
-    """Refinement (h-adaptive, :mod:`factory.solver.mesh`): while the verification fails, up to
+    """Refinement (h-adaptive, :mod:`factory.solver.mesh`): while the verification (or the path
+    constraints' check, whose violations count as errors of the same ratio to their tolerance) fails, up to
     ``times`` passes that split the failing intervals (by their errors, :func:`interval_errors`)
     and re-solve from the coarser solution's polynomials (attempts "refine", method suffix
     "+refined"); the run keeps the finer mesh.  A pass whose re-solve does not converge, or
-    whose mesh would exceed ``BUDGET`` x the initial intervals, ends it (the coarser result
+    whose mesh would exceed :func:`factory.solver.mesh.budget` intervals, ends it (the coarser result
     kept)."""
 
     times: int
 
     def __call__(self, run: SolveRun, sol: Solution, tstart: float) -> Solution:
-        limit = mesh.BUDGET * run.base.intervals(run.prob)
+        limit = mesh.budget(run.base.intervals(run.prob))
         for _ in range(self.times):
-            if sol.status != "failed:verification":
+            if sol.status not in ("failed:verification", "failed:constraint"):
                 break
             opts = run.opts
             state, cost = interval_errors(run.prob, sol, opts.verify_rtol, opts.verify_method)
+            if run.prob.n_g:  # a violated constraint counts like a state error of the same ratio
+                viol = constraint_violation(run.prob, sol, opts.verify_rtol)
+                state = np.maximum(state, np.maximum(viol, 0.0) * (opts.defect_tol / opts.constraint_tol))
             new = mesh.refined_mesh(run.tr.frac_bound, state, cost, opts.defect_tol, run.tr.d, limit)
             if new is None:
                 break
@@ -532,7 +591,7 @@ class MeshConvergence:
     where the last two solutions differ most (:func:`factory.solver.mesh.changed`) until J
     settles, and a halving of every interval confirms it.  The finest solution is kept
     (attempts "converge", method suffix "+converged").  After ``times`` re-solves
-    (``CONVERGE_PASSES``), or when the mesh would exceed ``BUDGET`` x the initial intervals, the
+    (``CONVERGE_PASSES``), or when the mesh would exceed :func:`factory.solver.mesh.budget` intervals, the
     status is "failed:mesh_convergence"; a finer solve that fails its verification is refined
     first (``refinement``); one that does not converge, or is not verified, ends the check with
     the status "failed:mesh_convergence" and the coarser result."""
@@ -543,7 +602,7 @@ class MeshConvergence:
     def __call__(self, run: SolveRun, sol: Solution, tstart: float) -> Solution:
         if not sol.success:
             return sol
-        limit = mesh.BUDGET * run.base.intervals(run.prob)
+        limit = mesh.budget(run.base.intervals(run.prob))
         tol = run.opts.cost_tol
         flags = np.ones(run.tr.N, bool)
         for _ in range(max(self.times, 1)):
@@ -710,6 +769,10 @@ def solve(problem: "str | Problem", x0, T: float | None = None, t0: float = 0.0,
     _check_arguments(prob, t0, guess_mode, warm_max_iter)
     with interrupt.handled():
         run = SolveRun(prob, x0, t0, opts)
+        if prob.n_g and infeasible_start(prob, x0, opts.constraint_tol):
+            sol = run.solution("direct", None, tstart)
+            sol.status = "failed:infeasible"
+            return sol
         return plan_for(run, warm_start, list(guesses), guess_mode, warm_max_iter)(run, tstart)
 
 

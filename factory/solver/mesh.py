@@ -20,14 +20,21 @@ import math
 
 import numpy as np
 
-__all__ = ["refined_mesh", "split", "changed", "failing", "MAX_PIECES", "SAFETY", "BUDGET", "CHANGED_FRACTION", "CONVERGE_PASSES"]
+__all__ = ["refined_mesh", "split", "changed", "failing", "MAX_PIECES", "SAFETY", "BUDGET", "MIN_BUDGET", "budget", "CHANGED_FRACTION", "CONVERGE_PASSES"]
 
 #: The largest number of pieces one interval is split into per pass.
 MAX_PIECES = 8
 #: Pieces are sized for SAFETY x tol, so that one pass usually suffices.
 SAFETY = 0.1
-#: A refined mesh has at most BUDGET x the intervals of the initial one.
+#: A refined mesh has at most BUDGET x the intervals of the initial one, and at least
+#: MIN_BUDGET intervals may always be reached (:func:`budget`).
 BUDGET = 16
+MIN_BUDGET = 512
+
+
+def budget(N0: int) -> int:
+    """The most intervals a mesh refined from N0 initial ones may have."""
+    return max(BUDGET * int(N0), MIN_BUDGET)
 #: A refined mesh's interval count is a multiple of QUANTUM (the longest intervals are halved to
 #: get there): meshes of one count share one compiled NLP, so this bounds the compilations.
 QUANTUM = 8

@@ -107,6 +107,9 @@ class SolverOptions:
                                      help="also report the open-loop re-simulation defect (never a gate)")
     defect_tol: float = setting(1e-5, bounds="(0, inf)",
                                 help="largest accepted verification defect (relative cost / scaled state error)")
+    constraint_tol: float = setting(1e-6, bounds="(0, inf)",
+                                    help="largest accepted path-constraint violation (in the constraint's units), "
+                                         "between the collocation points and in re-simulation")
     seed: int = setting(0, bounds="[0, inf)", help="seed of the restart perturbations")
     refine: int = setting(4, bounds="[0, inf)",
                           help="refinement passes after a failed verification, each re-solved from the "

@@ -87,13 +87,20 @@ class Transcription:
             self.frac_coll = (np.arange(N)[:, None] + tau[None, 1:]) / N
         else:
             self.frac_coll = self.frac_bound[:-1, None] + self.dfrac[:, None] * tau[None, 1:]
-        self._layout()
         self.fns = compiled(problem)
+        self._layout()
 
         self._shared = _shared_nlp(self)
         self.nlp = self._shared["nlp"]
         self.lbx = np.full(self.nw, -np.inf)
         self.ubx = np.full(self.nw, np.inf)
+        xlb, xub = problem._state_bounds()  # state bounds: on every state variable (X_k, X_kj)
+        for ix in (self.ix_bound[1:], self.ix_x):
+            self.lbx[ix] = xlb
+            self.ubx[ix] = xub
+        # constraints: the equalities of the layout, then the path constraints g_user <= 0
+        self.lbg = np.concatenate([np.zeros(self.ng), np.full(self.ng_path, -np.inf)])
+        self.ubg = np.zeros(self.ng + self.ng_path)
         if problem.u_lb is not None or problem.u_ub is not None:
             self.lbx[self.ix_u] = -np.inf * np.ones(m) if problem.u_lb is None else problem.u_lb
             self.ubx[self.ix_u] = np.inf * np.ones(m) if problem.u_ub is None else problem.u_ub
@@ -118,6 +125,9 @@ class Transcription:
                                         + np.arange(n)[None, :]])  # (N+1, n)
         self.ig_coll = (n + np.arange(N)[:, None, None] * per + np.arange(d)[None, :, None] * n
                         + np.arange(n)[None, None, :])  # (N, d, n)
+        gu = self.fns.g_user
+        self.n_path = 0 if gu is None else int(gu.size1_out(0))  # path constraints per collocation point
+        self.ng_path = N * d * self.n_path  # after the ng equalities, (N, d, n_path) in order
 
     def solver(self, kind: str, opts: SolverOptions):
         """The IPOPT solver of ``kind`` with the tolerance, iteration limit and extra IPOPT
@@ -137,7 +147,8 @@ class Transcription:
                               "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
                               "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
                               "mu_init": 1e-6})
-            stop = interrupt.stop_callback(self.nw, self.ng, self.problem.n + 1 + (0 if self.uniform else self.N))
+            stop = interrupt.stop_callback(self.nw, self.ng + self.ng_path,
+                                           self.problem.n + 1 + (0 if self.uniform else self.N))
             S = ca.nlpsol("colloc", "ipopt", self.nlp, {"ipopt": ipopt, "print_time": False, "expand": True,
                                                         "iteration_callback": stop, "iteration_callback_step": CALLBACK_STEP})
             self._solvers[key] = (S, stop)  # the callback must live as long as the solver
@@ -147,7 +158,8 @@ class Transcription:
         """One IPOPT solve from w0 (and multipliers for kind "warm"); SIGINT/SIGTERM stop it
         (:mod:`factory.common.interrupt`)."""
         S = self.solver(kind, opts)
-        args = dict(x0=w0, p=np.concatenate([x0, [t0]] + ([] if self.uniform else [self.dfrac])), lbg=0.0, ubg=0.0, lbx=self.lbx, ubx=self.ubx)
+        args = dict(x0=w0, p=np.concatenate([x0, [t0]] + ([] if self.uniform else [self.dfrac])), lbg=self.lbg,
+                    ubg=self.ubg, lbx=self.lbx, ubx=self.ubx)
         if kind == "warm":
             args.update(lam_x0=lam_x0, lam_g0=lam_g0)
         with interrupt.native(), messages.captured():
@@ -355,6 +367,8 @@ def _build(tr: Transcription) -> dict:
             Xend = Xend + tr.D[j] * Xc[j - 1]
         g.append(W[tr.ix_bound[k + 1]] - Xend)
     J = J + tr.fns.M(W[tr.ix_bound[N]])
+    if tr.fns.g_user is not None:  # the path constraints at every collocation point
+        g += [tr.fns.g_user(W[tr.ix_x[k, j]], W[tr.ix_u[k, j]]) for k in range(N) for j in range(d)]
     return {"nlp": {"x": W, "p": P, "f": J, "g": ca.vertcat(*g)}, "solvers": {}}
 
 

@@ -40,6 +40,7 @@ from factory.storage import commit as _commit
 from factory.common.files import check_output
 from factory.storage.layout import (ALL_FIELDS, FORMAT, FORMAT_VERSION, OPTIONAL_FIELDS, REQUEST_FIELDS, ROW_FIELDS, SHARD_COMPRESSION,
                      Dims, is_row_field)
+from factory.solver.mesh import budget
 from factory.solver.options import GenerateOptions, SolverOptions
 from factory.problems import from_description
 from factory.version import __version__
@@ -145,7 +146,8 @@ REPORT_ONLY = {"verify_open_loop": SolverOptions.verify_open_loop, "gains": Gene
 #: were made with (a uniform mesh doubled on a failed verification, no per-row convergence check,
 #: no rescue restarts): such a file compares as if it recorded these, so a run resumes it only
 #: with ``--mesh doubling --converge off --rescue 0`` (and its ``--refine``).
-BEFORE_MESH = {"mesh": "doubling", "converge": "off", "cost_tol": SolverOptions.cost_tol, "rescue": 0}
+BEFORE_MESH = {"mesh": "doubling", "converge": "off", "cost_tol": SolverOptions.cost_tol, "rescue": 0,
+               "constraint_tol": SolverOptions.constraint_tol}
 
 
 def _norm_setting(key, value):
@@ -444,10 +446,8 @@ class _Lock:
 
 def mesh_width(N: int) -> int:
     """Columns of the ``mesh`` dataset of a file solved at N initial intervals: the most
-    boundaries a refined mesh may have (:data:`factory.solver.mesh.BUDGET` x N, plus one)."""
-    from factory.solver.mesh import BUDGET
-
-    return BUDGET * int(N) + 1
+    boundaries a refined mesh may have (:func:`factory.solver.mesh.budget`, plus one)."""
+    return budget(N) + 1
 
 
 def mesh_width_of(f) -> int:

@@ -48,6 +48,8 @@ OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[int, int, int], tuple], Any]] = 
     "gain": ("f8", lambda K, n, m: (K, m, n), np.nan),
     # the times of each row's mesh boundaries, NaN after its last (width: Dims.mesh_width)
     "mesh": ("f8", lambda K, n, m: (), np.nan),
+    # files of problems with path constraints: the largest constraint value along each row
+    "g_max": ("f8", lambda K, n, m: (), np.nan),
 }
 _SPECS = {**ALL_FIELDS, **OPTIONAL_FIELDS}
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from factory.solver.compiled import compiled
@@ -68,6 +68,9 @@ class EvalConfig:
                                 help="zero-order-hold rate of the measurement noise")
     noise_substeps: int = setting(4, bounds="[1, inf)", help="fixed RK4 steps per hold interval when there is noise")
     blowup: float = setting(1e6, bounds="(0, inf)", help="a state component beyond this magnitude counts as blown up")
+    constraint_tol: float = setting(1e-3, bounds="(0, inf)",
+                                    help="problems with path constraints: a closed loop whose largest constraint value "
+                                         "exceeds this (in the constraint's units) counts as violating")
     seed: int = setting(0, bounds="[0, inf)", help="seed of the noise")
     n_plot: int = setting(3, bounds="[0, inf)", help="initial states whose closed-loop trajectories are plotted")
 
@@ -98,12 +101,24 @@ def saturates(controller, problem) -> bool:
     return bool(getattr(controller, "saturates", False)) and own is not None and own.key() == problem.key()
 
 
-class ClosedLoop(NamedTuple):
-    """Result of :func:`simulate`: J (B,) total costs (inf if blown up); X (B, K, n) states at
-    ``t_eval`` (None without ``t_eval``)."""
+class ClosedLoop(tuple):
+    """Result of :func:`simulate`, the pair (J, X): J (B,) total costs (inf if blown up); X (B,
+    K, n) states at ``t_eval`` (None without ``t_eval``).  Attribute G (B,): the largest
+    path-constraint value g met along each loop, at every evaluation of the right-hand side
+    (None for a problem without constraints; inf for a loop that blew up)."""
 
-    J: np.ndarray
-    X: np.ndarray | None
+    def __new__(cls, J: np.ndarray, X: np.ndarray | None, G: np.ndarray | None = None):
+        obj = super().__new__(cls, (J, X))
+        obj.G = G
+        return obj
+
+    @property
+    def J(self) -> np.ndarray:
+        return self[0]
+
+    @property
+    def X(self) -> np.ndarray | None:
+        return self[1]
 
 
 def simulate(problem, controller, x0: np.ndarray, t0: float | np.ndarray = 0.0, sigma: float = 0.0,
@@ -138,6 +153,8 @@ class _LoopRhs:
         self.blown = np.zeros(B, bool)
         self.fL = _batched_dynamics(problem, B)
         self.sat = (lambda u: u) if saturates(controller, problem) else problem.saturate  # the bounds, once per call
+        self.g = compiled(problem).g.map(B) if problem.n_g else None
+        self.gmax = np.full(B, -np.inf)
 
     def with_noise(self, noise: np.ndarray | None) -> Callable[[float, np.ndarray], np.ndarray]:
         """rhs(t, y) -> y' with the controller seeing x + noise (noise (B, n) or None)."""
@@ -154,6 +171,9 @@ class _LoopRhs:
         xs = np.where(self.blown[:, None], 0.0, x)
         u = self.sat(np.asarray(self.controller(t, xs + noise if noise is not None else xs), float))
         out = np.array(self.fL(xs.T, u.T)).T  # (B, n + 1): f and L
+        if self.g is not None:
+            with np.errstate(invalid="ignore"):
+                self.gmax = np.fmax(self.gmax, np.array(self.g(xs.T, u.T)).max(axis=0))
         out[self.blown] = 0.0
         out[~np.isfinite(out)] = 0.0
         return out.ravel()
@@ -238,7 +258,8 @@ def _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time) -> Cl
     X = None
     if Xs is not None:
         X = np.concatenate(Xs, axis=0).transpose(1, 0, 2) if Xs else np.zeros((B, 0, n))
-    return ClosedLoop(J, X)
+    G = None if loop.g is None else np.where(loop.blown, np.inf, loop.gmax)
+    return ClosedLoop(J, X, G)
 
 
 def _pieces(t0: float, T: float, breakpoints) -> list[float]:
@@ -263,15 +284,21 @@ def _batched_dynamics(problem, B: int):
 
 def closed_loop_costs(problem, controller, x0: np.ndarray, t0: np.ndarray | float = 0.0, sigma: float = 0.0,
                       config: EvalConfig | None = None,
-                      on_time: Callable[[float], None] | None = None) -> np.ndarray:
-    """Closed-loop costs (B,) for initial states x0 (B, n) with (possibly different) start times t0 [s]."""
+                      on_time: Callable[[float], None] | None = None, violations: bool = False):
+    """Closed-loop costs (B,) for initial states x0 (B, n) with (possibly different) start times t0 [s];
+    with ``violations`` (J (B,), G (B,)): also the largest path-constraint value of each loop
+    (:class:`ClosedLoop`; G is None for a problem without constraints)."""
     x0 = np.atleast_2d(np.asarray(x0, float))
     t0 = np.broadcast_to(np.asarray(t0, float), (len(x0),))
     J = np.empty(len(x0))
+    G = np.empty(len(x0)) if problem.n_g else None
     for tv in np.unique(t0):
         sel = t0 == tv
-        J[sel] = simulate(problem, controller, x0[sel], float(tv), sigma, config, on_time=on_time).J
-    return J
+        r = simulate(problem, controller, x0[sel], float(tv), sigma, config, on_time=on_time)
+        J[sel] = r.J
+        if G is not None:
+            G[sel] = r.G
+    return (J, G) if violations else J
 
 
 def ratio_stats(ratios: np.ndarray, tol: np.ndarray | float = REFERENCE_TOL) -> dict:
@@ -350,7 +377,10 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
     defect (B,) their verification defects (ratios below 1 - (1e-6 + defect) count as
     "reference not optimal"). Progress per controller and noise level goes through
     :class:`factory.common.progress.Progress` (silent when ``echo`` is None).
-    Returns {"results": [{controller, sigma, stats, J (B,), ratio (B,), seconds}], "config": ...}.
+    Returns {"results": [{controller, sigma, stats, J (B,), ratio (B,), seconds}], "config": ...};
+    for a problem with path constraints each result also has ``violation`` (B,), the largest
+    constraint value of each loop, and its stats ``max_violation`` (of max(G, 0)) and
+    ``n_violating`` (loops above ``config.constraint_tol``, blown-up ones included).
     """
     import time
 
@@ -364,15 +394,22 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
             for s in cfg.noises:
                 bar.update(0, controller=name, sigma=s)
                 tic = time.perf_counter()
-                J = closed_loop_costs(problem, c, x0, t0, s, cfg, on_time=lambda t: bar.update(0, t=float(t)))
+                J, G = closed_loop_costs(problem, c, x0, t0, s, cfg, on_time=lambda t: bar.update(0, t=float(t)),
+                                         violations=True)
                 ratio = J / J_ref
-                st = ratio_stats(ratio, tol)
+                # a loop that breaks a constraint may well cost less than the constrained optimum
+                st = ratio_stats(ratio, tol if G is None else np.where(G <= cfg.constraint_tol, tol, np.inf))
                 res = {"controller": name, "sigma": s, "stats": st, "J": J, "ratio": ratio,
                        "seconds": time.perf_counter() - tic}
+                if G is not None:  # the path constraints: the largest value, and the loops beyond the tolerance
+                    st.update(max_violation=float(np.max(np.maximum(G, 0.0))) if len(G) else 0.0,
+                              n_violating=int(np.sum(~(G <= cfg.constraint_tol))))
+                    res["violation"] = G
                 results.append(res)
                 bar.message(f"{name:>16} sigma={s:<6g} mean {st['mean']:.4g}  max {st['max']:.4g}  median "
                             f"{st['median']:.4g}  inf {st['n_inf']}  ref. not optimal {st['n_ref_not_optimal']}"
-                            f"  ({res['seconds']:.1f} s)")
+                            + (f"  violating {st['n_violating']} (max {st['max_violation']:.3g})" if G is not None else "")
+                            + f"  ({res['seconds']:.1f} s)")
                 bar.update(1)
     return {"results": results, "config": asdict(cfg)}
 

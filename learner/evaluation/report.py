@@ -30,15 +30,19 @@ def _fmt(v) -> str:
 
 def markdown_table(results: list[dict]) -> str:
     """One row per (controller, sigma): ratio statistics, blown-up closed loops, states whose
-    reference is not optimal (ratio below 1 - (1e-6 + defect)), states, seconds."""
+    reference is not optimal (ratio below 1 - (1e-6 + defect)), for a problem with path
+    constraints the largest violation and the count of violating loops, states, seconds."""
+    constrained = any("max_violation" in r["stats"] for r in results)
+    extra = " max violation | violating |" if constrained else ""
     head = ("| controller | sigma | " + " | ".join(COLUMNS)
-            + " | blown up | ref. not optimal | states | seconds |")
-    sep = "|" + "---|" * (len(COLUMNS) + 6)
+            + " | blown up | ref. not optimal |" + extra + " states | seconds |")
+    sep = "|" + "---|" * (len(COLUMNS) + 6 + (2 if constrained else 0))
     rows = [head, sep]
     for r in results:
         st = r["stats"]
+        cells = (f" {_fmt(st['max_violation'])} | {st['n_violating']} |" if constrained else "")
         rows.append(f"| {r['controller']} | {r['sigma']:g} | " + " | ".join(_fmt(st[c]) for c in COLUMNS)
-                    + f" | {st['n_inf']} | {st['n_ref_not_optimal']} | {st['n']} | {r['seconds']:.1f} |")
+                    + f" | {st['n_inf']} | {st['n_ref_not_optimal']} |" + cells + f" {st['n']} | {r['seconds']:.1f} |")
     return "\n".join(rows)
 
 
@@ -77,15 +81,18 @@ def write_report(out_dir: str, evaluation: dict, x0: np.ndarray, J_ref: np.ndarr
     paths["json"] = os.path.join(out_dir, "report.json")
     write_text(paths["json"], json.dumps(_finite_or_null({
         "meta": meta, "config": evaluation["config"],
-        "results": [{k: v for k, v in r.items() if k not in ("J", "ratio")} for r in results]}), indent=2,
+        "results": [{k: v for k, v in r.items() if k not in ("J", "ratio", "violation")} for r in results]}), indent=2,
         default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)), "report")
     paths["csv"] = os.path.join(out_dir, "costs.csv")
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["state", *[f"x0_{i}" for i in range(x0.shape[1])], "J_ref", "controller", "sigma", "J", "ratio"])
+    constrained = any("violation" in r for r in results)
+    w.writerow(["state", *[f"x0_{i}" for i in range(x0.shape[1])], "J_ref", "controller", "sigma", "J", "ratio"]
+               + (["violation"] if constrained else []))
     for r in results:
         for i in range(len(x0)):
-            w.writerow([i, *x0[i], J_ref[i], r["controller"], r["sigma"], r["J"][i], r["ratio"][i]])
+            w.writerow([i, *x0[i], J_ref[i], r["controller"], r["sigma"], r["J"][i], r["ratio"][i]]
+                       + ([r["violation"][i]] if constrained else []))
     write_text(paths["csv"], buf.getvalue(), "per-state costs")
     paths.update(plot_cdfs(out_dir, results, _unscored_line(meta, len(x0)) if meta.get("dropped") else ""))
     if trajectories:
