@@ -69,6 +69,9 @@ def test_generate_stores_the_largest_constraint_value_and_counts_the_infeasible(
         g_max = f["g_max"][()][idx]
     assert status == ["ok", "ok", "infeasible"]
     assert np.all(g_max[:2] <= 1e-6) and np.all(g_max[:2] > -1.0) and np.isnan(g_max[2])
+    with pytest.raises(ValueError, match="--gains: .* has path constraints"):
+        generate(p, x0s, tmp_path / "g.h5", quiet=True, gains=True)
+    assert not (tmp_path / "g.h5").exists()
 
 
 class _Bad(Problem):
@@ -114,3 +117,18 @@ def test_evaluate_reports_the_closed_loops_violations(tmp_path):
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "| max violation | violating |" in md
     assert "violation" in (tmp_path / "rep" / "costs.csv").read_text().splitlines()[0]
+
+
+def test_fine_tuning_refuses_a_constrained_problem_unless_told(tmp_path):
+    """The rollouts do not penalise violations yet: fine-tuning on the cost alone would trade the
+    constraint for cost, so it is refused (one line, no file) unless --ignore-constraints."""
+    from learner.training.config import DOConfig
+    from learner.training.train import direct
+
+    p = Obstacle()
+    with pytest.raises(ValueError, match="has path constraints .*--ignore-constraints"):
+        direct(p, tmp_path / "d.pt", DOConfig(iters=1, batch=4))
+    assert not (tmp_path / "d.pt").exists()
+    pol = direct(p, tmp_path / "d.pt", DOConfig(iters=1, batch=4, n_val=4, ignore_constraints=True), progress=False,
+                 log=None)
+    assert (tmp_path / "d.pt").exists() and pol is not None

@@ -521,6 +521,21 @@ class Restarts:
         return best
 
 
+def resolve_finer(run: SolveRun, opts: SolverOptions, tr: Transcription, sol: Solution, tstart: float,
+                  attempt: str, suffix: str) -> Solution | None:
+    """A re-solve on the finer ``tr`` with ``opts`` from ``sol``'s polynomials (an attempt named
+    ``attempt``; the method gets ``suffix`` once): its Solution, or None when the NLP did not
+    converge (the run back on ``sol``'s options and transcription, ``sol``'s counts updated)."""
+    coarse = (run.opts, run.tr)
+    run.use(opts, tr)
+    r = run.record(attempt, run.nlp(run.x0, run.t0, run.tr.guess_from(coarse[1], sol.w, run.t0)))
+    if r is None:
+        run.use(*coarse)
+        sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
+        return None
+    return run.solution(sol.method if sol.method.endswith(suffix) else sol.method + suffix, r, tstart)
+
+
 @dataclass(frozen=True)
 class Doubling:
     """Refinement: while the verification fails, up to ``times`` re-solves with 2x the intervals,
@@ -534,15 +549,12 @@ class Doubling:
         for _ in range(self.times):
             if sol.status != "failed:verification":
                 break
-            coarse = (run.opts, run.tr)
             fine = replace(run.opts, N=2 * run.tr.N)
-            run.use(fine, transcription(run.prob, *grid_of(run.prob, fine)))
-            r = run.record("refine", run.nlp(run.x0, run.t0, run.tr.guess_from(coarse[1], sol.w, run.t0)))
-            if r is None:
-                run.use(*coarse)
-                sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
+            new = resolve_finer(run, fine, transcription(run.prob, *grid_of(run.prob, fine)), sol, tstart, "refine",
+                                "+refined")
+            if new is None:
                 break
-            sol = run.solution(sol.method if sol.method.endswith("+refined") else sol.method + "+refined", r, tstart)
+            sol = new
         return sol
 
 
@@ -571,14 +583,11 @@ class MeshRefinement:
             new = mesh.refined_mesh(run.tr.frac_bound, state, cost, opts.defect_tol, run.tr.d, limit)
             if new is None:
                 break
-            coarse = run.tr
-            run.use(opts, transcription(run.prob, new, run.tr.d, run.tr.scheme))
-            r = run.record("refine", run.nlp(run.x0, run.t0, run.tr.guess_from(coarse, sol.w, run.t0)))
-            if r is None:
-                run.use(opts, coarse)
-                sol.iterations, sol.attempts = run.iterations, tuple(run.attempts)
+            finer = resolve_finer(run, opts, transcription(run.prob, new, run.tr.d, run.tr.scheme), sol, tstart,
+                                  "refine", "+refined")
+            if finer is None:
                 break
-            sol = run.solution(sol.method if sol.method.endswith("+refined") else sol.method + "+refined", r, tstart)
+            sol = finer
         return sol
 
 
@@ -611,13 +620,11 @@ class MeshConvergence:
             if len(new) - 1 > limit:
                 break
             coarse_tr, coarse = run.tr, sol
-            run.use(run.opts, transcription(run.prob, new, run.tr.d, run.tr.scheme))
-            r = run.record("converge", run.nlp(run.x0, run.t0, run.tr.guess_from(coarse_tr, sol.w, run.t0)))
-            if r is None:
-                run.use(run.opts, coarse_tr)
+            fine = resolve_finer(run, run.opts, transcription(run.prob, new, run.tr.d, run.tr.scheme), sol, tstart,
+                                 "converge", "+converged")
+            if fine is None:
                 break
-            method = sol.method if sol.method.endswith("+converged") else sol.method + "+converged"
-            fine = self.refinement(run, run.solution(method, r, tstart), tstart)
+            fine = self.refinement(run, fine, tstart)
             if not fine.success:
                 run.use(run.opts, coarse_tr)
                 break

@@ -161,6 +161,9 @@ class DOConfig:
 
     iters: int = setting(500, bounds="[1, inf)", help="optimiser steps")
     batch: int = setting(256, bounds="[1, inf)", help="initial states per step")
+    ignore_constraints: bool = setting(False, help="a problem with path constraints: optimise the cost alone "
+                                                   "(the rollouts do not yet penalise violations, so the policy "
+                                                   "may trade the constraints for cost)")
     lr: float = setting(1e-2, bounds="(0, inf)", help="Adam learning rate")
     lr_final: float | None = setting(None, bounds="(0, inf)", none="constant lr",
                                      help="cosine decay of lr down to this value over the iterations")

@@ -563,9 +563,15 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     Divergence guard (:class:`learner.training.guard.DivergenceGuard`): a NaN / exploding loss or
     gradient, or a failed rollout, rejects the step, restores the last good parameters and
     optimiser state and multiplies lr by ``lr_backoff``; the saved policy is never corrupted.
-    Settings and output paths are checked before any work.  Returns the best policy.
+    Settings and output paths are checked before any work; a problem with path constraints is
+    refused unless ``ignore_constraints``.  Returns the best policy.
     """
     cfg = (config or DOConfig.for_problem(problem)).validate()  # the problem's own settings, as the CLI
+    if problem.n_g and not cfg.ignore_constraints:
+        raise ValueError(f"{problem.label()} has path constraints ({', '.join(problem.constraint_labels())}): "
+                         f"{kind} does not yet keep them (its rollouts optimise the cost alone, which a loop "
+                         f"that breaks them may lower); pass --ignore-constraints to {kind} on the cost anyway "
+                         f"(oclearn fit: --finetune-iters 0 keeps the supervised policy)")
     say = _say(log)
     paths = checked_paths(out)
     dtype, device = _runtime(cfg)
