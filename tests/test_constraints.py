@@ -119,16 +119,34 @@ def test_evaluate_reports_the_closed_loops_violations(tmp_path):
     assert "violation" in (tmp_path / "rep" / "costs.csv").read_text().splitlines()[0]
 
 
-def test_fine_tuning_refuses_a_constrained_problem_unless_told(tmp_path):
-    """The rollouts do not penalise violations yet: fine-tuning on the cost alone would trade the
-    constraint for cost, so it is refused (one line, no file) unless --ignore-constraints."""
+def test_fine_tuning_penalises_the_constraints_or_refuses_without_a_weight(tmp_path):
+    """The rollouts' running cost gets w sum_j max(g_j, 0)^2 (the same on torch and numpy); with
+    weight 0 fine-tuning on the cost alone would trade the constraint for cost: refused (one line,
+    no file) unless --ignore-constraints."""
     from learner.training.config import DOConfig
+    from learner.training.penalty import Penalised, penalised
     from learner.training.train import direct
 
     p = Obstacle()
-    with pytest.raises(ValueError, match="has path constraints .*--ignore-constraints"):
-        direct(p, tmp_path / "d.pt", DOConfig(iters=1, batch=4))
+    pen = penalised(p, 100.0)
+    assert isinstance(pen, Penalised) and pen.key() != p.key() and pen.n == p.n and pen.T == p.T
+    assert penalised(get_lq(), 100.0).__class__ is not Penalised  # no constraints: the problem itself
+    rng = np.random.default_rng(1)
+    x, u = rng.normal(size=(8, 4)) * 1.5 - np.array([1.0, 0, 0, 0]), rng.normal(size=(8, 2))
+    excess = np.maximum(p.g(x, u), 0.0)
+    np.testing.assert_allclose(pen.L(x, u), p.L(x, u) + 100.0 * np.sum(excess ** 2, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(pen.L(torch.tensor(x), torch.tensor(u)).numpy(), pen.L(x, u), rtol=1e-12)
+    assert np.any(excess > 0)
+    with pytest.raises(ValueError, match="has path constraints .*--constraint-weight is 0"):
+        direct(p, tmp_path / "d.pt", DOConfig(iters=1, batch=4, constraint_weight=0.0))
     assert not (tmp_path / "d.pt").exists()
-    pol = direct(p, tmp_path / "d.pt", DOConfig(iters=1, batch=4, n_val=4, ignore_constraints=True), progress=False,
-                 log=None)
-    assert (tmp_path / "d.pt").exists() and pol is not None
+    for cfg in (DOConfig(iters=1, batch=4, n_val=4), DOConfig(iters=1, batch=4, n_val=4, constraint_weight=0.0,
+                                                              ignore_constraints=True)):
+        out = tmp_path / f"d{cfg.constraint_weight:g}.pt"
+        assert direct(p, out, cfg, progress=False, log=None) is not None and out.exists()
+
+
+def get_lq():
+    from factory.problems import get_problem
+
+    return get_problem("lq")

@@ -151,12 +151,16 @@ class Problem(ABC):
         x_lb_i - x_i for each finite state bound (:meth:`constraint_labels` names them).
         x: (batch, n), u: (batch, m) -> (batch, n_g); casadi -> (n_g, 1).  Only for n_g > 0."""
         ops = ops_for(x)
-        xs, us = ops.unpack(x), ops.unpack(u)
-        out = list(self._g(xs, us, ops))
+        return ops.pack(self.g_entries(ops.unpack(x), ops.unpack(u), ops))
+
+    def g_entries(self, x: list, u: list, ops: Ops) -> list:
+        """The entries of :meth:`g` on lists of components (as :meth:`_g`): those of ``_g``,
+        then one per finite state bound."""
+        out = list(self._g(x, u, ops))
         lb, ub = self._state_bounds()
-        out += [xs[i] - ub[i] for i in range(self.n) if np.isfinite(ub[i])]
-        out += [lb[i] - xs[i] for i in range(self.n) if np.isfinite(lb[i])]
-        return ops.pack(out)
+        out += [x[i] - float(ub[i]) for i in range(self.n) if np.isfinite(ub[i])]
+        out += [float(lb[i]) - x[i] for i in range(self.n) if np.isfinite(lb[i])]
+        return out
 
     def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lb = np.full(self.n, -np.inf) if self.x_lb is None else np.asarray(self.x_lb, float).reshape(-1)

@@ -625,10 +625,14 @@ def _resolved_plan(prob: Problem, out: str, request: tuple, opts: SolverOptions,
 
 
 def _problem_for(problem, domain: str | None, T: float | None, gen: GenerateOptions) -> Problem:
-    """The checked problem; ValueError when other processes solve (jobs > 1, dask) and cannot rebuild it."""
+    """The checked problem; ValueError when other processes solve (jobs > 1, dask) and cannot rebuild it,
+    or when gains are asked of a problem with path constraints."""
     prob = get_problem(problem, domain=domain, T=T)
     if gen.backend == "dask" or gen.jobs > 1:
         require_rebuildable(prob, "the workers")
+    if gen.gains and prob.n_g:
+        raise ValueError(f"--gains: {prob.label()} has path constraints, and the neighbouring-optimal gains "
+                         "(a Riccati equation along the trajectory) do not know where they are active")
     return prob
 
 
@@ -673,9 +677,6 @@ def generate(problem, x0s=None, out=None, *, n: int | None = None, seed: int | N
         raise ValueError("an output file (out=...) is required")
     out = check_output(out, "output file")
     prob = _problem_for(problem, domain, T, gen)
-    if gen.gains and prob.n_g:
-        raise ValueError(f"--gains: {prob.label()} has path constraints, and the neighbouring-optimal gains "
-                         "(a Riccati equation along the trajectory) do not know where they are active")
     messages.take()  # solver noise from before this run is not this run's
     p, opts, resolution = _resolved_plan(prob, out, (x0s, n, seed, t0, origin, round), opts, gen)
     if guesses is not None:

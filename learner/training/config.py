@@ -161,9 +161,13 @@ class DOConfig:
 
     iters: int = setting(500, bounds="[1, inf)", help="optimiser steps")
     batch: int = setting(256, bounds="[1, inf)", help="initial states per step")
-    ignore_constraints: bool = setting(False, help="a problem with path constraints: optimise the cost alone "
-                                                   "(the rollouts do not yet penalise violations, so the policy "
-                                                   "may trade the constraints for cost)")
+    constraint_weight: float = setting(1e4, bounds="[0, inf)",
+                                       help="a problem with path constraints: weight w of the penalty w sum_j "
+                                            "max(g_j, 0)^2 added to the running cost in the rollouts (0: none, "
+                                            "refused unless --ignore-constraints)")
+    ignore_constraints: bool = setting(False, help="a problem with path constraints and --constraint-weight 0: "
+                                                   "optimise the cost alone (the policy may trade the constraints "
+                                                   "for cost)")
     lr: float = setting(1e-2, bounds="(0, inf)", help="Adam learning rate")
     lr_final: float | None = setting(None, bounds="(0, inf)", none="constant lr",
                                      help="cosine decay of lr down to this value over the iterations")

@@ -27,6 +27,7 @@ from factory.storage.dataset import read_dataset
 from learner.model.device import resolve_device
 from learner.model.policy import Policy, check_problem, head_kwargs
 from learner.simulation.rollout import RolloutError, rollout
+from learner.training.penalty import penalised
 from learner.training.callbacks import BestModel, CSVLog, Interruption, LastCheckpoint, ProgressReport
 from learner.training.checkpoint import Checkpointer, RunPaths, checked_paths, read_resume
 from learner.training.config import DOConfig, FinetuneConfig, SLConfig
@@ -387,7 +388,9 @@ class DirectSteps:
 
     def __init__(self, policy: Policy, problem, cfg: DOConfig, dtype: torch.dtype, device: torch.device,
                  state: dict | None, log: Log):
-        self.policy, self.problem, self.cfg, self.device = policy, problem, cfg, device
+        # the rollouts' problem: path constraints penalised in the running cost
+        self.problem = penalised(problem, 0.0 if cfg.ignore_constraints else cfg.constraint_weight)
+        self.policy, self.cfg, self.device = policy, cfg, device
         self.batch_loss, cost_scale = _LOSSES[cfg.loss]
         self.params = list(policy.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
@@ -563,15 +566,16 @@ def direct(problem, out, config: DOConfig | None = None, policy: Policy | None =
     Divergence guard (:class:`learner.training.guard.DivergenceGuard`): a NaN / exploding loss or
     gradient, or a failed rollout, rejects the step, restores the last good parameters and
     optimiser state and multiplies lr by ``lr_backoff``; the saved policy is never corrupted.
-    Settings and output paths are checked before any work; a problem with path constraints is
-    refused unless ``ignore_constraints``.  Returns the best policy.
+    Settings and output paths are checked before any work.  A problem with path constraints is
+    rolled out with their penalty in the running cost (:mod:`learner.training.penalty`,
+    ``constraint_weight``; with weight 0 it is refused unless ``ignore_constraints``).
+    Returns the best policy.
     """
     cfg = (config or DOConfig.for_problem(problem)).validate()  # the problem's own settings, as the CLI
-    if problem.n_g and not cfg.ignore_constraints:
-        raise ValueError(f"{problem.label()} has path constraints ({', '.join(problem.constraint_labels())}): "
-                         f"{kind} does not yet keep them (its rollouts optimise the cost alone, which a loop "
-                         f"that breaks them may lower); pass --ignore-constraints to {kind} on the cost anyway "
-                         f"(oclearn fit: --finetune-iters 0 keeps the supervised policy)")
+    if problem.n_g and not cfg.constraint_weight and not cfg.ignore_constraints:
+        raise ValueError(f"{problem.label()} has path constraints ({', '.join(problem.constraint_labels())}) "
+                         f"and --constraint-weight is 0: {kind} would optimise the cost alone, which a loop that "
+                         f"breaks them may lower; give a weight, or pass --ignore-constraints")
     say = _say(log)
     paths = checked_paths(out)
     dtype, device = _runtime(cfg)
