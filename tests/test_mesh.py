@@ -104,3 +104,21 @@ def test_a_state_every_strategy_fails_is_rescued_by_restarts(monkeypatch):
     saved = solve(p, x0, marching="none", converge="off")  # the default: 4 rescue restarts
     assert saved.success and saved.method.startswith("restart")
     assert [a.method for a in saved.attempts][:2] == ["direct", "restart1"]
+
+
+def test_the_caches_of_non_uniform_meshes_are_bounded(monkeypatch):
+    """Each refined row has its own mesh: the transcriptions and the compiled NLPs of non-uniform
+    meshes are kept least recently used first, so a long run does not grow without bound."""
+    from factory.solver import transcription as trm
+
+    monkeypatch.setattr(trm, "MESH_CACHE", 3)
+    monkeypatch.setattr(trm, "SHARED_CACHE", 2)
+    p = TwoLinkArm()
+    meshes = [tuple(np.linspace(0, 1, k + 1) ** 1.2) for k in (8, 9, 10, 11)]
+    for m in meshes:
+        transcription(p, m, 4, "legendre")
+    key = p.key()
+    kept = [k for k in trm._CACHE if k[0] == key and isinstance(k[1], tuple)]
+    shared = [k for k in trm._SHARED if k[0] == key and not k[-1]]
+    assert len(kept) <= 3 and len(shared) <= 2
+    assert (key, mesh_key(meshes[-1]), 4, "legendre") in trm._CACHE  # the newest is kept

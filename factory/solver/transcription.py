@@ -59,7 +59,9 @@ class Transcription:
 
     Decision vector w, per interval k: X_k (n), then for j = 1..d: X_kj (n), U_kj (m); then X_N
     (index arrays ix_bound (N+1, n), ix_x (N, d, n), ix_u (N, d, m)).  Constraints g: x(t0) = x0
-    (n), then per interval d defects (n each) and the continuity (n) (ig_bound, ig_coll)."""
+    (n), then per interval d defects (n each) and the continuity (n) (ig_bound, ig_coll); then,
+    for a problem with path constraints, the entries of its ``_g`` at every collocation point
+    (ng_path <= 0; the state bounds are bounds of the state variables)."""
 
     def __init__(self, problem: Problem, N: "int | tuple", degree: int, scheme: str):
         self.uniform = not isinstance(N, tuple)
@@ -373,21 +375,34 @@ def _build(tr: Transcription) -> dict:
 
 
 _SHARED: dict[tuple, dict] = {}
+#: Compiled NLPs of non-uniform meshes kept per process (one per interval count; the least
+#: recently used is dropped: compiled solvers of large meshes take memory).
+SHARED_CACHE = 24
 
 
 def _shared_nlp(tr: Transcription) -> dict:
     """The NLP and the compiled solvers of ``tr``'s (problem, N, degree, scheme, uniform or
-    not), built once per process."""
+    not), built once per process (non-uniform ones: the SHARED_CACHE most recently used)."""
     key = (tr.problem.key(), tr.N, tr.d, tr.scheme, tr.uniform)
     if key not in _SHARED:
+        if not tr.uniform:
+            _evict(_SHARED, [k for k in _SHARED if not k[-1]], SHARED_CACHE)
         _SHARED[key] = _build(tr)
+    else:
+        _SHARED[key] = _SHARED.pop(key)  # most recently used last
     return _SHARED[key]
+
+
+def _evict(cache: dict, keys: list, keep: int) -> None:
+    """Drop the oldest of ``keys`` (in insertion order) from ``cache`` so that a new entry leaves ``keep``."""
+    for k in keys[:max(0, len(keys) - keep + 1)]:
+        del cache[k]
 
 
 _CACHE: dict[tuple, Transcription] = {}
 #: Transcriptions of non-uniform meshes kept per process (each refined trajectory has its own
-#: mesh; they share the NLP of their N, so one is cheap to rebuild).
-MESH_CACHE = 64
+#: mesh; they share the NLP of their N, so one is cheap to rebuild while that NLP is kept).
+MESH_CACHE = 32
 
 
 def mesh_key(N: "int | tuple | Sequence[float]") -> "int | tuple":
@@ -410,9 +425,7 @@ def transcription(problem: Problem, N: "int | tuple", degree: int, scheme: str) 
     key = (problem.key(), N, int(degree), str(scheme))
     if key not in _CACHE:
         if isinstance(N, tuple):
-            meshes = [k for k in _CACHE if isinstance(k[1], tuple)]
-            for k in meshes[:max(0, len(meshes) - MESH_CACHE + 1)]:
-                del _CACHE[k]
+            _evict(_CACHE, [k for k in _CACHE if isinstance(k[1], tuple)], MESH_CACHE)
         _CACHE[key] = Transcription(problem, N, int(degree), str(scheme))
     else:
         _CACHE[key] = _CACHE.pop(key)  # most recently used last
