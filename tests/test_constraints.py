@@ -43,10 +43,10 @@ def test_an_active_constraint_is_kept_between_the_points_and_the_cost_is_converg
 
 
 def test_a_state_bound_is_enforced():
-    p = Obstacle(v_max=0.8)
-    s = solve(p, np.array([-2.5, 0.4, 0.0, 0.0]))
+    p = Obstacle(v_max=0.8)  # the bound alone: no finer meshes for J (the test above checks those)
+    s = solve(p, np.array([-2.5, 0.4, 0.0, 0.0]), converge="off")
     assert s.success and np.abs(s.x[:, 2]).max() == pytest.approx(0.8, abs=1e-6)
-    free = solve(Obstacle(v_max=10.0), np.array([-2.5, 0.4, 0.0, 0.0]))
+    free = solve(Obstacle(v_max=10.0), np.array([-2.5, 0.4, 0.0, 0.0]), converge="off")
     assert free.success and np.abs(free.x[:, 2]).max() > 0.9 and free.J < s.J
 
 
