@@ -176,7 +176,8 @@ class Problem(ABC):
         """One label per entry of :meth:`g`: ``constraint_names`` (or g1, g2, ...) for the
         entries of :meth:`_g`, then ``<state> <= ub`` / ``<state> >= lb`` for the state bounds."""
         ops = ops_for(np.zeros(1))
-        k = len(self._g(ops.unpack(np.asarray(self.x0_lb, float)), ops.unpack(np.asarray(self.u_d, float)), ops))
+        # counted at a box corner and u = 0 (not u_d: a missing one would be solved for just to count)
+        k = len(self._g(ops.unpack(np.asarray(self.x0_lb, float)), ops.unpack(np.zeros(self.m)), ops))
         names = list(self.constraint_names) if len(self.constraint_names) == k else [f"g{i + 1}" for i in range(k)]
         lb, ub = self._state_bounds()
         sn = list(self.state_names) if len(self.state_names) == self.n else [f"x{i + 1}" for i in range(self.n)]

@@ -802,7 +802,10 @@ def _to_columns(rows: list[dict], writer, round_: int, origins: np.ndarray, star
         W = writer.dims.mesh_width
         mesh = np.full((len(rows), W), np.nan)
         for i, r in enumerate(rows):
-            if "mesh" in r and len(r["mesh"]) <= W:
+            if "mesh" in r:
+                if len(r["mesh"]) > W:  # the refinements stop at the budget the width is made for
+                    raise RuntimeError(f"row {r['index']}: a mesh of {len(r['mesh']) - 1} intervals exceeds the "
+                                       f"file's mesh width {W}")
                 mesh[i, :len(r["mesh"])] = r["mesh"]
         cols["mesh"] = mesh
     for k in ("index", "x0", "t0", "t", "J", "x", "u", "lam", "V", "solve_time", "iterations", "defect",

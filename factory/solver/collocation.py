@@ -108,6 +108,7 @@ class Solution:
     grid: tuple = ()  # (N, degree, scheme) of the result's transcription
     rival_J: float = float("nan")  # solve_guarded / solve_guessed: the other solve's cost when both ran
     violation: float = float("nan")  # the largest path-constraint value found (<= 0: kept; NaN: no constraints)
+    _violations: np.ndarray | None = field(default=None, repr=False)  # (N,) per interval, for the refinement
     _nlp: NLPResult | None = field(default=None, repr=False)  # primal-dual NLP vectors, for warm starts
 
     @property
@@ -380,7 +381,8 @@ class SolveRun:
             if not sol.defect <= self.opts.defect_tol:
                 sol.status = "failed:verification"
             if prob.n_g:
-                sol.violation = float(np.max(constraint_violation(prob, sol, self.opts.verify_rtol)))
+                sol._violations = constraint_violation(prob, sol, self.opts.verify_rtol)
+                sol.violation = float(np.max(sol._violations))
                 if sol.status == STATUS_OK and not sol.violation <= self.opts.constraint_tol:
                     sol.status = "failed:constraint"
             if self.opts.verify_open_loop:
@@ -578,7 +580,8 @@ class MeshRefinement:
             opts = run.opts
             state, cost = interval_errors(run.prob, sol, opts.verify_rtol, opts.verify_method)
             if run.prob.n_g:  # a violated constraint counts like a state error of the same ratio
-                viol = constraint_violation(run.prob, sol, opts.verify_rtol)
+                viol = sol._violations if sol._violations is not None else constraint_violation(run.prob, sol,
+                                                                                                   opts.verify_rtol)
                 state = np.maximum(state, np.maximum(viol, 0.0) * (opts.defect_tol / opts.constraint_tol))
             new = mesh.refined_mesh(run.tr.frac_bound, state, cost, opts.defect_tol, run.tr.d, limit)
             if new is None:
