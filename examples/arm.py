@@ -62,3 +62,29 @@ class TwoLinkArm(Problem):
 
     def _M(self, x, ops):
         return 10.0 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3])
+
+
+class ArmInOtherUnits(TwoLinkArm):
+    """:class:`TwoLinkArm` written in other units: angles in mrad, rates in krad/s (x = D x_arm,
+    D = (1e3, 1e3, 1e-3, 1e-3)), so that its states are 1e6 apart in scale: |e| <= 500 mrad,
+    |w| <= 1e-3 krad/s.  The same optimal control problem: the same J from x0 and D x0."""
+
+    name = "arm_other_units"
+    state_units = ("mrad", "mrad", "krad/s", "krad/s")
+    D = (1e3, 1e3, 1e-3, 1e-3)
+
+    def __init__(self, T: float = 3.0, tau1_max: float = 30.0, tau2_max: float = 10.0):
+        super().__init__(T, tau1_max, tau2_max)
+        self.x0_lb, self.x0_ub = self.x0_lb * np.array(self.D), self.x0_ub * np.array(self.D)
+
+    def _arm(self, x):  # states in the arm's own units
+        return [x[i] / self.D[i] for i in range(4)]
+
+    def _f(self, x, u, ops):
+        return [self.D[i] * fi for i, fi in enumerate(super()._f(self._arm(x), u, ops))]
+
+    def _L(self, x, u, ops):
+        return super()._L(self._arm(x), u, ops)
+
+    def _M(self, x, ops):
+        return super()._M(self._arm(x), ops)

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import factory_app
-from examples import TwoLinkArm
+from examples import ArmInOtherUnits, TwoLinkArm
 from factory.solver import mesh
 from factory.storage.dataset import mesh_width, read_dataset
 from factory.solver.collocation import SolveRun, SolverOptions, interval_errors, solve, verify
@@ -122,3 +122,20 @@ def test_the_caches_of_non_uniform_meshes_are_bounded(monkeypatch):
     shared = [k for k in trm._SHARED if k[0] == key and not k[-1]]
     assert len(kept) <= 3 and len(shared) <= 2
     assert (key, mesh_key(meshes[-1]), 4, "legendre") in trm._CACHE  # the newest is kept
+
+
+
+def test_states_in_badly_scaled_units_solve_like_the_original():
+    """IPOPT sees states and defects in powers of ten near the box's half widths (nlp_scales): the arm in
+    units 1e6 apart has the same optimum, from a state where the unscaled NLP failed its
+    verification (cost 616 instead of 6.75)."""
+    from factory.solver.transcription import nlp_scales
+    p, q = TwoLinkArm(), ArmInOtherUnits()
+    assert np.array_equal(nlp_scales(q)[0], [1e3, 1e3, 1e-3, 1e-3]) and np.array_equal(nlp_scales(q)[1], [1, 1])
+    assert np.array_equal(nlp_scales(p)[0], np.ones(4))  # well scaled: solved as written
+    x0 = p.x0_lb + np.random.default_rng(0).random(4) * (p.x0_ub - p.x0_lb)  # (0.137, -0.230, -0.918, -0.967)
+    a, b = solve(p, x0), solve(q, x0 * np.array(q.D))
+    assert a.status == "ok" and b.status == "ok"
+    # both converged in the mesh to the default cost tolerance 1e-6: equal within a few of it
+    assert b.J == pytest.approx(a.J, rel=5e-6)
+    assert np.allclose(b.x[-1] / np.array(q.D), a.x[-1], atol=1e-4)

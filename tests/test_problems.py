@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from examples import BangBang, Reactor, TwoLinkArm
+from examples import ArmInOtherUnits, BangBang, Reactor, TwoLinkArm
 from factory.problems import LinearQuadratic, Quadrotor, Satellite, get_problem
 from factory.problems.base import Problem
 
-# the hard examples of our own too (m = 2 with u_d != 0, a stiff exponential rate, bang-bang)
-PROBLEMS = [Satellite(), Quadrotor("large"), Quadrotor("small", T=4.0), LinearQuadratic(), TwoLinkArm(), Reactor(),
-            BangBang()]
+# the hard examples of our own too (m = 2 with u_d != 0, states 1e6 apart, a stiff exponential rate, bang-bang)
+PROBLEMS = [Satellite(), Quadrotor("large"), Quadrotor("small", T=4.0), LinearQuadratic(), TwoLinkArm(),
+            ArmInOtherUnits(), Reactor(), BangBang()]
 
 
 def _random_xu(p, rng, B=64):

@@ -8,6 +8,12 @@ Per interval k of length h_k = (T - t0) (s_k+1 - s_k) (uniform: (T - t0) / N) th
 (at tau=0) and X_kj (at the collocation points tau_j), the control a degree-(d-1) polynomial
 through U_kj (values at the collocation points, never piecewise constant; docs/conventions.md).
 
+Scaling: IPOPT sees every variable divided by its scale and every defect, continuity and
+initial-condition row divided by its state's scale (:func:`nlp_scales`: a power of ten for a
+state or control whose box or bound half-width is more than 100x away from 1, else 1), so that
+states given in units 1e6 apart solve like well scaled ones; w,
+multipliers and guesses outside the solver are always in the problem's own units.
+
 Costate: with IPOPT's Lagrangian J + lam_g^T g and the collocation defect written as
 g_kj = h f(X_kj, U_kj) - sum_r C_rj X_kr, the costate at a collocation point is
 lambda_kj = lam_g[kj] / w_j (w_j the quadrature weights), and at an interval boundary
@@ -30,7 +36,8 @@ from factory.solver.lagrange import LagrangeBasis, collocation_nodes
 from factory.solver.options import SolverOptions
 from factory.problems import Problem
 
-__all__ = ["NLPResult", "Transcription", "transcription", "node_times", "grid_of", "mesh_key", "CALLBACK_STEP"]
+__all__ = ["NLPResult", "Transcription", "transcription", "node_times", "grid_of", "mesh_key", "nlp_scales",
+           "CALLBACK_STEP"]
 
 #: IPOPT iterations between two calls of the interrupt check (the check converts the iterate to
 #: arrays, so it is not run at every iteration; a stop still comes within a few iterations).
@@ -92,6 +99,14 @@ class Transcription:
         self.fns = compiled(problem)
         self._layout()
 
+        x_scale, u_scale = nlp_scales(problem)
+        self.wscale = np.ones(self.nw)  # (nw,) IPOPT's variable = w / wscale
+        self.wscale[self.ix_bound] = x_scale
+        self.wscale[self.ix_x] = x_scale
+        self.wscale[self.ix_u] = u_scale
+        self.gscale = np.ones(self.ng + self.ng_path)  # (ng + ng_path,) IPOPT's constraint = g / gscale
+        self.gscale[self.ig_bound] = x_scale
+        self.gscale[self.ig_coll] = x_scale
         self._shared = _shared_nlp(self)
         self.nlp = self._shared["nlp"]
         self.lbx = np.full(self.nw, -np.inf)
@@ -160,16 +175,17 @@ class Transcription:
         """One IPOPT solve from w0 (and multipliers for kind "warm"); SIGINT/SIGTERM stop it
         (:mod:`factory.common.interrupt`)."""
         S = self.solver(kind, opts)
-        args = dict(x0=w0, p=np.concatenate([x0, [t0]] + ([] if self.uniform else [self.dfrac])), lbg=self.lbg,
-                    ubg=self.ubg, lbx=self.lbx, ubx=self.ubx)
+        ws, gs = self.wscale, self.gscale  # w, bounds and multipliers to IPOPT's scaled variables and back
+        args = dict(x0=np.asarray(w0, float) / ws, p=np.concatenate([x0, [t0]] + ([] if self.uniform else [self.dfrac])),
+                    lbg=self.lbg, ubg=self.ubg, lbx=self.lbx / ws, ubx=self.ubx / ws)
         if kind == "warm":
-            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+            args.update(lam_x0=np.asarray(lam_x0, float) * ws, lam_g0=np.asarray(lam_g0, float) * gs)
         with interrupt.native(), messages.captured():
             res = S(**args)
         st = S.stats()
-        w = np.asarray(res["x"]).ravel()
-        return NLPResult(w, np.asarray(res["lam_x"]).ravel(), np.asarray(res["lam_g"]).ravel(), float(res["f"]),
-                         bool(st["success"]) and bool(np.all(np.isfinite(w))), st["return_status"],
+        w = np.asarray(res["x"]).ravel() * ws
+        return NLPResult(w, np.asarray(res["lam_x"]).ravel() / ws, np.asarray(res["lam_g"]).ravel() / gs,
+                         float(res["f"]), bool(st["success"]) and bool(np.all(np.isfinite(w))), st["return_status"],
                          int(st["iter_count"]))
 
     def sim_step(self, rtol: float):
@@ -351,7 +367,8 @@ def _build(tr: Transcription) -> dict:
     problem, N, d, n = tr.problem, tr.N, tr.d, tr.problem.n
     P = ca.SX.sym("p", n + 1 + (0 if tr.uniform else N))  # (x0, t0[, dfrac])
     span = problem.T - P[n]
-    W = ca.SX.sym("w", tr.nw)
+    Ws = ca.SX.sym("w", tr.nw)  # IPOPT's variables: w / wscale
+    W = Ws * ca.DM(tr.wscale)
     f, L = tr.fns.f, tr.fns.L
     g, J = [W[tr.ix_bound[0]] - P[0:n]], 0
     for k in range(N):
@@ -371,7 +388,28 @@ def _build(tr: Transcription) -> dict:
     J = J + tr.fns.M(W[tr.ix_bound[N]])
     if tr.fns.g_user is not None:  # the path constraints at every collocation point
         g += [tr.fns.g_user(W[tr.ix_x[k, j]], W[tr.ix_u[k, j]]) for k in range(N) for j in range(d)]
-    return {"nlp": {"x": W, "p": P, "f": J, "g": ca.vertcat(*g)}, "solvers": {}}
+    return {"nlp": {"x": Ws, "p": P, "f": J, "g": ca.vertcat(*g) / ca.DM(tr.gscale)}, "solvers": {}}
+
+
+#: :func:`nlp_scales`: a state or control is rescaled when half its box (bounds) width is more than
+#: this factor away from 1.
+SCALE_RANGE = 100.0
+
+
+def nlp_scales(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """(x_scale (n,), u_scale (m,)): the units IPOPT measures states and controls in.  Per state
+    (control), w = half the width of its initial-state box (of its bounds); where w is more than
+    SCALE_RANGE away from 1 the scale is w's nearest power of ten, elsewhere 1 (as is where w is
+    zero or not finite: a state fixed in the box, an unbounded control), so that well scaled
+    problems are solved exactly as written."""
+    def scale(lb, ub, k):
+        if lb is None or ub is None:
+            return np.ones(k)
+        w = 0.5 * (np.asarray(ub, float).reshape(-1) - np.asarray(lb, float).reshape(-1))
+        w = np.where(np.isfinite(w) & (w > 0), w, 1.0)
+        far = (w > SCALE_RANGE) | (w < 1.0 / SCALE_RANGE)
+        return np.where(far, 10.0 ** np.round(np.log10(w)), 1.0)
+    return scale(problem.x0_lb, problem.x0_ub, problem.n), scale(problem.u_lb, problem.u_ub, problem.m)
 
 
 _SHARED: dict[tuple, dict] = {}
