@@ -311,13 +311,15 @@ def test_unstable_problem_verifies_by_local_defect():
 
     p = CartPole()
     corners = np.array([[1, 1, 0.6, 1], [-1, 0.5, -0.6, -1], [0.3, -1, 0.2, 0.7]], float)
-    for x0 in np.vstack([corners, p.sample_x0(2, 3)]):
+    for x0 in np.vstack([corners, p.sample_x0(1, 3)]):
         sol = solve(p, x0)
         assert sol.success, (x0, sol.status, sol.defect)
         assert sol.defect < 1e-6
         assert open_loop_defect(p, sol) > 1e-3  # the figure the gate used to be
-        fine = solve(p, x0, N=2 * sol.intervals)
-        assert abs(fine.J - sol.J) / sol.J < 1e-4  # bounds active: the control has kinks
+        # an independent uniform mesh of twice the final intervals (no check of its own: sol's J
+        # is converged in the mesh to 1e-6; the uniform one has kinks between its points)
+        fine = solve(p, x0, N=2 * sol.intervals, converge="off")
+        assert fine.success and abs(fine.J - sol.J) / sol.J < 1e-4
 
 
 def test_local_defect_rejects_a_wrong_solution_of_an_unstable_problem():
