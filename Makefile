@@ -1,11 +1,14 @@
 # make setup:       .venv with the CPU build of torch and the project at the locked versions
 # make demo:        set up .venv and run the main job on a small embedded default
-# make test:        set up .venv and run the test suite
+# make test:        set up .venv and run the test suite (2 worker processes)
 # make test-oldest: the test suite in .venv-oldest, at the oldest supported dependencies
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 OLD := .venv-oldest
+# the suite in 2 worker processes (pytest-xdist), each test file on one worker: the files' module
+# fixtures are built once
+PYTEST_ARGS ?= -n 2 --dist loadfile
 
 .PHONY: setup demo test test-oldest lock clean
 
@@ -23,7 +26,7 @@ demo: setup
 	$(BIN)/oclearn demo
 
 test: setup
-	$(BIN)/pytest
+	$(BIN)/pytest $(PYTEST_ARGS)
 
 $(OLD)/.installed: pyproject.toml constraints/oldest.txt
 	$(PYTHON) -m venv $(OLD)
@@ -33,7 +36,7 @@ $(OLD)/.installed: pyproject.toml constraints/oldest.txt
 	touch $@
 
 test-oldest: $(OLD)/.installed
-	$(OLD)/bin/pytest
+	$(OLD)/bin/pytest $(PYTEST_ARGS)
 
 # the lock: the versions of a fresh install that passed the tests (run after make test)
 lock: setup
