@@ -233,7 +233,7 @@ def _interval_errors(problem: Problem, sol: Solution, rtol: float, method: str, 
     if not np.all(np.isfinite(Y)):
         return None
     xs = Y[:, :n]  # (N, n) states at the interval ends
-    state_err = np.max(np.abs(xs - Xb[1:]) / (1 + np.abs(Xb[1:])), axis=1)  # (N,)
+    state_err = np.max(np.abs(xs - Xb[1:]) / (tr.x_scale + np.abs(Xb[1:])), axis=1)  # (N,) vs scale + |x|
     scale = max(abs(sol.J), 1e-8)
     if per_interval:
         Lc = np.array(tr._Lmap(w[tr.ix_x].reshape(-1, n).T, w[tr.ix_u].reshape(-1, problem.m).T)).reshape(N, tr.d)

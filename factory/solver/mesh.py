@@ -110,17 +110,17 @@ def split(frac: np.ndarray, flags: np.ndarray, pad: bool = True) -> tuple:
 def changed(fine, w_fine: np.ndarray, coarse, w_coarse: np.ndarray, t0: float, problem) -> np.ndarray:
     """(N_fine,) bool: the intervals of the transcription ``fine`` where its solution and the
     ``coarse`` one differ by at least CHANGED_FRACTION of their largest difference, compared at
-    the fine collocation points: controls scaled by their bounds' width (or 1 + |u|), states by
-    1 + |x|."""
+    the fine collocation points: controls scaled by their bounds' width (or s_u + |u|), states by
+    s_x + |x| (s_x, s_u: the NLP's scales, 1 on a well scaled problem)."""
     tc = (t0 + (problem.T - t0) * fine.frac_coll).ravel()  # (N d,)
     du = np.abs(fine.control_at(w_fine, t0, tc) - coarse.control_at(w_coarse, t0, tc))  # (N d, m)
     uf = fine.control_at(w_fine, t0, tc)
     if problem.u_lb is not None and problem.u_ub is not None:
         us = np.broadcast_to(np.asarray(problem.u_ub, float) - np.asarray(problem.u_lb, float), uf.shape)
     else:
-        us = 1.0 + np.abs(uf)
+        us = fine.u_scale + np.abs(uf)
     xf = fine.state_at(w_fine, t0, tc)
-    dx = np.abs(xf - coarse.state_at(w_coarse, t0, tc)) / (1.0 + np.abs(xf))
+    dx = np.abs(xf - coarse.state_at(w_coarse, t0, tc)) / (fine.x_scale + np.abs(xf))
     d = np.concatenate([du / us, dx], axis=1).max(axis=1).reshape(fine.N, fine.d).max(axis=1)  # (N,)
     top = float(np.max(d))
     if not np.isfinite(top) or top <= 0.0:

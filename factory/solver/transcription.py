@@ -99,14 +99,14 @@ class Transcription:
         self.fns = compiled(problem)
         self._layout()
 
-        x_scale, u_scale = nlp_scales(problem)
+        self.x_scale, self.u_scale = nlp_scales(problem)  # (n,), (m,): also the verification's units
         self.wscale = np.ones(self.nw)  # (nw,) IPOPT's variable = w / wscale
-        self.wscale[self.ix_bound] = x_scale
-        self.wscale[self.ix_x] = x_scale
-        self.wscale[self.ix_u] = u_scale
+        self.wscale[self.ix_bound] = self.x_scale
+        self.wscale[self.ix_x] = self.x_scale
+        self.wscale[self.ix_u] = self.u_scale
         self.gscale = np.ones(self.ng + self.ng_path)  # (ng + ng_path,) IPOPT's constraint = g / gscale
-        self.gscale[self.ig_bound] = x_scale
-        self.gscale[self.ig_coll] = x_scale
+        self.gscale[self.ig_bound] = self.x_scale
+        self.gscale[self.ig_coll] = self.x_scale
         self._shared = _shared_nlp(self)
         self.nlp = self._shared["nlp"]
         self.lbx = np.full(self.nw, -np.inf)
