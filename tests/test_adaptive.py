@@ -154,6 +154,10 @@ def test_fit_runs_the_whole_recipe_and_resumes(tmp_path):
     s = json.loads((out / "fit.json").read_text())
     assert s["reference"]["converged"] and s["reference"]["checks"][0]["change_to_2N"] <= 1e-5
     assert s["sweep"]["n"] == 40 and 0 <= s["sweep"]["diverged"] <= 40 and s["sweep"]["median"] > 0
+    # the per-state criterion: every sweep state solved (or counted unscored), each loop against its own J*
+    ps = s["sweep"]["per_state"]
+    assert ps["scored"] + ps["unscored"] == 40 and ps["served"] + ps["not_served"] == ps["scored"]
+    assert 1 - 1e-6 <= ps["ratio_median"] <= ps["ratio_max"] and "per state" in r.output
     # flagged sweep states are solved and scored against their optima
     from learner.workflows.fit import FitConfig, check_flagged
 
@@ -296,3 +300,28 @@ def test_settings_of_an_earlier_version_agree_only_on_the_listed_added_options()
     assert not _same({"a": 1}, {"a": 1, "chunk": 512})  # that option used
     assert not _same({"a": 1}, {"a": 1, "other": None})  # an option not known to be added later
     assert not _same({"a": 1}, {"a": 2})
+
+
+def test_served_compares_each_loop_with_its_own_optimum(tmp_path, monkeypatch):
+    """The sweep's per-state criterion: J <= 10 J* of the same state is served, above it (or a
+    blown-up loop) is not, and a state whose solve fails is unscored with its reason."""
+    from factory.solver.collocation import solve
+    from learner.workflows.fit import FitConfig, served
+
+    prob = get_problem("lq")
+    x0 = prob.sample_x0(4, 3)
+    J_opt = np.array([solve(prob, x).J for x in x0])
+    J = J_opt * np.array([1.001, 9.0, 11.0, np.inf])  # served, served, not, not (blown up)
+    cfg = FitConfig(jobs=1)
+    out = served(prob, x0, J, 20, cfg, str(tmp_path / "optima.h5"))
+    assert (out["scored"], out["unscored"], out["served"], out["not_served"]) == (4, 0, 2, 2)
+    assert out["ratio_max"] == np.inf and out["ratio_median"] == pytest.approx(10.0, rel=1e-3)
+    assert np.allclose(out["not_served_x0"][1], x0[2]) and out["not_served_ratio"][1] == pytest.approx(11.0, rel=1e-3)
+    # a rerun resumes the file; states no solve can verify (a defect tolerance below round-off) are unscored
+    assert served(prob, x0, J, 20, cfg, str(tmp_path / "optima.h5"))["not_served"] == 2
+    import learner.workflows.fit as fit_mod
+
+    real = fit_mod.SolverOptions
+    monkeypatch.setattr(fit_mod, "SolverOptions", lambda **kw: real(**kw, defect_tol=1e-18, refine=1, rescue=0))
+    bad = served(prob, x0, J, 20, cfg, str(tmp_path / "failed.h5"))
+    assert (bad["unscored"], bad["scored"], bad["not_served"]) == (4, 0, 0) and bad["unscored_by_reason"] == {"verification": 4}

@@ -20,9 +20,12 @@ The recipe behind the README's best results, as one resumable job (``fit``):
    fitting error); the references are the ones the ratios depend on.
 3. Closed-loop evaluation of the final policy and the zero / LQR baselines against it
    (:func:`learner.evaluation.closed_loop.evaluate_policies`), written to ``OUT/report``.
-4. A reference-free sweep: closed loops of the final policy from ``n_sweep`` further fresh
-   states (seed ``sweep_seed``; DOP853 at ``sweep_rtol``); the count of costs above
-   ``sweep_factor`` x their median (or blown up) is the "divergence" figure.
+4. A sweep: closed loops of the final policy from ``n_sweep`` further fresh states (seed
+   ``sweep_seed``; DOP853 at ``sweep_rtol``); the count of costs above ``sweep_factor`` x their
+   median (or blown up) is the reference-free "divergence" figure.  With ``sweep_optima`` (the
+   default) the sweep's states are solved too, and a loop counts as served when its cost is
+   within ``sweep_factor`` x that state's own optimum (:func:`served`): the per-state criterion,
+   with the states whose solve failed counted as unscored.
 
 ``OUT/fit.json`` is the record of the stages adaptive, mining, test data, evaluate and sweep
 (:mod:`factory.common.stage`: the settings and what each stage did) and the summary: the stage
@@ -131,7 +134,10 @@ class FitConfig:
     n_sweep: int = setting(4096, bounds="[0, inf)", help="fresh states of the reference-free divergence sweep (0: none)")
     sweep_seed: int = setting(54321, bounds="[0, inf)", help="seed of the sweep's states")
     sweep_rtol: float = setting(1e-7, bounds="[1e-13, 1)", help="tolerance of the sweep's closed loops")
-    sweep_factor: float = setting(10.0, bounds="(1, inf)", help="a sweep cost above this x the median counts as diverged")
+    sweep_factor: float = setting(10.0, bounds="(1, inf)",
+                                  help="a sweep cost above this x the median counts as diverged, above this x the "
+                                       "state's own optimum as not served")
+    sweep_optima: bool = setting(True, help="solve the sweep's states too: each loop against its own state's optimum")
     jobs: int = setting(2, bounds="[1, inf)", short="-j", help="factory worker processes")
     seed: int = setting(0, bounds="[0, inf)", help="seed of the sampling and of the training")
     head: str | None = setting(None, none="lqr-residual without control bounds, plain with them",
@@ -249,7 +255,7 @@ def fit(problem, out_dir: str, config: FitConfig | None = None, log: Callable[[s
 #: "adaptive" depends on the problem and on every setting no stage names.
 _MINE_KEYS = ("mine", "mine_top", "mine_iters", "mine_seed")
 _TEST_KEYS = ("problem", "n_test", "test_seed", "test_restarts", "ref_rtol", "max_doublings")
-_SWEEP_KEYS = ("n_sweep", "sweep_seed", "sweep_rtol", "sweep_factor")
+_SWEEP_KEYS = ("n_sweep", "sweep_seed", "sweep_rtol", "sweep_factor", "sweep_optima")
 
 
 class _Fit:
@@ -276,8 +282,8 @@ class _Fit:
                 Stage("test data", outputs=(self.path("test.h5"), self.path("reference_N.json")),
                       resume_files=data("test.h5"), keys=_TEST_KEYS, needs=()),
                 Stage("evaluate", outputs=(self.path("report"),), needs=both),
-                Stage("sweep", resume_files=(self.path("sweep_check.h5"),) + data("sweep_check.h5"), keys=_SWEEP_KEYS,
-                      needs=both)]
+                Stage("sweep", resume_files=(self.path("sweep_check.h5"), self.path("sweep_optima.h5"))
+                      + data("sweep_check.h5") + data("sweep_optima.h5"), keys=_SWEEP_KEYS, needs=both)]
 
     def settings(self) -> dict:
         return {"problem": self.prob.describe(),
@@ -308,9 +314,9 @@ class _Fit:
         sweep = None
         if cfg.n_sweep:
             sweep = wf.run("sweep", lambda: self.timed(lambda: self.sweep(final, ref["N"])),
-                           start=f"[{steps}/{steps}] reference-free sweep: closed loops from {cfg.n_sweep} fresh "
-                                 f"states (seed {cfg.sweep_seed})",
-                           skip=f"[{steps}/{steps}] reference-free sweep: done (kept)")["sweep"]
+                           start=f"[{steps}/{steps}] sweep: closed loops from {cfg.n_sweep} fresh states (seed "
+                                 f"{cfg.sweep_seed})" + (", and their optima" if cfg.sweep_optima else ""),
+                           skip=f"[{steps}/{steps}] sweep: done (kept)")["sweep"]
         summary = self.summary(wf, final, mining, ref, sweep, ev["results"])
         wf.note(**summary)
         self.report(summary, ev["table"])
@@ -351,11 +357,14 @@ class _Fit:
 
     def sweep(self, final: str, N: int) -> dict:
         """The divergence sweep; its flagged states (if any) solved and scored (:func:`check_flagged`)."""
-        sweep = divergence_sweep(self.prob, final, self.cfg)
+        x0, J = sweep_costs(self.prob, final, self.cfg)
+        sweep = divergence_sweep(self.prob, final, self.cfg, costs=(x0, J))
         flagged_x0 = np.asarray(sweep.pop("flagged_x0"))
         if sweep["flagged"]:  # expensive, or diverging? their ratios against solved optima tell
             sweep["check"] = check_flagged(self.prob, final, flagged_x0, N, self.cfg,
                                             self.path("sweep_check.h5"), median=sweep["median"])
+        if self.cfg.sweep_optima:
+            sweep["per_state"] = served(self.prob, x0, J, N, self.cfg, self.path("sweep_optima.h5"))
         return {"sweep": sweep}
 
     # ------------------------------------------------------------------ the summary
@@ -381,6 +390,11 @@ class _Fit:
                 say(f"  their optima: {c['optimum_above']} themselves above {cfg.sweep_factor:g}x the median (an "
                     f"expensive part of the box), {c['policy_above']} below it (loops the policy put above it"
                     + (f", ratio max {c['policy_max']:.4g})" if c["policy_max"] is not None else ")"))
+        if sweep is not None and "per_state" in sweep:
+            ps = sweep["per_state"]
+            say(f"sweep, per state: {ps['not_served']} of {ps['scored']} closed loops above {cfg.sweep_factor:g}x "
+                f"their own state's optimum (J / J* median {ps['ratio_median']:.4g}, max {ps['ratio_max']:.4g}); "
+                f"{ps['unscored']} states unscored" + (f" ({_reasons(ps['unscored_by_reason'])})" if ps['unscored'] else ""))
         say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in s["times"].items()))
         say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in s["cpu_seconds_by_stage"].items())
             + f"; total this run {s['cpu_seconds_this_run']:.0f} s")
@@ -408,14 +422,22 @@ def _reference_intervals(prob, states, cfg: FitConfig, path: str) -> dict:
     return out
 
 
-def divergence_sweep(prob, policy_path: str, cfg: FitConfig) -> dict:
-    """Closed-loop costs of the policy from ``cfg.n_sweep`` fresh states (no references needed):
-    the count above ``cfg.sweep_factor`` x the median cost (blown-up loops included)."""
+def sweep_costs(prob, policy_path: str, cfg: FitConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(x0 (n_sweep, n), J (n_sweep,)): the sweep's fresh states (seed ``cfg.sweep_seed``) and
+    the policy's closed-loop costs from them (inf: blown up)."""
     x0 = prob.sample_x0(cfg.n_sweep, cfg.sweep_seed)
     ctrl = policy_controller(Policy.load(policy_path, dtype=torch.float64))
     ecfg = EvalConfig(rtol=cfg.sweep_rtol, atol=cfg.sweep_rtol)
     J = np.concatenate([closed_loop_costs(prob, ctrl, x0[i:i + 1024], 0.0, config=ecfg)
                         for i in range(0, len(x0), 1024)])
+    return x0, J
+
+
+def divergence_sweep(prob, policy_path: str, cfg: FitConfig, costs: tuple | None = None) -> dict:
+    """Closed-loop costs of the policy from ``cfg.n_sweep`` fresh states (no references needed;
+    ``costs``: :func:`sweep_costs`' result, when already computed): the count above
+    ``cfg.sweep_factor`` x the median cost (blown-up loops included)."""
+    x0, J = costs if costs is not None else sweep_costs(prob, policy_path, cfg)
     fin = np.isfinite(J)
     med = float(np.median(J[fin])) if fin.any() else float("inf")
     flag = ~fin | (J > cfg.sweep_factor * med)
@@ -457,6 +479,46 @@ def check_flagged(prob, policy_path: str, x0, N: int, cfg: FitConfig, path: str,
                    policy_max=float(np.max(r[by_policy])) if by_policy.any() else None,
                    optimum_max_over_median=float(np.max(d["J"]) / median) if len(r) else float("nan"))
     return out
+
+
+#: :func:`served`: a loop whose cost is at most this x the median optimum counts as served
+#: whatever its own state's optimum (a state at the target has J* = 0 to round-off).
+SERVED_FLOOR = 1e-9
+
+
+def served(prob, x0, J, N: int, cfg: FitConfig, path: str) -> dict:
+    """The sweep's per-state criterion: the optima J* of the states x0 (B, n) solved into
+    ``path`` (at the test references' N, without restarts and without the cost's check in the
+    mesh: a factor-10 criterion needs J* to a few digits only; a rerun resumes the file), and the
+    closed-loop costs J (B,) from the same states compared with them.  A loop is served when
+    J <= ``cfg.sweep_factor`` x J* (or below SERVED_FLOOR x the median J*); a blown-up one (J inf)
+    is not.  States whose solve failed are unscored, counted by reason, never dropped silently.
+    Returns the counts (scored, unscored, served, not_served), the J / J* median and max of the
+    scored states, and the not-served states (the worst first, at most MAX_CHECKED)."""
+    x0, J = np.asarray(x0, float), np.asarray(J, float)
+    stale = os.path.isfile(path) and not _holds_states(path, x0)
+    generate(prob, x0, path, options=SolverOptions(N=N, converge="off"), jobs=cfg.jobs, quiet=True,
+             overwrite=stale)
+    d = read_dataset(path, fields=["J", "status"])
+    ok = d["status"] == 0  # (B,) rows in the order of x0
+    J_opt = np.where(ok, d["J"], np.nan)
+    floor = SERVED_FLOOR * (float(np.median(J_opt[ok])) if ok.any() else 0.0)
+    good = ok & ((J <= cfg.sweep_factor * J_opt) | (J <= floor))
+    bad = ok & ~good
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = J / J_opt  # (B,) NaN where unscored
+    worst = np.argsort(-np.where(bad, ratio, -np.inf))[:min(int(bad.sum()), MAX_CHECKED)]
+    names, counts = np.unique(d["status_names"][~ok], return_counts=True)
+    return {"n": int(len(J)), "scored": int(ok.sum()), "unscored": int((~ok).sum()),
+            "unscored_by_reason": {str(k): int(c) for k, c in zip(names, counts)},
+            "served": int(good.sum()), "not_served": int(bad.sum()),
+            "ratio_median": float(np.median(ratio[ok])) if ok.any() else float("nan"),
+            "ratio_max": float(np.max(ratio[ok])) if ok.any() else float("nan"),
+            "not_served_x0": x0[worst].tolist(), "not_served_ratio": ratio[worst].tolist()}
+
+
+def _reasons(by_reason: dict) -> str:
+    return ", ".join(f"{c} {k}" for k, c in sorted(by_reason.items()))
 
 
 def _holds_states(path: str, x0) -> bool:
