@@ -5,9 +5,12 @@ constraint penalty, evaluation with the violation columns.
 
 examples/obstacle.py: ``ocfactory generate`` (``--n`` training states, seed 0) and a test set
 (``--n-test`` states, seed 9, 2 restarts), ``oclearn pretrain`` at its defaults, ``oclearn
-finetune`` (``--iters`` iterations, the default penalty weight), ``oclearn evaluate`` of both with
-the zero and LQR baselines; the report's table is copied here with the command lines and CPU
-seconds of each step.
+finetune`` (``--iters`` iterations, the default penalty weight, and one more fine-tuning per
+``--weights`` value: ``--constraint-weight W``), ``oclearn evaluate`` of them all with the zero
+and LQR baselines; the report's table is copied here with the command lines and CPU seconds of
+each step.
+
+    python -m benchmarks.constrained --weights 1e5,3e5,1e6 --out benchmarks/results/constrained.md
 """
 from __future__ import annotations
 
@@ -41,6 +44,7 @@ def main() -> None:
     ap.add_argument("--n-test", type=int, default=100)
     ap.add_argument("--iters", type=int, default=60)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--weights", default="", help="comma-separated penalty weights fine-tuned besides the default")
     ap.add_argument("--out", default=None, help="Markdown report")
     a = ap.parse_args()
     d = tempfile.mkdtemp(prefix="constrained-")
@@ -49,9 +53,13 @@ def main() -> None:
         ("factory", f"generate -p {PROBLEM} --n {a.n_test} --seed 9 --restarts 2 --jobs {a.jobs} --out {d}/test.h5 -q"),
         ("learn", f"pretrain --data {d}/train.h5 --no-progress --out {d}/sl.pt"),
         ("learn", f"finetune --policy {d}/sl.pt --iters {a.iters} --no-progress --out {d}/ft.pt"),
-        ("learn", f"evaluate --policy {d}/sl.pt --label SL --policy {d}/ft.pt --label 'SL + FT' --data {d}/test.h5 "
-                  f"--out {d}/rep"),
     ]
+    weights = [w for w in a.weights.split(",") if w]
+    steps += [("learn", f"finetune --policy {d}/sl.pt --iters {a.iters} --constraint-weight {w} --no-progress "
+                        f"--out {d}/ft_{i}.pt") for i, w in enumerate(weights)]
+    others = "".join(f" --policy {d}/ft_{i}.pt --label 'SL + FT, w {w}'" for i, w in enumerate(weights))
+    steps += [("learn", f"evaluate --policy {d}/sl.pt --label SL --policy {d}/ft.pt --label 'SL + FT'{others} "
+                        f"--data {d}/test.h5 --out {d}/rep")]
     rows = []
     for app, args in steps:
         cpu = run(app, args)
@@ -60,7 +68,8 @@ def main() -> None:
         table = [ln for ln in fh.read().splitlines() if ln.startswith("|")]
     L = ["# The constrained example end to end", "",
          f"Made by `python -m benchmarks.constrained {' '.join(sys.argv[1:])}` on a 2-core CPU: "
-         "examples/obstacle.py (a disc to steer around and a speed limit), every command at its defaults.", "",
+         "examples/obstacle.py (a disc to steer around and a speed limit), every command at its defaults "
+         "(and with the penalty weights named).", "",
          "| command | CPU [s] |", "|---|---|", *rows, "", "The evaluation (cost ratios against the constrained "
          "optima of the test set; max violation of max(g, 0) along each closed loop, violating: loops above 1e-3):",
          "", *table, ""]
