@@ -49,6 +49,7 @@ import torch
 from factory.common.settings import check, setting
 from factory.common.files import check_output_dir, write_text
 from factory.common.stage import OTHERS, Stage, Workflow
+from factory.run.failures import reasons_text
 from factory.run.generate import generate, shutdown_workers
 from factory.solver.options import DEFAULT_ALLOW_FAILURES, SolverOptions
 from factory.problems import get_problem
@@ -394,7 +395,7 @@ class _Fit:
             ps = sweep["per_state"]
             say(f"sweep, per state: {ps['not_served']} of {ps['scored']} closed loops above {cfg.sweep_factor:g}x "
                 f"their own state's optimum (J / J* median {ps['ratio_median']:.4g}, max {ps['ratio_max']:.4g}); "
-                f"{ps['unscored']} states unscored" + (f" ({_reasons(ps['unscored_by_reason'])})" if ps['unscored'] else ""))
+                f"{ps['unscored']} states unscored" + (f" ({reasons_text(ps['unscored_by_reason'])})" if ps['unscored'] else ""))
         say("wall [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in s["times"].items()))
         say("CPU of all processes [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in s["cpu_seconds_by_stage"].items())
             + f"; total this run {s['cpu_seconds_this_run']:.0f} s")
@@ -515,10 +516,6 @@ def served(prob, x0, J, N: int, cfg: FitConfig, path: str) -> dict:
             "ratio_median": float(np.median(ratio[ok])) if ok.any() else float("nan"),
             "ratio_max": float(np.max(ratio[ok])) if ok.any() else float("nan"),
             "not_served_x0": x0[worst].tolist(), "not_served_ratio": ratio[worst].tolist()}
-
-
-def _reasons(by_reason: dict) -> str:
-    return ", ".join(f"{c} {k}" for k, c in sorted(by_reason.items()))
 
 
 def _holds_states(path: str, x0) -> bool:
