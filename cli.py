@@ -952,7 +952,8 @@ def _policy_loaders(paths) -> dict:
 @learn_app.command()
 @cli_errors
 @takes(run=EvaluateArgs, target=EvaluateProblemArgs,
-       ev=given(EVAL, "rtol", "noises", "baselines", "seed", "noise_rate", "noise_substeps", "blowup", "n_plot"))
+       ev=given(EVAL, "rtol", "noises", "baselines", "seed", "noise_rate", "noise_substeps", "blowup", "n_plot",
+                "constraint_tol", "safety_filter", "safety_rate"))
 def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
     """Cost ratios J / J* of policies and baselines on validation states: tables, CDFs, CSV.
 
@@ -963,6 +964,8 @@ def evaluate(run: EvaluateArgs, target: EvaluateProblemArgs, ev: dict):
     from learner.evaluation.closed_loop import EvalConfig, evaluate_policies
     from learner.evaluation.report import markdown_table
 
+    if "safety_rate" in ev and not ev.get("safety_filter"):
+        raise ValueError("--safety-rate needs --safety-filter")
     cfg = EvalConfig(**ev, **({"atol": ev["rtol"]} if "rtol" in ev else {})).validate()
     prob = make_problem(target) if target.problem else None
     talk = verbosity() > 0

@@ -42,6 +42,7 @@ _EXPORTS = {
     "fit": "learner.workflows.fit", "FitConfig": "learner.workflows.fit",
     "DemoConfig": "learner.workflows.pipeline", "run_pipeline_demo": "learner.workflows.pipeline",
     "export_policy": "learner.model.export", "resolve_device": "learner.model.device",
+    "SafetyFilter": "learner.model.safety",
 }
 #: public aliases: name -> (module, name there)
 _ALIASES = {"evaluate": ("learner.evaluation.closed_loop", "evaluate_policies")}
@@ -52,6 +53,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from learner.evaluation.closed_loop import evaluate_policies as evaluate
     from learner.model.device import resolve_device
     from learner.model.export import export_policy
+    from learner.model.safety import SafetyFilter
     from learner.simulation.rollout import RolloutResult, rollout, rollout_cost
     from learner.training.config import DOConfig, FinetuneConfig, NetConfig, SLConfig
     from learner.training.recipe import finetune_config, pretrain_config

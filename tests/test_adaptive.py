@@ -237,16 +237,17 @@ def test_fit_head_and_gain_weight_follow_the_control_bounds():
         FitConfig(gain_weight=-1).validate()
 
 
-def test_fit_reference_intervals_double_until_converged(tmp_path):
+def test_fit_reference_intervals_double_until_converged(tmp_path, monkeypatch):
     """The test references' N doubles while J changes by more than ref_rtol between N and 2N,
-    at most max_doublings times, and says so when it never converged."""
+    at most max_doublings times, and says so when it never converged, unless every test row's
+    cost is checked by the mesh anyway (a problem that declares no step h: --converge auto)."""
     from examples.vanderpol import VanDerPol
     from learner.workflows.fit import FitConfig, _reference_intervals
     from factory.solver.options import SolverOptions
 
-    prob = VanDerPol()
+    prob = get_problem("sat")  # declares its step h: the rows are not checked one by one
     N0 = SolverOptions().intervals(prob)
-    x = np.array([[2.0, -2.0]])
+    x = np.array([[0.5, -0.3, 0.2, 0.0, 0.0, 0.0]])
     r = _reference_intervals(prob, x, FitConfig(ref_rtol=1e-13, max_doublings=1), str(tmp_path / "a.json"))
     assert r["N"] == 2 * N0 and not r["converged"] and "NOT converged" in r["note"]
     assert [c["N"] for c in r["checks"]] == [N0, 2 * N0]
@@ -254,6 +255,16 @@ def test_fit_reference_intervals_double_until_converged(tmp_path):
     assert loose["N"] == N0 and loose["converged"]
     again = _reference_intervals(prob, x, FitConfig(ref_rtol=1e-13), str(tmp_path / "a.json"))
     assert again == r  # cached for reruns
+    # no h: each test row's J is converged by the mesh, to cost_tol; that counts where cost_tol <= ref_rtol
+    vdp, x = VanDerPol(), np.array([[2.0, -2.0]])  # J changes by about 2e-7 between N and 2N
+    r = _reference_intervals(vdp, x, FitConfig(ref_rtol=1e-7, max_doublings=0), str(tmp_path / "c.json"))
+    assert not r["converged"] and "NOT converged" in r["note"]  # the mesh's default cost_tol 1e-6 is looser
+    import learner.workflows.fit as fit_mod
+    from functools import partial
+
+    monkeypatch.setattr(fit_mod, "SolverOptions", partial(SolverOptions, cost_tol=1e-8))
+    r = _reference_intervals(vdp, x, FitConfig(ref_rtol=1e-7, max_doublings=0), str(tmp_path / "d.json"))
+    assert r["converged"] and "NOT" not in r["note"] and "converged by the mesh" in r["note"]
 
 
 def test_reached_states_drop_runaway_loops():

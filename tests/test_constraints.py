@@ -117,6 +117,15 @@ def test_evaluate_reports_the_closed_loops_violations(tmp_path):
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "| max violation | violating |" in md
     assert "violation" in (tmp_path / "rep" / "costs.csv").read_text().splitlines()[0]
+    # behind the safety filter the LQR keeps the disc (a rate at which it can brake in time)
+    r = CliRunner().invoke(learn_app, ["evaluate", "--data", str(data), "--baselines", "lqr", "--safety-filter",
+                                       "--safety-rate", "5", "--rtol", "1e-8", "--out", str(tmp_path / "cbf")])
+    assert r.exit_code == 0, r.output
+    st = {x["controller"]: x["stats"] for x in json.loads((tmp_path / "cbf" / "report.json").read_text())["results"]}
+    assert set(st) == {"lqr", "lqr + CBF"} and st["lqr + CBF"]["n_violating"] == 0 and st["lqr"]["n_violating"] == 2
+    assert st["lqr + CBF"]["filter_infeasible_calls"] >= 0 and "filter_infeasible_calls" not in st["lqr"]
+    r = CliRunner().invoke(learn_app, ["evaluate", "--data", str(data), "--safety-rate", "5", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--safety-rate needs --safety-filter" in r.output
 
 
 def test_fine_tuning_penalises_the_constraints_or_refuses_without_a_weight(tmp_path):
@@ -150,3 +159,25 @@ def get_lq():
     from factory.problems import get_problem
 
     return get_problem("lq")
+
+
+def test_fit_on_a_constrained_problem_reports_the_policy_behind_the_safety_filter(tmp_path):
+    """`oclearn fit` on the obstacle, tiny: the evaluation has the violation columns for the policy
+    and the baselines, plain and behind the safety filter."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from cli import learn_app
+
+    out = tmp_path / "fit"
+    r = CliRunner().invoke(learn_app, ["fit", "-p", "examples.obstacle:Obstacle", "--out", str(out), "--n", "4",
+                                       "--jobs", "1", "--epochs", "5", "--later-epochs", "2", "--polish-epochs", "2",
+                                       "--finetune-iters", "2", "--finetune-batch", "16", "--n-test", "2",
+                                       "--test-restarts", "0", "--n-sweep", "0", "--recipe", "adaptive"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "fit.json").read_text())["results"]
+    assert set(res) == {"fit", "zero", "lqr", "fit + CBF", "zero + CBF", "lqr + CBF"}
+    assert all("n_violating" in st and "max_violation" in st for st in res.values())
+    assert all("filter_infeasible_calls" in res[k] for k in res if k.endswith("+ CBF"))
+    assert "fit + CBF" in r.output

@@ -45,9 +45,11 @@ from factory.problems import from_description, get_problem
 from factory.common.settings import check, setting
 from learner.model.lqr import LQRController, ZeroController
 from learner.model.policy import Policy, check_problem
+from learner.model.safety import DEFAULT_RATE
 from learner.evaluation.report import unscored_text, write_report
 
 BASELINES = ("zero", "lqr")
+FILTERED = "+ CBF"  # the suffix of a controller's name behind the safety filter
 REFERENCE_TOL = 1e-6  # ratios below 1 - (this + the reference's defect): the reference is not optimal
 _MAX_NOISE_RATE = 1e4  # [Hz]; beyond it the fixed-step RK4 loop would run for hours
 
@@ -71,6 +73,10 @@ class EvalConfig:
     constraint_tol: float = setting(1e-3, bounds="(0, inf)",
                                     help="problems with path constraints: a closed loop whose largest constraint value "
                                          "exceeds this (in the constraint's units) counts as violating")
+    safety_filter: bool = setting(False, help="problems with path constraints: also evaluate every controller "
+                                                   "behind the control-barrier safety filter (rows 'NAME + CBF')")
+    safety_rate: float = setting(DEFAULT_RATE, bounds="(0, inf)", unit="1/s",
+                                 help="the safety filter's barrier rate a: larger brakes later, needs more control")
     seed: int = setting(0, bounds="[0, inf)", help="seed of the noise")
     n_plot: int = setting(3, bounds="[0, inf)", help="initial states whose closed-loop trajectories are plotted")
 
@@ -104,8 +110,11 @@ def saturates(controller, problem) -> bool:
 class ClosedLoop(tuple):
     """Result of :func:`simulate`, the pair (J, X): J (B,) total costs (inf if blown up); X (B,
     K, n) states at ``t_eval`` (None without ``t_eval``).  Attribute G (B,): the largest
-    path-constraint value g met along each loop, at every evaluation of the right-hand side
-    (None for a problem without constraints; inf for a loop that blew up)."""
+    path-constraint value g met along each loop, on the trajectory (without noise: at every accepted
+    DOP853 step and 3 points of its interpolant between; with noise: at the start of every RK4
+    step, the control seeing that step's noise), never at trial stages, which a rejected step
+    leaves off the trajectory (None for a problem without constraints; inf for a loop that blew
+    up)."""
 
     def __new__(cls, J: np.ndarray, X: np.ndarray | None, G: np.ndarray | None = None):
         obj = super().__new__(cls, (J, X))
@@ -154,7 +163,29 @@ class _LoopRhs:
         self.fL = _batched_dynamics(problem, B)
         self.sat = (lambda u: u) if saturates(controller, problem) else problem.saturate  # the bounds, once per call
         self.g = compiled(problem).g.map(B) if problem.n_g else None
+        self.g_state, self.m = compiled(problem).g_state, problem.m
         self.gmax = np.full(B, -np.inf)
+        self.record = False  # the next call is on the trajectory: record its constraint values
+
+    def track(self, x: np.ndarray, u: np.ndarray | None) -> None:
+        """Fold the constraint values at states x (B, n) on the loops, controls u (B, m), into
+        ``gmax`` (u may be None when the constraints depend on x only)."""
+        if self.g is None:
+            return
+        u = np.zeros((self.B, self.m)) if u is None else u
+        with np.errstate(invalid="ignore"):
+            self.gmax = np.fmax(self.gmax, np.array(self.g(x.T, u.T)).max(axis=0))
+
+    def track_dense(self, sol, times: np.ndarray, noise: np.ndarray | None = None) -> None:
+        """:meth:`track` at ``times`` on a dense output ``sol`` of the stacked state (the control
+        evaluated there again when the constraints depend on it)."""
+        for t in times:
+            xs = sol(t).reshape(self.B, self.n + 1)[:, :self.n]
+            xs = np.where(self.blown[:, None], 0.0, xs)
+            u = None
+            if not self.g_state:
+                u = self.sat(np.asarray(self.controller(t, xs + noise if noise is not None else xs), float))
+            self.track(xs, u)
 
     def with_noise(self, noise: np.ndarray | None) -> Callable[[float, np.ndarray], np.ndarray]:
         """rhs(t, y) -> y' with the controller seeing x + noise (noise (B, n) or None)."""
@@ -171,9 +202,9 @@ class _LoopRhs:
         xs = np.where(self.blown[:, None], 0.0, x)
         u = self.sat(np.asarray(self.controller(t, xs + noise if noise is not None else xs), float))
         out = np.array(self.fL(xs.T, u.T)).T  # (B, n + 1): f and L
-        if self.g is not None:
-            with np.errstate(invalid="ignore"):
-                self.gmax = np.fmax(self.gmax, np.array(self.g(xs.T, u.T)).max(axis=0))
+        if self.record:
+            self.record = False
+            self.track(xs, u)
         out[self.blown] = 0.0
         out[~np.isfinite(out)] = 0.0
         return out.ravel()
@@ -205,7 +236,11 @@ def _integrate_held_noise(loop: _LoopRhs, y: np.ndarray, t0: float, sigma: float
             if Xs is not None:
                 for te in t_eval[(t_eval >= t) & (t_eval < t + hs)]:
                     Xs.append(y.reshape(B, n + 1)[:, :n].copy())  # nearest grid value (hs << spacing)
+            loop.record = True  # k1 is evaluated at the step's start, on the trajectory
             y = _rk4_step(rhs, t, y, hs)
+    if loop.g is not None:  # the final state
+        loop.record = True
+        rhs(T, y)
     if Xs is not None and len(Xs) < len(t_eval):
         Xs.append(y.reshape(B, n + 1)[:, :n].copy())
     return y, ([np.stack(Xs, axis=0)] if Xs else Xs)
@@ -228,6 +263,14 @@ def _integrate_pieces(loop: _LoopRhs, y: np.ndarray, t0: float, breakpoints, cfg
         last = j == len(edges) - 2
         te = None if t_eval is None else t_eval[(t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))]
         dense = te is not None and len(te) > 0
+        if loop.g is not None:  # stepped here: the constraints on every accepted step, nothing kept
+            y, X, ok = _tracked_piece(loop, rhs, a, b, y, cfg, te if dense else None)
+            if not ok:
+                loop.blown[:] = True
+                break
+            if dense:
+                Xs.append(X.reshape(len(te), B, n + 1)[:, :, :n])
+            continue
         r = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=cfg.rtol, atol=cfg.atol, dense_output=dense)
         if not r.success:  # should not happen with frozen blow-ups
             loop.blown[:] = True
@@ -238,6 +281,30 @@ def _integrate_pieces(loop: _LoopRhs, y: np.ndarray, t0: float, breakpoints, cfg
     if Xs is not None and sum(len(a) for a in Xs) < len(t_eval):
         Xs = []  # a failed integration: no states (J is inf)
     return y, Xs
+
+
+def _tracked_piece(loop: _LoopRhs, rhs, a: float, b: float, y: np.ndarray, cfg: EvalConfig,
+                   te: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    """One DOP853 piece on [a, b] stepped as solve_ivp steps it, the path constraints tracked at
+    its start, every accepted step's end and 3 points of the step's interpolant between (each
+    interpolant dropped after its step).  Returns the final y, the stacked states (K, B (n + 1))
+    at ``te`` (None without) and whether the integration succeeded."""
+    from scipy.integrate import DOP853
+
+    loop.track_dense(lambda t: y, [a])
+    solver = DOP853(rhs, a, y, b, rtol=cfg.rtol, atol=cfg.atol)
+    X = np.empty((0 if te is None else len(te), len(y)))
+    while solver.status == "running":
+        solver.step()
+        if solver.status == "failed":
+            return y, None, False
+        sol, t_old, t_new = solver.dense_output(), solver.t_old, solver.t
+        loop.track_dense(sol, [t_old + (t_new - t_old) * f for f in (0.25, 0.5, 0.75)] + [t_new])
+        if te is not None:
+            sel = (te >= t_old) & (te <= t_new) if t_old == a else (te > t_old) & (te <= t_new)
+            if sel.any():
+                X[sel] = sol(te[sel]).T
+    return solver.y, X, True
 
 
 def _simulate(problem, controller, x0, t0, sigma, config, t_eval, on_time) -> ClosedLoop:
@@ -380,7 +447,9 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
     Returns {"results": [{controller, sigma, stats, J (B,), ratio (B,), seconds}], "config": ...};
     for a problem with path constraints each result also has ``violation`` (B,), the largest
     constraint value of each loop, and its stats ``max_violation`` (of max(G, 0)) and
-    ``n_violating`` (loops above ``config.constraint_tol``, blown-up ones included).
+    ``n_violating`` (loops above ``config.constraint_tol``, blown-up ones included); a controller
+    behind a safety filter adds ``filter_infeasible_calls`` (the states of its calls where no
+    bounded control met a barrier condition, :class:`learner.model.safety.SafetyFilter`).
     """
     import time
 
@@ -394,6 +463,7 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
             for s in cfg.noises:
                 bar.update(0, controller=name, sigma=s)
                 tic = time.perf_counter()
+                before = getattr(c, "infeasible", None)  # a safety filter's count of unmet calls
                 J, G = closed_loop_costs(problem, c, x0, t0, s, cfg, on_time=lambda t: bar.update(0, t=float(t)),
                                          violations=True)
                 ratio = J / J_ref
@@ -405,6 +475,8 @@ def evaluate_controllers(problem, controllers: dict, x0, t0, J_ref, config: Eval
                     st.update(max_violation=float(np.max(np.maximum(G, 0.0))) if len(G) else 0.0,
                               n_violating=int(np.sum(~(G <= cfg.constraint_tol))))
                     res["violation"] = G
+                if isinstance(before, int):
+                    st["filter_infeasible_calls"] = int(c.infeasible - before)
                 results.append(res)
                 bar.message(f"{name:>16} sigma={s:<6g} mean {st['mean']:.4g}  max {st['max']:.4g}  median "
                             f"{st['median']:.4g}  inf {st['n_inf']}  ref. not optimal {st['n_ref_not_optimal']}"
@@ -503,6 +575,11 @@ def _check_job(cfg: EvalConfig, out: str, policies: Sequence[str], labels: Seque
     clash = set(names) & set(cfg.baselines)
     if clash:
         raise ValueError(f"policy label {sorted(clash)[0]!r} is also a baseline's name: give another --label")
+    if cfg.safety_filter:
+        clash = set(names) & {f"{c} {FILTERED}" for c in [*names, *cfg.baselines]}
+        if clash:
+            raise ValueError(f"policy label {sorted(clash)[0]!r} is also a filtered controller's name: give another "
+                             "--label")
     if (data is None) == (initial_states is None):
         raise ValueError("give either --data FILE.h5 or --initial-states FILE with --reference-costs FILE")
     if initial_states is not None and reference_costs is None:
@@ -542,9 +619,11 @@ def _check_references(ref: References, problem) -> None:
 
 
 def _job_controllers(names: Sequence[str], policies: Sequence[str], loaded: Sequence[Policy | Loader], problem,
-                     baselines: Sequence[str], t0: np.ndarray) -> dict:
+                     baselines: Sequence[str], t0: np.ndarray, cfg: EvalConfig | None = None) -> dict:
     """label -> controller: the policies (checkpoints checked against ``problem``, other files
-    through their loaders), then the baselines (the LQR from the earliest start time)."""
+    through their loaders), then the baselines (the LQR from the earliest start time); with
+    ``cfg.safety_filter`` each of them also behind the safety filter (``NAME + CBF``,
+    :class:`learner.model.safety.SafetyFilter`)."""
     controllers = {}
     for name, path, pi in zip(names, policies, loaded):
         if isinstance(pi, Policy):
@@ -556,6 +635,11 @@ def _job_controllers(names: Sequence[str], policies: Sequence[str], loaded: Sequ
         controllers[b] = ZeroController(problem) if b == "zero" else LQRController(problem, t0=float(np.min(t0)))
     if not controllers:
         raise ValueError("nothing to evaluate: give --policy or --baselines")
+    if cfg is not None and cfg.safety_filter:
+        from learner.model.safety import SafetyFilter
+
+        controllers.update({f"{name} {FILTERED}": SafetyFilter(c, problem, rate=cfg.safety_rate)
+                            for name, c in list(controllers.items())})
     return controllers
 
 
@@ -595,7 +679,7 @@ def evaluate_policies(policies: Sequence[str], data: str | None, out: str, confi
     problem = _job_problem(problem, ref, loaded)
     _check_references(ref, problem)
     x0, t0, J_ref = ref.x0, ref.t0, ref.J
-    controllers = _job_controllers(names, policies, loaded, problem, cfg.baselines, t0)
+    controllers = _job_controllers(names, policies, loaded, problem, cfg.baselines, t0, cfg)
     if echo:
         echo(f"evaluating {len(controllers)} controllers at {len(cfg.noises)} noise levels on {len(x0)} states of "
              f"{problem.name} ({unscored_text(ref.dropped, len(x0) + ref.dropped, ref.unscored)})")

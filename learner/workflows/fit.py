@@ -19,7 +19,8 @@ The recipe behind the README's best results, as one resumable job (``fit``):
    Training data stays at the default N (its discretisation error is far below the policy's
    fitting error); the references are the ones the ratios depend on.
 3. Closed-loop evaluation of the final policy and the zero / LQR baselines against it
-   (:func:`learner.evaluation.closed_loop.evaluate_policies`), written to ``OUT/report``.
+   (:func:`learner.evaluation.closed_loop.evaluate_policies`), written to ``OUT/report``; for a
+   problem with path constraints each of them behind the safety filter too (``+ CBF`` rows).
 4. A sweep: closed loops of the final policy from ``n_sweep`` further fresh states (seed
    ``sweep_seed``; DOP853 at ``sweep_rtol``); the count of costs above ``sweep_factor`` x their
    median (or blown up) is the reference-free "divergence" figure.  With ``sweep_optima`` (the
@@ -352,8 +353,18 @@ class _Fit:
         return {"reference": ref}
 
     def evaluate(self, final: str) -> dict:
+        # a problem with path constraints: the policy (and the baselines) behind the safety filter too
+        safety = self.prob.n_g > 0
+        if safety:
+            from learner.model.safety import barrier_degrees
+
+            try:
+                barrier_degrees(self.prob)
+            except ValueError as e:  # a constraint of relative degree above 2
+                safety = False
+                self.say(f"no safety-filter rows: {e}")
         ev = evaluate_policies([final], self.path("test.h5"), self.path("report"), labels=["fit"], echo=None,
-                               command="oclearn fit")
+                               command="oclearn fit", config=EvalConfig(safety_filter=safety))
         return {"results": {r["controller"]: r["stats"] for r in ev["results"]}, "table": markdown_table(ev["results"])}
 
     def sweep(self, final: str, N: int) -> dict:
@@ -418,6 +429,10 @@ def _reference_intervals(prob, states, cfg: FitConfig, path: str) -> dict:
     ok = checks[-1]["change_to_2N"] <= cfg.ref_rtol
     note = (f"J changes by {checks[-1]['change_to_2N']:.1e} to 2N" if ok else
             f"NOT converged: J changes by {checks[-1]['change_to_2N']:.1e} to 2N > ref_rtol {cfg.ref_rtol:g}")
+    if not ok and opts.checks_convergence(prob) and opts.cost_tol <= cfg.ref_rtol:  # the mesh checks each row
+        ok = True
+        note = (f"J changes by {checks[-1]['change_to_2N']:.1e} to 2N on a uniform mesh; each test row's J is "
+                f"converged by the mesh to cost_tol {opts.cost_tol:g}, or the row fails")
     out = {"N": N, "converged": ok, "checks": checks, "note": note}
     write_text(path, json.dumps(out, indent=1))
     return out
