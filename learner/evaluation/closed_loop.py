@@ -45,7 +45,7 @@ from factory.problems import from_description, get_problem
 from factory.common.settings import check, setting
 from learner.model.lqr import LQRController, ZeroController
 from learner.model.policy import Policy, check_problem
-from learner.model.safety import DEFAULT_RATE
+from learner.model.safety import DEFAULT_RATE, SafetyFilter
 from learner.evaluation.report import unscored_text, write_report
 
 BASELINES = ("zero", "lqr")
@@ -636,8 +636,6 @@ def _job_controllers(names: Sequence[str], policies: Sequence[str], loaded: Sequ
     if not controllers:
         raise ValueError("nothing to evaluate: give --policy or --baselines")
     if cfg is not None and cfg.safety_filter:
-        from learner.model.safety import SafetyFilter
-
         controllers.update({f"{name} {FILTERED}": SafetyFilter(c, problem, rate=cfg.safety_rate)
                             for name, c in list(controllers.items())})
     return controllers

@@ -56,6 +56,7 @@ from factory.solver.options import DEFAULT_ALLOW_FAILURES, SolverOptions
 from factory.problems import get_problem
 from learner.workflows.adaptive import adaptive, check_folder, AdaptiveConfig
 from learner.evaluation.closed_loop import evaluate_policies, EvalConfig, closed_loop_costs, policy_controller
+from learner.model.safety import barrier_degrees
 from learner.evaluation.report import markdown_table
 from learner.workflows.mining import mine, MineConfig
 from factory.solver.convergence import convergence_check
@@ -356,8 +357,6 @@ class _Fit:
         # a problem with path constraints: the policy (and the baselines) behind the safety filter too
         safety = self.prob.n_g > 0
         if safety:
-            from learner.model.safety import barrier_degrees
-
             try:
                 barrier_degrees(self.prob)
             except ValueError as e:  # a constraint of relative degree above 2
