@@ -154,3 +154,20 @@ def test_several_broken_conditions_get_the_exact_qp():
     np.testing.assert_allclose(v[0], ref, atol=1e-6)
     v, bad = f._solve(v0, a, np.array([[0.1, 5.0]]))  # the second is out of the box's reach
     assert bad.all() and np.all(np.abs(v) <= 1.0)
+
+
+def test_the_qp_beyond_the_enumerated_sizes_gives_the_same_point(monkeypatch):
+    """Above _ENUMERATE controls the QP goes to CasADi's qrqp: the same answer as the active-set
+    enumeration on a case both solve (two broken conditions, m = 2, forced down that path)."""
+    import learner.model.safety as safety
+
+    f = SafetyFilter(full_throttle, Obstacle())
+    a = np.array([[[1.0, 0.2], [0.3, 1.0]]])
+    b = np.array([[0.5, 0.4]])
+    v0 = np.zeros((1, 2))
+    exact, bad = f._solve(v0, a, b)
+    assert not bad.any()
+    monkeypatch.setattr(safety, "_ENUMERATE", 1)
+    other, bad = f._solve(v0, a, b)
+    assert not bad.any()
+    np.testing.assert_allclose(other, exact, atol=1e-8)

@@ -176,7 +176,7 @@ class _LoopRhs:
         with np.errstate(invalid="ignore"):
             self.gmax = np.fmax(self.gmax, np.array(self.g(x.T, u.T)).max(axis=0))
 
-    def track_dense(self, sol, times: np.ndarray, noise: np.ndarray | None = None) -> None:
+    def track_dense(self, sol, times: np.ndarray) -> None:
         """:meth:`track` at ``times`` on a dense output ``sol`` of the stacked state (the control
         evaluated there again when the constraints depend on it)."""
         for t in times:
@@ -184,7 +184,7 @@ class _LoopRhs:
             xs = np.where(self.blown[:, None], 0.0, xs)
             u = None
             if not self.g_state:
-                u = self.sat(np.asarray(self.controller(t, xs + noise if noise is not None else xs), float))
+                u = self.sat(np.asarray(self.controller(t, xs), float))
             self.track(xs, u)
 
     def with_noise(self, noise: np.ndarray | None) -> Callable[[float, np.ndarray], np.ndarray]:
